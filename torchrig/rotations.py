@@ -40,6 +40,7 @@ __all__ = [
     "matrix_to_dual_quat",
     "dual_quat_to_matrix",
     "transform_points",
+    "umeyama",
 ]
 
 _SMALL = 1e-6
@@ -197,8 +198,10 @@ def axis_angle_to_quat(axis: Tensor, angle: Tensor) -> Tensor:
 def quat_angle(a: Tensor, b: Tensor | None = None) -> Tensor:
     """Geodesic angle in ``[0, pi]`` between rotations ``a`` and ``b`` (or from identity): ``(...)``."""
     _check_last(a, 4, "quat_angle")
-    w = a[..., 3] if b is None else (quat_normalize(a) * quat_normalize(b)).sum(-1)
-    return 2.0 * torch.acos(w.abs().clamp(max=1.0))
+    rel = a if b is None else quat_multiply(quat_conjugate(a), b)
+    # 2 atan2(|u|, |w|) rather than 2 acos(|w|): accurate for small angles and a finite gradient
+    # (zero, a subgradient) at the identity, where acos' derivative is infinite
+    return 2.0 * torch.atan2(torch.linalg.norm(rel[..., :3], dim=-1), rel[..., 3].abs())
 
 
 def quat_slerp(a: Tensor, b: Tensor, t: Tensor | float) -> Tensor:
@@ -236,10 +239,11 @@ def swing_twist(q: Tensor, axis: Tensor) -> tuple[Tensor, Tensor]:
     axis = axis / torch.linalg.norm(axis, dim=-1, keepdim=True)
     proj = (q[..., :3] * axis).sum(-1)
     twist_angle = 2.0 * torch.atan2(proj, q[..., 3])
-    twist_angle = torch.remainder(twist_angle + torch.pi, 2 * torch.pi) - torch.pi
+    twist_angle = torch.pi - torch.remainder(torch.pi - twist_angle, 2 * torch.pi)  # into (-pi, pi]
     moved = quat_rotate(q, axis.expand(q.shape[:-1] + (3,)))
-    cos = (moved * axis).sum(-1).clamp(-1.0, 1.0)
-    return torch.acos(cos), twist_angle
+    # atan2(|a x m|, a . m) rather than acos(a . m): finite gradient at zero and 180-degree swing
+    sin = torch.linalg.norm(torch.cross(axis.expand_as(moved), moved, dim=-1), dim=-1)
+    return torch.atan2(sin, (moved * axis).sum(-1)), twist_angle
 
 
 def trs_to_matrix(t: Tensor, q: Tensor, s: Tensor | None = None) -> Tensor:
@@ -296,3 +300,43 @@ def dual_quat_to_matrix(real: Tensor, dual: Tensor) -> Tensor:
     dual = dual - (real * dual).sum(-1, keepdim=True) * real
     t = 2.0 * quat_multiply(dual, quat_conjugate(real))[..., :3]
     return trs_to_matrix(t, real)
+
+
+def umeyama(source: Tensor, target: Tensor, weights: Tensor | None = None, with_scale: bool = True) -> Tensor:
+    """Least-squares similarity ``T @ R @ (c I)`` mapping ``source`` points onto ``target`` (Umeyama 1991).
+
+    Minimises ``sum_n w_n |c R s_n + t - d_n|^2`` in closed form; ``with_scale=False`` gives the rigid
+    Kabsch / Horn estimate (``c = 1``). ``R`` is a proper rotation (reflections are corrected).
+
+    Args:
+        source, target: ``(..., N, 3)`` corresponding points (broadcast), ``N >= 3`` not collinear.
+        weights: optional ``(..., N)`` non-negative weights (default uniform).
+        with_scale: estimate the uniform scale ``c`` too.
+
+    Returns:
+        ``(..., 4, 4)`` transforms.
+    """
+    _check_last(source, 3, "umeyama(source)")
+    _check_last(target, 3, "umeyama(target)")
+    shape = torch.broadcast_shapes(source.shape, target.shape)
+    source, target = source.expand(shape), target.expand(shape)
+    if weights is None:
+        weights = torch.ones(shape[:-1], dtype=source.dtype, device=source.device)
+    w = (weights / weights.sum(-1, keepdim=True).clamp(min=1e-30))[..., None]  # (..., N, 1)
+    mu_s, mu_t = (w * source).sum(-2), (w * target).sum(-2)
+    ds, dt = source - mu_s[..., None, :], target - mu_t[..., None, :]
+    cov = (w * dt).transpose(-1, -2) @ ds  # (..., 3, 3) = sum_n w_n dt_n ds_n^T
+    u, sv, vh = torch.linalg.svd(cov)
+    d = torch.ones_like(sv)
+    d[..., 2] = torch.sign(torch.linalg.det(u) * torch.linalg.det(vh))
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    r = u @ (d[..., :, None] * vh)  # U diag(1, 1, det) V^T
+    if with_scale:
+        var_s = (w[..., 0] * (ds * ds).sum(-1)).sum(-1)
+        c = (sv * d).sum(-1) / var_s.clamp(min=1e-30)
+        r = r * c[..., None, None]
+    t = mu_t - (r @ mu_s[..., None])[..., 0]
+    top = torch.cat([r, t[..., None]], dim=-1)
+    bottom = torch.zeros(top.shape[:-2] + (1, 4), dtype=top.dtype, device=top.device)
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([top, bottom], dim=-2)

@@ -1,6 +1,7 @@
 """Source rigs: anything that maps a skeleton pose ``(Q, J, 4)`` to vertices ``(Q, V, 3)``."""
 
+from torchrig.deformers.baked import BakedDeformer
 from torchrig.deformers.base import Deformer, NotEvaluableError
 from torchrig.deformers.skinned import DQSDeformer, LBSDeformer
 
-__all__ = ["Deformer", "NotEvaluableError", "LBSDeformer", "DQSDeformer"]
+__all__ = ["Deformer", "NotEvaluableError", "LBSDeformer", "DQSDeformer", "BakedDeformer"]

@@ -1,0 +1,133 @@
+"""Baked samples: a source rig that lives in another tool, given as stored (pose, vertices) pairs.
+
+It can only replay the poses it holds (``evaluable = False``): the sampling stage must draw
+from :attr:`BakedDeformer.poses` instead of generating new poses.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from torchrig.deformers.base import Deformer, NotEvaluableError
+from torchrig.rotations import quat_normalize
+from torchrig.skeleton import Skeleton
+from torchrig.skinning import top_k_weights
+
+__all__ = ["BakedDeformer", "sparse_from_dense"]
+
+
+def sparse_from_dense(dense: Tensor, max_influences: int = 8) -> tuple[Tensor, Tensor]:
+    """Sparse ``(V, K)`` indices and weights from dense ``(V, J)`` weights.
+
+    ``K`` is the largest number of non-zero weights of any vertex, capped at ``max_influences``
+    (rows with more keep their largest ones); rows are renormalised to sum 1.
+    """
+    if dense.dim() != 2:
+        raise ValueError(f"weights: expected shape (V, J), got {tuple(dense.shape)}")
+    k = int((dense > 0).sum(1).max()) if dense.numel() else 1
+    return top_k_weights(dense, max(1, min(k, max_influences)))
+
+
+class BakedDeformer(Deformer):
+    """Replays stored deformations: ``deform(rotations)`` looks each pose up among ``poses``.
+
+    The bind pose is the rest pose (``inverse_bind`` = inverse of the rest globals), so the
+    rest mesh is ``rest_vertices``.
+
+    Args:
+        skeleton: the joint hierarchy (J joints).
+        rest_vertices: ``(V, 3)`` rest mesh.
+        faces: ``(F, 3)`` triangles.
+        poses: ``(Q, J, 4)`` stored local rotations (normalised here).
+        vertices: ``(Q, V, 3)`` the source rig's vertices for each stored pose.
+        weight_indices, weight_values: optional ``(V, K)`` source skin weights to start from.
+        name: what this rig is.
+        tolerance: a rotation matches a stored one when, for every joint,
+            ``min(|q - p|, |q + p|) <= tolerance`` (unit quaternions; ``q`` and ``-q`` are equal).
+    """
+
+    evaluable = False
+
+    def __init__(
+        self,
+        skeleton: Skeleton,
+        rest_vertices: Tensor,
+        faces: Tensor,
+        poses: Tensor,
+        vertices: Tensor,
+        weight_indices: Tensor | None = None,
+        weight_values: Tensor | None = None,
+        name: str = "",
+        tolerance: float = 1e-5,
+    ) -> None:
+        super().__init__(
+            skeleton, rest_vertices, faces, weight_indices=weight_indices, weight_values=weight_values, name=name
+        )
+        dtype = skeleton.dtype
+        poses = torch.as_tensor(poses, dtype=dtype)
+        vertices = torch.as_tensor(vertices, dtype=dtype)
+        J, V = skeleton.num_joints, self.num_vertices
+        if poses.dim() != 3 or tuple(poses.shape[1:]) != (J, 4):
+            raise ValueError(f"poses: expected shape (Q, {J}, 4), got {tuple(poses.shape)}")
+        Q = poses.shape[0]
+        if tuple(vertices.shape) != (Q, V, 3):
+            raise ValueError(f"vertices: expected shape ({Q}, {V}, 3), got {tuple(vertices.shape)}")
+        if not (torch.isfinite(poses).all() and torch.isfinite(vertices).all()):
+            raise ValueError("poses / vertices: contain non-finite values")
+        self.tolerance = float(tolerance)
+        self.register_buffer("poses", quat_normalize(poses))
+        self.register_buffer("vertices", vertices)
+
+    @property
+    def num_poses(self) -> int:
+        return self.poses.shape[0]
+
+    def rest_vertices(self) -> Tensor:
+        """The rest mesh ``(V, 3)`` (bind = rest for baked samples)."""
+        return self.bind_vertices.clone()
+
+    def match_poses(self, rotations: Tensor) -> Tensor:
+        """Index ``(Q',)`` of the stored pose equal to each of ``rotations (Q', J, 4)``, -1 if none."""
+        self.skeleton.check_pose(rotations)
+        if rotations.dim() != 3:
+            raise ValueError(f"rotations: expected shape (Q, J, 4), got {tuple(rotations.shape)}")
+        q = rotations.to(self.poses.device, torch.float64)
+        p = self.poses.to(torch.float64)
+        # exact float64 normalisation of both sides, so a float32 round trip still matches to ~1e-8
+        q = q / torch.linalg.norm(q, dim=-1, keepdim=True).clamp(min=1e-300)
+        p = p / torch.linalg.norm(p, dim=-1, keepdim=True)
+        Qn, J = p.shape[0], p.shape[1]
+        pt = p.permute(1, 2, 0)  # (J, 4, Q)
+        out = torch.full((q.shape[0],), -1, dtype=torch.long, device=q.device)
+        if Qn == 0 or q.shape[0] == 0:
+            return out
+        block = max(1, 4_000_000 // (Qn * J))
+        for s in range(0, q.shape[0], block):
+            qb = q[s : s + block].permute(1, 0, 2)  # (J, b, 4)
+            # min over the sign of |q -/+ p|^2 = 2 - 2 |q . p| for unit quaternions; worst joint per pair
+            d2 = (2.0 - 2.0 * (qb @ pt).abs()).amax(0)  # (b, Q)
+            best, idx = d2.min(1)
+            out[s : s + block] = torch.where(best <= self.tolerance**2, idx, torch.full_like(idx, -1))
+        return out
+
+    def forward(self, rotations: Tensor) -> Tensor:
+        """The stored vertices ``(Q', V, 3)`` of ``rotations (Q', J, 4)``.
+
+        Raises:
+            NotEvaluableError: some rotations match no stored pose.
+        """
+        idx = self.match_poses(rotations)
+        missing = int((idx < 0).sum())
+        if missing:
+            raise NotEvaluableError(
+                f"{self.name or 'BakedDeformer'}: {missing} of {idx.shape[0]} poses match none of the "
+                f"{self.num_poses} stored poses (tolerance {self.tolerance:g}); baked samples can only "
+                "replay the poses they store"
+            )
+        return self.vertices[idx.to(self.vertices.device)]
+
+    deform = forward
+
+    def _deform(self, rotations: Tensor) -> Tensor:
+        return self.forward(rotations)
