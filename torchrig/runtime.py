@@ -1,0 +1,210 @@
+"""Evaluate an exported rig from ``rig.glb`` + ``controller.onnx`` alone, as a game engine would.
+
+Only numpy, onnxruntime and pygltflib are used: this module must not import torch nor any
+training module of torchrig (a test runs it in a subprocess and checks ``sys.modules``). It
+stands for a game engine, so its rotation math is numpy by necessity and kept minimal
+(quaternion -> matrix and ``T @ R @ S``, in :mod:`torchrig.rig_glb`); everywhere else torchrig's
+rotation math lives in :mod:`torchrig.rotations`.
+
+One evaluation (DESIGN.md section 4): write the joint rotations to the skin's first ``J`` joint
+nodes, run the controller, write its outputs to the ``H`` helper nodes' local TRS, compute
+global transforms over the glTF node tree, then skin exactly as glTF does:
+``M_b = inv(G_mesh) @ G_b @ IBM_b`` and ``v' = sum_n sum_k w_k M_{j_k} v`` over
+``JOINTS_n``/``WEIGHTS_n`` (linear blend skinning), batched over poses and vertices.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from torchrig.rig_glb import GlbRig, RigFileError, read_rig_glb, trs_np
+
+__all__ = ["RuntimeRig", "OnnxController", "RigFileError", "read_rig_glb", "ONNX_INPUT", "ONNX_OUTPUTS"]
+
+ONNX_INPUT = "rotations"
+ONNX_OUTPUTS = ("helper_translation", "helper_rotation", "helper_scale")
+_OUT_DIMS = {"helper_translation": 3, "helper_rotation": 4, "helper_scale": 3}
+
+
+# --------------------------------------------------------------------------- controller
+class OnnxController:
+    """The exported controller: ``rotations (N, J, 4)`` -> helper local TRS, checked against the contract.
+
+    Args:
+        path: ``controller.onnx``.
+        threads: onnxruntime intra-op threads (default: onnxruntime's choice).
+    """
+
+    def __init__(self, path: str | os.PathLike, threads: int | None = None) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise RigFileError(f"{self.path}: no such file")
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = threads
+        self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+        ins = self.session.get_inputs()
+        if len(ins) != 1 or ins[0].name != ONNX_INPUT or ins[0].type != "tensor(float)" or len(ins[0].shape) != 3:
+            got = [(i.name, i.type, i.shape) for i in ins]
+            raise RigFileError(f"{self.path}: expected one input 'rotations' float32 (N, J, 4), got {got}")
+        if ins[0].shape[2] != 4:
+            raise RigFileError(f"{self.path}: input 'rotations' must end in 4 (xyzw), got shape {ins[0].shape}")
+        self.num_joints = ins[0].shape[1] if isinstance(ins[0].shape[1], int) else None
+        outs = {o.name: o for o in self.session.get_outputs()}
+        hs = set()
+        for name in ONNX_OUTPUTS:
+            o = outs.get(name)
+            if o is None or len(o.shape) != 3 or o.shape[2] != _OUT_DIMS[name]:
+                got = None if o is None else o.shape
+                raise RigFileError(f"{self.path}: output {name!r} must be (N, H, {_OUT_DIMS[name]}), got {got}")
+            if isinstance(o.shape[1], int):
+                hs.add(o.shape[1])
+        if len(hs) > 1:
+            raise RigFileError(f"{self.path}: outputs disagree on the helper count H: {sorted(hs)}")
+        self.num_helpers = hs.pop() if hs else None
+
+    def __call__(self, rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Helper ``translation (N, H, 3)``, ``rotation (N, H, 4)``, ``scale (N, H, 3)`` (float32)."""
+        r = np.ascontiguousarray(rotations, dtype=np.float32)
+        if r.ndim != 3 or r.shape[2] != 4 or (self.num_joints is not None and r.shape[1] != self.num_joints):
+            raise ValueError(f"rotations: expected shape (N, {self.num_joints or 'J'}, 4), got {r.shape}")
+        if self.num_helpers == 0:
+            N = r.shape[0]
+            return np.zeros((N, 0, 3), np.float32), np.zeros((N, 0, 4), np.float32), np.zeros((N, 0, 3), np.float32)
+        outs = self.session.run(list(ONNX_OUTPUTS), {ONNX_INPUT: r})
+        H = self.num_helpers if self.num_helpers is not None else outs[0].shape[1]
+        for name, o in zip(ONNX_OUTPUTS, outs, strict=True):
+            if o.shape != (r.shape[0], H, _OUT_DIMS[name]):
+                raise RigFileError(
+                    f"{self.path}: output {name!r} has shape {o.shape}, expected {(r.shape[0], H)} + "
+                    f"({_OUT_DIMS[name]},)"
+                )
+        return tuple(np.asarray(o, dtype=np.float32) for o in outs)
+
+
+# --------------------------------------------------------------------------- the runtime rig
+class RuntimeRig:
+    """An exported rig evaluated from its files: ``RuntimeRig(export_dir)`` or ``RuntimeRig.load(glb, onnx)``.
+
+    Attributes:
+        joint_names, helper_names: ``J`` and ``H`` names (skin order).
+        num_joints, num_helpers: ``J``, ``H``.
+        bind_vertices: ``(V, 3)``; faces ``(F, 3)``; weight_indices / weight_values ``(V, 4n)``.
+    """
+
+    def __init__(self, export_dir: str | os.PathLike, threads: int | None = None) -> None:
+        d = Path(export_dir)
+        self._setup(d / "rig.glb", d / "controller.onnx", threads)
+
+    @classmethod
+    def load(cls, glb_path: str | os.PathLike, onnx_path: str | os.PathLike, threads: int | None = None) -> RuntimeRig:
+        """The rig of ``glb_path`` driven by the controller ``onnx_path``."""
+        rig = cls.__new__(cls)
+        rig._setup(Path(glb_path), Path(onnx_path), threads)
+        return rig
+
+    def _setup(self, glb: Path, onnx: Path, threads: int | None) -> None:
+        self.controller_model = OnnxController(onnx, threads)
+        self.glb = GlbRig(glb, self.controller_model.num_joints)
+        g = self.glb
+        if self.controller_model.num_helpers not in (None, g.num_helpers):
+            raise RigFileError(
+                f"{onnx}: the controller drives {self.controller_model.num_helpers} helpers but {glb} has "
+                f"{g.num_helpers} skin joints after its {g.num_joints} skeleton joints"
+            )
+        if self.controller_model.num_helpers is None:  # symbolic H in the file: the skin tells it
+            self.controller_model.num_helpers = g.num_helpers
+        self.num_joints, self.num_helpers = g.num_joints, g.num_helpers
+        self.joint_names, self.helper_names = g.names[: g.num_joints], g.names[g.num_joints :]
+        self.bind_vertices, self.faces = g.positions, g.faces
+        self.weight_indices, self.weight_values = g.joints, g.weights
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.bind_vertices.shape[0])
+
+    def _check_rotations(self, rotations: np.ndarray) -> np.ndarray:
+        r = np.asarray(rotations, dtype=np.float64)
+        if r.ndim != 3 or r.shape[1:] != (self.num_joints, 4):
+            raise ValueError(f"rotations: expected shape (N, {self.num_joints}, 4), got {r.shape}")
+        return r
+
+    def controller(self, rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``rotations (N, J, 4)`` -> helper T ``(N, H, 3)``, R ``(N, H, 4)``, S ``(N, H, 3)``."""
+        return self.controller_model(self._check_rotations(rotations))
+
+    def node_globals(
+        self,
+        rotations: np.ndarray,
+        helper_translation: np.ndarray | None = None,
+        helper_rotation: np.ndarray | None = None,
+        helper_scale: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Global transforms of every glTF node ``(N, nodes, 4, 4)`` for joint rotations ``(N, J, 4)``.
+
+        Helper TRS ``(N, H, 3 | 4 | 3)`` default to the controller's outputs for ``rotations``.
+        """
+        r = self._check_rotations(rotations)
+        g, J, N = self.glb, self.num_joints, r.shape[0]
+        if helper_translation is None or helper_rotation is None or helper_scale is None:
+            ct, cq, cs = self.controller_model(r)
+            helper_translation = ct if helper_translation is None else helper_translation
+            helper_rotation = cq if helper_rotation is None else helper_rotation
+            helper_scale = cs if helper_scale is None else helper_scale
+        ht, hq, hs = (np.asarray(x, dtype=np.float64) for x in (helper_translation, helper_rotation, helper_scale))
+        for name, x, c in [("helper_translation", ht, 3), ("helper_rotation", hq, 4), ("helper_scale", hs, 3)]:
+            if x.shape != (N, self.num_helpers, c):
+                raise ValueError(f"{name}: expected shape ({N}, {self.num_helpers}, {c}), got {x.shape}")
+        local = np.repeat(g.base_local[None], N, axis=0)
+        # an engine writes the pose and the controller outputs to the nodes' TRS, then recomputes globals
+        local[:, g.skin_nodes[:J]] = trs_np(g.rest_t[:J], r, g.rest_s[:J])
+        if self.num_helpers:
+            local[:, g.skin_nodes[J:]] = trs_np(ht, hq, hs)
+        return g.globals(local)
+
+    def skin_matrices(self, rotations: np.ndarray, *helper_trs: np.ndarray | None) -> np.ndarray:
+        """glTF skinning matrices ``inv(G_mesh) @ G_b @ IBM_b``: ``(N, J + H, 4, 4)``."""
+        glob = self.node_globals(rotations, *helper_trs)
+        mesh_inv = np.linalg.inv(glob[:, self.glb.mesh_node])
+        return mesh_inv[:, None] @ glob[:, self.glb.skin_nodes] @ self.glb.ibm
+
+    def deform(
+        self,
+        rotations: np.ndarray,
+        helper_translation: np.ndarray | None = None,
+        helper_rotation: np.ndarray | None = None,
+        helper_scale: np.ndarray | None = None,
+        chunk: int = 1_000_000,
+    ) -> np.ndarray:
+        """Skinned vertices ``(N, V, 3)`` float64 for joint rotations ``(N, J, 4)``.
+
+        Args:
+            rotations: local joint rotations, xyzw, skin joint order.
+            helper_translation, helper_rotation, helper_scale: optional helper TRS
+                ``(N, H, 3 | 4 | 3)`` overriding the controller (default: run ``controller.onnx``).
+            chunk: about how many (pose, vertex) pairs to blend at once (bounds memory).
+        """
+        r = self._check_rotations(rotations)
+        helpers = (helper_translation, helper_rotation, helper_scale)
+        V = self.num_vertices
+        step = max(1, chunk // max(1, V))
+        out = np.empty((r.shape[0], V, 3))
+        for a in range(0, r.shape[0], step):
+            sl = slice(a, a + step)
+            m = self.skin_matrices(r[sl], *(None if x is None else np.asarray(x)[sl] for x in helpers))[:, :, :3]
+            # LBS: A_i = sum_k w_ik M_{j_ik} (N, V, 3, 4), then v'_i = A_i [v_i; 1]
+            blended = np.zeros((m.shape[0], V, 3, 4))
+            for k in range(self.weight_indices.shape[1]):
+                blended += self.weight_values[:, k, None, None] * m[:, self.weight_indices[:, k]]
+            out[sl] = np.einsum("nvij,vj->nvi", blended[..., :3], self.bind_vertices) + blended[..., 3]
+        return out
+
+    def animations(self) -> dict[str, dict[str, np.ndarray]]:
+        """Baked clips of ``rig.glb`` on one LINEAR time grid: ``{name: {"times" (T,), "rotations"
+        (T, J, 4), "helper_translation" (T, H, 3), "helper_rotation" (T, H, 4), "helper_scale" (T, H, 3)}}``
+        (untargeted tracks hold the rest values)."""
+        return self.glb.animations()
