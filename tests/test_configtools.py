@@ -66,7 +66,9 @@ def test_coercions():
 
 
 def test_overrides():
-    data = apply_overrides({"inner": {"n": 1}}, ["inner.x=0.25", "flag=true", "inner.alpha=cv", "inner.path=a/b"], Outer)
+    data = apply_overrides(
+        {"inner": {"n": 1}}, ["inner.x=0.25", "flag=true", "inner.alpha=cv", "inner.path=a/b"], Outer
+    )
     cfg = from_dict(Outer, data)
     assert cfg.inner.n == 1 and cfg.inner.x == 0.25 and cfg.flag is True and cfg.inner.path == "a/b"
     with pytest.raises(ConfigError, match=r"unknown key 'inner\.nn'"):

@@ -17,6 +17,7 @@ from torchrig.rotations import (
     quat_conjugate,
     quat_multiply,
     quat_normalize,
+    quat_rotate,
     swing_twist,
     trs_to_matrix,
 )
@@ -57,8 +58,15 @@ class JointLimits:
         )
 
 
-def _default_twist_axes(parents: Sequence[int], rest_translations: Tensor) -> Tensor:
-    """Axis towards the first child (else the joint's own offset from its parent, else +x): ``(J, 3)``."""
+def _default_twist_axes(
+    parents: Sequence[int], rest_translations: Tensor, rest_rotations: Tensor, rest_scales: Tensor
+) -> Tensor:
+    """Axis towards the first child (else the joint's own offset from its parent, else +x): ``(J, 3)``.
+
+    Axes are in each joint's local rest frame, where its rotation relative to rest acts (after the
+    rest rotation, before the joint's scale): a child offset ``t_c`` points along ``S_p t_c`` there,
+    and a leaf's incoming offset ``t_j`` (in the parent's frame) along ``conj(rest_j) t_j``.
+    """
     J = len(parents)
     axes = torch.zeros(J, 3, dtype=rest_translations.dtype)
     axes[:, 0] = 1.0
@@ -66,7 +74,7 @@ def _default_twist_axes(parents: Sequence[int], rest_translations: Tensor) -> Te
     for j in range(J):
         p = parents[j]
         if p >= 0 and not have[p]:
-            d = rest_translations[j]
+            d = rest_scales[p] * rest_translations[j]
             if torch.linalg.norm(d) > 1e-9:
                 axes[p] = d / torch.linalg.norm(d)
                 have[p] = True
@@ -74,6 +82,7 @@ def _default_twist_axes(parents: Sequence[int], rest_translations: Tensor) -> Te
         if not have[j]:
             d = rest_translations[j]
             if parents[j] >= 0 and torch.linalg.norm(d) > 1e-9:
+                d = quat_rotate(quat_conjugate(rest_rotations[j]), d)
                 axes[j] = d / torch.linalg.norm(d)
     return axes
 
@@ -136,7 +145,7 @@ class Skeleton:
         if self.limits is None:
             pl = self.parents.tolist()
             self.limits = JointLimits(
-                twist_axis=_default_twist_axes(pl, self.rest_translations),
+                twist_axis=_default_twist_axes(pl, self.rest_translations, self.rest_rotations, self.rest_scales),
                 swing=torch.full((J,), math.pi / 2, dtype=dtype),
                 twist_min=torch.full((J,), -math.pi / 2, dtype=dtype),
                 twist_max=torch.full((J,), math.pi / 2, dtype=dtype),

@@ -68,7 +68,8 @@ def lbs(vertices: Tensor, transforms: Tensor, indices: Tensor, weights: Tensor) 
     """Linear blend skinning ``v'_i = sum_k w_ik M_{idx_ik} v_i``.
 
     Args:
-        vertices: ``(V, 3)`` bind-space vertices.
+        vertices: ``(V, 3)`` bind-space vertices, or ``(..., V, 3)`` per pose (broadcast against the
+            leading dimensions of ``transforms``; e.g. corrective shapes added before skinning).
         transforms: ``(..., B, 4, 4)`` skinning matrices.
         indices: ``(V, K)`` long bone indices.
         weights: ``(V, K)`` weights.
@@ -77,7 +78,10 @@ def lbs(vertices: Tensor, transforms: Tensor, indices: Tensor, weights: Tensor) 
         ``(..., V, 3)`` skinned vertices.
     """
     _check_transforms(transforms)
-    check_sparse_weights(vertices, indices, weights, transforms.shape[-3])
+    if vertices.dim() < 2 or vertices.shape[-1] != 3:
+        raise ValueError(f"vertices: expected shape (V, 3) or (..., V, 3), got {tuple(vertices.shape)}")
+    bind = vertices if vertices.dim() == 2 else vertices.new_empty(vertices.shape[-2:])  # shape check only
+    check_sparse_weights(bind, indices, weights, transforms.shape[-3])
     # 1. blend the top 3x4 rows of the K gathered matrices: A_i = sum_k w_ik M_idx_ik  (..., V, 3, 4)
     m = transforms[..., :3, :]
     blended = None

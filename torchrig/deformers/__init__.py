@@ -2,6 +2,23 @@
 
 from torchrig.deformers.baked import BakedDeformer
 from torchrig.deformers.base import Deformer, NotEvaluableError
+from torchrig.deformers.delta_mush import DeltaMushDeformer
+from torchrig.deformers.muscles import Muscle, MuscleDeformer
+from torchrig.deformers.psd import Corrective, PSDDeformer
+from torchrig.deformers.rigid_helpers import HelperBone, RigidHelperDeformer
 from torchrig.deformers.skinned import DQSDeformer, LBSDeformer
 
-__all__ = ["Deformer", "NotEvaluableError", "LBSDeformer", "DQSDeformer", "BakedDeformer"]
+__all__ = [
+    "Deformer",
+    "NotEvaluableError",
+    "LBSDeformer",
+    "DQSDeformer",
+    "BakedDeformer",
+    "RigidHelperDeformer",
+    "HelperBone",
+    "PSDDeformer",
+    "Corrective",
+    "MuscleDeformer",
+    "Muscle",
+    "DeltaMushDeformer",
+]

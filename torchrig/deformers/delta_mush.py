@@ -1,0 +1,150 @@
+"""Delta Mush (Mancewicz, Derksen, Rijpkema, Wilson 2014): LBS, smoothing, and rest-pose detail deltas.
+
+1. skin the mesh with LBS: ``P = LBS_q(v_bind)``;
+2. smooth it with ``iterations`` umbrella steps ``x <- x + step * (mean_{j in N(i)} x_j - x_i)`` on
+   the mesh graph (neighbours from the faces): ``S = smooth(P)``;
+3. add back, in the local frame of the smoothed posed mesh, the detail the smoothing removed from the
+   rest mesh: ``v_i = S_i + F_i(S) delta_i``, ``delta_i = F_i(S0)^T (R_i - S0_i)``, ``R`` the rest mesh,
+   ``S0 = smooth(R)``.
+
+The frame ``F_i = [t_i, b_i, n_i]`` has the area-weighted vertex normal ``n_i`` of the smoothed mesh,
+the tangent ``t_i`` (the edge to a fixed neighbour, chosen at rest as the one most orthogonal to
+``n_i``, projected onto the tangent plane) and ``b_i = n_i x t_i``. At the rest pose ``P = R`` and the
+output is the rest mesh (up to rounding). All steps are batched over poses and differentiable.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from torchrig.deformers.base import Deformer
+from torchrig.skeleton import Skeleton
+from torchrig.skinning import lbs
+
+__all__ = ["DeltaMushDeformer", "mesh_edges", "umbrella_smooth", "vertex_frames"]
+
+_EPS = 1e-24
+
+
+def mesh_edges(faces: Tensor, num_vertices: int) -> tuple[Tensor, Tensor]:
+    """Directed edges ``(src (E,), dst (E,))`` of the mesh graph, both directions, each once.
+
+    Args:
+        faces: ``(F, 3)`` triangle indices.
+        num_vertices: ``V``.
+    """
+    f = faces.long()
+    e = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = torch.cat([e, e.flip(1)])
+    key = torch.unique(e[:, 0] * num_vertices + e[:, 1])
+    return key // num_vertices, key % num_vertices
+
+
+def umbrella_smooth(x: Tensor, src: Tensor, dst: Tensor, iterations: int, step: float) -> Tensor:
+    """``iterations`` umbrella (uniform Laplacian) smoothing steps of ``x (..., V, 3)``; same shape.
+
+    ``x_i <- x_i + step * (mean_{j: (i, j) an edge} x_j - x_i)``; vertices without neighbours stay.
+    """
+    V = x.shape[-2]
+    deg = torch.zeros(V, dtype=x.dtype, device=x.device).index_add(0, src, torch.ones_like(src, dtype=x.dtype))
+    inv_deg = torch.where(deg > 0, 1.0 / deg.clamp(min=1.0), torch.zeros_like(deg))[:, None]
+    has = (deg > 0).to(x.dtype)[:, None]
+    for _ in range(iterations):
+        total = torch.zeros_like(x).index_add(-2, src, x[..., dst, :])
+        x = x + step * (total * inv_deg - x * has)
+    return x
+
+
+def _unit(v: Tensor) -> Tensor:
+    return v / torch.sqrt((v * v).sum(-1, keepdim=True) + _EPS)
+
+
+def vertex_normals(x: Tensor, faces: Tensor) -> Tensor:
+    """Area-weighted unit vertex normals ``(..., V, 3)`` of meshes ``(..., V, 3)`` with faces ``(F, 3)``."""
+    a, b, c = (x[..., faces[:, k], :] for k in range(3))
+    fn = torch.cross(b - a, c - a, dim=-1)  # (..., F, 3), |fn| = 2 * area
+    n = torch.zeros_like(x)
+    for k in range(3):
+        n = n.index_add(-2, faces[:, k], fn)
+    return _unit(n)
+
+
+def vertex_frames(x: Tensor, faces: Tensor, neighbour: Tensor) -> Tensor:
+    """Orthonormal frames ``(..., V, 3, 3)`` (columns tangent, bitangent, normal) of meshes ``(..., V, 3)``.
+
+    Args:
+        x: vertices.
+        faces: ``(F, 3)``.
+        neighbour: ``(V,)`` the vertex whose edge defines each vertex's tangent.
+    """
+    n = vertex_normals(x, faces)
+    e = x[..., neighbour, :] - x
+    t = _unit(e - (e * n).sum(-1, keepdim=True) * n)
+    return torch.stack([t, torch.cross(n, t, dim=-1), n], dim=-1)
+
+
+class DeltaMushDeformer(Deformer):
+    """Delta Mush on top of LBS (Mancewicz et al. 2014).
+
+    Args:
+        skeleton, bind_vertices, faces, inverse_bind, mesh_transform, name: as :class:`Deformer`.
+        weight_indices, weight_values: ``(V, K)`` skin weights (required).
+        iterations: umbrella smoothing steps (default 10).
+        step: smoothing step size in ``(0, 1]`` (default 0.5).
+    """
+
+    def __init__(
+        self,
+        skeleton: Skeleton,
+        bind_vertices: Tensor,
+        faces: Tensor,
+        inverse_bind: Tensor | None = None,
+        mesh_transform: Tensor | None = None,
+        weight_indices: Tensor | None = None,
+        weight_values: Tensor | None = None,
+        name: str = "",
+        iterations: int = 10,
+        step: float = 0.5,
+    ) -> None:
+        super().__init__(
+            skeleton, bind_vertices, faces, inverse_bind, mesh_transform, weight_indices, weight_values, name
+        )
+        if self.weight_indices is None:
+            raise ValueError("DeltaMushDeformer: skin weights are required")
+        if int(iterations) != iterations or iterations < 0:
+            raise ValueError(f"DeltaMushDeformer: iterations must be an integer >= 0, got {iterations}")
+        if not 0.0 < step <= 1.0:
+            raise ValueError(f"DeltaMushDeformer: step must lie in (0, 1], got {step}")
+        self.iterations, self.step = int(iterations), float(step)
+        src, dst = mesh_edges(self.faces, self.num_vertices)
+        self.register_buffer("edge_src", src)
+        self.register_buffer("edge_dst", dst)
+        # rest mesh R, its smoothing S0 and frames; the tangent neighbour is the most tangential edge
+        rest = self._lbs(self.skeleton.rest_pose(1))[0]
+        smooth = umbrella_smooth(rest, src, dst, self.iterations, self.step)
+        n = vertex_normals(smooth, self.faces)
+        e = smooth[dst] - smooth[src]
+        score = torch.linalg.norm(e - (e * n[src]).sum(-1, keepdim=True) * n[src], dim=-1)
+        V = self.num_vertices
+        best = torch.full((V,), -1.0, dtype=score.dtype).scatter_reduce(0, src, score, "amax")
+        edge_id = torch.arange(len(src))
+        chosen = torch.where(score >= best[src], edge_id, len(src))
+        first = torch.full((V,), len(src), dtype=torch.long).scatter_reduce(0, src, chosen, "amin")
+        neighbour = torch.where(first < len(src), dst[first.clamp(max=max(len(src) - 1, 0))], torch.arange(V))
+        self.register_buffer("neighbour", neighbour)
+        frames = vertex_frames(smooth, self.faces, neighbour)  # (V, 3, 3)
+        self.register_buffer("deltas", (frames.transpose(-1, -2) @ (rest - smooth)[..., None])[..., 0])
+
+    def _lbs(self, rotations: Tensor) -> Tensor:
+        m = self.skin_transforms(rotations)
+        return lbs(self.bind_vertices, m, self.weight_indices, self.weight_values)
+
+    def smooth(self, vertices: Tensor) -> Tensor:
+        """The rig's smoothing of meshes ``(..., V, 3)``: ``iterations`` umbrella steps of size ``step``."""
+        return umbrella_smooth(vertices, self.edge_src, self.edge_dst, self.iterations, self.step)
+
+    def _deform(self, rotations: Tensor) -> Tensor:
+        smooth = self.smooth(self._lbs(rotations))
+        frames = vertex_frames(smooth, self.faces, self.neighbour)  # (Q, V, 3, 3)
+        return smooth + (frames @ self.deltas[..., None])[..., 0]
