@@ -86,7 +86,7 @@ def lbs(vertices: Tensor, transforms: Tensor, indices: Tensor, weights: Tensor) 
     m = transforms[..., :3, :]
     blended = None
     for k in range(indices.shape[1]):
-        term = m[..., indices[:, k], :, :] * weights[:, k, None, None]
+        term = m.index_select(-3, indices[:, k]) * weights[:, k, None, None]
         blended = term if blended is None else blended + term
     # 2. apply: A_i [v_i; 1]  (..., V, 3)
     return (blended[..., :3] @ vertices[..., None])[..., 0] + blended[..., 3]
@@ -107,11 +107,11 @@ def dqs(vertices: Tensor, transforms: Tensor, indices: Tensor, weights: Tensor) 
     # 1. dual quaternions of every bone  (..., B, 4) x 2
     real, dual = matrix_to_dual_quat(transforms)
     # 2. gather, sign-align to the first influence, blend  (..., V, 4) x 2
-    r0 = real[..., indices[:, 0], :]
+    r0 = real.index_select(-2, indices[:, 0])
     br = torch.zeros_like(r0)
     bd = torch.zeros_like(r0)
     for k in range(indices.shape[1]):
-        rk, dk = real[..., indices[:, k], :], dual[..., indices[:, k], :]
+        rk, dk = real.index_select(-2, indices[:, k]), dual.index_select(-2, indices[:, k])
         sign = torch.where((rk * r0).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(rk)
         w = weights[:, k, None] * sign
         br = br + w * rk
