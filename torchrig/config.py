@@ -40,9 +40,7 @@ class RunConfig:
     name: run name; output goes to ``runs/<name>/`` (default ``"run"``).
     dir: explicit output directory (overrides ``runs/<name>``), default None.
     overwrite: replace an existing run directory (default False: refuse).
-    seed: global seed (default 0).
-    device: ``"cpu"`` (default) or ``"cuda"``.
-    dtype: ``"float32"`` (default) or ``"float64"``.
+    seed: global seed of sampling (default 0). Precision and device are ``fit.dtype`` / ``fit.device``.
     checkpoint_every: save a checkpoint every N fit rounds (default 1).
     progress: show progress bars (default True).
     """
@@ -51,8 +49,6 @@ class RunConfig:
     dir: str | None = None
     overwrite: bool = False
     seed: int = 0
-    device: str = "cpu"
-    dtype: Literal["float32", "float64"] = "float32"
     checkpoint_every: int = 1
     progress: bool = True
 
@@ -116,13 +112,13 @@ class ControllerConfig:
 
     alpha: L1 strength on standardised data, or ``"cv"`` for K-fold cross-validation (default).
     degree: polynomial degree of the pose features (default 2, as in the paper).
-    interactions: ``"joint"`` (products within a joint, default) or ``"all"``.
+    interactions: ``"joint"`` (products within a joint, default), ``"parent"`` (also joint x parent) or ``"all"``.
     max_iter, tol: solver limits (defaults 5000, 1e-6).
     """
 
     alpha: float | str = "cv"
     degree: int = 2
-    interactions: Literal["joint", "all"] = "joint"
+    interactions: Literal["joint", "parent", "all"] = "joint"
     max_iter: int = 5000
     tol: float = 1e-6
 

@@ -76,6 +76,7 @@ def render_error_png(
     rest_vertices,
     title: str = "",
     unit_scale: float = 1.0,
+    unit_label: str = "vertex error",
 ) -> Path:
     """Source (grey) and converted (coloured by per-vertex error) meshes side by side, as a PNG.
 
@@ -84,6 +85,7 @@ def render_error_png(
         faces: ``(F, 3)``.
         rest_vertices: ``(V, 3)`` rest mesh; its principal axes fix the view (largest two on screen).
         unit_scale: divide errors by this for the colour bar (e.g. the bbox diagonal / 100 for %).
+        unit_label: the colour bar's label.
     """
     import matplotlib
 
@@ -105,7 +107,7 @@ def render_error_png(
     norm = Normalize(vmin=0.0, vmax=max(float(err.max()), 1e-12))
     for ax, v, face_rgb in (
         (a0, src, np.full((len(faces), 3), 0.75)),
-        (a1, cvt, cm.inferno(norm(err[faces].mean(1)))[:, :3]),
+        (a1, cvt, cm.YlOrRd(norm(err[faces].mean(1)))[:, :3]),
     ):
         p = (v - centre) @ axes.T  # screen x, y = the two largest axes, depth = the third
         n = np.cross(p[faces[:, 1]] - p[faces[:, 0]], p[faces[:, 2]] - p[faces[:, 0]])
@@ -114,7 +116,7 @@ def render_error_png(
         _draw(ax, p[:, :2], p[:, 2], faces, face_rgb, shade)
     a0.set_title("source rig")
     a1.set_title("converted rig (error)")
-    fig.colorbar(cm.ScalarMappable(norm=norm, cmap="inferno"), ax=a1, fraction=0.04, label="vertex error")
+    fig.colorbar(cm.ScalarMappable(norm=norm, cmap="YlOrRd"), ax=a1, fraction=0.04, label=unit_label)
     if title:
         fig.suptitle(title)
     path = Path(path)

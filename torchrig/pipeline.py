@@ -37,7 +37,7 @@ def resolve_run_dir(cfg: TrainConfig) -> Path:
 def load_source(cfg: TrainConfig) -> Deformer:
     """Build the source rig the config names (a demo, a glTF asset or baked samples)."""
     s = cfg.source
-    dtype = getattr(torch, cfg.run.dtype)
+    dtype = getattr(torch, cfg.fit.dtype)
     if s.kind == "demo":
         from torchrig.demos import make_demo
 
@@ -57,7 +57,7 @@ def load_source(cfg: TrainConfig) -> Deformer:
             from torchrig.io.npz import load_baked
 
             src = load_baked(path).to(dtype)
-    return src.to(cfg.run.device)
+    return src.to(cfg.fit.device)
 
 
 def build_pose_sets(cfg: TrainConfig, source: Deformer) -> dict:
@@ -207,7 +207,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
                 ckpt.save(fit=fitter.state_dict(), seconds=seconds)
 
         with _stage("fit", seconds, tb, 0):
-            fitter = SSDSFitter(cfg.fit, callbacks=[monitor.on_round, checkpoint])
+            fitter = SSDSFitter(cfg.fit, callbacks=[checkpoint, monitor.on_round])
             if ckpt.state.get("fit_done"):
                 fitter.load_state_dict(ckpt.state["fit"])
             else:
@@ -227,7 +227,15 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
                 tol=cfg.controller.tol,
             )
             controller.fit(
-                source.skeleton, poses, fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_, rig
+                poses,
+                source.skeleton,
+                fitter.helper_translation_,
+                fitter.helper_rotation_,
+                fitter.helper_scale_,
+                rig.helper_rest_translation,
+                rig.helper_rest_rotation,
+                rig.helper_rest_scale,
+                helper_names=rig.helper_names,
             )
             module = controller.to_module()
 
@@ -338,9 +346,9 @@ def _no_helpers(fit_cfg):
 
 
 def _check_enough_poses(cfg: TrainConfig, source: Deformer, poses: torch.Tensor) -> None:
-    from torchrig.controller import num_features
+    from torchrig.features import num_features
 
-    P = num_features(source.num_joints, cfg.controller.degree, cfg.controller.interactions)
+    P = num_features(source.num_joints, cfg.controller.degree, cfg.controller.interactions, source.skeleton.parents)
     if poses.shape[0] < P + 1 and cfg.fit.max_helpers > 0:
         raise RunError(
             f"{poses.shape[0]} training poses are fewer than the controller's {P} pose features (+1): "

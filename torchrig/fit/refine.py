@@ -1,0 +1,104 @@
+"""Refine (beyond the paper): weights and controller optimised jointly, end to end, through the controller.
+
+The SSDS fit optimises per-pose helper transforms, but the runtime uses the controller's
+*predictions* of them. Refine minimises the vertex error of the rig driven by the controller,
+
+    L(w, C, b) = mean_qi || y_qi - sum_k w_ik X_{q,idx_ik}(ctrl_{C,b}(pose_q)) v_i ||^2,
+
+over the skin weights ``w`` (softmax of logits on each vertex's fixed support: the zero slots stay
+exactly zero) and the controller's coefficients ``C`` and intercepts ``b`` (``C * mask``: the L1
+sparsity pattern is kept). Adam, full batch. A share of the training poses is held out for
+validation and the iterate with the lowest validation error is kept (the starting point included),
+so refine never returns a rig worse than it received on those poses.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from dataclasses import replace
+
+import torch
+from torch import Tensor
+
+from torchrig.controller import ControllerModule
+from torchrig.rig import ConvertedRig
+from torchrig.skinning import lbs
+
+__all__ = ["refine"]
+
+log = logging.getLogger("torchrig")
+
+
+def _loss(rig: ConvertedRig, module: ControllerModule, logits: Tensor, poses: Tensor, targets: Tensor) -> Tensor:
+    weights = torch.softmax(logits, dim=1)  # (V, K); -inf logits (padding) give exactly 0
+    m = rig.bone_transforms(poses, *module(poses))  # (Q, B, 4, 4)
+    pred = lbs(rig.bind_vertices, m, rig.weight_indices, weights)  # (Q, V, 3)
+    return ((pred - targets) ** 2).sum(-1).mean()
+
+
+def refine(
+    rig: ConvertedRig,
+    module: ControllerModule,
+    poses: Tensor,
+    targets: Tensor,
+    cfg,
+    tb=None,
+    bbox_diagonal: float = 1.0,
+    validation_every: int = 10,
+    eval_every: int = 10,
+) -> tuple[ConvertedRig, ControllerModule]:
+    """Jointly optimise ``rig``'s weights and ``module``'s coefficients on the training vertices.
+
+    Args:
+        rig: the fitted rig (weights over J + H bones).
+        module: its controller (buffers; copied, not modified).
+        poses: ``(Q, J, 4)`` training poses; targets: ``(Q, V, 3)`` source vertices.
+        cfg: :class:`torchrig.config.RefineConfig` (``iterations``, ``lr``).
+        tb: optional SummaryWriter (``refine/train_rmse_pct``, ``refine/val_rmse_pct``).
+        validation_every: every n-th training pose is held out for selecting the best iterate.
+
+    Returns:
+        ``(refined rig, refined controller module)``; the inputs are left untouched.
+    """
+    if poses.shape[0] != targets.shape[0]:
+        raise ValueError(f"refine: {poses.shape[0]} poses but {targets.shape[0]} target meshes")
+    dt = rig.bind_vertices.dtype
+    module = copy.deepcopy(module).to(dt).set_trainable(True)
+    val = torch.arange(poses.shape[0], device=poses.device) % validation_every == validation_every - 1
+    if int(val.sum()) == 0 or int((~val).sum()) == 0:
+        val = torch.ones_like(val)  # too few poses to split: select on the training poses themselves
+    train = ~val if bool((~val).any()) else val
+    logits = torch.where(rig.weight_values > 0, rig.weight_values.clamp(min=1e-12).log(), float("-inf"))
+    logits = logits.clone().requires_grad_(True)
+    opt = torch.optim.Adam([logits, module.coef, module.intercept], lr=cfg.lr)
+
+    def snapshot():
+        return logits.detach().clone(), copy.deepcopy(module.state_dict())
+
+    with torch.no_grad():
+        best_val = float(_loss(rig, module, logits, poses[val], targets[val]))
+    start_val = best_val
+    best = snapshot()
+    for it in range(1, cfg.iterations + 1):
+        opt.zero_grad()
+        loss = _loss(rig, module, logits, poses[train], targets[train])
+        if not torch.isfinite(loss):
+            log.warning("refine: non-finite loss at iteration %d; keeping the best iterate so far", it)
+            break
+        loss.backward()
+        opt.step()
+        if it % eval_every == 0 or it == cfg.iterations:
+            with torch.no_grad():
+                v = float(_loss(rig, module, logits, poses[val], targets[val]))
+            if tb is not None:
+                tb.add_scalar("refine/train_rmse_pct", 100 * float(loss.detach()) ** 0.5 / bbox_diagonal, it)
+                tb.add_scalar("refine/val_rmse_pct", 100 * v**0.5 / bbox_diagonal, it)
+            if v < best_val:
+                best_val, best = v, snapshot()
+    log.info("refine: validation RMSE %.4g -> %.4g", start_val**0.5, best_val**0.5)
+    best_logits, best_state = best
+    module.set_trainable(False)
+    module.load_state_dict(best_state)
+    out = replace(rig, weight_values=torch.softmax(best_logits, dim=1))
+    return out, module.to(torch.float32)
