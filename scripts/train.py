@@ -23,12 +23,13 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("torchrig").setLevel(logging.INFO)
 
     from torchrig.config import ConfigError, load_config
+    from torchrig.fit.ssds import FitDivergedError
     from torchrig.pipeline import RunError, convert
 
     try:
         cfg = load_config(args.config, args.overrides)
         run_dir = convert(cfg)
-    except (ConfigError, RunError, ValueError, FileNotFoundError) as e:  # clear, expected failures
+    except (ConfigError, RunError, FitDivergedError, ValueError, FileNotFoundError) as e:  # clear, expected failures
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,0 +1,145 @@
+"""The whole conversion: run-directory contract, resume after an interruption, clear failures."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrig.config import ConfigError, load_config
+from torchrig.fit.ssds import FitDivergedError
+from torchrig.pipeline import RunError, convert
+
+ROOT = Path(__file__).resolve().parent.parent
+ASSET = ROOT / "tests" / "assets" / "RiggedSimple.glb"
+
+# a small, quick conversion of the shared RiggedSimple asset as a DQS source
+SMALL = [
+    "source.kind=gltf",
+    f"source.path={ASSET}",
+    "source.deformer=dqs",
+    "sampling.budget=40",
+    "sampling.per_joint=8",
+    "sampling.test_poses=16",
+    "fit.max_helpers=1",
+    "fit.max_rounds=6",
+    "fit.max_rounds_per_helper=3",
+    "refine.iterations=10",
+    "run.progress=false",
+]
+
+
+def _cfg(tmp_path: Path, *extra: str, name: str = "run"):
+    return load_config(None, [*SMALL, f"run.dir={tmp_path / name}", *extra])
+
+
+def _leftovers(tmp_path: Path) -> list[str]:
+    return sorted(p.name for p in tmp_path.iterdir())
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("pipeline")
+    return convert(_cfg(tmp, name="full"))
+
+
+def test_run_directory_contract(finished_run: Path):
+    d = finished_run
+    for f in ["config.yaml", "metrics.json", "worst_pose.png", "export/rig.glb", "export/controller.onnx",
+              "export/rig.json", "checkpoints/state.pt"]:  # fmt: skip
+        assert (d / f).is_file(), f
+    assert list((d / "tb").glob("events.out.tfevents.*"))
+    assert not (d.parent / (d.name + ".partial")).exists()
+    # config.yaml is the resolved config, enough to rerun
+    cfg = load_config(d / "config.yaml")
+    assert cfg.fit.max_helpers == 1 and cfg.source.path == str(ASSET)
+    rig_json = json.loads((d / "export" / "rig.json").read_text())
+    for key in ["joint_names", "helper_names", "helper_parents", "max_influences", "onnx", "units", "source",
+                "torchrig_version"]:  # fmt: skip
+        assert key in rig_json, key
+    assert rig_json["joint_names"] == ["Bone", "Bone.001"]
+    assert [i["name"] for i in rig_json["onnx"]["inputs"]] == ["rotations"]
+    m = json.loads((d / "metrics.json").read_text())
+    assert {"train", "test"} <= set(m["sets"]) and any(k.startswith("clip:") for k in m["sets"])
+    for s in m["sets"].values():
+        for key in ["rmse", "max", "mean", "rmse_pct", "max_pct", "mean_pct", "helpers", "influences"]:
+            assert key in s and s[key] == s[key], key  # present and not NaN
+    assert m["helpers"] == 1 and m["influences"] == 3  # K = min(4, J + H) with 2 joints + 1 helper
+    assert set(m["fit_seconds"]) >= {"sampling", "fit", "controller", "export", "evaluate"}
+    # the helper rig, through the runtime path, is better than the LBS-only baseline on held-out poses
+    assert m["sets"]["test"]["rmse"] < m["baseline_lbs"]["test"]["rmse"]
+    assert m["sets"]["test"]["rmse"] <= m["before_refine"]["test"]["rmse"] * 1.05
+
+
+def test_train_script_cli(tmp_path):
+    """The command line refuses an unknown key with a message naming it, and exits 2."""
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "train.py"), "--config", str(ROOT / "configs" / "cylinder.yaml"),
+         "fit.max_helperz=2", f"run.dir={tmp_path / 'x'}"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 2
+    assert "unknown key 'fit.max_helperz'" in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_existing_run_dir_is_refused(tmp_path):
+    (tmp_path / "run").mkdir()
+    with pytest.raises(RunError, match="exists"):
+        convert(_cfg(tmp_path))
+
+
+def test_missing_asset(tmp_path):
+    with pytest.raises(RunError, match="file not found"):
+        convert(_cfg(tmp_path, f"source.path={tmp_path / 'nope.glb'}"))
+    assert _leftovers(tmp_path) == []
+
+
+def test_fewer_poses_than_parameters(tmp_path):
+    with pytest.raises(RunError, match="fewer than the controller's"):
+        convert(_cfg(tmp_path, "sampling.budget=6"))
+    assert _leftovers(tmp_path) == []
+
+
+def test_bad_config_value():
+    with pytest.raises(ConfigError, match=r"'fit\.max_influences' expects an integer"):
+        load_config(None, ["fit.max_influences=four"])
+
+
+def test_diverging_fit_is_a_clear_error(tmp_path):
+    with pytest.raises(FitDivergedError, match="diverged"):
+        convert(_cfg(tmp_path, "fit.helper_optimizer=adam", "fit.helper_lr=1e30", "fit.weights_optimizer=adam",
+                     "fit.weights_lr=1e30"))  # fmt: skip
+    assert _leftovers(tmp_path) == []
+
+
+def test_interrupted_run_resumes_to_the_same_result(tmp_path):
+    fast = ["evaluate.baseline=false", "evaluate.image=false", "refine.enabled=false", "export.bake_animations=false"]
+    ref = convert(_cfg(tmp_path, *fast, name="ref"))
+
+    class Stop(KeyboardInterrupt):
+        pass
+
+    def stop_after_two(info):
+        if info["round"] >= 2:
+            raise Stop
+
+    cfg = _cfg(tmp_path, *fast, name="cut")
+    with pytest.raises(Stop):
+        convert(cfg, on_round=stop_after_two)
+    partial = tmp_path / "cut.partial"
+    assert (partial / "checkpoints" / "state.pt").is_file()  # kept for resume
+    assert not (tmp_path / "cut").exists()
+    done = convert(_cfg(tmp_path, *fast, "resume=true", name="cut"))
+    a = torch.load(ref / "checkpoints" / "state.pt", weights_only=False)["fit"]
+    b = torch.load(done / "checkpoints" / "state.pt", weights_only=False)["fit"]
+    ma = json.loads((ref / "metrics.json").read_text())["sets"]
+    mb = json.loads((done / "metrics.json").read_text())["sets"]
+    assert ma["train"]["rmse"] == pytest.approx(mb["train"]["rmse"], rel=1e-5)
+    assert ma["test"]["rmse"] == pytest.approx(mb["test"]["rmse"], rel=1e-5)
+    assert len(a["history"]) == len(b["history"])
