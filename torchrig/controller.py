@@ -1,0 +1,486 @@
+"""The sparse linear controller: helper-bone local TRS as a LASSO-selected linear function of pose features.
+
+Model (features and targets are defined in :mod:`torchrig.features`; the solver is :mod:`torchrig.lasso`)::
+
+    f = features(q)                   (N, P)  polynomial in the vector parts of conj(rest_j) q_j
+    z = (f - feature_mean) / feature_std        standardised features
+    y = (z @ (coef * mask)^T + intercept) * target_std     (N, T = 9H) targets
+    (t, q, s) = decode(y)             t0 + y_t, q0 * rotvec_to_quat(y_r), s0 * exp(y_s)
+
+``coef_`` ``(T, P)`` and ``intercept_`` ``(T,)`` are therefore in standardised units (features by their
+std, targets by their std), which makes ``alpha`` unit-free; the fit is scikit-learn's ``Lasso`` on
+``(z, y / target_std)`` (``fit_intercept=True``: features centered, so the intercept is the mean of
+the scaled targets). With ``fit_intercept=False`` nothing is centered and the intercept is 0, so the
+prediction at the rest pose (all features 0) is exactly the rest TRS.
+
+``fit`` takes **local** joint rotations plus the :class:`~torchrig.skeleton.Skeleton` (the pipeline
+has both, and the controller must store the rest rotations anyway: the runtime input, like the
+ONNX input, is local rotations).
+
+:class:`ControllerModule` is the runtime form (buffers only; ``set_trainable`` turns ``coef`` and
+``intercept`` into parameters for the end-to-end refine stage, with the L1 sparsity pattern kept
+by the mask) and exports to ONNX (:mod:`torchrig.export.onnx`).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import warnings
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from torchrig.features import (
+    INTERACTIONS,
+    TARGETS_PER_HELPER,
+    decode_targets,
+    encode_targets,
+    evaluate_monomials,
+    feature_joints,
+    feature_names,
+    monomials,
+    relative_vector,
+    target_names,
+)
+from torchrig.lasso import lasso, lasso_cv
+from torchrig.skeleton import Skeleton
+
+__all__ = ["ControllerModule", "LassoController"]
+
+_CONST_STD = 1e-10  # a column with std <= this (relative to 1 + its max |value|) is constant: std set to 1
+
+_BUFFERS = (
+    "rest_rotations",
+    "monomials",
+    "feature_mean",
+    "feature_std",
+    "coef",
+    "intercept",
+    "target_std",
+    "mask",
+    "helper_rest_translation",
+    "helper_rest_rotation",
+    "helper_rest_scale",
+)
+
+
+class ControllerModule(nn.Module):
+    """Runtime controller: local joint rotations -> helper local TRS (buffers only, see module docstring).
+
+    Args:
+        rest_rotations: ``(J, 4)`` joints' rest rotations.
+        monomials: ``(P, d)`` long, feature monomials (:func:`torchrig.features.monomials`).
+        feature_mean, feature_std: ``(P,)``.
+        coef: ``(T, P)``; intercept: ``(T,)``; target_std: ``(T,)``, ``T = 9H``.
+        helper_rest_translation, helper_rest_rotation, helper_rest_scale: ``(H, 3)``, ``(H, 4)``, ``(H, 3)``.
+        mask: ``(T, P)`` sparsity pattern (default: ``coef != 0``), 1 where a coefficient may be nonzero.
+        info: names and options kept in the state dict (``get_extra_state``): ``joint_names``,
+            ``helper_names``, ``parents``, ``degree``, ``interactions``, ``fit_intercept``, ``alpha``.
+    """
+
+    def __init__(
+        self,
+        rest_rotations: Tensor,
+        monomials: Tensor,
+        feature_mean: Tensor,
+        feature_std: Tensor,
+        coef: Tensor,
+        intercept: Tensor,
+        target_std: Tensor,
+        helper_rest_translation: Tensor,
+        helper_rest_rotation: Tensor,
+        helper_rest_scale: Tensor,
+        mask: Tensor | None = None,
+        info: dict | None = None,
+    ) -> None:
+        super().__init__()
+        dt = coef.dtype if coef.is_floating_point() else torch.get_default_dtype()
+        J, P, H = rest_rotations.shape[0], monomials.shape[0], helper_rest_translation.shape[0]
+        T = TARGETS_PER_HELPER * H
+        mask = (coef != 0) if mask is None else mask
+        values = (rest_rotations, monomials, feature_mean, feature_std, coef, intercept, target_std, mask,
+                  helper_rest_translation, helper_rest_rotation, helper_rest_scale)  # fmt: skip
+        shapes = ((J, 4), (P, monomials.shape[-1]), (P,), (P,), (T, P), (T,), (T,), (T, P), (H, 3), (H, 4), (H, 3))
+        for name, x, shape in zip(_BUFFERS, values, shapes, strict=True):
+            if tuple(x.shape) != shape:
+                raise ValueError(f"ControllerModule.{name}: expected shape {shape}, got {tuple(x.shape)}")
+            x = x.detach().long() if name == "monomials" else x.detach().to(dt)
+            self.register_buffer(name, x.clone())
+        if monomials.dim() != 2 or (P and not 0 <= int(monomials.min()) <= int(monomials.max()) <= 3 * J):
+            raise ValueError(f"ControllerModule.monomials: expected (P, d) indices in [0, {3 * J}], got {monomials}")
+        self.info = dict(info or {})
+
+    @property
+    def num_joints(self) -> int:
+        return int(self.rest_rotations.shape[0])
+
+    @property
+    def num_helpers(self) -> int:
+        return int(self.helper_rest_translation.shape[0])
+
+    @property
+    def num_features(self) -> int:
+        return int(self.monomials.shape[0])
+
+    def get_extra_state(self) -> dict:
+        return copy.deepcopy(self.info)
+
+    def set_extra_state(self, state: dict) -> None:
+        self.info = dict(state or {})
+
+    def set_trainable(self, trainable: bool = True) -> ControllerModule:
+        """Make ``coef`` and ``intercept`` ``nn.Parameter``s (or buffers again); state-dict keys are unchanged.
+
+        Zero coefficients stay exactly zero: the forward uses ``coef * mask``, whose gradient is 0
+        outside the mask.
+        """
+        for name in ("coef", "intercept"):
+            value = getattr(self, name).detach().clone()
+            delattr(self, name)
+            if trainable:
+                self.register_parameter(name, nn.Parameter(value))
+            else:
+                self.register_buffer(name, value)
+        return self
+
+    def effective_coef(self) -> Tensor:
+        """``coef * mask`` ``(T, P)``: the coefficients the forward uses."""
+        return self.coef * self.mask
+
+    def features(self, rotations: Tensor) -> Tensor:
+        """Raw pose features ``(N, P)`` of local rotations ``(N, J, 4)``."""
+        u = relative_vector(rotations, self.rest_rotations)  # (N, J, 3)
+        return evaluate_monomials(u.flatten(1), self.monomials)
+
+    def forward(self, rotations: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Helper local TRS for local joint rotations ``(N, J, 4)`` xyzw.
+
+        Returns:
+            ``helper_translation (N, H, 3)``, ``helper_rotation (N, H, 4)`` (unit xyzw),
+            ``helper_scale (N, H, 3)`` (positive).
+        """
+        J = self.num_joints
+        if rotations.dim() != 3 or tuple(rotations.shape[1:]) != (J, 4):
+            raise ValueError(f"ControllerModule: rotations must have shape (N, {J}, 4), got {tuple(rotations.shape)}")
+        rotations = rotations.to(self.rest_rotations.dtype)
+        H = self.num_helpers
+        if H == 0:  # (N, 0, .) outputs, still data-dependent in N (no reshape of an empty tensor)
+            return rotations[:, :0, :3], rotations[:, :0, :], rotations[:, :0, :3]
+        z = (self.features(rotations) - self.feature_mean) / self.feature_std
+        y = (z @ self.effective_coef().T + self.intercept) * self.target_std  # (N, T)
+        return decode_targets(
+            y.reshape(-1, H, TARGETS_PER_HELPER),
+            self.helper_rest_translation,
+            self.helper_rest_rotation,
+            self.helper_rest_scale,
+        )
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> ControllerModule:
+        """A module rebuilt from ``module.state_dict()`` (shapes, values and ``info``)."""
+        missing = [k for k in _BUFFERS if k not in state]
+        if missing:
+            raise KeyError(f"ControllerModule.from_state_dict: missing keys {missing}")
+        m = cls(**{k: state[k] for k in _BUFFERS})
+        m.load_state_dict(state)
+        return m
+
+
+def _std(x: Tensor) -> Tensor:
+    """Population std per column ``(P,)`` with constant columns set to 1."""
+    if x.shape[1] == 0:
+        return x.new_ones(0)
+    std = x.std(0, correction=0)
+    const = std <= _CONST_STD * (1.0 + x.abs().amax(0))
+    return torch.where(const, torch.ones_like(std), std)
+
+
+class LassoController:
+    """LASSO controller with a scikit-learn-style API (see the module docstring for the model).
+
+    Args:
+        alpha: L1 penalty in standardised units (one for all targets), or ``"cv"`` (default): K-fold
+            cross-validation over a log-spaced path with warm starts (:func:`torchrig.lasso.lasso_cv`).
+        degree, interactions: pose features (:mod:`torchrig.features`).
+        fit_intercept: center features and targets (sklearn's default) or anchor the fit at rest.
+        max_iter, tol: coordinate-descent sweeps and duality-gap tolerance (relative).
+        n_alphas, alpha_min_ratio: the CV path, ``alpha_max`` down to ``alpha_min_ratio * alpha_max``.
+        cv_folds, cv_seed: K and the seed of the (deterministic) fold permutation.
+        cv_rule: ``"1se"`` (default): the largest alpha within one standard error of the least CV
+            error; ``"min"``: the least CV error.
+        cv_per_target: choose an alpha per target (default) rather than one for all; ``alpha_`` is
+            then a ``(T,)`` tensor.
+        cv_patience: stop the path after this many alphas without a new CV minimum (None: never).
+
+    Why the CV defaults: on synthetic rigs (J=20, H=20, each helper driven by one joint, 300-500
+    poses, noisy targets), one shared alpha at the least CV error kept 16-18 of the 20 joints as
+    drivers of every helper; the shared 1-SE rule 8-11; per-target 1-SE 1.5-2.4, with held-out
+    errors of the same order (translation even lower, since noise-free and noisy targets no longer
+    share one alpha). Few drivers is the point of the paper's controller, and the refine stage
+    re-fits the coefficients inside the selected pattern, removing most of the L1 shrinkage.
+
+    Fitted attributes: ``coef_ (T, P)``, ``intercept_ (T,)``, ``mask_ (T, P)`` bool, ``alpha_``, ``feature_mean_``,
+    ``feature_std_ (P,)``, ``target_std_ (T,)``, ``monomials_ (P, d)``, ``feature_names_``,
+    ``target_names_``, ``joint_names_``, ``helper_names_``, ``cv_alphas_ (A,)`` and ``cv_mse_ (K, A, T)``
+    (None unless ``alpha="cv"``). ``alpha_`` is a float, or a ``(T,)`` tensor with ``cv_per_target``.
+    Tensors are float64.
+    """
+
+    def __init__(
+        self,
+        alpha: float | str = "cv",
+        degree: int = 2,
+        interactions: str = "joint",
+        fit_intercept: bool = True,
+        max_iter: int = 1000,
+        tol: float = 1e-6,
+        n_alphas: int = 30,
+        alpha_min_ratio: float = 1e-3,
+        cv_folds: int = 5,
+        cv_rule: str = "1se",
+        cv_per_target: bool = True,
+        cv_patience: int | None = 5,
+        cv_seed: int = 0,
+    ) -> None:
+        if not (alpha == "cv" or (isinstance(alpha, (int, float)) and math.isfinite(alpha) and alpha >= 0)):
+            raise ValueError(f'LassoController.alpha: expected a number >= 0 or "cv", got {alpha!r}')
+        if not isinstance(degree, int) or degree < 1:
+            raise ValueError(f"LassoController.degree: expected an integer >= 1, got {degree!r}")
+        if interactions not in INTERACTIONS:
+            raise ValueError(f"LassoController.interactions: expected one of {INTERACTIONS}, got {interactions!r}")
+        if cv_rule not in ("min", "1se"):
+            raise ValueError(f'LassoController.cv_rule: expected "min" or "1se", got {cv_rule!r}')
+        self.alpha, self.degree, self.interactions = alpha, degree, interactions
+        self.fit_intercept, self.max_iter, self.tol = fit_intercept, max_iter, tol
+        self.n_alphas, self.alpha_min_ratio = n_alphas, alpha_min_ratio
+        self.cv_folds, self.cv_rule, self.cv_seed = cv_folds, cv_rule, cv_seed
+        self.cv_per_target, self.cv_patience = bool(cv_per_target), cv_patience
+        self._module: ControllerModule | None = None
+
+    # ----------------------------------------------------------------------------------------- fit
+    def fit(
+        self,
+        rotations: Tensor,
+        skeleton: Skeleton,
+        helper_translation: Tensor,
+        helper_rotation: Tensor,
+        helper_scale: Tensor,
+        rest_translation: Tensor,
+        rest_rotation: Tensor,
+        rest_scale: Tensor,
+        helper_names: Sequence[str] | None = None,
+    ) -> LassoController:
+        """Fit the controller.
+
+        Args:
+            rotations: ``(Q, J, 4)`` local joint rotations of the training poses.
+            skeleton: the skeleton (rest rotations, parents, joint names).
+            helper_translation, helper_rotation, helper_scale: ``(Q, H, 3)``, ``(Q, H, 4)``, ``(Q, H, 3)``
+                per-pose helper local TRS (e.g. from the SSDS fit).
+            rest_translation, rest_rotation, rest_scale: ``(H, 3)``, ``(H, 4)``, ``(H, 3)`` helper rest TRS.
+            helper_names: ``H`` names (default ``helper_<h>``).
+
+        Raises:
+            ValueError: fewer than 2 poses, bad shapes, non-finite inputs, non-positive scales.
+        """
+        skeleton.check_pose(rotations, "LassoController.fit: rotations")
+        if rotations.dim() != 3:
+            raise ValueError(f"LassoController.fit: rotations must have shape (Q, J, 4), got {tuple(rotations.shape)}")
+        Q = rotations.shape[0]
+        if Q < 2:
+            raise ValueError(f"LassoController.fit: need at least 2 training poses, got {Q}")
+        for name, x in [
+            ("rotations", rotations),
+            ("helper_translation", helper_translation),
+            ("helper_rotation", helper_rotation),
+            ("helper_scale", helper_scale),
+            ("rest_translation", rest_translation),
+            ("rest_rotation", rest_rotation),
+            ("rest_scale", rest_scale),
+        ]:
+            if not bool(torch.isfinite(x).all()):
+                raise ValueError(f"LassoController.fit: {name} has non-finite values")
+        f64 = torch.float64
+        sk = skeleton.to(f64)
+        rot = rotations.to(f64)
+        rest = (rest_translation.to(f64), rest_rotation.to(f64), rest_scale.to(f64))
+        Y = encode_targets(helper_translation.to(f64), helper_rotation.to(f64), helper_scale.to(f64), *rest)
+        if Y.shape[0] != Q:
+            raise ValueError(f"LassoController.fit: {Q} poses but helper targets for {Y.shape[0]}")
+        H = Y.shape[1]
+        Y = Y.reshape(Q, TARGETS_PER_HELPER * H)
+        if not bool(torch.isfinite(Y).all()):
+            raise ValueError("LassoController.fit: the helper targets are non-finite")
+        self.joint_names_ = list(sk.names)
+        self.parents_ = sk.parents.tolist()
+        self.helper_names_ = list(helper_names) if helper_names is not None else [f"helper_{h}" for h in range(H)]
+        if len(self.helper_names_) != H:
+            raise ValueError(f"LassoController.fit: expected {H} helper names, got {len(self.helper_names_)}")
+        self.rest_rotations_ = sk.rest_rotations.clone()
+        self.helper_rest_ = tuple(x.clone() for x in rest)
+        self.monomials_ = monomials(sk.num_joints, self.degree, self.interactions, self.parents_)
+        P = self.monomials_.shape[0]
+        if Q < P and H > 0:
+            warnings.warn(
+                f"LassoController.fit: {Q} training poses for {P} features (degree={self.degree}, "
+                f"interactions={self.interactions!r}); LASSO still selects a sparse model, but consider more "
+                "poses, a lower degree or fewer interactions",
+                UserWarning,
+                stacklevel=2,
+            )
+        F = evaluate_monomials(relative_vector(rot, self.rest_rotations_).flatten(1), self.monomials_)
+        self.feature_mean_ = F.mean(0) if self.fit_intercept else torch.zeros(P, dtype=f64)
+        self.feature_std_ = _std(F)
+        self.target_std_ = _std(Y)
+        Z = (F - self.feature_mean_) / self.feature_std_
+        Ys = Y / self.target_std_
+        kw = dict(fit_intercept=self.fit_intercept, max_iter=self.max_iter, tol=self.tol)
+        if self.alpha == "cv":
+            r = lasso_cv(
+                Z,
+                Ys,
+                n_alphas=self.n_alphas,
+                alpha_min_ratio=self.alpha_min_ratio,
+                folds=self.cv_folds,
+                rule=self.cv_rule,
+                per_target=self.cv_per_target,
+                patience=self.cv_patience,
+                seed=self.cv_seed,
+                **kw,
+            )
+            self.alpha_, self.coef_, self.intercept_ = r.alpha, r.coef, r.intercept
+            self.cv_alphas_, self.cv_mse_ = r.alphas, r.mse
+        else:
+            self.alpha_ = float(self.alpha)
+            self.coef_, self.intercept_ = lasso(Z, Ys, self.alpha_, **kw)
+            self.cv_alphas_ = self.cv_mse_ = None
+        self.mask_ = self.coef_ != 0
+        self._module = self.to_module(dtype=f64)
+        return self
+
+    # ------------------------------------------------------------------------------------- queries
+    def _check_fitted(self) -> None:
+        if self._module is None:
+            raise RuntimeError("LassoController: call fit() (or from_module()) first")
+
+    @property
+    def feature_names_(self) -> list[str]:
+        self._check_fitted()
+        return feature_names(self.monomials_, self.joint_names_)
+
+    @property
+    def target_names_(self) -> list[str]:
+        self._check_fitted()
+        return target_names(self.helper_names_)
+
+    def features(self, rotations: Tensor) -> Tensor:
+        """Raw pose features ``(N, P)`` of local rotations ``(N, J, 4)`` (float64)."""
+        self._check_fitted()
+        return self._module.features(rotations.to(torch.float64))
+
+    def transform(self, rotations: Tensor) -> Tensor:
+        """Standardised features ``z (N, P)`` (the LASSO design matrix), float64."""
+        return (self.features(rotations) - self.feature_mean_) / self.feature_std_
+
+    def transform_targets(self, translation: Tensor, rotation: Tensor, scale: Tensor) -> Tensor:
+        """Scaled targets ``(N, T)`` (the LASSO responses) of helper local TRS ``(N, H, 3 | 4 | 3)``, float64."""
+        self._check_fitted()
+        f64 = torch.float64
+        y = encode_targets(translation.to(f64), rotation.to(f64), scale.to(f64), *self.helper_rest_)
+        return y.flatten(1) / self.target_std_
+
+    def predict(self, rotations: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Helper local TRS ``t (N, H, 3)``, ``q (N, H, 4)`` unit, ``s (N, H, 3)`` for local rotations ``(N, J, 4)``.
+
+        Computed in float64 and returned in the dtype of ``rotations``.
+        """
+        self._check_fitted()
+        with torch.no_grad():
+            out = self._module(rotations.to(torch.float64))
+        return tuple(x.to(rotations.dtype) for x in out)
+
+    def drivers(self, h: int, threshold: float = 0.0) -> list[int]:
+        """Sorted indices of the joints with a nonzero coefficient for helper ``h`` (any of its 9 targets).
+
+        With ``threshold > 0`` only joints with a standardised coefficient above ``threshold`` times
+        the helper's largest one count (LASSO keeps tiny noise-fitting coefficients at small alphas).
+        """
+        self._check_fitted()
+        H = len(self.helper_names_)
+        if not 0 <= h < H:
+            raise IndexError(f"LassoController.drivers: helper index {h} out of range [0, {H})")
+        rows = self.coef_[TARGETS_PER_HELPER * h : TARGETS_PER_HELPER * (h + 1)].abs().amax(0)  # (P,)
+        keep = (rows > threshold * float(rows.max())) & (rows != 0) if rows.numel() else rows != 0
+        fj = feature_joints(self.monomials_, len(self.joint_names_))
+        return sorted(set().union(*(fj[p] for p in torch.nonzero(keep)[:, 0].tolist())))
+
+    def driver_names(self, h: int, threshold: float = 0.0) -> list[str]:
+        """Names of :meth:`drivers`."""
+        return [self.joint_names_[j] for j in self.drivers(h, threshold)]
+
+    # ------------------------------------------------------------------------------ module round trip
+    def to_module(self, dtype: torch.dtype = torch.float32, trainable: bool = False) -> ControllerModule:
+        """A new :class:`ControllerModule` holding this controller (coefficients copied)."""
+        if not hasattr(self, "coef_"):
+            raise RuntimeError("LassoController: call fit() (or from_module()) first")
+        info = {
+            "joint_names": list(self.joint_names_),
+            "helper_names": list(self.helper_names_),
+            "parents": list(self.parents_),
+            "degree": int(self.degree),
+            "interactions": str(self.interactions),
+            "fit_intercept": bool(self.fit_intercept),
+            "alpha": self.alpha_.tolist() if isinstance(self.alpha_, Tensor) else float(self.alpha_),
+        }
+        t0, q0, s0 = self.helper_rest_
+        m = ControllerModule(
+            self.rest_rotations_,
+            self.monomials_,
+            self.feature_mean_,
+            self.feature_std_,
+            self.coef_,
+            self.intercept_,
+            self.target_std_,
+            t0,
+            q0,
+            s0,
+            mask=self.mask_,
+            info=info,
+        ).to(dtype)
+        return m.set_trainable(True) if trainable else m
+
+    @classmethod
+    def from_module(cls, module: ControllerModule) -> LassoController:
+        """A fitted controller from a (possibly refined) module: coefficients ``coef * mask``."""
+        info = module.info
+        J, H = module.num_joints, module.num_helpers
+        alpha = info.get("alpha", 0.0)
+        c = cls(
+            alpha=0.0 if isinstance(alpha, list) else float(alpha),
+            degree=int(info.get("degree", module.monomials.shape[1])),
+            interactions=str(info.get("interactions", "joint")),
+            fit_intercept=bool(info.get("fit_intercept", True)),
+        )
+        f64 = torch.float64
+        with torch.no_grad():
+            c.joint_names_ = list(info.get("joint_names", [f"joint_{j}" for j in range(J)]))
+            c.helper_names_ = list(info.get("helper_names", [f"helper_{h}" for h in range(H)]))
+            c.parents_ = list(info.get("parents", [-1] * J))
+            c.rest_rotations_ = module.rest_rotations.detach().to(f64).clone()
+            c.monomials_ = module.monomials.detach().clone()
+            c.feature_mean_ = module.feature_mean.detach().to(f64).clone()
+            c.feature_std_ = module.feature_std.detach().to(f64).clone()
+            c.target_std_ = module.target_std.detach().to(f64).clone()
+            c.coef_ = module.effective_coef().detach().to(f64).clone()
+            c.intercept_ = module.intercept.detach().to(f64).clone()
+            c.mask_ = module.mask.detach() != 0
+            c.helper_rest_ = tuple(
+                x.detach().to(f64).clone()
+                for x in (module.helper_rest_translation, module.helper_rest_rotation, module.helper_rest_scale)
+            )
+        c.alpha_ = torch.tensor(alpha, dtype=f64) if isinstance(alpha, list) else float(alpha)
+        c.cv_alphas_ = c.cv_mse_ = None
+        c._module = c.to_module(dtype=f64)
+        return c

@@ -1,0 +1,433 @@
+"""LASSO in torch: coordinate descent on the Gram matrix, vectorised over targets, and K-fold CV.
+
+Objective, per target column ``y`` of ``Y`` (exactly scikit-learn's ``Lasso``)::
+
+    (1 / (2N)) ||y - X w - b||^2 + alpha ||w||_1
+
+with the intercept ``b`` obtained by centering ``X`` and ``Y`` (``fit_intercept=True``) or fixed to 0.
+
+Solver (float64, every target and every CV fold solved together, one problem per ``(fold, target)``):
+
+- cyclic coordinate descent on ``G = Xc^T Xc / N`` and ``c = Xc^T yc / N`` with soft thresholding
+  (coefficients become exactly zero), one coordinate at a time for all problems at once;
+- an active set: at most 10 sweeps over the coordinates that are nonzero somewhere, then a full sweep;
+- after each full sweep an active-set Newton step ("polish", :func:`_polish`): on each problem's
+  current support and signs the objective is a quadratic, solved exactly (batched Cholesky) and
+  stepped towards without crossing zero. Plain coordinate descent converges slowly on correlated
+  features (here ``x`` and ``x^2`` terms, parent and child joints); this makes the solve exact
+  once the support is right;
+- scikit-learn's stopping rule: stop when every problem's duality gap is at most
+  ``tol * ||yc||^2 / N`` (the gap of ``sklearn.linear_model._cd_fast``); a warning past ``max_iter``.
+
+The solver runs on one intra-op thread (thousands of tiny ops: threads only add overhead).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import warnings
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+__all__ = ["LassoConvergenceWarning", "LassoCVResult", "lasso", "lasso_cv", "alpha_max", "gram"]
+
+
+_ACTIVE_SWEEPS = 10  # sweeps over the active set between full sweeps (each full sweep is followed by a polish)
+_CV_IMPROVEMENT = 1e-3  # a CV error this much (relative) below the best so far is a new minimum
+_POLISH_SWEEPS = 30  # a polish pass may cost (in flops) as much as this many active-set sweeps
+_STEP_OVERHEAD = 20000  # the interpreter overhead of one coordinate step, in flop-equivalents (~20 us)
+
+
+class LassoConvergenceWarning(UserWarning):
+    """Coordinate descent stopped at ``max_iter`` before the duality gap reached ``tol``."""
+
+
+def _check_xy(X: Tensor, Y: Tensor) -> None:
+    if X.dim() != 2:
+        raise ValueError(f"lasso: X must have shape (N, P), got {tuple(X.shape)}")
+    if Y.dim() != 2 or Y.shape[0] != X.shape[0]:
+        raise ValueError(f"lasso: Y must have shape ({X.shape[0]}, T), got {tuple(Y.shape)}")
+    if not (bool(torch.isfinite(X).all()) and bool(torch.isfinite(Y).all())):
+        raise ValueError("lasso: X and Y must be finite")
+
+
+def gram(X: Tensor, Y: Tensor, fit_intercept: bool = True) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Sufficient statistics in float64: ``G (P, P)``, ``c (P, T)``, ``yy (T,)``, ``x_mean (P,)``, ``y_mean (T,)``.
+
+    ``G = Xc^T Xc / N``, ``c = Xc^T Yc / N``, ``yy = |Yc|^2 / N`` per column; ``Xc``, ``Yc`` are centered
+    when ``fit_intercept`` (the means are returned), else equal to ``X``, ``Y`` (zero means).
+    """
+    X, Y = X.double(), Y.double()
+    N = X.shape[0]
+    x_mean = X.mean(0) if fit_intercept else X.new_zeros(X.shape[1])
+    y_mean = Y.mean(0) if fit_intercept else Y.new_zeros(Y.shape[1])
+    Xc, Yc = X - x_mean, Y - y_mean
+    return Xc.T @ Xc / N, Xc.T @ Yc / N, (Yc * Yc).sum(0) / N, x_mean, y_mean
+
+
+def alpha_max(c: Tensor) -> float:
+    """Smallest ``alpha`` for which all coefficients are zero: ``max |c|`` over ``(..., P, T)``."""
+    return float(c.abs().max()) if c.numel() else 0.0
+
+
+def _duality_gap(G: Tensor, c: Tensor, yy: Tensor, W: Tensor, alpha: float) -> Tensor:
+    """Duality gap ``(B, T)`` of the normalised objective; ``W``, ``c`` are ``(P, B, T)``, ``G (B, P, P)``."""
+    g = c - torch.einsum("bij,jbt->ibt", G, W)  # X^T r / N
+    wc = (W * c).sum(0)
+    r2 = (yy - 2.0 * wc + (W * (c - g)).sum(0)).clamp(min=0.0)  # |r|^2 / N
+    ry = yy - wc  # r^T y / N
+    dual = g.abs().amax(0)
+    const = torch.where(dual > alpha, alpha / dual.clamp(min=1e-300), torch.ones_like(dual))
+    return 0.5 * r2 * (1.0 + const * const) + alpha * W.abs().sum(0) - const * ry
+
+
+def _objective(M: Tensor, c: Tensor, w: Tensor, alpha: float) -> Tensor:
+    """``w^T M w / 2 - w^T c + alpha |w|_1`` per problem (the objective less ``|yc|^2 / 2N``).
+
+    ``M (..., n, n)``, ``c``/``w`` ``(..., n)`` -> ``(...)``.
+    """
+    return 0.5 * (w * (M @ w[..., None])[..., 0]).sum(-1) - (w * c).sum(-1) + alpha * w.abs().sum(-1)
+
+
+def _polish(
+    G: Tensor, c: Tensor, W: Tensor, alpha: float, budget: float, passes: int = 4, max_elements: int = 1 << 21
+) -> None:
+    """Active-set Newton steps on the current support and signs (in place; never raises the objective).
+
+    On the support ``A`` with signs ``s`` the LASSO objective is the quadratic whose minimiser ``w*``
+    solves ``G_AA w_A = c_A - alpha s_A``. The step goes from ``w`` towards ``w*``, stopping where a
+    coefficient first reaches zero (which is set exactly to zero and leaves the support): along that
+    segment the signs hold, so the objective decreases monotonically (a homotopy / active-set step).
+    Coordinate descent alone converges slowly on correlated features; this makes the solve exact
+    once the support is found. Problems are taken by increasing support size ``k`` (packed in
+    chunks padded to their largest ``k``, Cholesky solves) while their total ``k^3 / 3`` stays within
+    ``budget`` (flops per pass); the rest are left to coordinate descent. ``G (B, P, P)``,
+    ``c``/``W`` ``(P, B, T)``.
+    """
+    P, B, T = W.shape
+    on_all = (W != 0).permute(1, 2, 0).reshape(B * T, P)  # one row per problem (b, t)
+    k_all = on_all.sum(-1)
+    order = torch.argsort(k_all, stable=True)
+    ks = k_all[order]
+    cost = torch.cumsum(ks.double() ** 3 / 3.0, 0)
+    first = int(torch.searchsorted(ks, torch.tensor(1)))
+    stop = int(torch.searchsorted(cost, torch.tensor(float(budget), dtype=torch.float64), right=True))
+    i = first
+    while i < stop:
+        n = int(ks[i])
+        end = min(stop, i + max(1, max_elements // (n * n)))
+        while end - i > 1 and (end - i) * int(ks[end - 1]) ** 2 > max_elements:
+            end = i + max(1, (end - i) // 2)
+        n = int(ks[end - 1])
+        prob = order[i:end]
+        i = end
+        b, t = (prob // T)[:, None], (prob % T)[:, None]
+        idx = torch.argsort((~on_all[prob]).to(torch.int8), dim=-1, stable=True)[:, :n]  # (m, n): support first
+        valid = torch.arange(n) < k_all[prob][:, None]
+        zero = torch.zeros((), dtype=W.dtype)
+        w0 = W[idx, b, t]
+        w = torch.where(valid, w0, zero)
+        cu = torch.where(valid, c[idx, b, t], zero)
+        M = G[b[:, :, None], idx[:, :, None], idx[:, None, :]]  # (m, n, n)
+        M = torch.where(valid[:, :, None] & valid[:, None, :], M, zero)
+        for _ in range(passes):
+            on = w != 0
+            sgn = torch.sign(w)
+            Ma = M * (on[:, :, None] & on[:, None, :]) + torch.diag_embed((~on).to(M.dtype))
+            L, info = torch.linalg.cholesky_ex(Ma)
+            rhs = torch.where(on, cu - alpha * sgn, zero)
+            sol = torch.cholesky_solve(rhs[..., None], L)[..., 0]
+            ok = (info == 0) & torch.isfinite(sol).all(-1)
+            sol = torch.where(ok[:, None] & on, sol, zero)
+            flip = on & (torch.sign(sol) != sgn)
+            ratio = torch.where(flip, w / torch.where(flip, w - sol, torch.ones_like(w)), torch.full_like(w, 2.0))
+            tau = ratio.amin(-1, keepdim=True).clamp(max=1.0)  # (m, 1)
+            new = torch.where(on, w + tau * (sol - w), zero)
+            new = torch.where(flip & (ratio <= tau), zero, new)  # the blocking coefficient(s) leave the support
+            better = ok & (_objective(M, cu, new, alpha) <= _objective(M, cu, w, alpha))
+            w = torch.where(better[:, None], new, w)
+            if not bool((better & (tau[:, 0] < 1.0)).any()):
+                break  # every accepted step reached its face minimiser
+        W[idx, b, t] = torch.where(valid, w, w0)
+
+
+def _coordinate_descent(
+    G: Tensor, c: Tensor, yy: Tensor, alpha: float, W: Tensor, max_iter: int, tol: float
+) -> tuple[Tensor, int, bool]:
+    """Solve a batch of LASSO problems in place.
+
+    Args:
+        G: ``(B, P, P)`` Gram matrices; c: ``(P, B, T)``; yy: ``(B, T)``; W: ``(P, B, T)`` start (modified).
+
+    Returns:
+        ``(W, sweeps, converged)``.
+    """
+    P = c.shape[0]
+    if P == 0 or c.numel() == 0:
+        return W, 0, True
+    Gp = G.permute(2, 1, 0).contiguous()  # Gp[j] = column j of every G: (P, B)
+    diag = torch.diagonal(G, dim1=1, dim2=2).T.contiguous()  # (P, B)
+    usable = diag > 1e-12 * diag.max().clamp(min=1e-300)  # constant columns keep a zero coefficient
+    inv = torch.where(usable, 1.0 / diag.clamp(min=1e-300), torch.zeros_like(diag))
+    diag_c, inv_c = diag[:, :, None].contiguous(), inv[:, :, None].contiguous()  # (P, B, 1)
+    W[~usable] = 0.0
+    g = c - torch.einsum("bij,jbt->ibt", G, W)  # X^T r / N: the negated gradient of the smooth part
+    thr = tol * yy + 1e-13 * (1.0 + yy)
+
+    def converged() -> bool:
+        return bool((_duality_gap(G, c, yy, W, alpha) <= thr).all())
+
+    all_coords = list(range(P))
+    coords, full, phase = all_coords, True, 0
+    for sweep in range(1, max_iter + 1):
+        phase += 1
+        W_start = W.clone()
+        for j in coords:
+            wj = W[j]
+            rho = torch.addcmul(g[j], diag_c[j], wj)  # the correlation of coordinate j with its partial residual
+            new = (rho - rho.clamp(-alpha, alpha)) * inv_c[j]  # soft threshold: exactly 0 for |rho| <= alpha
+            if torch.equal(new, wj):
+                continue
+            g.addcmul_(Gp[j][:, :, None], (new - wj)[None], value=-1.0)
+            W[j] = new
+        d_max = float((W - W_start).abs().max())
+        w_max = float(W.abs().max())
+        if full:
+            if alpha == 0.0:  # least squares: no useful dual, stop on the step size
+                if d_max <= tol * w_max:
+                    return W, sweep, True
+            elif converged():
+                return W, sweep, True
+            active = [j for j in all_coords if bool((W[j] != 0).any())]
+            if alpha > 0.0 and active:
+                budget = _POLISH_SWEEPS * len(active) * (P * c.shape[1] * c.shape[2] + _STEP_OVERHEAD)
+                _polish(G, c, W, alpha, budget=budget)
+                if converged():
+                    return W, sweep, True
+            g = c - torch.einsum("bij,jbt->ibt", G, W)  # also clears round-off drift
+            if active:
+                coords, full, phase = active, False, 0
+        elif d_max <= tol * w_max or w_max == 0.0 or phase >= _ACTIVE_SWEEPS:
+            coords, full = all_coords, True
+    return W, max_iter, False
+
+
+@contextlib.contextmanager
+def _one_thread():
+    """Run with one intra-op thread: the solver is thousands of tiny ops, for which threads only add
+    overhead (and stall badly on a busy machine). Restores the previous setting."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _solve(G: Tensor, c: Tensor, yy: Tensor, alpha: float, W0: Tensor | None, max_iter: int, tol: float) -> Tensor:
+    """Batched solve: ``G (B, P, P)``, ``c (B, P, T)``, ``yy (B, T)``, ``W0 (B, P, T)`` -> ``W (B, P, T)``."""
+    W = c.new_zeros(c.shape) if W0 is None else W0.to(c).clone()
+    with _one_thread():
+        cp, Wp = c.permute(1, 0, 2).contiguous(), W.permute(1, 0, 2).contiguous()
+        W, _, ok = _coordinate_descent(G, cp, yy, alpha, Wp, max_iter, tol)
+    if not ok:
+        warnings.warn(
+            f"lasso: coordinate descent did not reach the duality gap tol={tol} in max_iter={max_iter} sweeps "
+            f"(alpha={alpha:.3g}); increase max_iter or tol",
+            LassoConvergenceWarning,
+            stacklevel=3,
+        )
+    return W.permute(1, 0, 2).contiguous()
+
+
+def _check_solver_args(alpha: float, max_iter: int, tol: float) -> None:
+    if not (isinstance(alpha, (int, float)) and math.isfinite(alpha) and alpha >= 0):
+        raise ValueError(f"lasso: alpha must be a finite number >= 0, got {alpha!r}")
+    if int(max_iter) < 1:
+        raise ValueError(f"lasso: max_iter must be >= 1, got {max_iter}")
+    if not tol > 0:
+        raise ValueError(f"lasso: tol must be > 0, got {tol}")
+
+
+def lasso(
+    X: Tensor,
+    Y: Tensor,
+    alpha: float,
+    *,
+    fit_intercept: bool = True,
+    max_iter: int = 1000,
+    tol: float = 1e-6,
+    coef_init: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    """L1-penalised least squares, one problem per column of ``Y`` (sklearn ``Lasso`` objective).
+
+    Args:
+        X: ``(N, P)`` design matrix; Y: ``(N, T)`` targets.
+        alpha: penalty (>= 0) in the units of ``X`` and ``Y``.
+        fit_intercept: center ``X``/``Y`` and fit an intercept (else the intercept is 0).
+        max_iter: maximum number of coordinate sweeps.
+        tol: stop when every target's duality gap is ``<= tol * |yc|^2 / N``.
+        coef_init: ``(T, P)`` warm start.
+
+    Returns:
+        ``coef (T, P)`` (exact zeros where not selected) and ``intercept (T,)``, in ``X``'s dtype.
+    """
+    _check_xy(X, Y)
+    _check_solver_args(alpha, max_iter, tol)
+    N, P = X.shape
+    T = Y.shape[1]
+    if coef_init is not None and tuple(coef_init.shape) != (T, P):
+        raise ValueError(f"lasso: coef_init must have shape ({T}, {P}), got {tuple(coef_init.shape)}")
+    G, c, yy, x_mean, y_mean = gram(X, Y, fit_intercept)
+    W0 = None if coef_init is None else coef_init.double().T[None]
+    W = _solve(G[None], c[None], yy[None], float(alpha), W0, int(max_iter), float(tol))[0]  # (P, T)
+    intercept = y_mean - x_mean @ W
+    return W.T.to(X.dtype).contiguous(), intercept.to(X.dtype)
+
+
+@dataclass
+class LassoCVResult:
+    """Outcome of :func:`lasso_cv`.
+
+    Attributes:
+        alpha: the selected penalty (one of ``alphas``), or ``(T,)`` one per target (``per_target``).
+        index: its position in ``alphas`` (an int, or ``(T,)`` long).
+        alphas: ``(A,)`` the path, decreasing (as far as it was evaluated: see ``patience``).
+        mse: ``(K, A, T)`` held-out mean squared error per fold, alpha and target (``inf`` where a
+            target had left the path early, see ``patience``).
+        coef: ``(T, P)``, intercept: ``(T,)``: the fit on all data at the selected alpha(s).
+    """
+
+    alpha: float | Tensor
+    index: int | Tensor
+    alphas: Tensor
+    mse: Tensor
+    coef: Tensor
+    intercept: Tensor
+
+
+def _select(mse: Tensor, rule: str) -> int:
+    """Index into a decreasing path from per-fold errors ``(K, A)``: least mean, or the 1-SE rule."""
+    mean = mse.mean(0)
+    best = int(torch.argmin(mean))
+    if rule == "1se":
+        se = mse[:, best].std() / math.sqrt(mse.shape[0])
+        best = int(torch.nonzero(mean <= mean[best] + se)[0, 0])  # alphas decrease: the first is the largest
+    return best
+
+
+def lasso_cv(
+    X: Tensor,
+    Y: Tensor,
+    *,
+    n_alphas: int = 30,
+    alpha_min_ratio: float = 1e-3,
+    alphas: Tensor | None = None,
+    folds: int = 5,
+    rule: str = "min",
+    per_target: bool = False,
+    patience: int | None = 5,
+    seed: int = 0,
+    fit_intercept: bool = True,
+    max_iter: int = 1000,
+    tol: float = 1e-6,
+) -> LassoCVResult:
+    """K-fold cross-validated LASSO over a log-spaced ``alpha`` path with warm starts.
+
+    The path runs from ``alpha_max`` (all coefficients zero on the full data) down to
+    ``alpha_min_ratio * alpha_max`` in ``n_alphas`` log-spaced steps (or is given as ``alphas``).
+    Folds are contiguous blocks of a permutation drawn from ``torch.Generator().manual_seed(seed)``
+    (deterministic; training sets are often ordered by joint, so unshuffled folds would be wrong).
+    All folds are solved together, warm-started from the previous alpha. The CV error of an alpha
+    is the held-out MSE, per fold; it is averaged over the targets (one shared alpha) or, with
+    ``per_target``, kept per target (one alpha each: targets differ in noise). ``rule="min"`` picks
+    the alpha with the least mean error over folds; ``rule="1se"`` the largest alpha whose mean error
+    is within one standard error (fold std / sqrt(K)) of that minimum (sparser). The path stops
+    early once ``patience`` consecutive alphas brought no new minimum of the mean error (for every
+    target, with ``per_target``): small alphas give dense, slow solves that CV rarely picks
+    (``patience=None`` runs the whole path). The returned fit uses all the data, warm-started
+    along the path.
+
+    Args:
+        X: ``(N, P)``, Y: ``(N, T)``; other arguments as in :func:`lasso`.
+    """
+    _check_xy(X, Y)
+    _check_solver_args(1.0, max_iter, tol)
+    if rule not in ("min", "1se"):
+        raise ValueError(f'lasso_cv: rule must be "min" or "1se", got {rule!r}')
+    N, P = X.shape
+    T = Y.shape[1]
+    if N < 2:
+        raise ValueError(f"lasso_cv: need at least 2 samples, got {N}")
+    if int(folds) < 2:
+        raise ValueError(f"lasso_cv: folds must be >= 2, got {folds}")
+    K = min(int(folds), N)
+    with _one_thread():
+        G_all, c_all, yy_all, xm_all, ym_all = gram(X, Y, fit_intercept)
+        if alphas is None:
+            a_max = alpha_max(c_all)
+            if a_max == 0.0:  # nothing to explain (no targets, or constant ones): all coefficients are zero
+                z = torch.zeros(T, dtype=torch.long) if per_target else 0
+                return LassoCVResult(
+                    z * 0.0 if per_target else 0.0, z, torch.zeros(1, dtype=torch.float64),
+                    torch.zeros(K, 1, T, dtype=torch.float64), X.new_zeros(T, P), ym_all.to(X.dtype),
+                )  # fmt: skip
+            lo, hi = math.log10(a_max * alpha_min_ratio), math.log10(a_max)
+            alphas = torch.logspace(hi, lo, int(n_alphas), dtype=torch.float64)
+        else:
+            alphas = torch.as_tensor(alphas, dtype=torch.float64).flatten().sort(descending=True).values
+            if alphas.numel() == 0 or bool((alphas < 0).any()):
+                raise ValueError(f"lasso_cv: alphas must be a non-empty list of values >= 0, got {alphas.tolist()}")
+        perm = torch.randperm(N, generator=torch.Generator().manual_seed(int(seed)))
+        val_sets = list(torch.tensor_split(perm, K))
+        stats = []
+        for k in range(K):
+            train = torch.cat(val_sets[:k] + val_sets[k + 1 :])
+            stats.append(gram(X[train], Y[train], fit_intercept))
+        G, c, yy = (torch.stack([st[i] for st in stats]) for i in range(3))
+        Xd, Yd = X.double(), Y.double()
+        mse = torch.full((K, alphas.numel(), T), math.inf, dtype=torch.float64)
+        W = torch.zeros(G.shape[0], P, T, dtype=torch.float64)
+        live = torch.arange(T)  # targets still on the path (all of them unless per_target)
+        best = torch.full((T if per_target else 1,), math.inf, dtype=torch.float64)
+        since = torch.zeros_like(best, dtype=torch.long)  # alphas since the last new minimum
+        for a, alpha in enumerate(alphas.tolist()):
+            W[:, :, live] = _solve(G, c[:, :, live], yy[:, live], alpha, W[:, :, live], max_iter, tol)
+            for k, idx in enumerate(val_sets):
+                _, _, _, xm, ym = stats[k]
+                res = Yd[idx][:, live] - (Xd[idx] - xm) @ W[k][:, live] - ym[live]
+                mse[k, a, live] = (res**2).mean(0)
+            err = mse[:, a].mean(0) if per_target else mse[:, a].mean().reshape(1)
+            improved = err < best * (1.0 - _CV_IMPROVEMENT)
+            best = torch.where(improved, err, best)
+            since = torch.where(improved, torch.zeros_like(since), since + 1)
+            if patience is not None:
+                if bool((since >= int(patience)).all()):
+                    alphas, mse = alphas[: a + 1], mse[:, : a + 1]
+                    break
+                if per_target:
+                    live = torch.nonzero(since < int(patience))[:, 0]
+        if per_target:
+            index = torch.tensor([_select(mse[:, :, t], rule) for t in range(T)], dtype=torch.long)
+        else:
+            index = torch.full((T,), _select(mse.mean(-1), rule), dtype=torch.long)
+        # the fit on all data, warm-started along the path down to each target's chosen alpha
+        Wf = torch.zeros(1, P, T, dtype=torch.float64)
+        coef = torch.zeros(P, T, dtype=torch.float64)
+        for a, alpha in enumerate(alphas[: int(index.max()) + 1 if T else 0].tolist()):
+            live = torch.nonzero(index >= a)[:, 0]
+            Wf[:, :, live] = _solve(
+                G_all[None], c_all[None][:, :, live], yy_all[None][:, live], alpha, Wf[:, :, live], max_iter, tol
+            )
+            pick = index == a
+            coef[:, pick] = Wf[0][:, pick]
+        intercept = ym_all - xm_all @ coef
+    if per_target:
+        alpha, index_out = alphas[index], index
+    else:
+        index_out = int(index[0]) if T else 0
+        alpha = float(alphas[index_out])
+    return LassoCVResult(alpha, index_out, alphas, mse, coef.T.contiguous().to(X.dtype), intercept.to(X.dtype))
