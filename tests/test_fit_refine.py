@@ -1,0 +1,64 @@
+"""Refine: weights and controller end to end through the controller, sparsity kept, never worse on validation."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrig.config import RefineConfig
+from torchrig.controller import LassoController
+from torchrig.fit.refine import _loss, refine
+from torchrig.fit.ssds import SSDSConfig, SSDSFitter
+from torchrig.io.gltf import load_gltf
+from torchrig.sampling import random_poses
+
+ASSET = Path(__file__).parent / "assets" / "RiggedSimple.glb"
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    torch.manual_seed(0)
+    src = load_gltf(ASSET, deformer="dqs")
+    poses = random_poses(src.skeleton, 200, seed=3)
+    with torch.no_grad():
+        targets = src.deform(poses)
+    fitter = SSDSFitter(SSDSConfig(max_helpers=1, max_rounds=6, max_rounds_per_helper=3)).fit(src, poses, targets)
+    rig = fitter.rig_
+    ctrl = LassoController(alpha=0.05).fit(
+        poses, src.skeleton, fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_,
+        rig.helper_rest_translation, rig.helper_rest_rotation, rig.helper_rest_scale,
+    )  # fmt: skip
+    return src, rig, ctrl.to_module(), poses, targets
+
+
+def test_refine_lowers_the_error_through_the_controller_and_keeps_sparsity(fitted):
+    src, rig, module, poses, targets = fitted
+    logits0 = torch.where(rig.weight_values > 0, rig.weight_values.log(), float("-inf"))
+    with torch.no_grad():
+        before = float(_loss(rig, module, logits0, poses, targets))
+    new_rig, new_module = refine(rig, module, poses, targets, RefineConfig(iterations=60, lr=3e-3))
+    logits1 = torch.where(new_rig.weight_values > 0, new_rig.weight_values.log(), float("-inf"))
+    with torch.no_grad():
+        after = float(_loss(new_rig, new_module, logits1, poses, targets))
+    assert after < before
+    # sparsity pattern kept: zero weight slots and masked coefficients stay exactly zero
+    assert torch.equal(new_rig.weight_indices, rig.weight_indices)
+    assert torch.all(new_rig.weight_values[rig.weight_values == 0] == 0)
+    assert torch.allclose(new_rig.weight_values.sum(1), torch.ones(rig.bind_vertices.shape[0]), atol=1e-5)
+    assert torch.all(new_module.effective_coef()[module.mask == 0] == 0)
+    # inputs untouched
+    assert torch.equal(module.coef, fitted[2].coef)
+
+
+def test_refine_with_zero_iterations_returns_the_input(fitted):
+    _, rig, module, poses, targets = fitted
+    new_rig, new_module = refine(rig, module, poses, targets, replace(RefineConfig(), iterations=0))
+    assert torch.allclose(new_rig.weight_values, rig.weight_values, atol=1e-6)
+    assert torch.allclose(new_module.coef, module.coef)
+
+
+def test_refine_checks_shapes(fitted):
+    _, rig, module, poses, targets = fitted
+    with pytest.raises(ValueError, match="poses but"):
+        refine(rig, module, poses, targets[:-1], RefineConfig(iterations=1))
