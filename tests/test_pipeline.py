@@ -143,3 +143,16 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path):
     assert ma["train"]["rmse"] == pytest.approx(mb["train"]["rmse"], rel=1e-5)
     assert ma["test"]["rmse"] == pytest.approx(mb["test"]["rmse"], rel=1e-5)
     assert len(a["history"]) == len(b["history"])
+
+
+def test_evaluate_run_reproduces_metrics(finished_run: Path, tmp_path):
+    from torchrig.pipeline import evaluate_run
+
+    again = evaluate_run(finished_run)
+    saved = json.loads((finished_run / "metrics.json").read_text())["sets"]
+    assert set(again) == set(saved)
+    for name in saved:
+        assert again[name]["rmse"] == pytest.approx(saved[name]["rmse"], rel=1e-6)
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), str(tmp_path)],
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 2 and "not a finished run directory" in r.stderr

@@ -20,7 +20,16 @@ import torch
 from torchrig.config import TrainConfig, dump_config
 from torchrig.deformers.base import Deformer
 
-__all__ = ["RunError", "convert", "load_source", "resolve_run_dir", "build_pose_sets"]
+__all__ = [
+    "RunError",
+    "convert",
+    "load_source",
+    "resolve_run_dir",
+    "build_pose_sets",
+    "evaluation_sets",
+    "runtime_metrics",
+    "evaluate_run",
+]
 
 log = logging.getLogger("torchrig")
 
@@ -99,6 +108,46 @@ def build_pose_sets(cfg: TrainConfig, source: Deformer) -> dict:
         "dependency": res.dependency,
         "kind": res.kind,
     }
+
+
+def evaluation_sets(source: Deformer, sets: dict) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """``{"train", "test", "clip:<name>"...}`` -> ``(poses (Q, J, 4), source vertices (Q, V, 3))``."""
+    out = {"train": (sets["train_poses"], sets["train_vertices"]), "test": (sets["test_poses"], sets["test_vertices"])}
+    if source.evaluable:  # a baked rig cannot deform its clips
+        for name, clip in source.animations.items():
+            clip = clip.to(sets["train_poses"])
+            with torch.no_grad():
+                out[f"clip:{name}"] = (clip, source.deform(clip))
+    return out
+
+
+def runtime_metrics(runtime, pose_sets: dict, bbox_diagonal: float) -> dict[str, dict]:
+    """Error metrics of the exported rig (``RuntimeRig``: rig.glb + controller.onnx) on every pose set."""
+    from torchrig.evaluate import error_metrics
+
+    influences = int((runtime.weight_values > 0).sum(1).max())  # most non-zero weights on one vertex
+    out = {}
+    for name, (poses, targets) in pose_sets.items():
+        m = error_metrics(runtime.deform(poses.detach().cpu().numpy()), targets, bbox_diagonal)
+        m.update(helpers=runtime.num_helpers, influences=influences)
+        out[name] = m
+    return out
+
+
+def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
+    """Re-evaluate a finished run from its files: the source rig named by ``config.yaml``, the pose sets
+    saved in ``checkpoints/state.pt``, and the exported ``rig.glb`` + ``controller.onnx``."""
+    from torchrig.config import load_config
+    from torchrig.runtime import RuntimeRig
+
+    run_dir = Path(run_dir)
+    for f in ("config.yaml", "checkpoints/state.pt", "export/rig.glb", "export/controller.onnx"):
+        if not (run_dir / f).is_file():
+            raise RunError(f"{run_dir} is not a finished run directory: {f} is missing")
+    cfg = load_config(run_dir / "config.yaml")
+    source = load_source(cfg)
+    sets = torch.load(run_dir / "checkpoints" / "state.pt", weights_only=False)["sets"]
+    return runtime_metrics(RuntimeRig(run_dir / "export"), evaluation_sets(source, sets), source.bbox_diagonal())
 
 
 class _Checkpoints:
@@ -285,16 +334,8 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
         # 7. evaluate through the runtime path (rig.glb + controller.onnx alone) -----------------
         with _stage("evaluate", seconds, tb, 0):
             runtime = RuntimeRig(work / "export")
-            pose_sets = {"train": (poses, targets), "test": (sets["test_poses"], sets["test_vertices"])}
-            if source.evaluable:
-                for name, clip in source.animations.items():
-                    with torch.no_grad():
-                        pose_sets[f"clip:{name}"] = (clip.to(poses), source.deform(clip.to(poses)))
-            metrics = {
-                name: error_metrics(runtime.deform(p.cpu().numpy()), y, diag) for name, (p, y) in pose_sets.items()
-            }
-            for m in metrics.values():
-                m.update(helpers=rig.num_helpers, influences=rig.max_influences)
+            pose_sets = evaluation_sets(source, sets)
+            metrics = runtime_metrics(runtime, pose_sets, diag)
             report = {
                 "source": source_info,
                 "units": cfg.source.units,
