@@ -1,0 +1,113 @@
+"""Settings of the SSDS fit: :class:`SSDSConfig` (the ``fit`` section of a run's config)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+__all__ = ["SSDSConfig"]
+
+
+@dataclass
+class SSDSConfig:
+    """Settings of the SSDS fit (every field has a default).
+
+    max_helpers: helper-bone budget ``H`` (default 4; 0 fits skin weights only).
+    max_influences: ``K``, non-zero weights per vertex (default 4).
+    candidates: ``C``, candidate bones per vertex (default 0: ``min(J + max_helpers, 2 K)``).
+    init_weights: ``"auto"`` (default: the source's skin weights if it has them, else the
+        dependency matrix if given, else proximity to the bones), ``"source"``, ``"dependency"``
+        or ``"proximity"``.
+    weights_optimizer: ``"qp"`` (default: the exact per-vertex QP on the simplex, the paper's
+        closed-form step), ``"lbfgs"`` or ``"adam"`` (autograd on softmax logits).
+    weights_iterations: iterations per stage of the LBFGS/Adam weights step (default 100).
+    weights_lr: learning rate of that optimiser (default None: 1.0 for LBFGS, 0.05 for Adam).
+    helper_optimizer: ``"lbfgs"`` (default) or ``"adam"`` for the per-pose helper transforms.
+    helper_iterations: iterations of the helper step (default 30).
+    helper_lr: its learning rate (default None: 1.0 for LBFGS, 0.005 for Adam).
+    tol: relative loss improvement per round below which a round counts as stalled (default 5e-3).
+    patience: stalled rounds in a row that mean "converged" at the current helper count (default 2).
+    max_rounds: total rounds (block-coordinate iterations), a hard stop (default 60).
+    max_rounds_per_helper: rounds at one helper count before inserting the next regardless (default 10).
+    target_rmse: stop once the training RMSE falls to this fraction of the bbox diagonal
+        (default 0.0: never stop early).
+    rigid_helpers: fix every helper's scale to 1 (I3D 2015 rigid helpers; default False).
+    region_vertices: minimum size of an insertion region, grown ring by ring around the worst
+        vertex (default 20).
+    region_error_ratio: beyond that size, rings are added while their mean error is at least this
+        fraction of the worst vertex's error (default 0.5), so regions follow the error, not the
+        mesh resolution.
+    region_max_fraction: a region never exceeds this fraction of the mesh (default 0.25).
+    helper_reach: vertices within ``helper_reach`` x the region's radius of its centroid may use the
+        new helper (default 2.0).
+    helper_init_weight: the new helper's initial weight on the region's vertices (default 0.5).
+    smoothness: Laplacian smoothness ``lambda`` of the weights, in the objective as
+        ``lambda Q d^2 sum_edges ||w_a - w_b||^2`` (default 0.0: off).
+    smoothness_sweeps: proximal-Jacobi sweeps of the QP weights step when smoothness > 0 (default 8).
+    dtype: ``"float32"`` (default) or ``"float64"`` for the stored state (the quadratic forms are
+        always accumulated in float64).
+    device: ``"cpu"`` (default) or ``"cuda"``; every tensor of the fit lives there.
+    num_threads: torch intra-op CPU threads during :meth:`SSDSFitter.fit` (default 1: the fit's
+        tensors are small, and on a shared machine more threads often run several times slower;
+        0 leaves torch's setting). Restored when the fit returns.
+    seed: seeds torch at the start of :meth:`SSDSFitter.fit` (default 0).
+    """
+
+    max_helpers: int = 4
+    max_influences: int = 4
+    candidates: int = 0
+    init_weights: Literal["auto", "source", "dependency", "proximity"] = "auto"
+    weights_optimizer: Literal["qp", "lbfgs", "adam"] = "qp"
+    weights_iterations: int = 100
+    weights_lr: float | None = None
+    helper_optimizer: Literal["lbfgs", "adam"] = "lbfgs"
+    helper_iterations: int = 30
+    helper_lr: float | None = None
+    tol: float = 5e-3
+    patience: int = 2
+    max_rounds: int = 60
+    max_rounds_per_helper: int = 10
+    target_rmse: float = 0.0
+    rigid_helpers: bool = False
+    region_vertices: int = 20
+    region_error_ratio: float = 0.5
+    region_max_fraction: float = 0.25
+    helper_reach: float = 2.0
+    helper_init_weight: float = 0.5
+    smoothness: float = 0.0
+    smoothness_sweeps: int = 8
+    dtype: Literal["float32", "float64"] = "float32"
+    device: str = "cpu"
+    num_threads: int = 1
+    seed: int = 0
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first invalid field."""
+        checks = [
+            ("max_helpers", self.max_helpers >= 0, ">= 0"),
+            ("max_influences", self.max_influences >= 1, ">= 1"),
+            ("candidates", self.candidates == 0 or self.candidates >= self.max_influences, "0 or >= max_influences"),
+            ("weights_iterations", self.weights_iterations >= 1, ">= 1"),
+            ("helper_iterations", self.helper_iterations >= 1, ">= 1"),
+            ("tol", self.tol >= 0, ">= 0"),
+            ("patience", self.patience >= 1, ">= 1"),
+            ("max_rounds", self.max_rounds >= 1, ">= 1"),
+            ("max_rounds_per_helper", self.max_rounds_per_helper >= 1, ">= 1"),
+            ("target_rmse", self.target_rmse >= 0, ">= 0"),
+            ("region_vertices", self.region_vertices >= 1, ">= 1"),
+            ("region_error_ratio", 0 <= self.region_error_ratio <= 1, "in [0, 1]"),
+            ("region_max_fraction", 0 < self.region_max_fraction <= 1, "in (0, 1]"),
+            ("helper_reach", self.helper_reach > 0, "> 0"),
+            ("helper_init_weight", 0 < self.helper_init_weight < 1, "in (0, 1)"),
+            ("smoothness", self.smoothness >= 0, ">= 0"),
+            ("smoothness_sweeps", self.smoothness_sweeps >= 1, ">= 1"),
+            ("dtype", self.dtype in ("float32", "float64"), "'float32' or 'float64'"),
+            ("num_threads", self.num_threads >= 0, ">= 0"),
+        ]
+        for name, ok, want in checks:
+            if not ok:
+                raise ValueError(f"SSDSConfig.{name} must be {want}, got {getattr(self, name)!r}")
+        for name in ("weights_lr", "helper_lr"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"SSDSConfig.{name} must be > 0 or None, got {v!r}")

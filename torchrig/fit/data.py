@@ -1,0 +1,154 @@
+"""The SSDS fit's fixed data: validated inputs and what is precomputed once per fit.
+
+Everything here is derived deterministically from ``(source, poses, vertices, dependency, lock)``,
+so a resumed fit rebuilds it instead of checkpointing it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from torchrig.deformers.base import Deformer, NotEvaluableError
+from torchrig.fit.quadratic import bone_gram, homogeneous, target_matrix, vertex_bone_correlation
+from torchrig.skeleton import Skeleton
+from torchrig.skinning import sparse_to_dense
+from torchrig.weights import bone_segments, mesh_edges, proximity_weights
+
+__all__ = ["FitData", "prepare_data", "initial_weights"]
+
+
+@dataclass
+class FitData:
+    """Inputs and per-fit precomputations (``Q`` poses, ``V`` vertices, ``J`` joints).
+
+    Attributes:
+        skeleton, poses ``(Q, J, 4)``, v ``(V, 3)`` bind vertices, faces ``(F, 3)``, ibm ``(J, 4, 4)``,
+        mesh ``(4, 4)`` (and mesh_inv): the rig's fixed parts, on the fit's device and dtype.
+        The rest is None for a fitter restored from a checkpoint without data:
+        Y ``(V, 3Q)`` float64 targets (:func:`~torchrig.fit.quadratic.target_matrix`), c ``(V,)``
+        ``sum_q |y_qi|^2``, vh ``(V, 4)``, edges ``(E, 2)``, G ``(Q, J, 4, 4)`` joint globals,
+        M ``(Q, J, 4, 4)`` joint skinning matrices, S_joints ``(J, J, 4, 4)`` and T_joints
+        ``(V, J, 4)`` the joints' Gram and correlations, diag the bbox diagonal, norm ``Q V d^2``,
+        dependency ``(V, J)``, lock ``(V,)``, source_weights ``((V, Ks), (V, Ks))``.
+    """
+
+    Q: int
+    V: int
+    J: int
+    device: torch.device
+    dtype: torch.dtype
+    skeleton: Skeleton
+    poses: Tensor
+    v: Tensor
+    faces: Tensor
+    ibm: Tensor
+    mesh: Tensor
+    mesh_inv: Tensor
+    Y: Tensor | None = None
+    c: Tensor | None = None
+    vh: Tensor | None = None
+    edges: Tensor | None = None
+    G: Tensor | None = None
+    M: Tensor | None = None
+    S_joints: Tensor | None = None
+    T_joints: Tensor | None = None
+    diag: float = 1.0
+    norm: float = 1.0
+    dependency: Tensor | None = None
+    lock: Tensor | None = None
+    source_weights: tuple[Tensor, Tensor] | None = None
+
+
+def prepare_data(
+    source: Deformer,
+    poses: Tensor,
+    vertices: Tensor,
+    dependency: Tensor | None,
+    lock: Tensor | None,
+    device: torch.device,
+    dtype: torch.dtype,
+) -> FitData:
+    """Validate the fit's inputs and precompute what every round shares (see :class:`FitData`).
+
+    The source is never asked to deform training poses: ``M_qj`` come from
+    ``source.skin_transforms`` and the error unit from ``source.bbox_diagonal()`` (a baked rig
+    answers from its stored rest mesh; a rig that cannot deform at all falls back to the bind
+    mesh's diagonal).
+    """
+    J, V = source.num_joints, source.num_vertices
+    if poses.dim() != 3 or tuple(poses.shape[1:]) != (J, 4):
+        raise ValueError(f"SSDSFitter.fit: poses must be (Q, {J}, 4), got {tuple(poses.shape)}")
+    Q = poses.shape[0]
+    if tuple(vertices.shape) != (Q, V, 3):
+        raise ValueError(f"SSDSFitter.fit: vertices must be ({Q}, {V}, 3), got {tuple(vertices.shape)}")
+    if not bool(torch.isfinite(vertices).all()) or not bool(torch.isfinite(poses).all()):
+        raise ValueError("SSDSFitter.fit: poses and vertices must be finite")
+    skeleton = source.skeleton.to(dtype=dtype, device=device)
+    p = poses.to(device, dtype)
+    v = source.bind_vertices.to(device, dtype)
+    mesh = source.mesh_transform.to(device, dtype)
+    d = FitData(
+        Q=Q, V=V, J=J, device=device, dtype=dtype, skeleton=skeleton, poses=p, v=v,
+        faces=source.faces.to(device), ibm=source.inverse_bind.to(device, dtype), mesh=mesh,
+        mesh_inv=torch.linalg.inv(mesh),
+    )  # fmt: skip
+    d.Y = target_matrix(vertices.to(device=device, dtype=dtype))  # (V, 3Q) float64, the GEMM layout
+    d.c = (d.Y**2).sum(1)  # c_i = sum_q |y_qi|^2
+    d.vh = homogeneous(v)
+    d.edges = mesh_edges(d.faces, V)
+    d.G = skeleton.forward_kinematics(p)
+    with torch.no_grad():  # M_qj from the source itself (its convention), then to the fit's device/dtype
+        d.M = source.skin_transforms(poses.to(source.bind_vertices)).to(device, dtype)
+    d.S_joints = bone_gram(d.M)
+    d.T_joints = vertex_bone_correlation(d.Y, d.M)
+    try:
+        diag = float(source.bbox_diagonal())
+    except (NotEvaluableError, NotImplementedError):  # a rig that cannot deform: the bind mesh
+        diag = float(torch.linalg.norm(v.max(0).values - v.min(0).values))
+    d.diag = max(diag, 1e-12)
+    d.norm = Q * V * d.diag**2
+    if source.weight_indices is not None:
+        d.source_weights = (source.weight_indices.to(device), source.weight_values.to(device, dtype))
+    if dependency is not None:
+        dependency = torch.as_tensor(dependency).to(device, dtype)
+        if tuple(dependency.shape) != (V, J):
+            raise ValueError(f"SSDSFitter.fit: dependency must be ({V}, {J}), got {tuple(dependency.shape)}")
+        d.dependency = dependency
+    if lock is not None:
+        lock = torch.as_tensor(lock, dtype=torch.bool, device=device)
+        if tuple(lock.shape) != (V,):
+            raise ValueError(f"SSDSFitter.fit: lock must be ({V},), got {tuple(lock.shape)}")
+        d.lock = lock
+    return d
+
+
+def initial_weights(d: FitData, mode: str = "auto") -> tuple[Tensor, Tensor]:
+    """Initial dense weights ``(V, J)`` (rows summing to 1) and the prior ``(V, J)`` ranking candidates.
+
+    ``mode``: ``"source"`` (the source's skin weights), ``"dependency"`` (the dependency matrix,
+    rows without any dependency fall back to proximity), ``"proximity"`` (``~ 1 / d^4`` to the bone
+    segments), or ``"auto"``: the first of these that is available. The prior adds ``1e-3`` x
+    proximity, so candidates beyond the initial support are the nearest bones.
+    """
+    heads, tails = bone_segments(d.ibm, d.skeleton.parents)
+    prox = proximity_weights(d.v, heads, tails)
+    if mode == "auto":
+        mode = "source" if d.source_weights else ("dependency" if d.dependency is not None else "proximity")
+    if mode == "source":
+        if d.source_weights is None:
+            raise ValueError("SSDSConfig.init_weights='source' but the source rig has no skin weights")
+        w = sparse_to_dense(*d.source_weights, d.J)
+    elif mode == "dependency":
+        if d.dependency is None:
+            raise ValueError("SSDSConfig.init_weights='dependency' but no dependency matrix was given")
+        w = d.dependency.clamp(min=0)
+        w = torch.where(w.sum(1, keepdim=True) > 0, w, prox)
+    elif mode == "proximity":
+        w = prox
+    else:
+        raise ValueError(f"init_weights must be 'auto', 'source', 'dependency' or 'proximity', got {mode!r}")
+    w = w / w.sum(1, keepdim=True).clamp(min=1e-30)
+    return w, w + 1e-3 * prox

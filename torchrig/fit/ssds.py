@@ -1,0 +1,498 @@
+"""SSDS: smooth skinning decomposition with similarity transformations (Mukai 2018), in PyTorch.
+
+See :class:`SSDSFitter` for the objective and the algorithm, :mod:`torchrig.fit.quadratic` for
+the quadratic forms that make each block step cheap, :mod:`torchrig.fit.steps` for the steps,
+:mod:`torchrig.fit.qp` for the exact weights solver and :mod:`torchrig.fit.insertion` for where
+new helpers go.
+
+Cost model (``Q`` poses, ``V`` vertices, ``B = J + H`` bones, ``C`` candidates): the targets are
+held once as a float64 ``(V, 3Q)`` matrix; the joints' Gram ``(J, J, 4, 4)`` and correlations
+``(V, J, 4)`` are computed once; a round costs one GEMM ``(V, 3Q) @ (3Q, 4H)`` for the helpers'
+correlations, one ``(V_h, 3Q) @ (3Q, 4H)`` for the helper step (``V_h`` the vertices a helper
+influences), ``O(V C^2)`` per active-set iteration of the weights QP and ``O(Q H^2)`` per LBFGS
+iteration of the helper step. No round skins all ``Q x V`` (pose, vertex) pairs.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+
+import torch
+from torch import Tensor
+
+from torchrig.deformers.base import Deformer
+from torchrig.fit.config import SSDSConfig
+from torchrig.fit.data import FitData, initial_weights, prepare_data
+from torchrig.fit.insertion import grow_region, helper_initialisation, region_parent
+from torchrig.fit.quadratic import (
+    extend_quadratics,
+    helper_quadratic,
+    pose_chunks,
+    quadratic_loss,
+    vertex_error,
+    vertex_quadratic,
+)
+from torchrig.fit.steps import (
+    FitDivergedError,
+    cpu_threads,
+    helper_step,
+    reselect_candidates,
+    safeguard_weights,
+    solve_weights_qp,
+    solve_weights_softmax,
+)
+from torchrig.helpers import HelperBones
+from torchrig.rig import ConvertedRig
+from torchrig.rotations import quat_standardize
+from torchrig.weights import SparseWeights, laplacian_smoothness
+from torchrig.weights import support_logits as _support_logits
+
+__all__ = ["SSDSConfig", "SSDSFitter", "FitDivergedError"]
+
+_STATE_FORMAT = "torchrig.ssds/1"
+
+
+class SSDSFitter:
+    """Fit sparse skin weights and per-pose helper-bone transforms to a source rig's samples.
+
+    Objective (Mukai 2018, eq. 4), over training poses ``q`` and vertices ``i``::
+
+        E = sum_{q,i} || y_qi - sum_j w_ij M_qj v_i - sum_h w_ih G_qh v_i ||^2
+            + lambda Q d^2 sum_{(a,b) in edges} ||w_a - w_b||^2
+
+    ``M_qj`` the skeleton skinning matrices (``source.skin_transforms``), ``G_qh`` the helper
+    skinning matrices (per-pose local scale · rotation · translation under the parent joint),
+    ``v_i`` bind vertices, ``y_qi`` targets; weights non-negative, summing to one, at most ``K``
+    non-zeros; ``d`` the bbox diagonal. The reported ``loss`` is ``E / (Q V d^2)``.
+
+    Block-coordinate descent, one *round* = weights step + helper step (Dem Bones style):
+
+    1. weights step (helpers frozen): re-select each vertex's candidates, then the exact
+       per-vertex QP (default) or LBFGS/Adam on softmax logits, over ``C`` candidates then the top ``K``;
+    2. helper step (weights frozen): LBFGS/Adam on the per-pose helper TRS;
+    3. when the loss stalls (``tol``, ``patience``) and the budget allows, insert a helper at the
+       worst vertex's region, initialised by a per-pose Umeyama similarity;
+    4. stop at the helper budget once converged, at ``target_rmse``, or after ``max_rounds``.
+
+    Learned attributes (after :meth:`fit` or :meth:`load_state_dict`): ``rig_`` (a
+    :class:`torchrig.rig.ConvertedRig`), ``helper_translation_ (Q, H, 3)``,
+    ``helper_rotation_ (Q, H, 4)``, ``helper_scale_ (Q, H, 3)``, ``history_`` (one dict per
+    round: round, helpers, loss, rmse, rmse_pct_bbox, seconds, ...), ``stage_seconds_``.
+
+    Args:
+        config: an :class:`SSDSConfig` (default settings if None).
+        callbacks: ``f(fitter, info)`` called at the end of every round with that round's
+            history entry plus ``final`` (bool) and ``inserted`` (bool).
+    """
+
+    def __init__(self, config: SSDSConfig | None = None, callbacks: list[Callable] | None = None) -> None:
+        self.config = SSDSConfig() if config is None else config
+        self.config.validate()
+        self.callbacks = list(callbacks or [])
+        self.history_: list[dict] = []
+        self.stage_seconds_: dict[str, float] = {}
+        self._round = -1
+        self._done = False
+        self._stall = 0
+        self._at_count = 0
+        self._prev_loss: float | None = None
+        self._has_data = False
+        self._cache = None
+        self._fallback: tuple[Tensor, Tensor] | None = None
+
+    # ============================================================================== public API
+    def fit(
+        self,
+        source: Deformer,
+        poses: Tensor,
+        vertices: Tensor,
+        dependency: Tensor | None = None,
+        lock: Tensor | None = None,
+        resume_state: dict | None = None,
+    ) -> SSDSFitter:
+        """Fit to ``vertices (Q, V, 3)`` of ``poses (Q, J, 4)``; returns ``self``.
+
+        Args:
+            source: the source rig (skeleton, bind vertices, faces, inverse bind, mesh transform,
+                optional skin weights); it is never asked to deform.
+            poses: ``(Q, J, 4)`` local joint rotations of the training poses.
+            vertices: ``(Q, V, 3)`` the source's deformation of them.
+            dependency: optional ``(V, J)`` dependency matrix (initialisation, parent choice).
+            lock: optional ``(V,)`` bool, vertices whose initial weights are kept.
+            resume_state: a :meth:`state_dict` of an interrupted fit of the same data: continues
+                after its last completed round, to the result of an uninterrupted run.
+        """
+        with cpu_threads(self.config.num_threads, torch.device(self.config.device)):
+            return self._fit(source, poses, vertices, dependency, lock, resume_state)
+
+    def _fit(self, source, poses, vertices, dependency, lock, resume_state) -> SSDSFitter:
+        cfg = self.config
+        torch.manual_seed(cfg.seed)
+        t0 = time.perf_counter()
+        self._d = prepare_data(
+            source, poses, vertices, dependency, lock, torch.device(cfg.device), getattr(torch, cfg.dtype)
+        )
+        self._has_data = True
+        if resume_state is not None:
+            self._check_resume(resume_state)
+            self.load_state_dict(resume_state)
+        else:
+            self._init_state()
+        self._tick("prepare", t0)
+        for r in range(self._round + 1, cfg.max_rounds):
+            if self._done:
+                break
+            t_round = time.perf_counter()
+            self._step(self._weights_step, "weights", r)
+            self._step(self._helper_step, "helper", r)
+            info = self._evaluate(r)
+            inserted = self._decide(r, info)
+            info["seconds"] = time.perf_counter() - t_round
+            self.history_.append(dict(info))
+            self._round = r
+            self._publish()
+            final = self._done or r == cfg.max_rounds - 1
+            for cb in self.callbacks:
+                cb(self, dict(info, final=final, inserted=inserted))
+        self._publish()
+        return self
+
+    def reconstruct(self) -> Tensor:
+        """The fitted rig's deformation of the training poses with their fitted helper transforms: ``(Q, V, 3)``."""
+        self._require_fitted()
+        Q = self._d.poses.shape[0]
+        out = []
+        with torch.no_grad():
+            for sl in pose_chunks(Q, self.rig_.bind_vertices.shape[0]):
+                out.append(
+                    self.rig_.deform(
+                        self._d.poses[sl],
+                        self.helper_translation_[sl],
+                        self.helper_rotation_[sl],
+                        self.helper_scale_[sl],
+                    )
+                )
+        return torch.cat(out, 0)
+
+    def vertex_rmse(self) -> Tensor:
+        """Per-vertex RMS error over the training poses (last round): ``(V,)``."""
+        self._require_fitted()
+        return torch.sqrt(self._vertex_sse / self._d.poses.shape[0])
+
+    # ============================================================================== the steps
+    def _weights_step(self, r: int) -> None:
+        t0 = time.perf_counter()
+        cfg, sw = self.config, self._sw
+        S, T = self._quadratics()
+        with torch.no_grad():
+            idx, w = sw(support=sw.support())
+        cand, valid, w0 = reselect_candidates(
+            self._d.vh, S, T, idx, w, self._allowed[:, : sw.num_bones], sw.num_candidates
+        )
+        # per vertex, sum_q ||y_qi - P_qi w||^2 = w^T A_i w - 2 b_i^T w + c_i with P_qi = [X_qc v~_i]_c, so
+        # A_i[c, d] = v~_i^T S_cd v~_i and b_i[c] = v~_i . T_ic (S, T: quadratic.py): O(V C^2), not O(Q V C)
+        A, b = vertex_quadratic(self._d.vh, S, T, cand)
+        lam = cfg.smoothness * self._d.Q * self._d.diag**2
+        if cfg.weights_optimizer == "qp":
+            w = solve_weights_qp(A, b, cand, valid, w0, sw.k, sw.lock, lam, self._d.edges, cfg.smoothness_sweeps)
+        else:
+            lr = cfg.weights_lr if cfg.weights_lr is not None or cfg.weights_optimizer == "lbfgs" else 0.05
+            w = solve_weights_softmax(
+                A, b, self._d.c, cand, valid, w0, sw.k, sw.lock, self._d.norm, cfg.weights_optimizer,
+                cfg.weights_iterations, lr, lam, self._d.edges,
+            )  # fmt: skip
+        self._check_finite(quadratic_loss(w, A, b, self._d.c), "weights", r)
+        if cfg.smoothness == 0:  # per vertex: never worse than the step's start or the pre-insertion weights
+            others = [self._current_weights()] + ([self._fallback] if self._fallback is not None else [])
+            cand, valid, w = safeguard_weights(self._d.vh, S, T, self._d.c, A, b, cand, valid, w, others)
+        self._fallback = None
+        sw.set_candidates(cand, valid, _support_logits(w, exact=torch.ones_like(sw.lock)))
+        self._tick("weights", t0)
+
+    def _helper_step(self, r: int) -> None:
+        hb = self._helpers
+        if hb.num_helpers == 0:
+            return
+        t0 = time.perf_counter()
+        cfg, J = self.config, self._d.J
+        idx, w = self._current_weights()
+        is_h = (idx >= J) & (w > 0)
+        rows = torch.nonzero(is_h.any(1))[:, 0]
+        if rows.numel() == 0:
+            return
+        idx_a, w_a = idx[rows], w[rows]
+        j_a = idx_a < J
+        Wj = torch.zeros(rows.numel(), J, dtype=w.dtype, device=w.device)
+        Wj.scatter_add_(1, torch.where(j_a, idx_a, 0), torch.where(j_a, w_a, 0.0))
+        Wh = torch.zeros(rows.numel(), hb.num_helpers, dtype=w.dtype, device=w.device)
+        Wh.scatter_add_(1, torch.where(j_a, 0, idx_a - J), torch.where(j_a, 0.0, w_a))
+        # the skeleton part of the prediction enters once per step, through Z_jh (see helper_quadratic)
+        SH, R = helper_quadratic(self._d.vh[rows], self._d.Y[rows], Wj, Wh, self._d.M)
+        energy = vertex_error(  # the affected vertices' error with their helper weights set to 0
+            self._d.vh[rows], self._d.S_joints, self._d.T_joints[rows], self._d.c[rows],
+            torch.where(j_a, idx_a, 0), torch.where(j_a, w_a, 0.0),
+        ).sum()  # fmt: skip
+        left = self._d.mesh_inv @ self._d.G[:, hb.parents]
+        right = hb.inverse_bind(self._d.ibm)
+        lr = cfg.helper_lr if cfg.helper_lr is not None or cfg.helper_optimizer == "lbfgs" else 0.005
+        energy = max(float(energy), 1e-20 * self._d.norm)
+        t, q, ls, loss = helper_step(
+            hb.translation, hb.rotation, hb.log_scale, left, right, SH, R, energy, self._d.diag,
+            hb.rigid, cfg.helper_optimizer, cfg.helper_iterations, lr,
+        )  # fmt: skip
+        self._check_finite(torch.tensor(loss), "helper", r)
+        with torch.no_grad():
+            hb.translation.copy_(t)
+            hb.rotation.copy_(q)
+            hb.log_scale.copy_(ls)
+        self._cache = None
+        self._tick("helpers", t0)
+
+    def _evaluate(self, r: int) -> dict:
+        t0 = time.perf_counter()
+        idx, w = self._current_weights()
+        S, T = self._quadratics()
+        self._vertex_sse = vertex_error(self._d.vh, S, T, self._d.c, idx, w)
+        sse = float(self._vertex_sse.sum())
+        lam = self.config.smoothness * self._d.Q * self._d.diag**2
+        smooth = lam * float(laplacian_smoothness(idx, w, self._d.edges)) if lam > 0 else 0.0
+        loss = (sse + smooth) / self._d.norm
+        self._check_finite(torch.tensor(loss), "evaluation", r)
+        rmse = math.sqrt(sse / (self._d.Q * self._d.V))
+        self._tick("evaluate", t0)
+        return {
+            "round": r,
+            "helpers": self._helpers.num_helpers,
+            "loss": loss,
+            "rmse": rmse,
+            "rmse_pct_bbox": 100.0 * rmse / self._d.diag,
+        }
+
+    def _quadratics(self) -> tuple[Tensor, Tensor]:
+        """Bone Gram ``S (B, B, 4, 4)`` and correlations ``T (V, B, 4)`` for the current helpers (cached).
+
+        The joints' blocks never change and are computed once (:func:`prepare_data`); only the helper
+        blocks are recomputed after each helper step or insertion (one GEMM ``(V, 3Q) @ (3Q, 4H)``).
+        """
+        if self._cache is not None:
+            return self._cache
+        H = self._helpers.num_helpers
+        if H == 0:
+            self._cache = (self._d.S_joints, self._d.T_joints)
+            return self._cache
+        with torch.no_grad():
+            Xh = self._helpers.skin_transforms(self._d.G, self._d.ibm, self._d.mesh_inv)
+        S, T = extend_quadratics(self._d.S_joints, self._d.T_joints, self._d.M, Xh, self._d.Y)
+        self._cache = (S, T)
+        return self._cache
+
+    def _decide(self, r: int, info: dict) -> bool:
+        """Convergence bookkeeping; inserts a helper when due. Returns whether one was inserted."""
+        cfg = self.config
+        loss = info["loss"]
+        prev = self._prev_loss
+        rel = math.inf if prev is None or prev <= 0 else (prev - loss) / prev
+        self._stall = self._stall + 1 if rel < cfg.tol else 0
+        self._at_count += 1
+        self._prev_loss = loss
+        converged = self._stall >= cfg.patience or self._at_count >= cfg.max_rounds_per_helper
+        info["converged"] = int(converged)
+        if info["rmse"] <= cfg.target_rmse * self._d.diag:
+            self._done = True
+            return False
+        if not converged:
+            return False
+        if self._helpers.num_helpers >= cfg.max_helpers:
+            self._done = True
+            return False
+        t0 = time.perf_counter()
+        info.update(self._insert_helper())
+        self._stall, self._at_count = 0, 0
+        self._tick("insertion", t0)
+        return True
+
+    def _insert_helper(self) -> dict:
+        cfg, sw, hb = self.config, self._sw, self._helpers
+        err = self._vertex_sse.masked_fill(sw.lock, -1.0)
+        seed = int(err.argmax())
+        region = grow_region(
+            seed, self._d.edges, self._d.V, cfg.region_vertices, self._vertex_sse, cfg.region_error_ratio,
+            max(cfg.region_vertices, int(cfg.region_max_fraction * self._d.V)),
+        )  # fmt: skip
+        idx, w = self._current_weights()
+        parent = region_parent(region, self._d.J, self._d.dependency, idx, w, hb.parents)
+        targets = self._d.Y[region].reshape(region.numel(), self._d.Q, 3).transpose(0, 1)  # (Q, N, 3)
+        rest_t, t, q, s = helper_initialisation(
+            self._d.v[region], targets, parent, self._d.G, self._d.ibm, self._d.mesh, rigid=hb.rigid
+        )
+        self._fallback = self._current_weights()
+        hb.add(parent, rest_t, t, q, s)
+        self._cache = None
+        bone = sw.add_bones(1)[0]
+        centre = self._d.v[region].mean(0)
+        radius = float(torch.linalg.norm(self._d.v[region] - centre, dim=1).max().clamp(min=1e-12))
+        near = torch.linalg.norm(self._d.v - centre, dim=1) <= cfg.helper_reach * radius
+        self._allowed[:, bone] = near & ~sw.lock
+        self._allowed[region[~sw.lock[region]], bone] = True
+        sw.insert_candidate(region, bone, cfg.helper_init_weight)
+        return {"seed_vertex": seed, "parent": parent, "region_size": int(region.numel())}
+
+    # ============================================================================== setup
+    def _init_state(self) -> None:
+        cfg = self.config
+        V, J, dev, dt = self._d.V, self._d.J, self._d.device, self._d.dtype
+        w_init, prior = initial_weights(self._d, cfg.init_weights)
+        C = cfg.candidates or min(J + cfg.max_helpers, 2 * cfg.max_influences)
+        self._sw = SparseWeights.from_dense(
+            prior, cfg.max_influences, C, weights=w_init, floor=None, lock=self._d.lock
+        ).to(dev)
+        self._allowed = torch.zeros(V, J + cfg.max_helpers, dtype=torch.bool, device=dev)
+        sw = self._sw
+        self._allowed[:, :J].scatter_(1, sw.candidates, sw.valid)
+        self._helpers = HelperBones(self._d.Q, rigid=cfg.rigid_helpers, dtype=dt, device=dev)
+        self._vertex_sse = torch.zeros(V, dtype=torch.float64, device=dev)
+        self._round, self._done, self._stall, self._at_count, self._prev_loss = -1, False, 0, 0, None
+        self._fallback = None
+        self.history_, self.stage_seconds_ = [], {}
+        self._publish()
+
+    # ============================================================================== helpers
+    def _current_weights(self) -> tuple[Tensor, Tensor]:
+        """The current sparse weights ``(V, K)`` (no autograd)."""
+        with torch.no_grad():
+            idx, w = self._sw()
+        return idx, w.detach()
+
+    def _step(self, fn: Callable[[int], None], step: str, r: int) -> None:
+        try:
+            fn(r)
+        except FitDivergedError as e:
+            raise self._diverged(step, r, str(e)) from None
+
+    def _diverged(self, step: str, r: int, what: str) -> FitDivergedError:
+        return FitDivergedError(
+            f"SSDS fit diverged in the {step} step of round {r} ({self._helpers.num_helpers} helpers): {what}. "
+            "Try a smaller learning rate, optimizer 'lbfgs' (or weights_optimizer 'qp'), or dtype 'float64'."
+        )
+
+    def _check_finite(self, loss: Tensor, step: str, r: int) -> None:
+        if not bool(torch.isfinite(torch.as_tensor(loss)).all()):
+            raise self._diverged(step, r, f"the loss is {float(loss)}")
+
+    def _tick(self, stage: str, t0: float) -> None:
+        self.stage_seconds_[stage] = self.stage_seconds_.get(stage, 0.0) + time.perf_counter() - t0
+
+    def _require_fitted(self) -> None:
+        if not hasattr(self, "rig_"):
+            raise RuntimeError("SSDSFitter: call fit() or load_state_dict() first")
+
+    def _helper_names(self) -> list[str]:
+        names, taken = [], set(self._d.skeleton.names)
+        for h in range(self._helpers.num_helpers):
+            n = f"helper_{h}"
+            while n in taken:
+                n += "_"
+            names.append(n)
+            taken.add(n)
+        return names
+
+    def _publish(self) -> None:
+        """Expose the current state as ``rig_`` and ``helper_*_``."""
+        idx, w = self._current_weights()
+        hb = self._helpers
+        self.rig_ = ConvertedRig(
+            skeleton=self._d.skeleton,
+            bind_vertices=self._d.v,
+            faces=self._d.faces,
+            inverse_bind=self._d.ibm,
+            mesh_transform=self._d.mesh,
+            weight_indices=idx.clone(),
+            weight_values=w.clone(),
+            helper_parents=hb.parents.clone(),
+            helper_rest_translation=hb.rest_translation.clone(),
+            helper_rest_rotation=hb.rest_rotation.clone(),
+            helper_rest_scale=hb.rest_scale.clone(),
+            helper_names=self._helper_names(),
+        )
+        with torch.no_grad():
+            t, q, s = hb.local()
+            self.helper_translation_ = t.detach().clone()
+            self.helper_rotation_ = quat_standardize(q.detach())
+            self.helper_scale_ = s.detach().clone()
+
+    # ============================================================================== state
+    def state_dict(self) -> dict:
+        """Plain dict (tensors on CPU, ints, floats, lists, dicts) of everything a resume needs."""
+        self._require_fitted()
+
+        def cpu(d: dict) -> dict:
+            return {k: (v.detach().cpu() if isinstance(v, Tensor) else v) for k, v in d.items()}
+
+        return {
+            "format": _STATE_FORMAT,
+            "config": asdict(self.config),
+            "shape": {"poses": self._d.Q, "vertices": self._d.V, "joints": self._d.J},
+            "round": self._round,
+            "done": self._done,
+            "stall": self._stall,
+            "rounds_at_count": self._at_count,
+            "prev_loss": self._prev_loss,
+            "history": [dict(h) for h in self.history_],
+            "stage_seconds": dict(self.stage_seconds_),
+            "weights": cpu(self._sw.state()),
+            "allowed": self._allowed.cpu(),
+            "helpers": cpu(self._helpers.state()),
+            "vertex_sse": self._vertex_sse.cpu(),
+            "fallback": None if self._fallback is None else [x.cpu() for x in self._fallback],
+            "poses": self._d.poses.cpu(),
+            "rig": {k: (v.cpu() if isinstance(v, Tensor) else v) for k, v in self.rig_.state_dict().items()},
+        }
+
+    def load_state_dict(self, d: dict) -> None:
+        """Restore a :meth:`state_dict`: ``rig_``, ``helper_*_``, ``history_`` (and, for a resume, the fit state)."""
+        if d.get("format") != _STATE_FORMAT:
+            raise ValueError(f"SSDSFitter.load_state_dict: expected format {_STATE_FORMAT!r}, got {d.get('format')!r}")
+        cfg = self.config
+        dev, dt = torch.device(cfg.device), getattr(torch, cfg.dtype)
+        if not self._has_data:  # no data given: the poses and the rig's fixed parts come from the checkpoint
+            rig = ConvertedRig.from_state_dict(d["rig"]).to(dtype=dt, device=dev)
+            shape = d["shape"]
+            self._d = FitData(
+                Q=int(shape["poses"]), V=int(shape["vertices"]), J=int(shape["joints"]), device=dev, dtype=dt,
+                skeleton=rig.skeleton, poses=d["poses"].to(dev, dt), v=rig.bind_vertices, faces=rig.faces.to(dev),
+                ibm=rig.inverse_bind, mesh=rig.mesh_transform, mesh_inv=torch.linalg.inv(rig.mesh_transform),
+            )  # fmt: skip
+        self._round, self._done = int(d["round"]), bool(d["done"])
+        self._stall, self._at_count = int(d["stall"]), int(d["rounds_at_count"])
+        self._prev_loss = None if d["prev_loss"] is None else float(d["prev_loss"])
+        self.history_ = [dict(h) for h in d["history"]]
+        self.stage_seconds_ = dict(d["stage_seconds"])
+        wd = {k: (v.to(dev) if isinstance(v, Tensor) else v) for k, v in d["weights"].items()}
+        wd["logits"] = wd["logits"].to(dt)
+        self._sw = SparseWeights.from_state(wd)
+        self._allowed = d["allowed"].to(dev)
+        hd = {k: (v.to(dev) if isinstance(v, Tensor) else v) for k, v in d["helpers"].items()}
+        for k in ("rest_translation", "rest_rotation", "rest_scale", "translation", "rotation", "log_scale"):
+            hd[k] = hd[k].to(dt)
+        self._helpers = HelperBones.from_state(hd, device=dev)
+        self._cache = None
+        self._vertex_sse = d["vertex_sse"].to(dev)
+        fb = d.get("fallback")
+        self._fallback = None if fb is None else (fb[0].to(dev), fb[1].to(dev, dt))
+        self._publish()
+
+    def _check_resume(self, d: dict) -> None:
+        if d.get("format") != _STATE_FORMAT:
+            raise ValueError(
+                f"SSDSFitter.fit(resume_state=...): expected format {_STATE_FORMAT!r}, got {d.get('format')!r}"
+            )
+        got = (int(d["shape"]["poses"]), int(d["shape"]["vertices"]), int(d["shape"]["joints"]))
+        have = (self._d.Q, self._d.V, self._d.J)
+        if got != have or int(d["allowed"].shape[1]) != self._d.J + self.config.max_helpers:
+            raise ValueError(
+                f"SSDSFitter.fit(resume_state=...): the checkpoint is for (Q, V, J) = {got} and "
+                f"{int(d['allowed'].shape[1]) - got[2]} max helpers; this fit has {have} and {self.config.max_helpers}"
+            )
