@@ -8,7 +8,7 @@ import torch
 
 from torchrig.config import RefineConfig
 from torchrig.controller import LassoController
-from torchrig.fit.refine import _loss, refine
+from torchrig.fit.refine import _loss, _Skinner, refine
 from torchrig.fit.ssds import SSDSConfig, SSDSFitter
 from torchrig.io.gltf import load_gltf
 from torchrig.sampling import random_poses
@@ -36,11 +36,11 @@ def test_refine_lowers_the_error_through_the_controller_and_keeps_sparsity(fitte
     src, rig, module, poses, targets = fitted
     logits0 = torch.where(rig.weight_values > 0, rig.weight_values.log(), float("-inf"))
     with torch.no_grad():
-        before = float(_loss(rig, module, logits0, poses, targets))
+        before = float(_loss(_Skinner(rig, poses), module, logits0, targets))
     new_rig, new_module = refine(rig, module, poses, targets, RefineConfig(iterations=60, lr=3e-3))
     logits1 = torch.where(new_rig.weight_values > 0, new_rig.weight_values.log(), float("-inf"))
     with torch.no_grad():
-        after = float(_loss(new_rig, new_module, logits1, poses, targets))
+        after = float(_loss(_Skinner(new_rig, poses), new_module, logits1, targets))
     assert after < before
     # sparsity pattern kept: zero weight slots and masked coefficients stay exactly zero
     assert torch.equal(new_rig.weight_indices, rig.weight_indices)
@@ -56,6 +56,14 @@ def test_refine_with_zero_iterations_returns_the_input(fitted):
     new_rig, new_module = refine(rig, module, poses, targets, replace(RefineConfig(), iterations=0))
     assert torch.allclose(new_rig.weight_values, rig.weight_values, atol=1e-6)
     assert torch.allclose(new_module.coef, module.coef)
+
+
+def test_skinner_equals_rig_deform(fitted):
+    _, rig, module, poses, targets = fitted
+    with torch.no_grad():
+        expected = rig.deform(poses[:7], *module(poses[:7]))
+        got = _Skinner(rig, poses[:7])(module, rig.weight_values)
+    assert torch.allclose(got, expected, atol=1e-5)
 
 
 def test_refine_checks_shapes(fitted):

@@ -138,11 +138,13 @@ class RefineConfig:
     enabled: run it (default True).
     iterations: optimiser steps (default 200).
     lr: Adam learning rate (default 1e-3).
+    num_threads: torch CPU threads while refining (default 1, faster on small shared machines; 0 = torch's).
     """
 
     enabled: bool = True
     iterations: int = 200
     lr: float = 1e-3
+    num_threads: int = 1
 
 
 @dataclass

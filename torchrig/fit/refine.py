@@ -22,19 +22,59 @@ import torch
 from torch import Tensor
 
 from torchrig.controller import ControllerModule
+from torchrig.fit.steps import cpu_threads
+from torchrig.helpers import helper_globals, helper_local_transforms
 from torchrig.rig import ConvertedRig
-from torchrig.skinning import lbs
+from torchrig.rotations import transform_points
+from torchrig.skinning import skinning_transforms
 
 __all__ = ["refine"]
 
 log = logging.getLogger("torchrig")
 
 
-def _loss(rig: ConvertedRig, module: ControllerModule, logits: Tensor, poses: Tensor, targets: Tensor) -> Tensor:
+class _Skinner:
+    """Vertex predictions of ``rig`` for fixed poses, with the skeleton part precomputed.
+
+    The poses do not change during refine, so each joint slot's transformed vertex
+    ``P_qik = M_{q,idx_ik} v_i`` is computed once; only the helper slots (whose transforms come from
+    the controller) are recomputed: ``pred_qi = sum_k w_ik P_qik`` split into joint and helper slots.
+    """
+
+    def __init__(self, rig: ConvertedRig, poses: Tensor) -> None:
+        J = rig.skeleton.num_joints
+        self.rig, self.poses, self.J = rig, poses, J
+        idx, v = rig.weight_indices, rig.bind_vertices
+        self.helper_slot = idx >= J  # (V, K)
+        with torch.no_grad():
+            m = rig.bone_transforms(poses)[:, :J]  # (Q, J, 4, 4) joints only (helpers at rest are unused)
+            joint_idx = torch.where(self.helper_slot, torch.zeros_like(idx), idx)
+            self.fixed = torch.stack(
+                [transform_points(m.index_select(1, joint_idx[:, k]), v) for k in range(idx.shape[1])], dim=2
+            )  # (Q, V, K, 3)
+        self.pair_v, self.pair_k = torch.nonzero(self.helper_slot, as_tuple=True)  # helper (vertex, slot) pairs
+        self.pair_h = idx[self.pair_v, self.pair_k] - J
+
+    def __call__(self, module: ControllerModule, weights: Tensor) -> Tensor:
+        """Predicted vertices ``(Q, V, 3)`` for weights ``(V, K)`` and the controller's helper TRS."""
+        poses = self.poses
+        pred = torch.einsum("vk,qvkc->qvc", weights * ~self.helper_slot, self.fixed)
+        if self.pair_v.numel():
+            rig = self.rig
+            g = rig.skeleton.forward_kinematics(poses)
+            local = helper_local_transforms(*module(poses))  # (Q, H, 4, 4)
+            hg = helper_globals(g, rig.helper_parents, local)
+            mh = skinning_transforms(hg, rig.helper_inverse_bind(), torch.linalg.inv(rig.mesh_transform))
+            contrib = transform_points(mh.index_select(1, self.pair_h), rig.bind_vertices[self.pair_v])  # (Q, n, 3)
+            contrib = contrib * weights[self.pair_v, self.pair_k][None, :, None]
+            pred = pred.index_add(1, self.pair_v, contrib)
+        return pred
+
+
+def _loss(skin: _Skinner, module: ControllerModule, logits: Tensor, targets: Tensor) -> Tensor:
+    """Mean squared vertex error ``mean_qi |pred_qi - y_qi|^2`` of softmax(logits) weights through ``module``."""
     weights = torch.softmax(logits, dim=1)  # (V, K); -inf logits (padding) give exactly 0
-    m = rig.bone_transforms(poses, *module(poses))  # (Q, B, 4, 4)
-    pred = lbs(rig.bind_vertices, m, rig.weight_indices, weights)  # (Q, V, 3)
-    return ((pred - targets) ** 2).sum(-1).mean()
+    return ((skin(module, weights) - targets) ** 2).sum(-1).mean()
 
 
 def refine(
@@ -63,12 +103,19 @@ def refine(
     """
     if poses.shape[0] != targets.shape[0]:
         raise ValueError(f"refine: {poses.shape[0]} poses but {targets.shape[0]} target meshes")
+    with cpu_threads(getattr(cfg, "num_threads", 1), rig.bind_vertices.device):
+        return _refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every)
+
+
+def _refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every):
     dt = rig.bind_vertices.dtype
     module = copy.deepcopy(module).to(dt).set_trainable(True)
     val = torch.arange(poses.shape[0], device=poses.device) % validation_every == validation_every - 1
     if int(val.sum()) == 0 or int((~val).sum()) == 0:
         val = torch.ones_like(val)  # too few poses to split: select on the training poses themselves
     train = ~val if bool((~val).any()) else val
+    train_skin, val_skin = _Skinner(rig, poses[train]), _Skinner(rig, poses[val])
+    train_y, val_y = targets[train], targets[val]
     logits = torch.where(rig.weight_values > 0, rig.weight_values.clamp(min=1e-12).log(), float("-inf"))
     logits = logits.clone().requires_grad_(True)
     opt = torch.optim.Adam([logits, module.coef, module.intercept], lr=cfg.lr)
@@ -77,12 +124,12 @@ def refine(
         return logits.detach().clone(), copy.deepcopy(module.state_dict())
 
     with torch.no_grad():
-        best_val = float(_loss(rig, module, logits, poses[val], targets[val]))
+        best_val = float(_loss(val_skin, module, logits, val_y))
     start_val = best_val
     best = snapshot()
     for it in range(1, cfg.iterations + 1):
         opt.zero_grad()
-        loss = _loss(rig, module, logits, poses[train], targets[train])
+        loss = _loss(train_skin, module, logits, train_y)
         if not torch.isfinite(loss):
             log.warning("refine: non-finite loss at iteration %d; keeping the best iterate so far", it)
             break
@@ -90,7 +137,7 @@ def refine(
         opt.step()
         if it % eval_every == 0 or it == cfg.iterations:
             with torch.no_grad():
-                v = float(_loss(rig, module, logits, poses[val], targets[val]))
+                v = float(_loss(val_skin, module, logits, val_y))
             if tb is not None:
                 tb.add_scalar("refine/train_rmse_pct", 100 * float(loss.detach()) ** 0.5 / bbox_diagonal, it)
                 tb.add_scalar("refine/val_rmse_pct", 100 * v**0.5 / bbox_diagonal, it)
