@@ -8,6 +8,7 @@ from itertools import combinations
 import pytest
 import torch
 
+from torchrig import demos
 from torchrig.deformers.base import Deformer
 from torchrig.deformers.skinned import LBSDeformer
 from torchrig.fit import FitDivergedError, SSDSConfig, SSDSFitter
@@ -193,7 +194,7 @@ def test_rigid_helpers_keep_unit_scale_and_scaled_helpers_fit_a_bulge_better():
 @pytest.mark.parametrize("stop", [3, 9])
 def test_resume_from_a_checkpoint_gives_the_uninterrupted_result(stop):
     src, P, Y = _bulge_case(Q=24)
-    cfg = _cfg(max_helpers=2, max_rounds=13, tol=0.05)
+    cfg = _cfg(max_helpers=2, max_rounds=13, tol=0.05, region_error_ratio=0.5)  # the round layout below
     full = SSDSFitter(cfg).fit(src, P, Y)
     # rounds 0-2 without helpers, 3-9 with one (round 8 is a first stalled round: patience counts)
     assert full.rig_.num_helpers == 2 and full.history_[9]["converged"] and not full.history_[8]["converged"]
@@ -389,3 +390,42 @@ def test_fit_is_deterministic():
     a, b = SSDSFitter(cfg).fit(src, P, Y), SSDSFitter(cfg).fit(src, P, Y)
     assert torch.equal(a.helper_translation_, b.helper_translation_)
     assert torch.equal(a.rig_.weight_values, b.rig_.weight_values)
+
+
+def _best_rmse_per_helper_count(fitter) -> dict[int, float]:
+    best: dict[int, float] = {}
+    for h in fitter.history_:
+        best[h["helpers"]] = min(best.get(h["helpers"], math.inf), h["rmse"])
+    return best
+
+
+def test_cylinder_demo_one_helper_five_times_better_and_in_the_bulge():
+    from torchrig.sampling import random_poses
+
+    src = demos.make_demo("cylinder")
+    poses = random_poses(src.skeleton, 120, seed=1)
+    with torch.no_grad():
+        y = src.deform(poses)
+    f0 = SSDSFitter(SSDSConfig(max_helpers=0)).fit(src, poses, y)
+    f1 = SSDSFitter(SSDSConfig(max_helpers=1)).fit(src, poses, y)
+    assert f0.history_[-1]["rmse"] > 5 * f1.history_[-1]["rmse"]
+    # the helper takes the vertices the weights-only fit gets worst (the bulge behind the elbow)
+    rig = f1.rig_
+    helper_weight = (rig.weight_values * (rig.weight_indices >= rig.skeleton.num_joints)).sum(1)
+    e0 = f0.vertex_rmse()
+    worst = e0 > torch.quantile(e0, 0.95)
+    assert helper_weight[worst].mean() > 0.3 and helper_weight[worst].mean() > 5 * helper_weight[~worst].mean()
+    assert rig.skeleton.names[int(rig.helper_parents[0])] in ("root", "elbow")
+
+
+@pytest.mark.parametrize("name", ["psd_arm", "muscle_leg"])
+def test_each_added_helper_lowers_the_training_error_on_the_demos(name):
+    from torchrig.sampling import random_poses
+
+    src = demos.make_demo(name)
+    poses = random_poses(src.skeleton, 100, seed=2)
+    with torch.no_grad():
+        y = src.deform(poses)
+    best = _best_rmse_per_helper_count(SSDSFitter(SSDSConfig(max_helpers=3)).fit(src, poses, y))
+    assert sorted(best) == [0, 1, 2, 3]
+    assert best[0] > best[1] > best[2] > best[3]

@@ -35,7 +35,7 @@ class SSDSConfig:
     region_vertices: minimum size of an insertion region, grown ring by ring around the worst
         vertex (default 20).
     region_error_ratio: beyond that size, rings are added while their mean error is at least this
-        fraction of the worst vertex's error (default 0.5), so regions follow the error, not the
+        fraction of the worst vertex's error (default 0.2), so regions follow the error, not the
         mesh resolution.
     region_max_fraction: a region never exceeds this fraction of the mesh (default 0.25).
     helper_reach: vertices within ``helper_reach`` x the region's radius of its centroid may use the
@@ -70,7 +70,7 @@ class SSDSConfig:
     target_rmse: float = 0.0
     rigid_helpers: bool = False
     region_vertices: int = 20
-    region_error_ratio: float = 0.5
+    region_error_ratio: float = 0.2
     region_max_fraction: float = 0.25
     helper_reach: float = 2.0
     helper_init_weight: float = 0.5
