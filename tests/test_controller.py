@@ -278,3 +278,28 @@ def test_trainable_module_keeps_the_sparsity_pattern(fitted, rig):
     assert torch.equal(back.mask_, fitted.mask_) and torch.equal(back.coef_, eff)
     m.set_trainable(False)
     assert not list(m.parameters()) and set(m.state_dict()) >= {"coef", "intercept", "mask"}
+
+
+def test_poses_beyond_the_training_range_give_bounded_outputs(rig):
+    """Features are clamped to the training range: a pose far outside it (e.g. beyond the joint limits)
+    extrapolates no further than the most extreme training pose, so scales never overflow."""
+    from torchrig.rotations import random_quat
+
+    sk, poses, _, rest, helpers = rig
+    small = sk.from_relative(rotvec_small(sk.relative_rotations(poses), 0.05))  # training poses close to rest
+    trs = helpers(sk.relative_rotations(small), 0.0)
+    module = LassoController(alpha=1e-3).fit(small, sk, *trs, *rest).to_module()
+    wild = random_quat(200, sk.num_joints, generator=torch.Generator().manual_seed(5))
+    t, q, s = module(wild)
+    assert torch.isfinite(t).all() and torch.isfinite(q).all() and torch.isfinite(s).all()
+    t_train, _, s_train = module(small)
+    span = (t_train.amax(0) - t_train.amin(0)).max()
+    assert (t - t_train.mean(0)).abs().max() < 3 * span  # bounded by the training extremes (unclamped: ~9x)
+    assert torch.all(module.feature_min <= 0) and torch.all(module.feature_max >= 0)  # rest inside the range
+
+
+def rotvec_small(relative, factor):
+    """Relative rotations scaled towards rest: rotvec * factor."""
+    from torchrig.rotations import quat_to_rotvec, rotvec_to_quat
+
+    return rotvec_to_quat(quat_to_rotvec(relative) * factor)

@@ -3,6 +3,7 @@
 Model (features and targets are defined in :mod:`torchrig.features`; the solver is :mod:`torchrig.lasso`)::
 
     f = features(q)                   (N, P)  polynomial in the vector parts of conj(rest_j) q_j
+    f = clamp(f, feature_min, feature_max)      the training range (bounded extrapolation)
     z = (f - feature_mean) / feature_std        standardised features
     y = (z @ (coef * mask)^T + intercept) * target_std     (N, T = 9H) targets
     (t, q, s) = decode(y)             t0 + y_t, q0 * rotvec_to_quat(y_r), s0 * exp(y_s)
@@ -63,6 +64,8 @@ _BUFFERS = (
     "helper_rest_translation",
     "helper_rest_rotation",
     "helper_rest_scale",
+    "feature_min",
+    "feature_max",
 )
 
 
@@ -94,15 +97,21 @@ class ControllerModule(nn.Module):
         helper_rest_scale: Tensor,
         mask: Tensor | None = None,
         info: dict | None = None,
+        feature_min: Tensor | None = None,
+        feature_max: Tensor | None = None,
     ) -> None:
         super().__init__()
         dt = coef.dtype if coef.is_floating_point() else torch.get_default_dtype()
         J, P, H = rest_rotations.shape[0], monomials.shape[0], helper_rest_translation.shape[0]
         T = TARGETS_PER_HELPER * H
         mask = (coef != 0) if mask is None else mask
+        feature_min = torch.full((P,), -math.inf) if feature_min is None else feature_min
+        feature_max = torch.full((P,), math.inf) if feature_max is None else feature_max
         values = (rest_rotations, monomials, feature_mean, feature_std, coef, intercept, target_std, mask,
-                  helper_rest_translation, helper_rest_rotation, helper_rest_scale)  # fmt: skip
-        shapes = ((J, 4), (P, monomials.shape[-1]), (P,), (P,), (T, P), (T,), (T,), (T, P), (H, 3), (H, 4), (H, 3))
+                  helper_rest_translation, helper_rest_rotation, helper_rest_scale,
+                  feature_min, feature_max)  # fmt: skip
+        shapes = ((J, 4), (P, monomials.shape[-1]), (P,), (P,), (T, P), (T,), (T,), (T, P), (H, 3), (H, 4), (H, 3),
+                  (P,), (P,))  # fmt: skip
         for name, x, shape in zip(_BUFFERS, values, shapes, strict=True):
             if tuple(x.shape) != shape:
                 raise ValueError(f"ControllerModule.{name}: expected shape {shape}, got {tuple(x.shape)}")
@@ -168,7 +177,10 @@ class ControllerModule(nn.Module):
         H = self.num_helpers
         if H == 0:  # (N, 0, .) outputs, still data-dependent in N (no reshape of an empty tensor)
             return rotations[:, :0, :3], rotations[:, :0, :], rotations[:, :0, :3]
-        z = (self.features(rotations) - self.feature_mean) / self.feature_std
+        # features clamped to the training range: a pose beyond it (outside the joint limits, say) is
+        # extrapolated no further than the most extreme training pose, so outputs stay finite and bounded
+        f = torch.clamp(self.features(rotations), self.feature_min, self.feature_max)
+        z = (f - self.feature_mean) / self.feature_std
         y = (z @ self.effective_coef().T + self.intercept) * self.target_std  # (N, T)
         return decode_targets(
             y.reshape(-1, H, TARGETS_PER_HELPER),
@@ -333,6 +345,8 @@ class LassoController:
         F = evaluate_monomials(relative_vector(rot, self.rest_rotations_).flatten(1), self.monomials_)
         self.feature_mean_ = F.mean(0) if self.fit_intercept else torch.zeros(P, dtype=f64)
         self.feature_std_ = _std(F)
+        # the training range, rest pose (all features 0) included, for the module's clamp
+        self.feature_min_, self.feature_max_ = F.amin(0).clamp(max=0.0), F.amax(0).clamp(min=0.0)
         self.target_std_ = _std(Y)
         Z = (F - self.feature_mean_) / self.feature_std_
         Ys = Y / self.target_std_
@@ -448,6 +462,8 @@ class LassoController:
             s0,
             mask=self.mask_,
             info=info,
+            feature_min=self.feature_min_,
+            feature_max=self.feature_max_,
         ).to(dtype)
         return m.set_trainable(True) if trainable else m
 
@@ -472,6 +488,8 @@ class LassoController:
             c.monomials_ = module.monomials.detach().clone()
             c.feature_mean_ = module.feature_mean.detach().to(f64).clone()
             c.feature_std_ = module.feature_std.detach().to(f64).clone()
+            c.feature_min_ = module.feature_min.detach().to(f64).clone()
+            c.feature_max_ = module.feature_max.detach().to(f64).clone()
             c.target_std_ = module.target_std.detach().to(f64).clone()
             c.coef_ = module.effective_coef().detach().to(f64).clone()
             c.intercept_ = module.intercept.detach().to(f64).clone()
