@@ -22,7 +22,7 @@ SMALL = [
     "source.kind=gltf",
     f"source.path={ASSET}",
     "source.deformer=dqs",
-    "sampling.budget=40",
+    "sampling.budget=80",
     "sampling.per_joint=8",
     "sampling.test_poses=16",
     "fit.max_helpers=1",
@@ -156,3 +156,16 @@ def test_evaluate_run_reproduces_metrics(finished_run: Path, tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), str(tmp_path)],
                        capture_output=True, text=True, timeout=120)  # fmt: skip
     assert r.returncode == 2 and "not a finished run directory" in r.stderr
+
+
+def test_tensorboard_has_losses_histograms_and_the_error_mesh(finished_run: Path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(finished_run / "tb"), size_guidance={"tensors": 0, "histograms": 0})
+    acc.Reload()
+    scalars = set(acc.Tags()["scalars"])
+    assert {"fit/loss", "fit/rmse", "fit/rmse_pct_bbox", "fit/helpers"} <= scalars, scalars
+    assert any(t.startswith("refine/") for t in scalars) and any(t.startswith("time/") for t in scalars)
+    assert any(t.startswith("fit/") and "lr" in t for t in scalars), "learning rates are logged"
+    assert "weights/nonzero" in acc.Tags()["histograms"]
+    assert any("error_mesh" in t for t in acc.Tags()["tensors"])  # add_mesh writes tensor summaries

@@ -111,3 +111,13 @@ class SSDSConfig:
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise ValueError(f"SSDSConfig.{name} must be > 0 or None, got {v!r}")
+
+    def learning_rates(self) -> dict[str, float]:
+        """Effective learning rates of the autograd blocks (no ``weights_lr`` for the exact ``qp`` step).
+
+        ``None`` means 1.0 for LBFGS (its step is line-searched), 0.05 (weights) / 0.005 (helpers) for Adam.
+        """
+        out = {"helper_lr": self.helper_lr or (1.0 if self.helper_optimizer == "lbfgs" else 0.005)}
+        if self.weights_optimizer != "qp":
+            out["weights_lr"] = self.weights_lr or (1.0 if self.weights_optimizer == "lbfgs" else 0.05)
+        return out

@@ -47,34 +47,49 @@ class _Skinner:
         idx, v = rig.weight_indices, rig.bind_vertices
         self.helper_slot = idx >= J  # (V, K)
         with torch.no_grad():
-            m = rig.bone_transforms(poses)[:, :J]  # (Q, J, 4, 4) joints only (helpers at rest are unused)
+            self.globals = rig.skeleton.forward_kinematics(poses)  # (Q, J, 4, 4), fixed during refine
+            self.mesh_inverse = torch.linalg.inv(rig.mesh_transform)
+            m = skinning_transforms(self.globals, rig.inverse_bind, self.mesh_inverse)  # joints' skin matrices
             joint_idx = torch.where(self.helper_slot, torch.zeros_like(idx), idx)
             self.fixed = torch.stack(
-                [transform_points(m.index_select(1, joint_idx[:, k]), v) for k in range(idx.shape[1])], dim=2
-            )  # (Q, V, K, 3)
+                [transform_points(m.index_select(1, joint_idx[:, k]), v) for k in range(idx.shape[1])]
+            )  # (K, Q, V, 3): one contiguous (Q, V, 3) block per slot, so the blend below needs no copy
         self.pair_v, self.pair_k = torch.nonzero(self.helper_slot, as_tuple=True)  # helper (vertex, slot) pairs
-        self.pair_h = idx[self.pair_v, self.pair_k] - J
+        pair_h = idx[self.pair_v, self.pair_k] - J
+        order = torch.argsort(pair_h, stable=True)  # pairs grouped by helper
+        self.pair_v, self.pair_k, pair_h = self.pair_v[order], self.pair_k[order], pair_h[order]
+        counts = torch.bincount(pair_h, minlength=rig.num_helpers).tolist()
+        starts = [sum(counts[:h]) for h in range(len(counts))]
+        self.by_helper = [self.pair_v[a : a + n] for a, n in zip(starts, counts, strict=True)]
 
-    def __call__(self, module: ControllerModule, weights: Tensor) -> Tensor:
-        """Predicted vertices ``(Q, V, 3)`` for weights ``(V, K)`` and the controller's helper TRS."""
-        poses = self.poses
-        pred = torch.einsum("vk,qvkc->qvc", weights * ~self.helper_slot, self.fixed)
+    def __call__(self, module: ControllerModule, weights: Tensor, batch: Tensor | None = None) -> Tensor:
+        """Predicted vertices ``(Q, V, 3)`` for weights ``(V, K)`` and the controller's helper TRS
+        (only the poses ``batch`` ``(Q',)`` if given: ``(Q', V, 3)``)."""
+        pick = (lambda x: x) if batch is None else (lambda x: x.index_select(0, batch))
+        poses, globals_ = pick(self.poses), pick(self.globals)
+        wj = weights * ~self.helper_slot  # joint slots' weights (V, K)
+        pred = sum(wj[None, :, k, None] * pick(self.fixed[k]) for k in range(wj.shape[1]))  # (Q, V, 3)
         if self.pair_v.numel():
             rig = self.rig
-            g = rig.skeleton.forward_kinematics(poses)
             local = helper_local_transforms(*module(poses))  # (Q, H, 4, 4)
-            hg = helper_globals(g, rig.helper_parents, local)
-            mh = skinning_transforms(hg, rig.helper_inverse_bind(), torch.linalg.inv(rig.mesh_transform))
-            contrib = transform_points(mh.index_select(1, self.pair_h), rig.bind_vertices[self.pair_v])  # (Q, n, 3)
-            contrib = contrib * weights[self.pair_v, self.pair_k][None, :, None]
-            pred = pred.index_add(1, self.pair_v, contrib)
+            hg = helper_globals(globals_, rig.helper_parents, local)
+            mh = skinning_transforms(hg, rig.helper_inverse_bind(), self.mesh_inverse)
+            parts = []  # per helper: its vertices transformed, (Q, n_h, 3); no (Q, n, 4, 4) gather
+            for h, rows in enumerate(self.by_helper):
+                m = mh[:, h]
+                parts.append(torch.einsum("qij,nj->qni", m[:, :3, :3], rig.bind_vertices[rows]) + m[:, None, :3, 3])
+            w = weights[self.pair_v, self.pair_k]
+            pred = pred.index_add(1, self.pair_v, torch.cat(parts, dim=1) * w[None, :, None])
         return pred
 
 
-def _loss(skin: _Skinner, module: ControllerModule, logits: Tensor, targets: Tensor) -> Tensor:
-    """Mean squared vertex error ``mean_qi |pred_qi - y_qi|^2`` of softmax(logits) weights through ``module``."""
+def _loss(
+    skin: _Skinner, module: ControllerModule, logits: Tensor, targets: Tensor, batch: Tensor | None = None
+) -> Tensor:
+    """Mean squared vertex error ``mean_qi |pred_qi - y_qi|^2`` of softmax(logits) weights through ``module``
+    (over the poses ``batch`` if given; ``targets`` are then those poses' ``(Q', V, 3)``)."""
     weights = torch.softmax(logits, dim=1)  # (V, K); -inf logits (padding) give exactly 0
-    return ((skin(module, weights) - targets) ** 2).sum(-1).mean()
+    return ((skin(module, weights, batch) - targets) ** 2).sum(-1).mean()
 
 
 def refine(
@@ -95,7 +110,8 @@ def refine(
         module: its controller (buffers; copied, not modified).
         poses: ``(Q, J, 4)`` training poses; targets: ``(Q, V, 3)`` source vertices.
         cfg: :class:`torchrig.config.RefineConfig` (``iterations``, ``lr``).
-        tb: optional SummaryWriter (``refine/train_rmse_pct``, ``refine/val_rmse_pct``).
+        tb: optional SummaryWriter (``refine/train_rmse_pct``, ``refine/val_rmse_pct``: RMSE over the
+            helper-influenced vertices, the only ones refine changes).
         validation_every: every n-th training pose is held out for selecting the best iterate.
 
     Returns:
@@ -107,7 +123,21 @@ def refine(
         return _refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every)
 
 
-def _refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every):
+def _refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every):
+    # Only vertices with a helper slot see the controller: the others' weights are already the exact
+    # optimum of the weights step for the same poses, so refine works on the helper-influenced rows alone.
+    J = full_rig.skeleton.num_joints
+    rows = torch.nonzero((full_rig.weight_indices >= J).any(1))[:, 0]
+    if rows.numel() == 0:
+        return full_rig, copy.deepcopy(module).to(torch.float32)
+    rig = replace(
+        full_rig,
+        bind_vertices=full_rig.bind_vertices[rows],
+        faces=full_rig.faces[:0],
+        weight_indices=full_rig.weight_indices[rows],
+        weight_values=full_rig.weight_values[rows],
+    )
+    targets = targets[:, rows]
     dt = rig.bind_vertices.dtype
     module = copy.deepcopy(module).to(dt).set_trainable(True)
     val = torch.arange(poses.shape[0], device=poses.device) % validation_every == validation_every - 1
@@ -127,9 +157,15 @@ def _refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_ever
         best_val = float(_loss(val_skin, module, logits, val_y))
     start_val = best_val
     best = snapshot()
+    gen = torch.Generator().manual_seed(0)
+    Qt, bs = train_y.shape[0], getattr(cfg, "batch_poses", 0)
     for it in range(1, cfg.iterations + 1):
         opt.zero_grad()
-        loss = _loss(train_skin, module, logits, train_y)
+        if 0 < bs < Qt:  # a seeded random minibatch of training poses per step
+            batch = torch.randperm(Qt, generator=gen)[:bs].to(train_y.device)
+            loss = _loss(train_skin, module, logits, train_y.index_select(0, batch), batch)
+        else:
+            loss = _loss(train_skin, module, logits, train_y)
         if not torch.isfinite(loss):
             log.warning("refine: non-finite loss at iteration %d; keeping the best iterate so far", it)
             break
@@ -147,5 +183,6 @@ def _refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_ever
     best_logits, best_state = best
     module.set_trainable(False)
     module.load_state_dict(best_state)
-    out = replace(rig, weight_values=torch.softmax(best_logits, dim=1))
-    return out, module.to(torch.float32)
+    weights = full_rig.weight_values.clone()
+    weights[rows] = torch.softmax(best_logits, dim=1).to(weights)
+    return replace(full_rig, weight_values=weights), module.to(torch.float32)

@@ -199,7 +199,7 @@ class SSDSFitter:
         if cfg.weights_optimizer == "qp":
             w = solve_weights_qp(A, b, cand, valid, w0, sw.k, sw.lock, lam, self._d.edges, cfg.smoothness_sweeps)
         else:
-            lr = cfg.weights_lr if cfg.weights_lr is not None or cfg.weights_optimizer == "lbfgs" else 0.05
+            lr = cfg.learning_rates()["weights_lr"]
             w = solve_weights_softmax(
                 A, b, self._d.c, cand, valid, w0, sw.k, sw.lock, self._d.norm, cfg.weights_optimizer,
                 cfg.weights_iterations, lr, lam, self._d.edges,
@@ -237,7 +237,7 @@ class SSDSFitter:
         ).sum()  # fmt: skip
         left = self._d.mesh_inv @ self._d.G[:, hb.parents]
         right = hb.inverse_bind(self._d.ibm)
-        lr = cfg.helper_lr if cfg.helper_lr is not None or cfg.helper_optimizer == "lbfgs" else 0.005
+        lr = cfg.learning_rates()["helper_lr"]
         energy = max(float(energy), 1e-20 * self._d.norm)
         t, q, ls, loss = helper_step(
             hb.translation, hb.rotation, hb.log_scale, left, right, SH, R, energy, self._d.diag,
@@ -269,6 +269,7 @@ class SSDSFitter:
             "loss": loss,
             "rmse": rmse,
             "rmse_pct_bbox": 100.0 * rmse / self._d.diag,
+            **self.config.learning_rates(),
         }
 
     def _quadratics(self) -> tuple[Tensor, Tensor]:
