@@ -12,7 +12,7 @@ HEAVY = ["pygltflib", "onnx", "onnxruntime", "onnxscript", "sklearn", "trimesh",
 
 
 def test_import_torchrig_is_light():
-    code = "import sys, torchrig; print(','.join(m for m in %r if m in sys.modules))" % (HEAVY,)
+    code = f"import sys, torchrig; print(','.join(m for m in {HEAVY!r} if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "", f"`import torchrig` pulled in: {out}"
 
