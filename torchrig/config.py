@@ -136,15 +136,15 @@ class RefineConfig:
     """End-to-end refinement of weights and controller through the controller.
 
     enabled: run it (default True).
-    iterations: optimiser steps (default 200).
-    lr: Adam learning rate (default 1e-3).
+    iterations: optimiser steps (default 500).
+    lr: Adam learning rate (default 1e-2).
     batch_poses: training poses per step, a seeded random minibatch (default 64; 0 = all poses).
     num_threads: torch CPU threads while refining (default 1, faster on small shared machines; 0 = torch's).
     """
 
     enabled: bool = True
-    iterations: int = 200
-    lr: float = 1e-3
+    iterations: int = 500
+    lr: float = 1e-2
     batch_poses: int = 64
     num_threads: int = 1
 

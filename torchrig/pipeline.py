@@ -340,6 +340,8 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
                 "source": source_info,
                 "units": cfg.source.units,
                 "bbox_diagonal": diag,
+                "num_vertices": source.num_vertices,
+                "num_joints": source.num_joints,
                 "helpers": rig.num_helpers,
                 "influences": rig.max_influences,
                 "sampling": sets["kind"],
