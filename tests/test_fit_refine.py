@@ -70,3 +70,24 @@ def test_refine_checks_shapes(fitted):
     _, rig, module, poses, targets = fitted
     with pytest.raises(ValueError, match="poses but"):
         refine(rig, module, poses, targets[:-1], RefineConfig(iterations=1))
+
+
+def test_an_anchored_controller_stays_exact_at_rest_through_refine(fitted):
+    src, rig, _, poses, targets = fitted
+    from torchrig.controller import LassoController
+
+    # re-fit the controller anchored at rest (no intercept), as the pipeline does by default
+    from torchrig.fit.ssds import SSDSConfig, SSDSFitter
+
+    fitter = SSDSFitter(SSDSConfig(max_helpers=1, max_rounds=6, max_rounds_per_helper=3)).fit(src, poses, targets)
+    r = fitter.rig_
+    module = LassoController(alpha=0.05, fit_intercept=False).fit(
+        poses, src.skeleton, fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_,
+        r.helper_rest_translation, r.helper_rest_rotation, r.helper_rest_scale,
+    ).to_module()  # fmt: skip
+    new_rig, new_module = refine(r, module, poses, targets, RefineConfig(iterations=30, lr=1e-2))
+    rest = src.skeleton.rest_pose(1)
+    with torch.no_grad():
+        err = (new_rig.deform(rest, *new_module(rest)) - src.deform(rest)).norm(dim=-1).max()
+    assert float(err) < 1e-5 * src.bbox_diagonal()
+    assert torch.equal(new_module.intercept, module.intercept)

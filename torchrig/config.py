@@ -113,12 +113,17 @@ class ControllerConfig:
     alpha: L1 strength on standardised data, or ``"cv"`` for K-fold cross-validation (default).
     degree: polynomial degree of the pose features (default 2, as in the paper).
     interactions: ``"joint"`` (products within a joint, default), ``"parent"`` (also joint x parent) or ``"all"``.
+    fit_intercept: center features and targets (scikit-learn's default) instead of anchoring the fit at
+        rest. Default False: anchored, the rest pose gives exactly the rest mesh (refine keeps it so), and
+        real animation clips, which stay near rest, fit far better (RiggedSimple's clip: 0.17% -> 0.03%
+        RMSE of the bbox diagonal) for a small cost on extreme random poses.
     max_iter, tol: solver limits (defaults 5000, 1e-6).
     """
 
     alpha: float | str = "cv"
     degree: int = 2
     interactions: Literal["joint", "parent", "all"] = "joint"
+    fit_intercept: bool = False
     max_iter: int = 5000
     tol: float = 1e-6
 

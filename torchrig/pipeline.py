@@ -272,6 +272,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
                 alpha=cfg.controller.alpha,
                 degree=cfg.controller.degree,
                 interactions=cfg.controller.interactions,
+                fit_intercept=cfg.controller.fit_intercept,
                 max_iter=cfg.controller.max_iter,
                 tol=cfg.controller.tol,
             )

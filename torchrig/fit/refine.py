@@ -148,7 +148,12 @@ def _refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, validation
     train_y, val_y = targets[train], targets[val]
     logits = torch.where(rig.weight_values > 0, rig.weight_values.clamp(min=1e-12).log(), float("-inf"))
     logits = logits.clone().requires_grad_(True)
-    opt = torch.optim.Adam([logits, module.coef, module.intercept], lr=cfg.lr)
+    params = [logits, module.coef]
+    if module.info.get("fit_intercept", True):
+        params.append(module.intercept)
+    else:  # an anchored controller (features 0 at rest -> rest TRS) stays exact at the rest pose
+        module.intercept.requires_grad_(False)
+    opt = torch.optim.Adam(params, lr=cfg.lr)
 
     def snapshot():
         return logits.detach().clone(), copy.deepcopy(module.state_dict())
