@@ -367,6 +367,8 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
                     source.faces,
                     source.rest_vertices(),
                     title=f"{source.name}: worst held-out pose #{worst}",
+                    unit_scale=diag / 100.0,
+                    unit_label="vertex error, % of bbox diagonal",
                 )
         report["fit_seconds"] = dict(seconds)
         (work / "metrics.json").write_text(json.dumps(report, indent=2))
