@@ -1,0 +1,156 @@
+"""Benchmark cases and their pose sets.
+
+A case is a source rig plus the conversion settings of its config in ``configs/`` (sampling budget,
+helper budget, controller, refine): the five demo rigs and the two shared assets, each as a DQS and
+as a Delta Mush source. Every method of a case is trained and evaluated on the *same* pose sets,
+computed once by :func:`prepare_sets` and stored in the benchmark's work directory:
+
+- ``two_step``: the pipeline's training poses (:func:`torchrig.sampling.select_poses`);
+- ``random``: uniformly random in-limit poses of the same budget (:func:`torchrig.sampling.random_sampling`),
+  with the same seed as ``two_step`` (the sampling ablation);
+- ``eval``: held-out random in-limit poses (``sampling.test_seed``, different from the training seed)
+  and every animation clip of the source, with the source's deformations.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["Case", "CASES", "get_case", "configs_dir", "case_config", "prepare_sets", "load_sets", "set_path"]
+
+
+@dataclass(frozen=True)
+class Case:
+    """One benchmark case.
+
+    Attributes:
+        name: case name (also the file stem of its pose sets).
+        config: YAML file in ``configs/`` the conversion settings come from.
+        overrides: ``key=value`` overrides applied to that config (e.g. another deformer).
+        helpers: helper budget ``H`` of the helper methods (default: the config's ``fit.max_helpers``).
+        lbs_source: the source itself is plain LBS (LBS-only is already exact; helpers cannot help).
+        description: one line for the report.
+    """
+
+    name: str
+    config: str
+    overrides: tuple[str, ...] = ()
+    helpers: int | None = None
+    lbs_source: bool = False
+    description: str = ""
+
+
+CASES: dict[str, Case] = {
+    c.name: c
+    for c in [
+        Case(
+            "branched",
+            "branched.yaml",
+            helpers=2,
+            lbs_source=True,
+            description="Y-shaped tube, 6 joints, plain LBS source",
+        ),
+        Case("cylinder", "cylinder.yaml", description="bulging cylinder, 3 joints, LBS + a sliding rigid helper"),
+        Case("psd_arm", "psd_arm.yaml", description="arm, 3 joints, LBS + 5 pose-space correctives"),
+        Case("muscle_leg", "muscle_leg.yaml", description="leg + foot + toes, 20 joints, 11 virtual muscles"),
+        Case("big_arm", "big_arm.yaml", description="16k-vertex arm, 4 joints, one big muscle (the speed case)"),
+        Case("simpleskin_dqs", "simpleskin_dqs.yaml", description="SimpleSkin.gltf (10 vertices, 2 joints), DQS"),
+        Case(
+            "simpleskin_deltamush",
+            "simpleskin_dqs.yaml",
+            ("source.deformer=delta_mush",),
+            description="SimpleSkin.gltf, Delta Mush",
+        ),
+        Case("riggedsimple_dqs", "riggedsimple_dqs.yaml", description="RiggedSimple.glb (160 vertices, 2 joints), DQS"),
+        Case("riggedsimple_deltamush", "riggedsimple_deltamush.yaml", description="RiggedSimple.glb, Delta Mush"),
+    ]  # fmt: skip
+}
+
+
+def get_case(name: str) -> Case:
+    """The case called ``name``; a KeyError listing the valid names otherwise."""
+    if name not in CASES:
+        raise KeyError(f"unknown benchmark case {name!r}; valid cases: {', '.join(CASES)}")
+    return CASES[name]
+
+
+def configs_dir() -> Path:
+    """The checkout's ``configs/`` folder (the benchmark runs from a torchrig checkout)."""
+    import torchrig
+
+    d = Path(torchrig.__file__).resolve().parent.parent / "configs"
+    if not d.is_dir():
+        raise FileNotFoundError(f"the benchmark needs torchrig's configs/ folder; not found at {d}")
+    return d
+
+
+def case_config(case: Case, overrides: tuple[str, ...] = ()):
+    """The case's :class:`torchrig.config.TrainConfig` (its YAML, the case's overrides, then ``overrides``)."""
+    from torchrig.config import load_config
+
+    cfg = load_config(configs_dir() / case.config, [*case.overrides, "run.progress=false", *overrides])
+    if case.helpers is not None:
+        cfg.fit.max_helpers = case.helpers
+    return cfg
+
+
+def set_path(work: Path, case: str, kind: str) -> Path:
+    """File of a case's pose set ``kind`` (``two_step``, ``random`` or ``eval``) in the work directory."""
+    return Path(work) / "sets" / f"{case}.{kind}.pt"
+
+
+def prepare_sets(case: Case, cfg, work: Path, test_poses: int | None = None) -> dict:
+    """Compute and store the case's pose sets (see the module docstring); returns timings and sizes.
+
+    Args:
+        case: the case; cfg: its config (:func:`case_config`); work: the work directory.
+        test_poses: number of held-out random poses (default ``cfg.sampling.test_poses``).
+
+    Returns:
+        ``{"two_step_seconds", "random_seconds", "train_poses", "test_poses", "clips", "vertices",
+        "joints", "bbox_diagonal"}``.
+    """
+    import torch
+
+    from torchrig import sampling
+    from torchrig.pipeline import load_source
+
+    sc = cfg.sampling
+    if sc.test_seed == cfg.run.seed:
+        raise ValueError(f"case {case.name}: sampling.test_seed must differ from run.seed")
+    source = load_source(cfg)
+    diag = float(source.bbox_diagonal())
+    out = Path(work) / "sets"
+    out.mkdir(parents=True, exist_ok=True)
+    info = {"vertices": source.num_vertices, "joints": source.num_joints, "bbox_diagonal": diag}
+    for kind in ("two_step", "random"):
+        t0 = time.perf_counter()
+        if kind == "two_step":
+            res = sampling.select_poses(source, sc.budget, seed=cfg.run.seed, n_per_joint=sc.per_joint)
+        else:
+            res = sampling.random_sampling(source, sc.budget, seed=cfg.run.seed)
+        info[f"{kind}_seconds"] = time.perf_counter() - t0
+        data = {"poses": res.poses, "vertices": res.vertices, "dependency": res.dependency, "kind": res.kind}
+        torch.save(data, set_path(work, case.name, kind))
+    n_test = sc.test_poses if test_poses is None else int(test_poses)
+    test = sampling.random_poses(source.skeleton, n_test, seed=sc.test_seed).to(source.bind_vertices)
+    with torch.no_grad():
+        sets = {"test": (test, source.deform(test))}
+        for name, clip in source.animations.items():
+            clip = clip.to(source.bind_vertices)
+            sets[f"clip:{name}"] = (clip, source.deform(clip))
+    torch.save({"sets": sets, "bbox_diagonal": diag}, set_path(work, case.name, "eval"))
+    info.update(train_poses=int(res.poses.shape[0]), test_poses=n_test, clips=len(sets) - 1)
+    return info
+
+
+def load_sets(work: Path, case: str, kind: str) -> dict:
+    """A stored pose set (see :func:`prepare_sets`); a FileNotFoundError saying to prepare it first."""
+    import torch
+
+    p = set_path(work, case, kind)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: pose set not prepared (run the case's 'prepare' job first)")
+    return torch.load(p, weights_only=False)

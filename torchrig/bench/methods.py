@@ -1,0 +1,236 @@
+"""The methods the benchmark compares, each producing a runtime rig (LBS + helpers + controller).
+
+=====================  ===========================================================================
+row                    what it is
+=====================  ===========================================================================
+``lbs``                LBS only: the skeleton's weights re-fitted, no helpers (SSDS with ``H = 0``;
+                       what Maya's Bake Deformer gives)
+``rigid``              rigid helpers (scale fixed to 1, Mukai I3D 2015): SSDS with
+                       ``rigid_helpers=True`` + LASSO controller
+``nonrigid``           torchrig's non-rigid helpers: SSDS + LASSO controller, before refine
+``nonrigid_refined``   the same after the end-to-end refine stage (torchrig's final method)
+``dembones``           Dem Bones (py-dem-bones) solving rigid helpers with the skeleton locked, on the
+                       same training poses, + the same LASSO controller fitted to its helper transforms
+=====================  ===========================================================================
+
+A *method* (``lbs``, ``rigid``, ``nonrigid``, ``dembones``) is one fit; ``nonrigid`` yields two rows
+(before and after refine). Every row is evaluated on held-out poses **through its controller**
+(never with per-pose fitted helper transforms): :func:`predict`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "METHODS",
+    "ROW_LABELS",
+    "Result",
+    "run_method",
+    "predict",
+    "evaluate_rows",
+    "fit_controller",
+    "controller_kwargs",
+]
+
+#: method -> the rows it produces
+METHODS: dict[str, tuple[str, ...]] = {
+    "lbs": ("lbs",),
+    "rigid": ("rigid",),
+    "nonrigid": ("nonrigid", "nonrigid_refined"),
+    "dembones": ("dembones",),
+}
+
+ROW_LABELS = {
+    "lbs": "LBS only (weights re-fitted)",
+    "rigid": "rigid helpers (I3D 2015)",
+    "nonrigid": "non-rigid helpers",
+    "nonrigid_refined": "non-rigid helpers + refine",
+    "dembones": "Dem Bones + LASSO",
+}
+
+
+@dataclass
+class Result:
+    """One row: a converted rig and the cost of producing it.
+
+    Attributes:
+        row: row key (see :data:`ROW_LABELS`).
+        rig: the :class:`torchrig.rig.ConvertedRig`.
+        module: its :class:`torchrig.controller.ControllerModule` (None without helpers).
+        seconds: wall seconds per stage that produced this row (``fit``, ``controller``, ``refine``, ...).
+        detail: extra numbers (fit sub-stages, training RMSE of the per-pose fit, rounds, ...).
+    """
+
+    row: str
+    rig: object
+    module: object | None
+    seconds: dict[str, float]
+    detail: dict = field(default_factory=dict)
+
+    @property
+    def helpers(self) -> int:
+        return int(self.rig.num_helpers)
+
+    @property
+    def influences(self) -> int:
+        return int(self.rig.max_influences)
+
+
+def controller_kwargs(controller_cfg) -> dict:
+    """Every field of the config's ``controller`` section that :class:`LassoController` accepts (as the pipeline)."""
+    import inspect
+    from dataclasses import asdict
+
+    from torchrig.controller import LassoController
+
+    accepted = set(inspect.signature(LassoController.__init__).parameters) - {"self"}
+    return {k: v for k, v in asdict(controller_cfg).items() if k in accepted}
+
+
+def fit_controller(cfg, poses: Tensor, skeleton, t: Tensor, q: Tensor, s: Tensor, rig):
+    """The pipeline's LASSO controller (``cfg.controller``) fitted to per-pose helper TRS ``(Q, H, 3|4|3)``.
+
+    Returns ``(ControllerModule (float32), seconds)``.
+    """
+    from torchrig.controller import LassoController
+
+    t0 = time.perf_counter()
+    controller = LassoController(**controller_kwargs(cfg.controller))
+    controller.fit(
+        poses, skeleton, t, q, s, rig.helper_rest_translation, rig.helper_rest_rotation, rig.helper_rest_scale,
+        helper_names=rig.helper_names,
+    )  # fmt: skip
+    module = controller.to_module()
+    return module, time.perf_counter() - t0
+
+
+def _noop(stage: str) -> None:
+    pass
+
+
+def _torchrig(source, train: dict, cfg, helpers: int, rigid: bool, names: tuple[str, ...], probe) -> list[Result]:
+    """SSDS fit (+ controller, + refine when ``names`` has a second row): one Result per name."""
+    from torchrig.fit.refine import refine
+    from torchrig.fit.ssds import SSDSFitter
+
+    poses, targets = train["poses"], train["vertices"]
+    fit_cfg = replace(cfg.fit, max_helpers=int(helpers), rigid_helpers=bool(rigid))
+    t0 = time.perf_counter()
+    fitter = SSDSFitter(fit_cfg, callbacks=[]).fit(source, poses, targets, dependency=train.get("dependency"))
+    fit_s = time.perf_counter() - t0
+    probe("fit")
+    rig = fitter.rig_
+    last = fitter.history_[-1] if fitter.history_ else {}
+    detail = {
+        "fit_stages": dict(fitter.stage_seconds_),
+        "rounds": len(fitter.history_),
+        "fit_train_rmse_pct": last.get("rmse_pct_bbox", float("nan")),
+        "rmse_per_helper_count": _rmse_per_count(fitter.history_),
+    }
+    if rig.num_helpers == 0:  # nothing to control or refine (the pipeline skips refine too)
+        return [Result(n, rig, None, {"fit": fit_s}, detail) for n in names]
+    module, ctrl_s = fit_controller(
+        cfg, poses, source.skeleton, fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_, rig
+    )
+    probe("controller")
+    del fitter
+    rows = [Result(names[0], rig, module, {"fit": fit_s, "controller": ctrl_s}, detail)]
+    if len(names) > 1:
+        t0 = time.perf_counter()
+        r_rig, r_module = refine(rig, module, poses, targets, cfg.refine, bbox_diagonal=float(source.bbox_diagonal()))
+        ref_s = time.perf_counter() - t0
+        probe("refine")
+        rows.append(Result(names[1], r_rig, r_module, {"fit": fit_s, "controller": ctrl_s, "refine": ref_s},
+                           dict(detail)))  # fmt: skip
+    return rows
+
+
+def _rmse_per_count(history: list[dict]) -> dict[int, float]:
+    """Training RMSE % of the per-pose fit at the last round of each helper count."""
+    out: dict[int, float] = {}
+    for h in history:
+        out[int(h["helpers"])] = float(h["rmse_pct_bbox"])
+    return out
+
+
+def _dembones(source, train: dict, cfg, helpers: int, probe) -> list[Result]:
+    from torchrig.baselines.dembones import fit_dembones, to_converted_rig
+
+    poses, targets = train["poses"], train["vertices"]
+    with torch.no_grad():
+        m = source.skin_transforms(poses.to(source.bind_vertices))
+    t0 = time.perf_counter()
+    res = fit_dembones(
+        source.bind_vertices, source.faces, m, targets, num_helpers=int(helpers),
+        max_influences=cfg.fit.max_influences,
+    )  # fmt: skip
+    fit_s = time.perf_counter() - t0
+    probe("fit")
+    t0 = time.perf_counter()
+    rig, t, q, s = to_converted_rig(
+        res, source.skeleton, source.inverse_bind, source.mesh_transform, source.bind_vertices, source.faces, poses
+    )
+    convert_s = time.perf_counter() - t0
+    detail = {
+        "solver_seconds": res.solver_seconds,
+        "fit_train_rmse_pct": 100.0 * res.train_rmse / float(source.bbox_diagonal()),
+        "rmse_history": list(res.rmse_history),
+    }
+    seconds = {"fit": fit_s, "convert": convert_s}
+    module = None
+    if rig.num_helpers:
+        module, seconds["controller"] = fit_controller(cfg, poses, source.skeleton, t, q, s, rig)
+        probe("controller")
+    return [Result("dembones", rig, module, seconds, detail)]
+
+
+def run_method(method: str, source, train: dict, cfg, helpers: int, probe=None) -> list[Result]:
+    """Fit ``method`` (a key of :data:`METHODS`) on the training set ``{"poses", "vertices", "dependency"}``.
+
+    Args:
+        method: ``lbs``, ``rigid``, ``nonrigid`` or ``dembones``.
+        source: the source rig (skeleton, bind mesh, skin transforms; it is not asked to deform).
+        train: training poses ``(Q, J, 4)``, vertices ``(Q, V, 3)``, optional dependency ``(V, J)``.
+        cfg: the case's :class:`torchrig.config.TrainConfig` (fit, controller, refine settings).
+        helpers: helper budget ``H`` (ignored by ``lbs``).
+        probe: optional ``f(stage)`` called after each stage (``fit``, ``controller``, ``refine``), e.g. to
+            read the process's peak memory so far.
+
+    Returns:
+        The method's rows (:data:`METHODS`), in order.
+    """
+    probe = probe or _noop
+    if method in ("lbs", "rigid", "nonrigid"):
+        h = 0 if method == "lbs" else helpers
+        return _torchrig(source, train, cfg, h, rigid=method == "rigid", names=METHODS[method], probe=probe)
+    if method == "dembones":
+        return _dembones(source, train, cfg, helpers, probe)
+    raise KeyError(f"unknown benchmark method {method!r}; valid methods: {', '.join(METHODS)}")
+
+
+def predict(rig, module, poses: Tensor, chunk: int = 2_000_000) -> Tensor:
+    """The converted rig's vertices ``(N, V, 3)`` for poses ``(N, J, 4)``, helpers driven by ``module``.
+
+    Chunked over poses (about ``chunk`` (pose, vertex) pairs at a time); no autograd.
+    """
+    poses = poses.to(rig.bind_vertices)
+    step = max(1, chunk // max(1, rig.bind_vertices.shape[0]))
+    out = []
+    with torch.no_grad():
+        for a in range(0, poses.shape[0], step):
+            p = poses[a : a + step]
+            out.append(rig.deform(p) if module is None or rig.num_helpers == 0 else rig.deform(p, *module(p)))
+    return torch.cat(out, 0)
+
+
+def evaluate_rows(results: list[Result], sets: dict[str, tuple[Tensor, Tensor]], diag: float) -> dict[str, dict]:
+    """``{row: {set: error_metrics}}`` of each result on each pose set ``{name: (poses, vertices)}``."""
+    from torchrig.evaluate import error_metrics
+
+    return {r.row: {name: error_metrics(predict(r.rig, r.module, p), y, diag) for name, (p, y) in sets.items()}
+            for r in results}  # fmt: skip

@@ -1,0 +1,211 @@
+"""One benchmark job, normally in a fresh process: ``python -m torchrig.bench.worker JOB.json``.
+
+A job is a JSON dict:
+
+- ``{"kind": "prepare", "case", "work", "out", "threads", "overrides", "test_poses"}``: compute and
+  store the case's pose sets (:func:`torchrig.bench.cases.prepare_sets`);
+- ``{"kind": "method", "case", "method", "sampling", "helpers", "work", "out", "threads", "overrides",
+  "runtime"}``: fit one method on the stored training set, evaluate its rows on the held-out sets
+  through their controllers; with ``runtime`` also export the last row, check the standalone runtime
+  against it (parity) and time the source against the converted rig (:mod:`torchrig.bench.timing`).
+
+The result is written, atomically, as JSON to ``out``.
+
+**Memory.** Each job runs in its own process, so its peak resident set size (``ru_maxrss``) belongs
+to that job alone. It counts everything the process touched (Python, torch's CPU allocator, which
+``tracemalloc`` cannot see, and Dem Bones' native Eigen buffers), so it is the one measure that is
+comparable across methods. Reported: ``rss_mb.start`` (after imports, the source rig and the pose sets
+are loaded, before fitting) and ``rss_mb.<stage>`` = the peak so far after each stage; the fit's own
+footprint is ``rss_mb.fit - rss_mb.start`` (a peak cannot be smaller than what was already resident).
+
+**Warm-up.** One-time costs of the first call in a process (torch's lazy import of its compiler stack
+on the first optimiser step, about 2 s) are paid before the clock starts, for every method alike.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+__all__ = ["run_job", "max_rss_mb", "main"]
+
+
+def max_rss_mb() -> float:
+    """This process's peak resident set size so far, in MiB (Linux reports ``ru_maxrss`` in KiB)."""
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r / 1024.0 if sys.platform != "darwin" else r / 2**20
+
+
+def _warm_up() -> None:
+    import torch
+
+    x = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([x], max_iter=3, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = ((x - 1.0) ** 2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    adam = torch.optim.Adam([x], lr=1e-3)
+    adam.zero_grad()
+    (x**2).sum().backward()
+    adam.step()
+
+
+def _prepare(job: dict, case, cfg) -> dict:
+    from torchrig.bench.cases import prepare_sets
+
+    return {"prepare": prepare_sets(case, cfg, Path(job["work"]), test_poses=job.get("test_poses"))}
+
+
+def _runtime_checks(job: dict, source, cfg, row, ev: dict, diag: float) -> dict:
+    """Export ``row``'s rig, evaluate the exported files with RuntimeRig (parity), time the runtime cost."""
+    import numpy as np
+
+    from torchrig.bench.methods import predict
+    from torchrig.bench.timing import runtime_cost
+    from torchrig.evaluate import error_metrics
+    from torchrig.export.bundle import write_export
+    from torchrig.runtime import RuntimeRig
+    from torchrig.sampling import random_poses
+
+    out: dict = {}
+    runtime = None
+    with tempfile.TemporaryDirectory(prefix="torchrig-bench-") as tmp:
+        if row.module is not None:
+            info = dict(getattr(source, "source_info", {"kind": type(source).__name__}), name=source.name)
+            write_export(Path(tmp) / "export", row.rig, row.module, source=info, units=cfg.source.units)
+            runtime = RuntimeRig(Path(tmp) / "export", threads=job.get("threads") or None)
+            test_p, test_y = ev["test"]
+            got = runtime.deform(test_p.double().cpu().numpy())
+            ref = predict(row.rig, row.module, test_p).double().cpu().numpy()
+            out["parity"] = {
+                "row": row.row,
+                "max_abs_vs_torch": float(np.abs(got - ref).max()),
+                "max_pct_vs_torch": 100.0 * float(np.abs(got - ref).max()) / diag,
+                "errors": {
+                    name: error_metrics(runtime.deform(p.double().cpu().numpy()), y, diag)
+                    for name, (p, y) in ev.items()
+                },  # fmt: skip
+            }
+        n = max(job.get("batches", [1, 256]))
+        poses = random_poses(source.skeleton, n, seed=cfg.sampling.test_seed + 1)
+        out["runtime"] = {
+            "row": row.row,
+            "threads": job.get("threads"),
+            "cost": runtime_cost(
+                source,
+                row.rig,
+                row.module,
+                poses,
+                runtime=runtime,
+                batches=tuple(job.get("batches", [1, 256])),
+                min_rounds=int(job.get("timing_rounds", 7)),
+                min_seconds=float(job.get("timing_seconds", 1.0)),
+            ),  # fmt: skip
+        }
+    return out
+
+
+def _method(job: dict, case, cfg) -> dict:
+    import torch
+
+    from torchrig.bench.cases import load_sets
+    from torchrig.bench.methods import evaluate_rows, run_method
+    from torchrig.pipeline import load_source
+
+    if job["method"] == "dembones":
+        from torchrig.baselines.dembones import import_dem_bones
+
+        import_dem_bones()
+    source = load_source(cfg)
+    train = load_sets(job["work"], case.name, job.get("sampling", "two_step"))
+    ev_data = load_sets(job["work"], case.name, "eval")
+    ev, diag = ev_data["sets"], float(ev_data["bbox_diagonal"])
+    _warm_up()
+    rss = {"start": max_rss_mb()}
+
+    def probe(stage: str) -> None:
+        rss[stage] = max_rss_mb()
+
+    t0 = time.perf_counter()
+    rows = run_method(job["method"], source, train, cfg, int(job.get("helpers", cfg.fit.max_helpers)), probe=probe)
+    wall = time.perf_counter() - t0
+    errors = evaluate_rows(rows, {"train": (train["poses"], train["vertices"]), **ev}, diag)
+    out = {
+        "rows": [
+            {
+                "row": r.row,
+                "helpers": r.helpers,
+                "influences": r.influences,
+                "seconds": r.seconds,
+                "detail": r.detail,
+                "errors": errors[r.row],
+            }
+            for r in rows
+        ],
+        "rss_mb": rss,
+        "method_wall_seconds": wall,
+        "train_poses": int(train["poses"].shape[0]),
+        "vertices": int(source.num_vertices),
+        "joints": int(source.num_joints),
+        "bbox_diagonal": diag,
+        "torch_threads": torch.get_num_threads(),
+    }
+    if job.get("runtime"):
+        out.update(_runtime_checks(job, source, cfg, rows[-1], ev, diag))
+    rss["end"] = max_rss_mb()
+    return out
+
+
+def run_job(job: dict) -> dict:
+    """Run one job (module docstring) in this process and return its result dict (``job`` included)."""
+    import torch
+
+    from torchrig.bench.cases import case_config, get_case
+
+    if job.get("threads"):
+        torch.set_num_threads(int(job["threads"]))
+    case = get_case(job["case"])
+    cfg = case_config(case, tuple(job.get("overrides", ())))
+    t0 = time.perf_counter()
+    if job["kind"] == "prepare":
+        res = _prepare(job, case, cfg)
+    elif job["kind"] == "method":
+        res = _method(job, case, cfg)
+    else:
+        raise ValueError(f"unknown job kind {job['kind']!r}: expected 'prepare' or 'method'")
+    res.update(job=job, wall_seconds=time.perf_counter() - t0, pid=os.getpid())
+    return res
+
+
+def write_json(path: Path, data: dict) -> None:
+    """Write ``data`` as JSON atomically (a temporary file renamed into place)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    tmp.replace(path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 1:
+        print("usage: python -m torchrig.bench.worker JOB.json", file=sys.stderr)
+        return 2
+    job = json.loads(Path(args[0]).read_text())
+    res = run_job(job)
+    write_json(Path(job["out"]), res)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
