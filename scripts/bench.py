@@ -14,13 +14,17 @@ Dem Bones needs the optional ``py-dem-bones`` package (the ``bench`` extra).
 
 ``--quick`` runs a smaller version (four cases, one sweep case with H in {0, 1, 2}, 100 held-out
 poses, shorter timings). The Markdown report goes to ``--out`` (default: ``<work>/benchmarks.md``) and
-is printed; the raw results are in ``<work>/summary.json``.
+is printed; the raw results are in ``<work>/summary.json``. When ``--out`` exists and holds the markers
+``<!-- bench:begin -->`` / ``<!-- bench:end -->``, only the text between them is replaced (so
+``docs/benchmarks.md`` keeps its hand-written analysis). ``--render SUMMARY_JSON`` re-renders a stored
+run without running anything.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import sys
 from pathlib import Path
@@ -30,7 +34,6 @@ QUICK_CASES = ["cylinder", "psd_arm", "riggedsimple_dqs", "riggedsimple_deltamus
 
 def main(argv: list[str] | None = None) -> int:
     from torchrig.bench.cases import CASES
-    from torchrig.bench.report import plot_error_vs_helpers, render_markdown
     from torchrig.bench.runner import BenchOptions, run_benchmark
 
     argv = sys.argv[1:] if argv is None else argv
@@ -50,8 +53,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reuse", action="store_true", help="keep stored results of identical jobs")
     p.add_argument("--inprocess", action="store_true", help="run jobs in this process (no per-job peak memory)")
     p.add_argument("--timeout", type=float, default=3600.0, help="seconds before a job is killed (default 3600)")
+    p.add_argument("--render", metavar="SUMMARY_JSON", help="only re-render a stored summary.json (no jobs run)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value applied to every case")
     args = p.parse_args(argv)
+    if args.render:
+        summary = json.loads(Path(args.render).read_text())
+        default_dir = Path(args.render).parent
+        return _write_report(summary, summary.get("command", "?"), args, default_dir)
 
     opts = BenchOptions(threads=args.threads, work=args.work, isolate=not args.inprocess, reuse=args.reuse,
                         overrides=list(args.overrides), job_timeout=args.timeout)  # fmt: skip
@@ -78,20 +86,28 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"overrides must be key=value, got {opts.overrides}")
 
     summary = run_benchmark(opts, log=lambda s: print(s, flush=True))
+    summary["command"] = ("python scripts/bench.py " + " ".join(shlex.quote(a) for a in argv)).strip()
     work = Path(opts.work)
     work.mkdir(parents=True, exist_ok=True)
     (work / "summary.json").write_text(json.dumps(summary, indent=1))
-    plot = Path(args.plot) if args.plot else work / "bench_error_vs_helpers.png"
+    print(f"raw results: {work / 'summary.json'}")
+    return _write_report(summary, summary["command"], args, work)
+
+
+def _write_report(summary: dict, command: str, args, default_dir: Path) -> int:
+    """Plot + Markdown; an existing ``--out`` file keeps everything outside its generated section."""
+    from torchrig.bench.report import plot_error_vs_helpers, render_markdown, splice_report
+
+    plot = Path(args.plot) if args.plot else default_dir / "bench_error_vs_helpers.png"
     made = plot_error_vs_helpers(summary, plot)
-    command = "python scripts/bench.py " + " ".join(shlex.quote(a) for a in argv)
-    md = render_markdown(summary, command.strip())
+    out = Path(args.out) if args.out else default_dir / "benchmarks.md"
+    md = render_markdown(summary, command)
     if made is not None:
-        md += f"\n![held-out error vs helpers]({made.name})\n"
-    out = Path(args.out) if args.out else work / "benchmarks.md"
+        md += f"\n![held-out error vs helpers]({os.path.relpath(made, out.parent)})\n"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(md)
+    out.write_text(splice_report(out.read_text() if out.is_file() else "", md))
     print(md)
-    print(f"report: {out}; plot: {made}; raw results: {work / 'summary.json'}")
+    print(f"report: {out}; plot: {made}")
     return 1 if any("error" in r for r in summary["results"].values()) else 0
 
 

@@ -9,7 +9,16 @@ from pathlib import Path
 
 import pytest
 
-from torchrig.bench.report import MAIN_ROWS, case_rows, render_markdown, sweep_table, verdicts
+from torchrig.bench.report import (
+    BEGIN,
+    END,
+    MAIN_ROWS,
+    case_rows,
+    render_markdown,
+    splice_report,
+    sweep_table,
+    verdicts,
+)
 from torchrig.bench.runner import BenchOptions, job_key, plan_jobs, run_benchmark, run_jobs
 from torchrig.bench.timing import round_robin
 
@@ -58,6 +67,8 @@ def test_orderings_that_must_hold(summary):
     # Dem Bones' seeded re-solve: its training RMSE history is non-increasing in the helper count
     hist = rows["dembones"]["detail"]["rmse_history"]
     assert len(hist) == 2 and hist[1] <= hist[0] * (1 + 1e-9)
+    # refined rigid helpers stay rigid (the anchored controller's scale coefficients are masked to zero)
+    assert rows["rigid_refined"]["detail"]["max_scale_deviation"] < 1e-5
     # refine is a later stage of the same fit: its time includes the fit, the refined row adds refine time
     assert rows["nonrigid_refined"]["seconds"]["fit"] == rows["nonrigid"]["seconds"]["fit"]
     assert rows["nonrigid_refined"]["seconds"]["refine"] > 0
@@ -80,10 +91,10 @@ def test_runtime_parity_and_cost(summary):
 
 def test_sweep_and_report(summary, tmp_path):
     sweep = sweep_table(summary)["simpleskin_dqs"]
-    assert set(sweep) == {"nonrigid", "nonrigid_refined", "rigid", "dembones"}
+    assert set(sweep) == {"nonrigid", "nonrigid_refined", "rigid", "rigid_refined", "dembones"}
     assert all(set(pts) == {0, 1} for pts in sweep.values())
     # H = 0 is the same LBS fit for torchrig's methods
-    assert sweep["nonrigid"][0] == sweep["rigid"][0] == sweep["nonrigid_refined"][0]
+    assert sweep["nonrigid"][0] == sweep["rigid"][0] == sweep["nonrigid_refined"][0] == sweep["rigid_refined"][0]
     md = render_markdown(summary, "python scripts/bench.py --test")
     assert "`python scripts/bench.py --test`" in md and "Load average" in md
     for label in ("LBS only", "rigid helpers", "non-rigid helpers + refine", "Dem Bones", "random poses"):
@@ -93,6 +104,23 @@ def test_sweep_and_report(summary, tmp_path):
 
     png = plot_error_vs_helpers(summary, tmp_path / "plot.png")
     assert png is not None and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_render_keeps_the_hand_written_text(summary, tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_script", Path(__file__).parents[1] / "scripts" / "bench.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    stored = tmp_path / "summary.json"
+    stored.write_text(json.dumps(dict(summary, command="python scripts/bench.py --smoke")))
+    doc = tmp_path / "doc.md"
+    doc.write_text(f"# intro\n\n{BEGIN}\nold numbers\n{END}\n\n## analysis\n")
+    assert script.main(["--render", str(stored), "--out", str(doc), "--plot", str(tmp_path / "p.png")]) == 0
+    text = doc.read_text()
+    assert text.startswith("# intro") and text.rstrip().endswith("## analysis") and "old numbers" not in text
+    assert "`python scripts/bench.py --smoke`" in text and "![held-out error vs helpers](p.png)" in text
+    assert splice_report("", "x") == f"{BEGIN}\nx\n{END}\n"
 
 
 def test_plan_deduplicates_and_reuses(tmp_path):

@@ -302,14 +302,10 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
         if cfg.refine.enabled and rig.num_helpers > 0:
             with _stage("refine", seconds, tb, 0):
                 rig, module = refine(rig, module, poses, targets, cfg.refine, tb=tb, bbox_diagonal=diag)
+        # refine selects its best iterate on held-back *training* poses; the test poses are only reported
         after_test = error_metrics(through_controller(rig, module, sets["test_poses"]), sets["test_vertices"], diag)
         if after_test["rmse"] > before["test"]["rmse"] * (1 + 1e-6):
-            log.warning(
-                "refine raised held-out RMSE (%.4g -> %.4g); keeping the unrefined rig",
-                before["test"]["rmse"],
-                after_test["rmse"],
-            )
-            rig, module = fitter.rig_, controller.to_module()
+            log.warning("refine raised held-out RMSE (%.4g -> %.4g)", before["test"]["rmse"], after_test["rmse"])
 
         # 6. export: rig.glb + controller.onnx + rig.json ----------------------------------------
         with _stage("export", seconds, tb, 0):

@@ -7,14 +7,17 @@ row                    what it is
                        what Maya's Bake Deformer gives)
 ``rigid``              rigid helpers (scale fixed to 1, Mukai I3D 2015): SSDS with
                        ``rigid_helpers=True`` + LASSO controller
+``rigid_refined``      the same after refine, reported only if the refined controller still predicts
+                       scale 1 (an anchored controller, the default, cannot move it: its scale
+                       coefficients are zero and masked, its intercept frozen)
 ``nonrigid``           torchrig's non-rigid helpers: SSDS + LASSO controller, before refine
 ``nonrigid_refined``   the same after the end-to-end refine stage (torchrig's final method)
 ``dembones``           Dem Bones (py-dem-bones) solving rigid helpers with the skeleton locked, on the
                        same training poses, + the same LASSO controller fitted to its helper transforms
 =====================  ===========================================================================
 
-A *method* (``lbs``, ``rigid``, ``nonrigid``, ``dembones``) is one fit; ``nonrigid`` yields two rows
-(before and after refine). Every row is evaluated on held-out poses **through its controller**
+A *method* (``lbs``, ``rigid``, ``nonrigid``, ``dembones``) is one fit; ``rigid`` and ``nonrigid`` yield
+two rows (before and after refine). Every row is evaluated on held-out poses **through its controller**
 (never with per-pose fitted helper transforms): :func:`predict`.
 """
 
@@ -40,7 +43,7 @@ __all__ = [
 #: method -> the rows it produces
 METHODS: dict[str, tuple[str, ...]] = {
     "lbs": ("lbs",),
-    "rigid": ("rigid",),
+    "rigid": ("rigid", "rigid_refined"),
     "nonrigid": ("nonrigid", "nonrigid_refined"),
     "dembones": ("dembones",),
 }
@@ -48,6 +51,7 @@ METHODS: dict[str, tuple[str, ...]] = {
 ROW_LABELS = {
     "lbs": "LBS only (weights re-fitted)",
     "rigid": "rigid helpers (I3D 2015)",
+    "rigid_refined": "rigid helpers + refine",
     "nonrigid": "non-rigid helpers",
     "nonrigid_refined": "non-rigid helpers + refine",
     "dembones": "Dem Bones + LASSO",
@@ -145,8 +149,16 @@ def _torchrig(source, train: dict, cfg, helpers: int, rigid: bool, names: tuple[
         r_rig, r_module = refine(rig, module, poses, targets, cfg.refine, bbox_diagonal=float(source.bbox_diagonal()))
         ref_s = time.perf_counter() - t0
         probe("refine")
+        r_detail = dict(detail)
+        if rigid:  # a rigid rig must stay rigid: refine may train the scale intercepts of a centred controller
+            with torch.no_grad():
+                dev = float((r_module(poses.to(r_rig.bind_vertices))[2] - 1.0).abs().max())
+            r_detail["max_scale_deviation"] = dev
+            if dev > 1e-5:
+                detail["rigid_refine_skipped"] = f"refine moved a helper scale by {dev:.3g} (not rigid any more)"
+                return rows
         rows.append(Result(names[1], r_rig, r_module, {"fit": fit_s, "controller": ctrl_s, "refine": ref_s},
-                           dict(detail)))  # fmt: skip
+                           r_detail))  # fmt: skip
     return rows
 
 

@@ -17,11 +17,44 @@ from pathlib import Path
 from torchrig.bench.cases import CASES
 from torchrig.bench.methods import ROW_LABELS
 
-__all__ = ["machine_info", "case_rows", "render_markdown", "plot_error_vs_helpers", "verdicts", "sweep_table"]
+__all__ = [
+    "machine_info",
+    "case_rows",
+    "render_markdown",
+    "plot_error_vs_helpers",
+    "verdicts",
+    "sweep_table",
+    "splice_report",
+    "BEGIN",
+    "END",
+]
+
+#: markers of the generated section of a hand-written report
+BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
+
+
+def splice_report(existing: str, generated: str) -> str:
+    """``existing`` with the text between :data:`BEGIN` and :data:`END` replaced by ``generated``
+    (``generated`` alone, between the markers, when ``existing`` has no such section)."""
+    block = f"{BEGIN}\n{generated.rstrip()}\n{END}"
+    a, b = existing.find(BEGIN), existing.find(END)
+    if a < 0 or b < a:
+        return block + "\n"
+    return existing[:a] + block + existing[b + len(END) :]
+
 
 #: main-table rows in display order (``@random``: the same method on random training poses)
-MAIN_ROWS = ("lbs", "rigid", "nonrigid", "nonrigid_refined", "dembones", "nonrigid@random", "nonrigid_refined@random")
-SWEEP_ROWS = ("nonrigid", "nonrigid_refined", "rigid", "dembones")
+MAIN_ROWS = (
+    "lbs",
+    "rigid",
+    "rigid_refined",
+    "nonrigid",
+    "nonrigid_refined",
+    "dembones",
+    "nonrigid@random",
+    "nonrigid_refined@random",
+)
+SWEEP_ROWS = ("nonrigid", "nonrigid_refined", "rigid", "rigid_refined", "dembones")
 
 
 def _label(row: str) -> str:
@@ -167,6 +200,7 @@ def verdicts(summary: dict) -> list[dict]:
 
         v["beats_lbs"] = lt(final, rows.get("lbs"))
         v["beats_rigid"] = lt(final, rows.get("rigid"))
+        v["beats_rigid_refined"] = lt(final, rows.get("rigid_refined"))
         v["unrefined_beats_rigid"] = lt(rows.get("nonrigid"), rows.get("rigid"))
         v["two_step_beats_random"] = lt(final, rows.get("nonrigid_refined@random"))
         v["two_step_beats_random_unrefined"] = lt(rows.get("nonrigid"), rows.get("nonrigid@random"))
@@ -196,7 +230,8 @@ def _cases(summary: dict) -> list[str]:
 def sweep_table(summary: dict) -> dict[str, dict[str, dict[int, float]]]:
     """``{case: {row: {H: held-out RMSE %}}}`` for the sweep cases and helper counts of the options."""
     opts, results = summary["options"], summary["results"]
-    method_of = {"nonrigid": "nonrigid", "nonrigid_refined": "nonrigid", "rigid": "rigid", "dembones": "dembones"}
+    method_of = {"nonrigid": "nonrigid", "nonrigid_refined": "nonrigid", "rigid": "rigid", "rigid_refined": "rigid",
+                 "dembones": "dembones"}  # fmt: skip
     out: dict[str, dict[str, dict[int, float]]] = {}
     for case in opts.get("sweep_cases", []):
         table: dict[str, dict[int, float]] = {}
@@ -227,8 +262,8 @@ def plot_error_vs_helpers(summary: dict, path: str | Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    styles = {"nonrigid": ("C0", "o", "--"), "nonrigid_refined": ("C0", "o", "-"), "rigid": ("C1", "s", "-"),
-              "dembones": ("C2", "^", "-")}  # fmt: skip
+    styles = {"nonrigid": ("C0", "o", "--"), "nonrigid_refined": ("C0", "o", "-"), "rigid": ("C1", "s", "--"),
+              "rigid_refined": ("C1", "s", "-"), "dembones": ("C2", "^", "-")}  # fmt: skip
     fig, axes = plt.subplots(1, len(table), figsize=(5.2 * len(table), 4.2), dpi=110, squeeze=False)
     for ax, (case, rows) in zip(axes[0], table.items(), strict=True):
         for row, pts in rows.items():
@@ -382,14 +417,16 @@ def render_markdown(summary: dict, command: str) -> str:
             "Bones at equal H on the same training poses (fit + controller; `final` adds refine)."
         )
         parts += ["", "### The issue's criteria, per case", "", note, ""]
-        head = ["case", "final < LBS", "final < rigid", "unrefined < rigid", "two-step < random (final)",
+        head = ["case", "final < LBS", "final < rigid", "final < rigid + refine", "unrefined < rigid",
+                "two-step < random (final)",
                 "two-step < random (unrefined)", "fit+ctrl time / Dem Bones", "unrefined err <= Dem Bones",
                 "final time / Dem Bones", "final err <= Dem Bones"]  # fmt: skip
         body = []
         for v in vs:
             name = v["case"] + (" (LBS source)" if v["lbs_source"] else "")
             body.append([
-                name, _yes(v["beats_lbs"]), _yes(v["beats_rigid"]), _yes(v["unrefined_beats_rigid"]),
+                name, _yes(v["beats_lbs"]), _yes(v["beats_rigid"]), _yes(v["beats_rigid_refined"]),
+                _yes(v["unrefined_beats_rigid"]),
                 _yes(v["two_step_beats_random"]), _yes(v["two_step_beats_random_unrefined"]),
                 _f(v.get("time_ratio_vs_dembones"), ".2f"), _yes(v.get("error_le_dembones")),
                 _f(v.get("final_time_ratio_vs_dembones"), ".2f"), _yes(v.get("final_error_le_dembones")),
