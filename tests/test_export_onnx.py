@@ -1,4 +1,4 @@
-"""ONNX export of the controller: the run-directory contract (DESIGN.md section 4) and agreement with torch."""
+"""ONNX export of the controller: the run-directory contract (docs/design.md section 4) and agreement with torch."""
 
 from __future__ import annotations
 

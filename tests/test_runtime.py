@@ -90,7 +90,7 @@ def test_runtime_imports_no_torch(tmp_path):
         f"rt = RuntimeRig({str(paths['glb'].parent)!r})\n"
         f"out = rt.deform(np.array({r.tolist()!r}))\n"
         "training = {'torch', 'torchrig.export', 'torchrig.rig', 'torchrig.skeleton', 'torchrig.rotations',"
-        " 'torchrig.fit', 'torchrig.controller', 'torchrig.helpers'}\n"
+        " 'torchrig.fit', 'torchrig.controller', 'torchrig.helper_bones'}\n"
         "bad = sorted(m for m in sys.modules if m in training or m.split('.')[0] == 'torch'"
         " or any(m.startswith(t + '.') for t in training))\n"
         "print(json.dumps({'bad': bad, 'out': out.tolist()}))\n"

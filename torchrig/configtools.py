@@ -14,10 +14,12 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
+from torchrig.errors import TorchrigError
+
 __all__ = ["ConfigError", "from_dict", "to_dict", "apply_overrides", "load_yaml"]
 
 
-class ConfigError(ValueError):
+class ConfigError(TorchrigError, ValueError):
     """A config file or override is invalid; the message names the key and the problem."""
 
 

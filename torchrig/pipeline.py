@@ -19,6 +19,7 @@ import torch
 
 from torchrig.config import TrainConfig, dump_config
 from torchrig.deformers.base import Deformer
+from torchrig.errors import TorchrigError
 
 __all__ = [
     "RunError",
@@ -34,7 +35,7 @@ __all__ = [
 log = logging.getLogger("torchrig")
 
 
-class RunError(RuntimeError):
+class RunError(TorchrigError, RuntimeError):
     """The run cannot start or cannot go on; the message says why and what to do."""
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from torchrig.helpers import helper_globals, helper_inverse_bind, helper_local_transforms
+from torchrig.helper_bones import helper_globals, helper_inverse_bind, helper_local_transforms
 from torchrig.rotations import quat_identity, trs_to_matrix
 from torchrig.skeleton import JointLimits, Skeleton
 from torchrig.skinning import check_sparse_weights, lbs, skinning_transforms

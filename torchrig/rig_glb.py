@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pygltflib
 
+from torchrig.errors import TorchrigError
+
 __all__ = ["GlbRig", "RigFileError", "read_rig_glb", "quat_to_matrix_np", "trs_np"]
 
 log = logging.getLogger(__name__)
@@ -25,7 +27,7 @@ _NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "M
 _NORM = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}  # glTF normalized integer divisors
 
 
-class RigFileError(ValueError):
+class RigFileError(TorchrigError, ValueError):
     """An exported rig file that the runtime cannot evaluate: names the file and the problem."""
 
 

@@ -6,7 +6,7 @@ stands for a game engine, so its rotation math is numpy by necessity and kept mi
 (quaternion -> matrix and ``T @ R @ S``, in :mod:`torchrig.rig_glb`); everywhere else torchrig's
 rotation math lives in :mod:`torchrig.rotations`.
 
-One evaluation (DESIGN.md section 4): write the joint rotations to the skin's first ``J`` joint
+One evaluation (docs/design.md section 4): write the joint rotations to the skin's first ``J`` joint
 nodes, run the controller, write its outputs to the ``H`` helper nodes' local TRS, compute
 global transforms over the glTF node tree, then skin exactly as glTF does:
 ``M_b = inv(G_mesh) @ G_b @ IBM_b`` and ``v' = sum_n sum_k w_k M_{j_k} v`` over

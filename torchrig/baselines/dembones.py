@@ -55,7 +55,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import pose_chunks
-from torchrig.helpers import helper_inverse_bind
+from torchrig.helper_bones import helper_inverse_bind
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import matrix_to_trs, quat_identity, transform_points, trs_to_matrix, umeyama
 from torchrig.skeleton import Skeleton

@@ -7,13 +7,14 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
+from torchrig.errors import TorchrigError
 from torchrig.skeleton import Skeleton
 from torchrig.skinning import check_sparse_weights, skinning_transforms
 
 __all__ = ["Deformer", "NotEvaluableError", "pose_chunks"]
 
 
-class NotEvaluableError(RuntimeError):
+class NotEvaluableError(TorchrigError, RuntimeError):
     """Raised by a source rig that can only replay stored poses (baked samples)."""
 
 

@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 
 
 def check_onnx_contract(io: dict, num_joints: int, num_helpers: int, where: str = "controller.onnx") -> None:
-    """Raise a ValueError unless ``io`` (see :func:`read_onnx_io`) is the DESIGN.md section 4 contract:
+    """Raise a ValueError unless ``io`` (see :func:`read_onnx_io`) is the docs/design.md section 4 contract:
     input ``rotations`` float32 ``(N, J, 4)``, outputs ``helper_translation (N, H, 3)``,
     ``helper_rotation (N, H, 4)``, ``helper_scale (N, H, 3)``, with a dynamic batch ``N``.
 

@@ -1,6 +1,6 @@
 """Write the converted rig as a glTF 2.0 binary (``rig.glb``) that real consumers accept.
 
-Layout of the file (DESIGN.md section 4):
+Layout of the file (docs/design.md section 4):
 
 - nodes ``0 .. J-1``: the skeleton joints (original order and names, rest TRS);
 - nodes ``J .. J+H-1``: the helper bones, each a child of its parent joint with its rest TRS;
@@ -11,7 +11,7 @@ Layout of the file (DESIGN.md section 4):
 
 One skin holds the ``B = J + H`` bones in that order; inverse bind matrices are
 ``rig.inverse_bind`` then ``rig.helper_inverse_bind()``. Skinning is glTF's
-``inv(mesh global) @ G_b @ IBM_b`` (DESIGN.md section 3), so the file reproduces
+``inv(mesh global) @ G_b @ IBM_b`` (docs/design.md section 3), so the file reproduces
 :meth:`torchrig.rig.ConvertedRig.deform` when the helper nodes get the controller's TRS.
 
 Consumer rules enforced here (each is tested on the written bytes): IBM last rows exactly
@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 import torchrig
-from torchrig.helpers import helper_inverse_bind
+from torchrig.helper_bones import helper_inverse_bind
 from torchrig.rig import ConvertedRig
 from torchrig.rig_glb import read_rig_glb
 from torchrig.rotations import matrix_to_trs, trs_to_matrix
@@ -285,7 +285,7 @@ def _nodes(rig: ConvertedRig, mesh_name: str) -> tuple[list[pygltflib.Node], int
     _set_transform(root, _np64(sk.root_transform), "skeleton.root_transform")
     # glTF ignores a skinned mesh node's own transform when skinning (validator warning
     # NODE_SKINNED_MESH_LOCAL_TRANSFORMS); it is written so that inv(G_mesh) in the skinning
-    # formula (DESIGN.md section 3) maps the posed mesh back to the rig's mesh space.
+    # formula (docs/design.md section 3) maps the posed mesh back to the rig's mesh space.
     mesh_node = pygltflib.Node(name=mesh_name, mesh=0, skin=0)
     _set_transform(mesh_node, _np64(rig.mesh_transform), "rig.mesh_transform")
     return [*nodes, root, mesh_node], J + H, J + H + 1

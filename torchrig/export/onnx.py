@@ -1,4 +1,4 @@
-"""ONNX export of the helper-bone controller (run-directory contract, DESIGN.md section 4).
+"""ONNX export of the helper-bone controller (run-directory contract, docs/design.md section 4).
 
 ``controller.onnx`` is one self-contained file (no external data), ONNX opset :data:`OPSET` (18),
 float32, with a dynamic batch ``N``:

@@ -1,6 +1,6 @@
 """Write ``rig.json``: what the exported rig is, for programs that load ``rig.glb`` + ``controller.onnx``.
 
-Keys (DESIGN.md section 4): ``joint_names``, ``helper_names``, ``helper_parents`` (joint names),
+Keys (docs/design.md section 4): ``joint_names``, ``helper_names``, ``helper_parents`` (joint names),
 ``max_influences``, ``onnx: {"inputs": [...], "outputs": [...]}`` (each ``{"name", "dtype",
 "shape"}``, symbolic dimensions as strings), ``units``, ``source``, ``torchrig_version``, and
 ``warnings`` (e.g. the ``K > 4`` note).

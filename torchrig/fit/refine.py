@@ -23,7 +23,7 @@ from torch import Tensor
 
 from torchrig.controller import ControllerModule
 from torchrig.fit.steps import cpu_threads
-from torchrig.helpers import helper_globals, helper_local_transforms
+from torchrig.helper_bones import helper_globals, helper_local_transforms
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import transform_points
 from torchrig.skinning import skinning_transforms

@@ -44,7 +44,7 @@ from torchrig.fit.steps import (
     solve_weights_qp,
     solve_weights_softmax,
 )
-from torchrig.helpers import HelperBones
+from torchrig.helper_bones import HelperBones
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import quat_standardize
 from torchrig.weights import SparseWeights, laplacian_smoothness

@@ -20,9 +20,10 @@ from contextlib import contextmanager
 import torch
 from torch import Tensor
 
+from torchrig.errors import TorchrigError
 from torchrig.fit.qp import simplex_qp
 from torchrig.fit.quadratic import bone_gradients, helper_loss, quadratic_loss, slot_error, vertex_error
-from torchrig.helpers import helper_local_transforms
+from torchrig.helper_bones import helper_local_transforms
 from torchrig.rotations import quat_normalize
 from torchrig.weights import laplacian_smoothness, sparse_softmax, support_logits
 
@@ -60,7 +61,7 @@ def cpu_threads(n: int, device: torch.device) -> Iterator[None]:
         torch.set_num_threads(old)
 
 
-class FitDivergedError(RuntimeError):
+class FitDivergedError(TorchrigError, RuntimeError):
     """The SSDS objective became NaN or infinite, or an optimiser blew it up; the message says where."""
 
 

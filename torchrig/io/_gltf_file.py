@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 import pygltflib
 
+from torchrig.errors import TorchrigError
+
 __all__ = ["GltfError", "GltfFile", "FLOAT", "UBYTE", "USHORT", "UINT", "BYTE", "SHORT"]
 
 BYTE, UBYTE, SHORT, USHORT, UINT, FLOAT = 5120, 5121, 5122, 5123, 5125, 5126
@@ -34,7 +36,7 @@ _NORM = {BYTE: 127.0, UBYTE: 255.0, SHORT: 32767.0, USHORT: 65535.0}
 _DATA_URI_TYPES = ("application/octet-stream", "application/gltf-buffer")
 
 
-class GltfError(ValueError):
+class GltfError(TorchrigError, ValueError):
     """A glTF file that torchrig cannot read: the message names the file and what is wrong."""
 
 

@@ -1,6 +1,6 @@
 """Baked samples in ``.npz`` files: a rig from another tool as stored (pose, vertices) pairs.
 
-Keys (DESIGN.md section 3; ``V`` vertices, ``F`` faces, ``J`` joints, ``Q`` poses):
+Keys (docs/design.md section 3; ``V`` vertices, ``F`` faces, ``J`` joints, ``Q`` poses):
 
 | key | shape | |
 |---|---|---|
@@ -33,6 +33,7 @@ import torch
 
 from torchrig.deformers.baked import BakedDeformer, sparse_from_dense
 from torchrig.deformers.base import Deformer
+from torchrig.errors import TorchrigError
 from torchrig.skeleton import Skeleton
 from torchrig.skinning import sparse_to_dense
 
@@ -52,7 +53,7 @@ OPTIONAL_KEYS = ("rest_scales", "weights", "root_transform")
 _QUAT_TOL = 1e-3
 
 
-class NpzError(ValueError):
+class NpzError(TorchrigError, ValueError):
     """A baked-samples file that does not follow the format: names the file, key and problem."""
 
 

@@ -1,6 +1,6 @@
 """Pose sampling: uniform SO(3) grids, in-limit joint rotations, and the two-step pose selection.
 
-This is the sampling stage of Mukai 2018 (DESIGN.md section 1, "Sampling"):
+This is the sampling stage of Mukai 2018 (docs/design.md section 1, "Sampling"):
 
 1. **Per-joint uniform sampling** (:func:`per_joint_samples`): for each joint ``n`` rotations drawn
    uniformly from its range of motion, every other joint at rest: ``J n`` poses, linear in ``J``.

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from torchrig.helpers import HelperBones, helper_inverse_bind
+from torchrig.helper_bones import HelperBones, helper_inverse_bind
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import axis_angle_to_quat, quat_identity, random_quat, trs_to_matrix
 from torchrig.skeleton import Skeleton
