@@ -2,14 +2,14 @@
 
 Read :func:`convert` from top to bottom: it is the method. It writes into ``<run dir>.partial`` and renames
 that to the run directory only when every stage has succeeded, so a run directory is never half-written.
-A run killed mid-way keeps ``<run dir>.partial/checkpoints``; ``resume=true`` continues from there.
+A run killed mid-way keeps ``<run dir>.partial/checkpoints``; ``resume=true`` continues from there. The
+run directory's creation, lock, resume checks, final rename and checkpoints are in :mod:`torchrig.rundir`.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import shutil
 import time
 from collections.abc import Callable
 from contextlib import contextmanager
@@ -17,9 +17,10 @@ from pathlib import Path
 
 import torch
 
-from torchrig.config import TrainConfig, dump_config
+from torchrig.config import TrainConfig
 from torchrig.deformers.base import Deformer
-from torchrig.errors import TorchrigError
+from torchrig.rundir import Checkpoints as _Checkpoints
+from torchrig.rundir import RunError, load_checkpoint, open_run, resolve_run_dir
 
 __all__ = [
     "RunError",
@@ -33,15 +34,6 @@ __all__ = [
 ]
 
 log = logging.getLogger("torchrig")
-
-
-class RunError(TorchrigError, RuntimeError):
-    """The run cannot start or cannot go on; the message says why and what to do."""
-
-
-def resolve_run_dir(cfg: TrainConfig) -> Path:
-    """``run.dir`` if set, else ``runs/<run.name>`` (relative to the working directory)."""
-    return Path(cfg.run.dir) if cfg.run.dir else Path("runs") / cfg.run.name
 
 
 def load_source(cfg: TrainConfig) -> Deformer:
@@ -147,23 +139,11 @@ def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
             raise RunError(f"{run_dir} is not a finished run directory: {f} is missing")
     cfg = load_config(run_dir / "config.yaml")
     source = load_source(cfg)
-    sets = torch.load(run_dir / "checkpoints" / "state.pt", weights_only=False)["sets"]
+    state = load_checkpoint(run_dir / "checkpoints" / "state.pt")  # weights_only=True: plain data, never code
+    if "sets" not in state:
+        raise RunError(f"{run_dir / 'checkpoints' / 'state.pt'}: no 'sets' (pose sets) in this checkpoint")
+    sets = state["sets"]
     return runtime_metrics(RuntimeRig(run_dir / "export"), evaluation_sets(source, sets), source.bbox_diagonal())
-
-
-class _Checkpoints:
-    """``checkpoints/state.pt``: a plain dict, written atomically, one key per finished stage."""
-
-    def __init__(self, folder: Path) -> None:
-        self.path = folder / "state.pt"
-        folder.mkdir(parents=True, exist_ok=True)
-        self.state: dict = torch.load(self.path, weights_only=False) if self.path.exists() else {}
-
-    def save(self, **items) -> None:
-        self.state.update(items)
-        tmp = self.path.with_suffix(".tmp")
-        torch.save(self.state, tmp)
-        tmp.replace(self.path)
 
 
 @contextmanager
@@ -180,36 +160,20 @@ def convert(cfg: TrainConfig, on_round: Callable[[dict], None] | None = None) ->
     """Run the whole conversion the config describes; returns the finished run directory.
 
     Raises:
-        RunError / ConfigError / data errors with a clear message; the partial directory is removed
-        (it is kept only when the process is interrupted, for ``resume=true``).
+        RunError / ConfigError / data errors with a clear message; a fresh run's partial directory is
+        removed (it is kept when the process is interrupted, or when a ``resume=true`` run fails).
     """
-    final = resolve_run_dir(cfg)
-    work = final.with_name(final.name + ".partial")
-    if final.exists() and not cfg.run.overwrite:
-        raise RunError(f"run directory {final} exists; choose another run.name or set run.overwrite=true")
-    if cfg.resume and not (work / "checkpoints" / "state.pt").exists():
-        raise RunError(f"resume=true but there is nothing to resume in {work}")
-    if not cfg.resume and work.exists():
-        shutil.rmtree(work)
-    work.mkdir(parents=True, exist_ok=True)
-    (work / "config.yaml").write_text(dump_config(cfg))
+    run = open_run(cfg)  # checks, locks and prepares <run dir>.partial (torchrig.rundir)
     try:
-        _run(cfg, work, on_round)
+        _run(cfg, run.work, on_round)
     except KeyboardInterrupt:
-        log.error("interrupted: the run's state is kept in %s; rerun with resume=true to continue", work)
+        log.error("interrupted: the run's state is kept in %s; rerun with resume=true to continue", run.work)
+        run.release()
         raise
     except BaseException:
-        shutil.rmtree(work, ignore_errors=True)
+        run.fail()  # a fresh run's partial directory is removed; a resumed run's is kept
         raise
-    if final.exists():  # run.overwrite: swap in the new directory, then drop the old one
-        old = final.with_name(final.name + ".old")
-        shutil.rmtree(old, ignore_errors=True)
-        final.rename(old)
-        work.rename(final)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        work.rename(final)
-    return final
+    return run.finish()
 
 
 def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) -> None:

@@ -1,0 +1,396 @@
+"""The run directory: where a run writes, how it is created, locked, resumed, finished and replaced.
+
+A run writes into ``<run dir>.partial`` and renames it to ``<run dir>`` only when every stage has succeeded
+(docs/design.md section 4). This module owns every file-system decision around that:
+
+- :func:`resolve_run_dir`: ``run.dir`` or ``runs/<run.name>``; an empty name, ``.``, ``..`` or a name with a
+  path separator is refused (``run.name=''`` would otherwise be ``runs/`` itself).
+- :class:`RunDirectory` (``open_run``): creates the ``.partial`` work directory with a marker file
+  ``.torchrig-run`` (JSON: torchrig version, creation time, SHA-256 of the result-relevant config and of the
+  source file), holds an exclusive ``flock`` on ``.partial/.lock`` for the whole run (a second process on the
+  same run directory is refused), and on ``resume=true`` refuses a config that differs from the one the run was
+  created with (naming the keys). ``run.overwrite=true`` replaces only a directory that carries the marker;
+  nothing else is ever deleted. A failing resume keeps the ``.partial`` directory and its checkpoint.
+- :class:`Checkpoints`: ``checkpoints/state.pt``, a plain dict saved atomically and loaded with
+  ``torch.load(..., weights_only=True)``: a checkpoint never executes code (:func:`load_checkpoint`).
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import yaml
+
+from torchrig.errors import TorchrigError
+
+try:  # POSIX; elsewhere runs are not locked
+    import fcntl
+except ImportError:  # pragma: no cover - Windows
+    fcntl = None
+
+__all__ = [
+    "RunError",
+    "MARKER",
+    "resolve_run_dir",
+    "is_run_dir",
+    "config_differences",
+    "RunDirectory",
+    "open_run",
+    "Checkpoints",
+    "load_checkpoint",
+]
+
+log = logging.getLogger("torchrig")
+
+MARKER = ".torchrig-run"  # JSON marker written when a run is created; only such a directory is ever deleted
+LOCK = ".lock"  # in the .partial directory, flock'ed for the whole run
+PARTIAL = ".partial"
+# leftovers of a killed export (torchrig.export.bundle.write_export's temporary and trash folders)
+EXPORT_LEFTOVERS = (".export.tmp-*", ".export.old-*")
+# config keys that only say where/how the run is written; every other key can change the results
+BOOKKEEPING_KEYS = frozenset({"run.name", "run.dir", "run.overwrite", "run.progress", "run.checkpoint_every", "resume"})
+
+
+class RunError(TorchrigError, RuntimeError):
+    """The run cannot start or cannot go on; the message says why and what to do."""
+
+
+def resolve_run_dir(cfg) -> Path:
+    """``run.dir`` if set, else ``runs/<run.name>`` (relative to the working directory).
+
+    Raises:
+        RunError: ``run.name`` empty, ``.``, ``..``, with a path separator, or ending in ``.partial``;
+            ``run.dir`` naming no folder (``/``, ``.``, ``..``) or ending in ``.partial``.
+    """
+    if cfg.run.dir:
+        path = Path(cfg.run.dir)
+        if path.name in ("", ".", ".."):
+            raise RunError(f"run.dir must name a run folder (e.g. runs/my_run), got {cfg.run.dir!r}")
+        key, name = "run.dir", path.name
+    else:
+        name = cfg.run.name
+        seps = {"/", "\\", os.sep, os.altsep} - {None}
+        if name in ("", ".", "..") or any(s in name for s in seps) or "\0" in name:
+            raise RunError(
+                f"run.name must be a plain folder name (not empty, '.', '..' or with a path separator), got {name!r}; "
+                "use run.dir=PATH for another location"
+            )
+        key, path = "run.name", Path("runs") / name
+    if name.endswith(PARTIAL):
+        raise RunError(f"{key} must not end in {PARTIAL!r} (that is a run's work folder), got {name!r}")
+    return path
+
+
+def is_run_dir(path: str | Path) -> bool:
+    """True when ``path`` is a directory torchrig created (it holds a readable ``.torchrig-run`` marker)."""
+    marker = Path(path) / MARKER
+    try:
+        data = json.loads(marker.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and "torchrig" in data
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _result_config(cfg) -> dict:
+    """The resolved config as flat ``{"section.key": value}``, bookkeeping keys left out."""
+    from torchrig.config import dump_config
+
+    flat = _flat(yaml.safe_load(dump_config(cfg)))
+    return {k: v for k, v in flat.items() if k not in BOOKKEEPING_KEYS}
+
+
+def config_differences(stored: dict, cfg) -> list[str]:
+    """Keys (``section.key``) whose value in ``cfg`` differs from the stored config mapping (a ``config.yaml``);
+    the bookkeeping keys (run name/dir/overwrite/progress/checkpoint_every, resume) are ignored."""
+    old = {k: v for k, v in _flat(stored).items() if k not in BOOKKEEPING_KEYS}
+    new = _result_config(cfg)
+    return sorted(k for k in old.keys() | new.keys() if old.get(k, "<missing>") != new.get(k, "<missing>"))
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _source_sha256(cfg) -> str | None:
+    p = cfg.source.path
+    if cfg.source.kind == "demo" or not p or not Path(p).is_file():
+        return None
+    h = hashlib.sha256()
+    with open(p, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _marker_data(cfg) -> dict:
+    import torchrig
+
+    config = json.dumps(_result_config(cfg), sort_keys=True)
+    return {
+        "torchrig": torchrig.__version__,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "config_sha256": _sha256(config.encode()),
+        "source_sha256": _source_sha256(cfg),
+    }
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink()
+
+
+def _os_reason(e: OSError) -> str:
+    return e.strerror or type(e).__name__
+
+
+class RunDirectory:
+    """One run's directories: ``final`` (the finished run) and ``work`` (``<final>.partial``, locked while open).
+
+    Use :func:`open_run`; then :meth:`finish` (rename ``work`` to ``final``), :meth:`fail` (an error: a fresh
+    run's ``work`` is removed, a resumed one is kept) or :meth:`release` (an interruption: ``work`` is kept).
+    """
+
+    def __init__(self, cfg) -> None:
+        self.cfg = cfg
+        self.final = resolve_run_dir(cfg)
+        self.work = self.final.with_name(self.final.name + PARTIAL)
+        self.resume = bool(cfg.resume)
+        self._lock_fd: int | None = None
+        self._created_work = False
+
+    # --- opening ------------------------------------------------------------------------------------
+    def open(self) -> RunDirectory:
+        """Check, lock and prepare ``work``; raises :class:`RunError` (leaving nothing new behind) if it cannot."""
+        self._check_parent()
+        self._check_final()
+        self._check_work_is_ours()
+        try:
+            if not self.work.exists():
+                self.work.mkdir()
+                self._created_work = True
+        except FileExistsError:
+            pass  # another process made it first: the lock below decides
+        except OSError as e:
+            raise RunError(f"run directory: cannot create {self.work}: {_os_reason(e)}") from None
+        try:
+            self._lock()
+            self._check_final()  # again, under the lock: another process may have finished meanwhile
+            if self.resume:
+                self._prepare_resume()
+            else:
+                self._prepare_fresh()
+        except BaseException:
+            self._abandon_open()
+            raise
+        return self
+
+    def _check_parent(self) -> None:
+        parent = self.final.parent
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise RunError(f"run directory: cannot create the folder {parent}: {_os_reason(e)}") from None
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise RunError(f"run directory: the folder {parent} is not writable")
+
+    def _check_final(self) -> None:
+        final = self.final
+        if not final.exists() and not final.is_symlink():
+            return
+        if not final.is_dir():
+            raise RunError(f"run directory {final} exists and is not a directory; choose another run.dir")
+        if not self.cfg.run.overwrite:
+            raise RunError(f"run directory {final} exists; choose another run.name or set run.overwrite=true")
+        if not is_run_dir(final) and any(final.iterdir()):
+            raise RunError(
+                f"run.overwrite=true refused: {final} is not a torchrig run directory (no {MARKER} marker), so it "
+                "is not deleted; choose another run.dir, or move that folder away yourself"
+            )
+
+    def _check_work_is_ours(self) -> None:
+        work = self.work
+        if not work.exists() and not work.is_symlink():
+            if self.resume:
+                raise RunError(f"resume=true but there is nothing to resume in {work}")
+            return
+        if not work.is_dir():
+            raise RunError(f"{work} exists and is not a directory; move it away (it is not a torchrig run)")
+        entries = {p.name for p in work.iterdir()}
+        if not is_run_dir(work) and not entries <= {LOCK}:
+            raise RunError(
+                f"{work} exists and is not a torchrig run directory (no {MARKER} marker); it is left untouched: "
+                "move it away or choose another run.name / run.dir"
+            )
+
+    def _lock(self) -> None:
+        if fcntl is None:  # pragma: no cover
+            return
+        path = self.work / LOCK
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise RunError(f"run directory: cannot create the lock file {path}: {_os_reason(e)}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            other = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise RunError(
+                f"run directory {self.final} is in use by another torchrig process (pid {other} holds {path}); "
+                "wait for it to finish, or choose another run.name / run.dir"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        self._lock_fd = fd
+
+    def _prepare_fresh(self) -> None:
+        for p in self.work.iterdir():  # an earlier, abandoned .partial of this run (it carries the marker)
+            if p.name != LOCK:
+                _remove(p)
+        from torchrig.config import dump_config
+
+        (self.work / MARKER).write_text(json.dumps(_marker_data(self.cfg), indent=2) + "\n")
+        (self.work / "config.yaml").write_text(dump_config(self.cfg))
+
+    def _prepare_resume(self) -> None:
+        work = self.work
+        if not is_run_dir(work):  # only a lock file: killed before the run was set up
+            raise RunError(f"resume=true but there is nothing to resume in {work} (no {MARKER}); rerun without it")
+        stored_path = work / "config.yaml"
+        try:
+            stored = yaml.safe_load(stored_path.read_text())
+        except (OSError, yaml.YAMLError) as e:
+            raise RunError(f"resume=true: cannot read the run's config {stored_path}: {e}") from None
+        if not isinstance(stored, dict):
+            raise RunError(f"resume=true: {stored_path} is not a config mapping")
+        diff = config_differences(stored, self.cfg)
+        if diff:
+            raise RunError(
+                f"resume=true refused: the config differs from the one {work} was created with in "
+                f"{', '.join(diff)} (see {stored_path}); resume with the same config, or start a new run "
+                "without resume=true"
+            )
+        marker = json.loads((work / MARKER).read_text())
+        src = _source_sha256(self.cfg)
+        if marker.get("source_sha256") != src:
+            raise RunError(
+                f"resume=true refused: the source file {self.cfg.source.path} changed since {work} was created "
+                f"(SHA-256 {marker.get('source_sha256')} -> {src}); start a new run without resume=true"
+            )
+        if not (work / "checkpoints" / "state.pt").is_file():
+            log.info("resume: %s has no checkpoint yet (killed during sampling); starting from the beginning", work)
+        self._drop_leftovers()
+
+    def _drop_leftovers(self) -> None:
+        """Remove what a killed process leaves half-written: export temporaries and checkpoint temporaries."""
+        for pattern in EXPORT_LEFTOVERS:
+            for p in self.work.glob(pattern):
+                log.info("removing %s (left by an interrupted export)", p)
+                _remove(p)
+        for p in (self.work / "checkpoints").glob("*.tmp"):
+            p.unlink()
+
+    # --- closing ------------------------------------------------------------------------------------
+    def finish(self) -> Path:
+        """Rename ``work`` to ``final`` (replacing a previous run under ``run.overwrite``); returns ``final``."""
+        self._drop_leftovers()
+        final = self.final
+        try:
+            self._check_final()
+            if final.exists() or final.is_symlink():  # run.overwrite: swap in the new directory, drop the old
+                trash = Path(tempfile.mkdtemp(prefix=f".{final.name}.old-", dir=final.parent))
+                final.rename(trash / final.name)
+                self.work.rename(final)
+                shutil.rmtree(trash, ignore_errors=True)
+            else:
+                self.work.rename(final)
+            (final / LOCK).unlink(missing_ok=True)
+        finally:
+            self._unlock()
+        return final
+
+    def fail(self) -> None:
+        """After an error: a fresh run's ``work`` is removed; a resumed run's is kept for another resume."""
+        if self.resume:
+            log.error("the run failed; its state is kept in %s (fix the cause, then resume=true)", self.work)
+            self._unlock()
+        else:
+            shutil.rmtree(self.work, ignore_errors=True)
+            self._unlock()
+
+    def release(self) -> None:
+        """After an interruption: keep ``work`` (for ``resume=true``) and drop the lock."""
+        self._unlock()
+
+    def _abandon_open(self) -> None:
+        if self._created_work:
+            shutil.rmtree(self.work, ignore_errors=True)
+        self._unlock()
+
+    def _unlock(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # closing the descriptor drops the flock
+            self._lock_fd = None
+
+
+def open_run(cfg) -> RunDirectory:
+    """:class:`RunDirectory` of ``cfg``, checked, locked and prepared (see the module docstring)."""
+    return RunDirectory(cfg).open()
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """``torch.load(path, weights_only=True)``: tensors, numbers, strings, lists and dicts only, never code.
+
+    Raises:
+        RunError: the file is not a plain-data checkpoint (a crafted pickle, a truncated or corrupt file).
+    """
+    import torch
+
+    path = Path(path)
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as e:  # noqa: BLE001 - any failure to unpickle plain data means: not a checkpoint of ours
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise RunError(
+            f"{path}: refused to load: not a plain-data torchrig checkpoint ({type(e).__name__}: {first}); "
+            "checkpoints are loaded with weights_only=True and never execute code"
+        ) from None
+    if not isinstance(state, dict):
+        raise RunError(f"{path}: not a torchrig checkpoint (expected a dict, got {type(state).__name__})")
+    return state
+
+
+class Checkpoints:
+    """``checkpoints/state.pt``: a plain dict, written atomically, one key per finished stage."""
+
+    def __init__(self, folder: Path) -> None:
+        self.path = Path(folder) / "state.pt"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.state: dict = load_checkpoint(self.path) if self.path.exists() else {}
+
+    def save(self, **items) -> None:
+        import torch
+
+        self.state.update(items)
+        tmp = self.path.with_suffix(".tmp")
+        torch.save(self.state, tmp)
+        tmp.replace(self.path)
