@@ -22,8 +22,6 @@ from torchrig.bench.report import (
 from torchrig.bench.runner import BenchOptions, job_key, plan_jobs, run_benchmark, run_jobs
 from torchrig.bench.timing import round_robin
 
-pytest.importorskip("py_dem_bones")
-
 # 10 vertices, 2 joints; few poses and iterations: the machinery, not the numbers, is under test
 SMALL = ["sampling.budget=40", "refine.iterations=20", "controller.alpha=0.01"]
 
@@ -34,6 +32,7 @@ def _finite(x) -> bool:
 
 @pytest.fixture(scope="module")
 def summary(tmp_path_factory) -> dict:
+    pytest.importorskip("py_dem_bones")  # the benchmark runs Dem Bones; the tests without this fixture do not
     work = tmp_path_factory.mktemp("bench")
     opts = BenchOptions(
         cases=["simpleskin_dqs"], sweep_cases=["simpleskin_dqs"], sweep_helpers=[0, 1], work=str(work),

@@ -133,7 +133,6 @@ def test_lbs_to_lbs_recovers_source_weights(start):
 
 
 def test_lbs_to_lbs_on_the_branched_demo():
-    demos = pytest.importorskip("torchrig.demos")
     src = demos.make_demo("branched", dtype=D)
     J = src.num_joints
     g = torch.Generator().manual_seed(0)

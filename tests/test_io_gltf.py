@@ -13,7 +13,7 @@ import pygltflib
 import pytest
 import torch
 
-from torchrig.deformers import DQSDeformer, LBSDeformer
+from torchrig.deformers import DeltaMushDeformer, DQSDeformer, LBSDeformer
 from torchrig.io import GltfError, load_gltf, read_gltf
 
 ASSETS = Path(__file__).parent / "assets"
@@ -438,8 +438,8 @@ def test_load_gltf_builds_deformers():
 
 
 def test_load_gltf_delta_mush():
-    pytest.importorskip("torchrig.deformers.delta_mush")
     d = load_gltf(RIGGED, "delta_mush", dtype=torch.float64, iterations=3, step=0.5)
+    assert isinstance(d, DeltaMushDeformer)
     ref = load_gltf(RIGGED, "lbs", dtype=torch.float64)
     assert d.source_info["kind"] == "delta_mush"
     torch.testing.assert_close(d.rest_vertices(), ref.rest_vertices(), atol=1e-5, rtol=0)

@@ -136,8 +136,8 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path):
     assert (partial / "checkpoints" / "state.pt").is_file()  # kept for resume
     assert not (tmp_path / "cut").exists()
     done = convert(_cfg(tmp_path, *fast, "resume=true", name="cut"))
-    a = torch.load(ref / "checkpoints" / "state.pt", weights_only=False)["fit"]
-    b = torch.load(done / "checkpoints" / "state.pt", weights_only=False)["fit"]
+    a = torch.load(ref / "checkpoints" / "state.pt", weights_only=True)["fit"]
+    b = torch.load(done / "checkpoints" / "state.pt", weights_only=True)["fit"]
     ma = json.loads((ref / "metrics.json").read_text())["sets"]
     mb = json.loads((done / "metrics.json").read_text())["sets"]
     assert ma["train"]["rmse"] == pytest.approx(mb["train"]["rmse"], rel=1e-5)
@@ -160,8 +160,9 @@ def test_evaluate_run_reproduces_metrics(finished_run: Path, tmp_path):
 
 def test_tensorboard_has_losses_histograms_and_the_error_mesh(finished_run: Path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.util.tensor_util import make_ndarray
 
-    acc = EventAccumulator(str(finished_run / "tb"), size_guidance={"tensors": 0, "histograms": 0})
+    acc = EventAccumulator(str(finished_run / "tb"), size_guidance={"tensors": 0, "histograms": 0, "scalars": 0})
     acc.Reload()
     scalars = set(acc.Tags()["scalars"])
     assert {"fit/loss", "fit/rmse", "fit/rmse_pct_bbox", "fit/helpers"} <= scalars, scalars
@@ -169,3 +170,29 @@ def test_tensorboard_has_losses_histograms_and_the_error_mesh(finished_run: Path
     assert any(t.startswith("fit/") and "lr" in t for t in scalars), "learning rates are logged"
     assert "weights/nonzero" in acc.Tags()["histograms"]
     assert any("error_mesh" in t for t in acc.Tags()["tensors"])  # add_mesh writes tensor summaries
+    # the values: one point per fit round, equal to the fit history in metrics.json
+    m = json.loads((finished_run / "metrics.json").read_text())
+    hist, diag, V = m["fit_history"], m["bbox_diagonal"], m["num_vertices"]
+
+    def series(tag):
+        return {e.step: e.value for e in acc.Scalars(tag)}
+
+    assert series("fit/rmse") == pytest.approx({h["round"]: h["rmse"] for h in hist}, rel=1e-6)
+    assert series("fit/loss") == pytest.approx({h["round"]: h["loss"] for h in hist}, rel=1e-6)
+    assert series("fit/helpers") == {h["round"]: h["helpers"] for h in hist} and hist[-1]["helpers"] == m["helpers"]
+    pct = series("fit/rmse_pct_bbox")
+    assert pct == pytest.approx({k: 100 * v / diag for k, v in series("fit/rmse").items()}, rel=1e-5)
+    for step, worst in series("fit/max_vertex_rmse_pct").items():  # the worst vertex is no better than the mean
+        assert worst >= pct[step] * (1 - 1e-6)
+    for stage, seconds in m["fit_seconds"].items():
+        assert acc.Scalars(f"time/{stage}_seconds")[-1].value == pytest.approx(seconds, rel=1e-6), stage
+    assert all(0 < e.value < 100 for e in acc.Scalars("refine/val_rmse_pct"))
+    # the last weight histogram: the non-zero weights of V vertices, each vertex's summing to 1
+    h = acc.Histograms("weights/nonzero")[-1]
+    assert h.step == hist[-1]["round"] and h.histogram_value.sum == pytest.approx(V, rel=1e-6)
+    assert V <= h.histogram_value.num <= V * m["influences"] and 0 < h.histogram_value.min <= h.histogram_value.max <= 1
+    # the error mesh: the rest mesh (V vertices, the source's faces), one RGB colour per vertex
+    mesh = {k: make_ndarray(acc.Tensors(f"error_mesh_{k}")[-1].tensor_proto)[0] for k in ("VERTEX", "FACE", "COLOR")}
+    assert mesh["VERTEX"].shape == (V, 3) and mesh["COLOR"].shape == (V, 3) and mesh["FACE"].shape[1] == 3
+    assert mesh["FACE"].min() == 0 and mesh["FACE"].max() == V - 1
+    assert mesh["COLOR"].min() >= 0 and mesh["COLOR"].max() <= 255 and len(set(mesh["COLOR"][:, 0])) > 1
