@@ -14,7 +14,8 @@ from torchrig.runtime import RuntimeRig
 
 ROOT = Path(__file__).resolve().parent.parent
 FAST = ["sampling.per_joint=8", "sampling.test_poses=16", "fit.max_helpers=1", "fit.max_rounds=6",
-        "fit.max_rounds_per_helper=3", "refine.iterations=20", "evaluate.image=false", "run.progress=false"]  # fmt: skip
+        "fit.max_rounds_per_helper=3", "refine.iterations=20", "evaluate.image=false",
+        "run.progress=false"]  # fmt: skip
 
 
 def _check_run(run: Path, kind: str, sets: set[str]) -> dict:
@@ -45,7 +46,7 @@ def test_baked_npz_source_through_the_pipeline(tmp_path):
 
 
 def test_delta_mush_gltf_source_through_the_pipeline(tmp_path):
-    cfg = load_config(ROOT / "configs" / "riggedsimple_deltamush.yaml",
-                      [*FAST, "sampling.budget=60", "source.delta_mush_iterations=4", f"run.dir={tmp_path / 'run'}"])  # fmt: skip
+    extra = ["sampling.budget=60", "source.delta_mush_iterations=4", f"run.dir={tmp_path / 'run'}"]
+    cfg = load_config(ROOT / "configs" / "riggedsimple_deltamush.yaml", [*FAST, *extra])
     m = _check_run(convert(cfg), "delta_mush", {"train", "test", "clip:animation_0"})
     assert m["source"]["deformer"] == "DeltaMushDeformer" and m["num_vertices"] == 160

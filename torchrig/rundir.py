@@ -263,9 +263,11 @@ class RunDirectory:
         self._lock_fd = fd
 
     def _prepare_fresh(self) -> None:
-        for p in self.work.iterdir():  # an earlier, abandoned .partial of this run (it carries the marker)
-            if p.name != LOCK:
-                _remove(p)
+        stale = [p for p in self.work.iterdir() if p.name != LOCK]  # an interrupted run's (it carries the marker)
+        if stale:
+            log.warning("discarding the interrupted run in %s (resume=true would have continued it)", self.work)
+        for p in stale:
+            _remove(p)
         from torchrig.config import dump_config
 
         (self.work / MARKER).write_text(json.dumps(_marker_data(self.cfg), indent=2) + "\n")
