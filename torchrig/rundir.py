@@ -369,7 +369,7 @@ def load_checkpoint(path: str | Path) -> dict:
 
     path = Path(path)
     try:
-        state = torch.load(path, weights_only=True, map_location="cpu")
+        state = torch.load(path, weights_only=True)
     except Exception as e:  # noqa: BLE001 - any failure to unpickle plain data means: not a checkpoint of ours
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise RunError(
