@@ -76,16 +76,33 @@ def _train(run_dir: Path, *extra: str) -> subprocess.CompletedProcess:
                           env=_env(), timeout=TIMEOUT)  # fmt: skip
 
 
+_STARTED: list[subprocess.Popen] = []
+
+
+@pytest.fixture(autouse=True)
+def _no_orphans():
+    """A failing test leaves no paused train.py behind."""
+    yield
+    while _STARTED:
+        p = _STARTED.pop()
+        if p.poll() is None:
+            p.kill()
+            p.wait(timeout=30)
+
+
 def _start_paused(run_dir: Path, where: str, flag: Path, *extra: str) -> subprocess.Popen:
     """Start train.py, wait until it pauses at ``where`` (returns the still-running process)."""
     env = dict(_env(), TORCHRIG_TEST_PAUSE_AT=where, TORCHRIG_TEST_PAUSE_FLAG=str(flag))
     flag.unlink(missing_ok=True)
-    proc = subprocess.Popen([sys.executable, "-c", DRIVER, *_train_args(run_dir, *extra)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    out = flag.with_name(f"{where}.log")
+    with open(out, "w") as f:  # a file, not a pipe: a chatty child never blocks on a full pipe
+        proc = subprocess.Popen([sys.executable, "-c", DRIVER, *_train_args(run_dir, *extra)], env=env, stdout=f,
+                                stderr=subprocess.STDOUT)  # fmt: skip
+    _STARTED.append(proc)
     t0 = time.monotonic()
     while not flag.exists():
         if proc.poll() is not None:
-            raise AssertionError(f"train.py ended (exit {proc.returncode}) before {where}:\n{proc.stdout.read()}")
+            raise AssertionError(f"train.py ended (exit {proc.returncode}) before {where}:\n{out.read_text()}")
         if time.monotonic() - t0 > TIMEOUT:
             proc.kill()
             raise AssertionError(f"train.py did not reach {where} in {TIMEOUT} s")
@@ -98,7 +115,6 @@ def _kill9(proc: subprocess.Popen) -> None:
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
-    proc.stdout.close()
 
 
 def _checkpoint_keys(partial: Path) -> set[str]:
@@ -127,8 +143,9 @@ def _assert_same(a: dict, b: dict) -> None:
 def test_kill_9_at_every_stage_then_resume_reaches_the_same_metrics(tmp_path):
     # the uninterrupted reference runs beside the chain
     ref_dir = tmp_path / "ref"
-    ref = subprocess.Popen([sys.executable, *_train_args(ref_dir)], env=_env(), stdout=subprocess.DEVNULL,
-                           stderr=subprocess.PIPE, text=True)  # fmt: skip
+    with open(tmp_path / "ref.log", "w") as f:
+        ref = subprocess.Popen([sys.executable, *_train_args(ref_dir)], env=_env(), stdout=f, stderr=subprocess.STDOUT)
+    _STARTED.append(ref)
     run, partial, flag = tmp_path / "cut", tmp_path / "cut.partial", tmp_path / "paused"
 
     _kill9(_start_paused(run, "sampling", flag))
@@ -158,6 +175,5 @@ def test_kill_9_at_every_stage_then_resume_reaches_the_same_metrics(tmp_path):
     assert not partial.exists() and (run / "export" / "rig.glb").is_file()
     assert not list(run.glob(".export.*")) and not list(run.glob("**/*.tmp")) and not (run / ".lock").exists()
 
-    assert ref.wait(timeout=TIMEOUT) == 0, ref.stderr.read()
-    ref.stderr.close()
+    assert ref.wait(timeout=TIMEOUT) == 0, (tmp_path / "ref.log").read_text()
     _assert_same(_results(run), _results(ref_dir))

@@ -162,6 +162,14 @@ def _os_reason(e: OSError) -> str:
     return e.strerror or type(e).__name__
 
 
+def _entries(folder: Path) -> set[str]:
+    """Names in ``folder``; a RunError when it cannot be listed."""
+    try:
+        return {p.name for p in folder.iterdir()}
+    except OSError as e:
+        raise RunError(f"run directory: cannot list {folder}: {_os_reason(e)}") from None
+
+
 class RunDirectory:
     """One run's directories: ``final`` (the finished run) and ``work`` (``<final>.partial``, locked while open).
 
@@ -220,7 +228,7 @@ class RunDirectory:
             raise RunError(f"run directory {final} exists and is not a directory; choose another run.dir")
         if not self.cfg.run.overwrite:
             raise RunError(f"run directory {final} exists; choose another run.name or set run.overwrite=true")
-        if not is_run_dir(final) and any(final.iterdir()):
+        if not is_run_dir(final) and _entries(final):
             raise RunError(
                 f"run.overwrite=true refused: {final} is not a torchrig run directory (no {MARKER} marker), so it "
                 "is not deleted; choose another run.dir, or move that folder away yourself"
@@ -234,8 +242,7 @@ class RunDirectory:
             return
         if not work.is_dir():
             raise RunError(f"{work} exists and is not a directory; move it away (it is not a torchrig run)")
-        entries = {p.name for p in work.iterdir()}
-        if not is_run_dir(work) and not entries <= {LOCK}:
+        if not is_run_dir(work) and not _entries(work) <= {LOCK}:
             raise RunError(
                 f"{work} exists and is not a torchrig run directory (no {MARKER} marker); it is left untouched: "
                 "move it away or choose another run.name / run.dir"
