@@ -5,7 +5,19 @@ from typing import Literal
 
 import pytest
 
-from torchrig.configtools import ConfigError, apply_overrides, from_dict, load_yaml, to_dict
+import torch
+
+from torchrig.configtools import (
+    ConfigError,
+    apply_overrides,
+    check_device,
+    check_fields,
+    from_dict,
+    is_int,
+    is_number,
+    load_yaml,
+    to_dict,
+)
 
 
 @dataclass
@@ -25,6 +37,9 @@ class Inner:
 class Outer:
     inner: Inner = field(default_factory=Inner)
     flag: bool = False
+
+    def validate(self):  # the root validates its sections (from_dict calls the root's validate only)
+        self.inner.validate()
 
 
 def test_defaults_and_round_trip():
@@ -90,3 +105,50 @@ def test_load_yaml_errors(tmp_path):
     lst.write_text("- 1\n- 2\n")
     with pytest.raises(ConfigError, match="mapping at the top level"):
         load_yaml(lst)
+
+
+def test_only_the_root_is_validated_by_from_dict():
+    calls = []
+
+    @dataclass
+    class Counted:
+        n: int = 0
+
+        def validate(self):
+            calls.append("counted")
+
+    @dataclass
+    class Root:
+        a: Counted = field(default_factory=Counted)
+
+        def validate(self):
+            calls.append("root")
+            self.a.validate()
+
+    from_dict(Root, {"a": {"n": 1}})
+    assert calls == ["root", "counted"]  # once each: the root decides
+
+
+def test_range_checks_name_key_expected_and_actual():
+    @dataclass
+    class S:
+        lr: float = 0.1
+
+    assert is_number(1) and is_number(0.5, 0, 1) and not is_number(True) and not is_number(float("nan"))
+    assert not is_number(float("inf")) and not is_number(0.0, 0, lo_open=True) and not is_number("1")
+    assert is_int(3, 0, 3) and not is_int(3.0) and not is_int(False) and not is_int(4, 0, 3)
+    check_fields("opt", S(), [("lr", True, "> 0")])
+    with pytest.raises(ConfigError, match=r"^opt\.lr must be > 0, got nan$"):
+        check_fields("opt", S(float("nan")), [("lr", False, "> 0")])
+
+
+def test_check_device(monkeypatch):
+    check_device("run.device", "cpu")
+    for bad in ("bogus", "mps", 3, ""):
+        with pytest.raises(ConfigError, match=r"run\.device must be 'cpu', 'cuda' or 'cuda:<index>'"):
+            check_device("run.device", bad)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    check_device("run.device", "cuda:0")
+    with pytest.raises(ConfigError, match=r"'cuda:3' but only 1 CUDA GPU"):
+        check_device("run.device", "cuda:3")

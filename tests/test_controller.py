@@ -166,7 +166,7 @@ def test_lasso_cv_deterministic_and_on_the_path():
 # ------------------------------------------------------------------------------------------ controller
 def test_controller_matches_sklearn_on_its_standardised_data(rig):
     sk, poses, trs, rest, _ = rig
-    c = LassoController(alpha=0.02, tol=1e-10).fit(poses, sk, *trs, *rest)
+    c = LassoController(alpha=0.02, tol=1e-10, fit_intercept=True).fit(poses, sk, *trs, *rest)
     Z, Y = c.transform(poses), c.transform_targets(*trs)
     assert Z.shape == (150, 36) and Y.shape == (150, 27)
     torch.testing.assert_close(Z.mean(0), torch.zeros(36, dtype=F64), atol=1e-12, rtol=0)

@@ -1,46 +1,91 @@
-"""The conversion's config schema (one YAML file, sections below) and its loader.
+"""The conversion's config: :class:`TrainConfig`, assembled from the components' own config dataclasses.
 
-Every field has a type and a default; ``load_config(path, ["fit.max_helpers=2", ...])`` reads the
-YAML, applies ``key=value`` overrides (values parsed as YAML), and rejects unknown keys and wrong
-types with an error naming the key. The resolved config is saved as ``config.yaml`` in the run
-directory and is enough to rerun.
+One YAML file, one section per stage. Each component owns its section's dataclass, its defaults and
+its ``validate(key)``; this module only assembles them and adds the sections that belong to no
+component (``run``, ``source``, ``sampling``, ``export``, ``evaluate``):
+
+- ``run``: :class:`RunConfig` (the pipeline), ``source``: :class:`SourceConfig`
+  (:func:`torchrig.stages.load_source`), ``sampling``: :class:`SamplingConfig` (:func:`torchrig.stages.sample`);
+- ``fit``: :class:`torchrig.fit.ssds_config.SSDSConfig` (the SSDS fitter);
+- ``controller``: :class:`torchrig.controller.ControllerConfig` (the LASSO controller);
+- ``refine``: :class:`torchrig.fit.refine.RefineConfig` (the refine stage);
+- ``export``: :class:`ExportConfig`, ``evaluate``: :class:`EvaluateConfig` (:mod:`torchrig.stages`).
+
+``load_config(path, ["fit.max_helpers=2", ...])`` reads the YAML, applies ``key=value`` overrides
+(values parsed as YAML), rejects unknown keys and wrong types, and validates the whole config
+(:meth:`TrainConfig.validate`: every section's ranges, and the checks across sections), each error a
+:class:`ConfigError` naming the key, the expected and the actual value. The resolved config is saved as
+``config.yaml`` in the run directory and is enough to rerun.
+
+Precision and device belong to the run (``run.dtype``, ``run.device``): they decide how the source is
+loaded and where every stage computes. ``fit.dtype`` / ``fit.device``, their names before, are still
+accepted in YAML files and overrides and are moved to ``run`` on loading (a disagreement with ``run`` is an
+error); ``config.yaml`` writes them under ``run`` only.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
 import yaml
 
-from torchrig.configtools import ConfigError, apply_overrides, from_dict, load_yaml, to_dict
-from torchrig.fit.ssds import SSDSConfig
+from torchrig.configtools import (
+    ConfigError,
+    apply_overrides,
+    check_device,
+    check_fields,
+    from_dict,
+    is_int,
+    is_number,
+    load_yaml,
+    to_dict,
+)
+from torchrig.controller import ControllerConfig
+from torchrig.fit.refine import RefineConfig
+from torchrig.fit.ssds_config import SSDSConfig
 
 __all__ = [
     "ConfigError",
     "RunConfig",
     "SourceConfig",
     "SamplingConfig",
+    "SSDSConfig",
     "ControllerConfig",
     "RefineConfig",
     "ExportConfig",
     "EvaluateConfig",
     "TrainConfig",
+    "MAX_BUDGET",
+    "MAX_TEST_POSES",
     "load_config",
     "dump_config",
 ]
+
+#: Largest ``sampling.budget`` accepted. Two-step selection grows about quadratically with the budget
+#: (cylinder demo, 2050 vertices, one thread: 300 poses 0.7 s, 1000 poses 2.7 s, 3000 poses 19 s), and the
+#: training set ``(Q, V, 3)`` is held in memory and in the checkpoint; the shipped configs use 60-400.
+MAX_BUDGET = 10_000
+#: Largest ``sampling.test_poses`` accepted (the held-out set ``(Q, V, 3)`` is kept in the checkpoint).
+MAX_TEST_POSES = 20_000
+_SEED = (0, 2**63 - 1)
+_LEGACY = {"fit.device": "run.device", "fit.dtype": "run.dtype"}  # old key -> its owner now
 
 
 @dataclass
 class RunConfig:
     """Where and how the run happens.
 
-    name: run name; output goes to ``runs/<name>/`` (default ``"run"``).
+    name: run name; output goes to ``runs/<name>/`` (default ``"run"``); one path component, not empty.
     dir: explicit output directory (overrides ``runs/<name>``), default None.
     overwrite: replace an existing run directory (default False: refuse).
-    seed: global seed of sampling (default 0). Precision and device are ``fit.dtype`` / ``fit.device``.
+    seed: global seed of sampling (default 0).
+    device: ``"cpu"`` (default), ``"cuda"`` or ``"cuda:<index>"``: where the source is loaded and every stage
+        computes (formerly ``fit.device``, still accepted).
+    dtype: ``"float32"`` (default) or ``"float64"``: precision of the source and the fit's stored state
+        (formerly ``fit.dtype``, still accepted).
     checkpoint_every: save a checkpoint every N fit rounds (default 1).
     progress: show progress bars (default True).
     """
@@ -49,8 +94,21 @@ class RunConfig:
     dir: str | None = None
     overwrite: bool = False
     seed: int = 0
+    device: str = "cpu"
+    dtype: Literal["float32", "float64"] = "float32"
     checkpoint_every: int = 1
     progress: bool = True
+
+    def validate(self, key: str = "run") -> None:
+        name_ok = isinstance(self.name, str) and self.name not in ("", ".", "..") and not set("/\\") & set(self.name)
+        check_fields(key, self, [
+            ("name", name_ok, "a non-empty name without '/' or '\\\\' (not '.' or '..')"),
+            ("dir", self.dir is None or (isinstance(self.dir, str) and self.dir.strip() != ""), "null or a path"),
+            ("seed", is_int(self.seed, *_SEED), "an integer in [0, 2^63)"),
+            ("dtype", self.dtype in ("float32", "float64"), "'float32' or 'float64'"),
+            ("checkpoint_every", is_int(self.checkpoint_every, 1), "an integer >= 1 (fit rounds between checkpoints)"),
+        ])  # fmt: skip
+        check_device(f"{key}.device", self.device)
 
 
 @dataclass
@@ -61,7 +119,7 @@ class SourceConfig:
     demo: demo name for ``kind=demo`` (see ``torchrig.demos.DEMOS``), default ``"cylinder"``.
     path: asset path for gltf/npz; relative paths are resolved against the config file's folder.
     deformer: how a glTF asset deforms: ``"lbs"``, ``"dqs"`` (default) or ``"delta_mush"``.
-    delta_mush_iterations, delta_mush_step: Delta Mush smoothing (defaults 10, 0.5).
+    delta_mush_iterations, delta_mush_step: Delta Mush smoothing (defaults 10, 0.5; in [0, 1000], (0, 1]).
     mesh: node name of the skinned mesh when a glTF has several (default None).
     units: units of the asset, reported in rig.json (default ``"asset units"``).
     """
@@ -75,9 +133,17 @@ class SourceConfig:
     mesh: str | None = None
     units: str = "asset units"
 
-    def validate(self) -> None:
+    def validate(self, key: str = "source") -> None:
         if self.kind in ("gltf", "npz") and not self.path:
-            raise ValueError(f"source.path is required for source.kind={self.kind!r}")
+            raise ConfigError(f"{key}.path is required for {key}.kind={self.kind!r}, got {self.path!r}")
+        if self.kind == "demo":
+            from torchrig.demos import DEMOS
+
+            check_fields(key, self, [("demo", self.demo in DEMOS, f"one of {sorted(DEMOS)}")])
+        check_fields(key, self, [
+            ("delta_mush_iterations", is_int(self.delta_mush_iterations, 0, 1000), "an integer in [0, 1000]"),
+            ("delta_mush_step", is_number(self.delta_mush_step, 0, 1, lo_open=True), "in (0, 1]"),
+        ])  # fmt: skip
 
 
 @dataclass
@@ -85,11 +151,11 @@ class SamplingConfig:
     """Training and held-out poses.
 
     method: ``"two_step"`` (per-joint grid + selection, default) or ``"random"`` (baseline).
-    budget: number of training poses (default 300).
-    per_joint: per-joint grid samples in step 1 (default 24).
-    test_poses: random held-out poses inside the limits (default 200).
+    budget: number of training poses (default 300; at most :data:`MAX_BUDGET`).
+    per_joint: per-joint grid samples in step 1 (default 24; at most 1000).
+    test_poses: random held-out poses inside the limits (default 200; at most :data:`MAX_TEST_POSES`).
     test_seed: seed of the held-out poses; must differ from ``run.seed`` (default 1234).
-    baked_test_fraction: for baked sources, share of stored poses held out (default 0.2).
+    baked_test_fraction: for baked sources, share of stored poses held out (default 0.2, in (0, 1)).
     """
 
     method: Literal["two_step", "random"] = "two_step"
@@ -99,67 +165,27 @@ class SamplingConfig:
     test_seed: int = 1234
     baked_test_fraction: float = 0.2
 
-    def validate(self) -> None:
-        if self.budget < 1:
-            raise ValueError(f"sampling.budget must be >= 1, got {self.budget}")
-        if not 0.0 < self.baked_test_fraction < 1.0:
-            raise ValueError(f"sampling.baked_test_fraction must be in (0, 1), got {self.baked_test_fraction}")
-
-
-@dataclass
-class ControllerConfig:
-    """The LASSO controller (see :class:`torchrig.controller.LassoController`).
-
-    alpha: L1 strength on standardised data, or ``"cv"`` for K-fold cross-validation (default).
-    degree: polynomial degree of the pose features (default 2, as in the paper).
-    interactions: ``"joint"`` (products within a joint, default), ``"parent"`` (also joint x parent) or ``"all"``.
-    fit_intercept: center features and targets (scikit-learn's default) instead of anchoring the fit at
-        rest. Default False: anchored, the rest pose gives exactly the rest mesh (refine keeps it so), and
-        real animation clips, which stay near rest, fit far better (RiggedSimple's clip: 0.17% -> 0.03%
-        RMSE of the bbox diagonal) for a small cost on extreme random poses.
-    max_iter, tol: solver limits (defaults 5000, 1e-6).
-    """
-
-    alpha: float | str = "cv"
-    degree: int = 2
-    interactions: Literal["joint", "parent", "all"] = "joint"
-    fit_intercept: bool = False
-    max_iter: int = 5000
-    tol: float = 1e-6
-
-    def validate(self) -> None:
-        if isinstance(self.alpha, str) and self.alpha != "cv":
-            raise ValueError(f"controller.alpha must be a number or 'cv', got {self.alpha!r}")
-        if isinstance(self.alpha, float) and self.alpha < 0:
-            raise ValueError(f"controller.alpha must be >= 0, got {self.alpha}")
-        if self.degree < 1:
-            raise ValueError(f"controller.degree must be >= 1, got {self.degree}")
-
-
-@dataclass
-class RefineConfig:
-    """End-to-end refinement of weights and controller through the controller.
-
-    enabled: run it (default True).
-    iterations: optimiser steps (default 500).
-    lr: Adam learning rate (default 1e-2).
-    batch_poses: training poses per step, a seeded random minibatch (default 64; 0 = all poses).
-    num_threads: torch CPU threads while refining (default 1, faster on small shared machines; 0 = torch's).
-    """
-
-    enabled: bool = True
-    iterations: int = 500
-    lr: float = 1e-2
-    batch_poses: int = 64
-    num_threads: int = 1
+    def validate(self, key: str = "sampling") -> None:
+        check_fields(key, self, [
+            ("budget", is_int(self.budget, 1, MAX_BUDGET),
+             f"an integer in [1, {MAX_BUDGET}] (torchrig.config.MAX_BUDGET: selection time grows ~quadratically)"),
+            ("per_joint", is_int(self.per_joint, 1, 1000), "an integer in [1, 1000]"),
+            ("test_poses", is_int(self.test_poses, 1, MAX_TEST_POSES), f"an integer in [1, {MAX_TEST_POSES}]"),
+            ("test_seed", is_int(self.test_seed, *_SEED), "an integer in [0, 2^63)"),
+            ("baked_test_fraction", is_number(self.baked_test_fraction, 0, 1, lo_open=True)
+             and self.baked_test_fraction < 1, "in (0, 1)"),
+        ])  # fmt: skip
 
 
 @dataclass
 class ExportConfig:
-    """Export: bake_animations writes the source's clips into rig.glb (default True); fps (default 30)."""
+    """Export: bake_animations writes the source's clips into rig.glb (default True); fps (default 30, > 0)."""
 
     bake_animations: bool = True
     fps: float = 30.0
+
+    def validate(self, key: str = "export") -> None:
+        check_fields(key, self, [("fps", is_number(self.fps, 0, 10_000, lo_open=True), "a number in (0, 10000]")])
 
 
 @dataclass
@@ -168,6 +194,9 @@ class EvaluateConfig:
 
     baseline: bool = True
     image: bool = True
+
+    def validate(self, key: str = "evaluate") -> None:
+        pass  # two booleans, typed on loading
 
 
 @dataclass
@@ -184,16 +213,74 @@ class TrainConfig:
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
     resume: bool = False
 
+    def validate(self) -> None:
+        """Check every section (its ``validate(key)``) and the rules across sections; raise :class:`ConfigError`.
+
+        Called by :func:`load_config` and by :func:`torchrig.pipeline.convert` before any work starts.
+        """
+        for name in ("run", "source", "sampling", "fit", "controller", "refine", "export", "evaluate"):
+            getattr(self, name).validate(name)
+        default = SSDSConfig()
+        for k in ("device", "dtype"):  # fit.device / fit.dtype are owned by run now (module docstring)
+            v, run_v = getattr(self.fit, k), getattr(self.run, k)
+            if v != getattr(default, k) and v != run_v:
+                raise ConfigError(f"fit.{k} is {v!r} but run.{k} is {run_v!r}: set run.{k} (fit.{k} is its old name)")
+        if self.sampling.test_seed == self.run.seed:
+            raise ConfigError(
+                f"sampling.test_seed must differ from run.seed ({self.run.seed}) so the test poses are held out, "
+                f"got {self.sampling.test_seed}"
+            )
+        if not isinstance(self.resume, bool):
+            raise ConfigError(f"resume must be true or false, got {self.resume!r}")
+
+    def fit_config(self) -> SSDSConfig:
+        """The ``fit`` section with the run's device and precision filled in: what the fit stage uses."""
+        return replace(self.fit, device=self.run.device, dtype=self.run.dtype)
+
+
+def _move_legacy_keys(data: dict, where: str) -> dict[str, str]:
+    """Move ``fit.device`` / ``fit.dtype`` to ``run`` in the raw mapping; returns ``{new key: old key}`` moved."""
+    moved: dict[str, str] = {}
+    fit = data.get("fit")
+    if not isinstance(fit, dict) or not any(old.split(".")[1] in fit for old in _LEGACY):
+        return moved
+    fit = data["fit"] = dict(fit)
+    run = data.get("run", {})
+    if not isinstance(run, dict):
+        return moved  # from_dict reports the bad 'run' section
+    run = data["run"] = dict(run)
+    for old, new in _LEGACY.items():
+        k = old.split(".")[1]
+        if k in fit:
+            v = fit.pop(k)
+            if k in run and run[k] != v:
+                raise ConfigError(f"{where}: {old}={v!r} (the old name of {new}) disagrees with {new}={run[k]!r}")
+            run[k] = v
+            moved[new] = old
+    return moved
+
 
 def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> TrainConfig:
-    """Read a config file (or the defaults when ``path`` is None) and apply overrides.
+    """Read a config file (or the defaults when ``path`` is None), apply overrides, validate the result.
 
-    Relative ``source.path`` values are made absolute against the config file's folder.
+    Relative ``source.path`` values are made absolute against the config file's folder. ``fit.device`` /
+    ``fit.dtype`` are read as ``run.device`` / ``run.dtype`` (module docstring).
+
+    Raises:
+        ConfigError: an unknown key, a wrong type, or a value out of range; the message names the file
+            (or ``defaults``), the key, the expected and the actual value.
     """
     where = str(path) if path is not None else "defaults"
     data = load_yaml(path) if path is not None else {}
     data = apply_overrides(data, overrides, TrainConfig)
-    cfg: TrainConfig = from_dict(TrainConfig, data, where=where)
+    moved = _move_legacy_keys(data, where)
+    try:
+        cfg: TrainConfig = from_dict(TrainConfig, data, where=where)  # validates (TrainConfig.validate)
+    except ConfigError as e:
+        notes = [f"{old} is the old name of {new}" for new, old in moved.items() if new in str(e)]
+        if notes:
+            raise ConfigError(f"{e} ({'; '.join(notes)})") from None
+        raise
     if cfg.source.path and path is not None and not Path(cfg.source.path).is_absolute():
         cfg.source.path = str((Path(path).resolve().parent / cfg.source.path).resolve())
     return cfg
@@ -201,4 +288,7 @@ def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> Train
 
 def dump_config(cfg: TrainConfig) -> str:
     """The resolved config as YAML (``load_config`` of it gives the same config)."""
-    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+    data = to_dict(cfg)
+    for old in _LEGACY:  # owned by run (module docstring)
+        data["fit"].pop(old.split(".")[1], None)
+    return yaml.safe_dump(data, sort_keys=False)

@@ -1,14 +1,19 @@
-"""Typed configuration machinery: nested dataclasses from YAML, and ``key=value`` overrides.
+"""Typed configuration machinery: nested dataclasses from YAML, ``key=value`` overrides, range checks.
 
 Unknown keys and wrongly typed values are errors that name the key, the file, the expected type
-and the value found. The schema itself (what the train script reads) lives in :mod:`torchrig.config`.
+and the value found. Each component's config dataclass (``fit`` in :mod:`torchrig.fit.ssds_config`,
+``controller`` in :mod:`torchrig.controller`, ``refine`` in :mod:`torchrig.fit.refine`, the rest in
+:mod:`torchrig.config`) has a ``validate(key)`` that checks its ranges with :func:`check_fields` /
+:func:`check_device` and names each field as ``<key>.<field>``. This module imports no torch at import time.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
@@ -16,11 +21,64 @@ import yaml
 
 from torchrig.errors import TorchrigError
 
-__all__ = ["ConfigError", "from_dict", "to_dict", "apply_overrides", "load_yaml"]
+__all__ = [
+    "ConfigError",
+    "from_dict",
+    "to_dict",
+    "apply_overrides",
+    "load_yaml",
+    "check_fields",
+    "check_device",
+    "is_number",
+    "is_int",
+]
 
 
 class ConfigError(TorchrigError, ValueError):
     """A config file or override is invalid; the message names the key and the problem."""
+
+
+def is_number(x: Any, lo: float = -math.inf, hi: float = math.inf, lo_open: bool = False) -> bool:
+    """``x`` is a finite real number (not a bool) in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``)."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+        return False
+    return (x > lo if lo_open else x >= lo) and x <= hi
+
+
+def is_int(x: Any, lo: float = -math.inf, hi: float = math.inf) -> bool:
+    """``x`` is an integer (not a bool) in ``[lo, hi]``."""
+    return isinstance(x, int) and not isinstance(x, bool) and lo <= x <= hi
+
+
+def check_fields(key: str, obj: Any, checks: Iterable[tuple[str, bool, str]]) -> None:
+    """Raise :class:`ConfigError` ``"<key>.<field> must be <expected>, got <value>"`` for the first failed check.
+
+    Args:
+        key: the section's name in the config (e.g. ``"refine"``), or the class name when used standalone.
+        obj: the config dataclass (the value is read from it for the message).
+        checks: ``(field, ok, expected)`` triples, e.g. ``("lr", is_number(self.lr, 0, lo_open=True), "> 0")``.
+    """
+    for name, ok, expected in checks:
+        if not ok:
+            raise ConfigError(f"{key}.{name} must be {expected}, got {getattr(obj, name)!r}")
+
+
+def check_device(key: str, value: Any) -> None:
+    """``value`` names a usable torch device: ``"cpu"``, or ``"cuda"`` / ``"cuda:<index>"`` with that GPU present."""
+    import torch  # here, not at module top: reading a config must not need torch
+
+    want = "'cpu', 'cuda' or 'cuda:<index>'"
+    try:
+        dev = torch.device(value) if isinstance(value, str) else None
+    except (RuntimeError, ValueError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"{key} must be {want}, got {value!r}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"{key} is {value!r} but no CUDA GPU is available (torch.cuda.is_available() is False)")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ConfigError(f"{key} is {value!r} but only {torch.cuda.device_count()} CUDA GPU(s) are visible")
 
 
 def _type_name(tp: Any) -> str:
@@ -89,7 +147,11 @@ def _coerce(tp: Any, value: Any, key: str, where: str) -> Any:
 
 
 def from_dict(cls: type, data: dict, where: str = "config", prefix: str = "") -> Any:
-    """Build dataclass ``cls`` from a mapping, rejecting unknown keys and wrong types."""
+    """Build dataclass ``cls`` from a mapping, rejecting unknown keys and wrong types.
+
+    The root object's ``validate()`` (if any) is called once at the end; it is responsible for its
+    sections (``TrainConfig.validate`` calls every section's), so nothing is validated twice.
+    """
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: '{prefix or '<root>'}' expects a mapping, got {data!r}")
     hints = get_type_hints(cls)
@@ -105,11 +167,11 @@ def from_dict(cls: type, data: dict, where: str = "config", prefix: str = "") ->
     except TypeError as e:  # a required field is missing
         raise ConfigError(f"{where}: section '{prefix or '<root>'}': {e}") from None
     validate = getattr(obj, "validate", None)
-    if callable(validate):
+    if not prefix and callable(validate):
         try:
             validate()
         except ValueError as e:
-            raise ConfigError(f"{where}: {prefix + ': ' if prefix else ''}{e}") from None
+            raise ConfigError(f"{where}: {e}") from None
     return obj
 
 

@@ -21,6 +21,10 @@ ONNX input, is local rotations).
 :class:`ControllerModule` is the runtime form (buffers only; ``set_trainable`` turns ``coef`` and
 ``intercept`` into parameters for the end-to-end refine stage, with the L1 sparsity pattern kept
 by the mask) and exports to ONNX (:mod:`torchrig.export.onnx`).
+
+:class:`ControllerConfig` (the ``controller`` section of a run's config) holds every setting of
+:class:`LassoController` and its defaults, the only ones: ``LassoController(cfg)`` or
+``LassoController(alpha=0.1, ...)`` (keywords override the defaults' fields).
 """
 
 from __future__ import annotations
@@ -29,10 +33,13 @@ import copy
 import math
 import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass, fields, replace
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
 
+from torchrig.configtools import check_fields, is_int, is_number
 from torchrig.features import (
     INTERACTIONS,
     TARGETS_PER_HELPER,
@@ -48,7 +55,7 @@ from torchrig.features import (
 from torchrig.lasso import lasso, lasso_cv
 from torchrig.skeleton import Skeleton
 
-__all__ = ["ControllerModule", "LassoController"]
+__all__ = ["ControllerConfig", "ControllerModule", "LassoController"]
 
 _CONST_STD = 1e-10  # a column with std <= this (relative to 1 + its max |value|) is constant: std set to 1
 
@@ -209,22 +216,69 @@ def _std(x: Tensor) -> Tensor:
     return torch.where(const, torch.ones_like(std), std)
 
 
+@dataclass
+class ControllerConfig:
+    """Settings of the LASSO controller (the ``controller`` section of a run's config); every field has a default.
+
+    alpha: L1 penalty in standardised units (one for all targets), or ``"cv"`` (default): K-fold
+        cross-validation over a log-spaced path with warm starts (:func:`torchrig.lasso.lasso_cv`).
+    degree: polynomial degree of the pose features (default 2, as in the paper; at most 4).
+    interactions: ``"joint"`` (products within a joint, default), ``"parent"`` (also joint x parent),
+        ``"all"``, or ``"none"`` (no products) (:mod:`torchrig.features`).
+    fit_intercept: center features and targets (scikit-learn's default) instead of anchoring the fit at
+        rest. Default False: anchored, the rest pose gives exactly the rest mesh (refine keeps it so), and
+        real animation clips, which stay near rest, fit far better (RiggedSimple's clip: 0.17% -> 0.03%
+        RMSE of the bbox diagonal) for a small cost on extreme random poses.
+    max_iter, tol: coordinate-descent sweeps and duality-gap tolerance, relative (defaults 5000, 1e-6).
+    n_alphas, alpha_min_ratio: the CV path, ``alpha_max`` down to ``alpha_min_ratio * alpha_max``
+        (defaults 30, 1e-3).
+    cv_folds, cv_seed: K (default 5) and the seed of the (deterministic) fold permutation (default 0).
+    cv_rule: ``"1se"`` (default): the largest alpha within one standard error of the least CV error;
+        ``"min"``: the least CV error.
+    cv_per_target: choose an alpha per target (default) rather than one for all; ``alpha_`` is then a
+        ``(T,)`` tensor.
+    cv_patience: stop the path after this many alphas without a new CV minimum (default 5; None: never).
+    """
+
+    alpha: float | str = "cv"
+    degree: int = 2
+    interactions: Literal["none", "joint", "parent", "all"] = "joint"
+    fit_intercept: bool = False
+    max_iter: int = 5000
+    tol: float = 1e-6
+    n_alphas: int = 30
+    alpha_min_ratio: float = 1e-3
+    cv_folds: int = 5
+    cv_rule: Literal["1se", "min"] = "1se"
+    cv_per_target: bool = True
+    cv_patience: int | None = 5
+    cv_seed: int = 0
+
+    def validate(self, key: str = "ControllerConfig") -> None:
+        """Raise :class:`~torchrig.configtools.ConfigError` naming ``<key>.<field>``, expected and actual value."""
+        check_fields(key, self, [
+            ("alpha", self.alpha == "cv" or is_number(self.alpha, 0), "a finite number >= 0 or 'cv'"),
+            ("degree", is_int(self.degree, 1, 4), "an integer in [1, 4]"),
+            ("interactions", self.interactions in INTERACTIONS, f"one of {INTERACTIONS}"),
+            ("max_iter", is_int(self.max_iter, 1, 10_000_000), "an integer in [1, 1e7]"),
+            ("tol", is_number(self.tol, 0, lo_open=True), "a finite number > 0"),
+            ("n_alphas", is_int(self.n_alphas, 1, 1000), "an integer in [1, 1000]"),
+            ("alpha_min_ratio", is_number(self.alpha_min_ratio, 0, 1, lo_open=True) and self.alpha_min_ratio < 1,
+             "in (0, 1)"),
+            ("cv_folds", is_int(self.cv_folds, 2, 100), "an integer in [2, 100]"),
+            ("cv_rule", self.cv_rule in ("1se", "min"), "'1se' or 'min'"),
+            ("cv_patience", self.cv_patience is None or is_int(self.cv_patience, 1), "null or an integer >= 1"),
+            ("cv_seed", is_int(self.cv_seed, 0, 2**63 - 1), "an integer in [0, 2^63)"),
+        ])  # fmt: skip
+
+
 class LassoController:
     """LASSO controller with a scikit-learn-style API (see the module docstring for the model).
 
     Args:
-        alpha: L1 penalty in standardised units (one for all targets), or ``"cv"`` (default): K-fold
-            cross-validation over a log-spaced path with warm starts (:func:`torchrig.lasso.lasso_cv`).
-        degree, interactions: pose features (:mod:`torchrig.features`).
-        fit_intercept: center features and targets (sklearn's default) or anchor the fit at rest.
-        max_iter, tol: coordinate-descent sweeps and duality-gap tolerance (relative).
-        n_alphas, alpha_min_ratio: the CV path, ``alpha_max`` down to ``alpha_min_ratio * alpha_max``.
-        cv_folds, cv_seed: K and the seed of the (deterministic) fold permutation.
-        cv_rule: ``"1se"`` (default): the largest alpha within one standard error of the least CV
-            error; ``"min"``: the least CV error.
-        cv_per_target: choose an alpha per target (default) rather than one for all; ``alpha_`` is
-            then a ``(T,)`` tensor.
-        cv_patience: stop the path after this many alphas without a new CV minimum (None: never).
+        config: a :class:`ControllerConfig` (its fields are the settings; default ``ControllerConfig()``).
+        **overrides: fields of the config to replace, e.g. ``LassoController(alpha=0.1, degree=1)``.
+            The settings are also attributes: ``self.alpha``, ``self.degree``, ...
 
     Why the CV defaults: on synthetic rigs (J=20, H=20, each helper driven by one joint, 300-500
     poses, noisy targets), one shared alpha at the least CV error kept 16-18 of the 20 joints as
@@ -240,35 +294,19 @@ class LassoController:
     Tensors are float64.
     """
 
-    def __init__(
-        self,
-        alpha: float | str = "cv",
-        degree: int = 2,
-        interactions: str = "joint",
-        fit_intercept: bool = True,
-        max_iter: int = 1000,
-        tol: float = 1e-6,
-        n_alphas: int = 30,
-        alpha_min_ratio: float = 1e-3,
-        cv_folds: int = 5,
-        cv_rule: str = "1se",
-        cv_per_target: bool = True,
-        cv_patience: int | None = 5,
-        cv_seed: int = 0,
-    ) -> None:
-        if not (alpha == "cv" or (isinstance(alpha, (int, float)) and math.isfinite(alpha) and alpha >= 0)):
-            raise ValueError(f'LassoController.alpha: expected a number >= 0 or "cv", got {alpha!r}')
-        if not isinstance(degree, int) or degree < 1:
-            raise ValueError(f"LassoController.degree: expected an integer >= 1, got {degree!r}")
-        if interactions not in INTERACTIONS:
-            raise ValueError(f"LassoController.interactions: expected one of {INTERACTIONS}, got {interactions!r}")
-        if cv_rule not in ("min", "1se"):
-            raise ValueError(f'LassoController.cv_rule: expected "min" or "1se", got {cv_rule!r}')
-        self.alpha, self.degree, self.interactions = alpha, degree, interactions
-        self.fit_intercept, self.max_iter, self.tol = fit_intercept, max_iter, tol
-        self.n_alphas, self.alpha_min_ratio = n_alphas, alpha_min_ratio
-        self.cv_folds, self.cv_rule, self.cv_seed = cv_folds, cv_rule, cv_seed
-        self.cv_per_target, self.cv_patience = bool(cv_per_target), cv_patience
+    def __init__(self, config: ControllerConfig | None = None, **overrides) -> None:
+        cfg = ControllerConfig() if config is None else config
+        unknown = sorted(set(overrides) - {f.name for f in fields(ControllerConfig)})
+        if unknown:
+            raise TypeError(f"LassoController: unknown settings {unknown}; valid: {[f.name for f in fields(cfg)]}")
+        cfg = replace(cfg, **overrides)
+        cfg.validate("LassoController")
+        self.config = cfg
+        self.alpha, self.degree, self.interactions = cfg.alpha, cfg.degree, cfg.interactions
+        self.fit_intercept, self.max_iter, self.tol = cfg.fit_intercept, cfg.max_iter, cfg.tol
+        self.n_alphas, self.alpha_min_ratio = cfg.n_alphas, cfg.alpha_min_ratio
+        self.cv_folds, self.cv_rule, self.cv_seed = cfg.cv_folds, cfg.cv_rule, cfg.cv_seed
+        self.cv_per_target, self.cv_patience = bool(cfg.cv_per_target), cfg.cv_patience
         self._module: ControllerModule | None = None
 
     # ----------------------------------------------------------------------------------------- fit

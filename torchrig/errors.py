@@ -7,8 +7,12 @@ this class only, so a real bug still shows its traceback. This module imports no
 
 from __future__ import annotations
 
-__all__ = ["TorchrigError"]
+__all__ = ["TorchrigError", "RunError"]
 
 
 class TorchrigError(Exception):
     """Base of every error torchrig raises on purpose; the message names the file or key, expected and actual."""
+
+
+class RunError(TorchrigError, RuntimeError):
+    """The run cannot start or cannot go on; the message says why and what to do (``torchrig.pipeline.RunError``)."""

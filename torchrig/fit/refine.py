@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import copy
 import logging
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
 
+from torchrig.configtools import check_fields, is_int, is_number
 from torchrig.controller import ControllerModule
 from torchrig.fit.steps import cpu_threads
 from torchrig.helper_bones import helper_globals, helper_local_transforms
@@ -28,9 +29,36 @@ from torchrig.rig import ConvertedRig
 from torchrig.rotations import transform_points
 from torchrig.skinning import skinning_transforms
 
-__all__ = ["refine"]
+__all__ = ["RefineConfig", "refine"]
 
 log = logging.getLogger("torchrig")
+
+
+@dataclass
+class RefineConfig:
+    """Settings of :func:`refine` (the ``refine`` section of a run's config); every field has a default.
+
+    enabled: run it in the pipeline (default True; :func:`refine` itself ignores it).
+    iterations: optimiser steps (default 500; 0 returns the input).
+    lr: Adam learning rate (default 1e-2).
+    batch_poses: training poses per step, a seeded random minibatch (default 64; 0 = all poses).
+    num_threads: torch CPU threads while refining (default 1, faster on small shared machines; 0 = torch's).
+    """
+
+    enabled: bool = True
+    iterations: int = 500
+    lr: float = 1e-2
+    batch_poses: int = 64
+    num_threads: int = 1
+
+    def validate(self, key: str = "RefineConfig") -> None:
+        """Raise :class:`~torchrig.configtools.ConfigError` naming ``<key>.<field>``, expected and actual value."""
+        check_fields(key, self, [
+            ("iterations", is_int(self.iterations, 0, 10_000_000), "an integer in [0, 1e7]"),
+            ("lr", is_number(self.lr, 0, lo_open=True), "a finite number > 0"),
+            ("batch_poses", is_int(self.batch_poses, 0), "an integer >= 0 (0: all poses)"),
+            ("num_threads", is_int(self.num_threads, 0, 4096), "an integer in [0, 4096] (0: torch's setting)"),
+        ])  # fmt: skip
 
 
 class _Skinner:
@@ -109,7 +137,7 @@ def refine(
         rig: the fitted rig (weights over J + H bones).
         module: its controller (buffers; copied, not modified).
         poses: ``(Q, J, 4)`` training poses; targets: ``(Q, V, 3)`` source vertices.
-        cfg: :class:`torchrig.config.RefineConfig` (``iterations``, ``lr``).
+        cfg: a :class:`RefineConfig` (``iterations``, ``lr``, ``batch_poses``, ``num_threads``; validated here).
         tb: optional SummaryWriter (``refine/train_rmse_pct``, ``refine/val_rmse_pct``: RMSE over the
             helper-influenced vertices, the only ones refine changes).
         validation_every: every n-th training pose is held out for selecting the best iterate.
@@ -119,7 +147,8 @@ def refine(
     """
     if poses.shape[0] != targets.shape[0]:
         raise ValueError(f"refine: {poses.shape[0]} poses but {targets.shape[0]} target meshes")
-    with cpu_threads(getattr(cfg, "num_threads", 1), rig.bind_vertices.device):
+    cfg.validate()
+    with cpu_threads(cfg.num_threads, rig.bind_vertices.device):
         return _refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every)
 
 
@@ -163,7 +192,7 @@ def _refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, validation
     start_val = best_val
     best = snapshot()
     gen = torch.Generator().manual_seed(0)
-    Qt, bs = train_y.shape[0], getattr(cfg, "batch_poses", 0)
+    Qt, bs = train_y.shape[0], cfg.batch_poses
     for it in range(1, cfg.iterations + 1):
         opt.zero_grad()
         if 0 < bs < Qt:  # a seeded random minibatch of training poses per step

@@ -24,7 +24,6 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer
-from torchrig.fit.config import SSDSConfig
 from torchrig.fit.data import FitData, initial_weights, prepare_data
 from torchrig.fit.insertion import grow_region, helper_initialisation, region_parent
 from torchrig.fit.quadratic import (
@@ -35,6 +34,7 @@ from torchrig.fit.quadratic import (
     vertex_error,
     vertex_quadratic,
 )
+from torchrig.fit.ssds_config import SSDSConfig
 from torchrig.fit.steps import (
     FitDivergedError,
     cpu_threads,

@@ -1,9 +1,14 @@
-"""Settings of the SSDS fit: :class:`SSDSConfig` (the ``fit`` section of a run's config)."""
+"""Settings of the SSDS fit: :class:`SSDSConfig` (the ``fit`` section of a run's config).
+
+Kept apart from :mod:`torchrig.fit.ssds` (the fitter) only for size; the fitter owns it and validates it.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Literal
+
+from torchrig.configtools import check_device, check_fields, is_int, is_number
 
 __all__ = ["SSDSConfig"]
 
@@ -45,8 +50,10 @@ class SSDSConfig:
         ``lambda Q d^2 sum_edges ||w_a - w_b||^2`` (default 0.0: off).
     smoothness_sweeps: proximal-Jacobi sweeps of the QP weights step when smoothness > 0 (default 8).
     dtype: ``"float32"`` (default) or ``"float64"`` for the stored state (the quadratic forms are
-        always accumulated in float64).
-    device: ``"cpu"`` (default) or ``"cuda"``; every tensor of the fit lives there.
+        always accumulated in float64). In a run's config this is ``run.dtype`` (``fit.dtype`` is
+        accepted as its old name): :meth:`torchrig.config.TrainConfig.fit_config` fills it in.
+    device: ``"cpu"`` (default), ``"cuda"`` or ``"cuda:<index>"``; every tensor of the fit lives there.
+        In a run's config this is ``run.device`` (``fit.device`` is accepted as its old name).
     num_threads: torch intra-op CPU threads during :meth:`SSDSFitter.fit` (default 1: the fit's
         tensors are small, and on a shared machine more threads often run several times slower;
         0 leaves torch's setting). Restored when the fit returns.
@@ -81,36 +88,36 @@ class SSDSConfig:
     num_threads: int = 1
     seed: int = 0
 
-    def validate(self) -> None:
-        """Raise ValueError naming the first invalid field."""
-        checks = [
-            ("max_helpers", self.max_helpers >= 0, ">= 0"),
-            ("max_influences", self.max_influences >= 1, ">= 1"),
-            ("candidates", self.candidates == 0 or self.candidates >= self.max_influences, "0 or >= max_influences"),
-            ("weights_iterations", self.weights_iterations >= 1, ">= 1"),
-            ("helper_iterations", self.helper_iterations >= 1, ">= 1"),
-            ("tol", self.tol >= 0, ">= 0"),
-            ("patience", self.patience >= 1, ">= 1"),
-            ("max_rounds", self.max_rounds >= 1, ">= 1"),
-            ("max_rounds_per_helper", self.max_rounds_per_helper >= 1, ">= 1"),
-            ("target_rmse", self.target_rmse >= 0, ">= 0"),
-            ("region_vertices", self.region_vertices >= 1, ">= 1"),
-            ("region_error_ratio", 0 <= self.region_error_ratio <= 1, "in [0, 1]"),
-            ("region_max_fraction", 0 < self.region_max_fraction <= 1, "in (0, 1]"),
-            ("helper_reach", self.helper_reach > 0, "> 0"),
-            ("helper_init_weight", 0 < self.helper_init_weight < 1, "in (0, 1)"),
-            ("smoothness", self.smoothness >= 0, ">= 0"),
-            ("smoothness_sweeps", self.smoothness_sweeps >= 1, ">= 1"),
+    def validate(self, key: str = "SSDSConfig") -> None:
+        """Raise :class:`~torchrig.configtools.ConfigError` naming ``<key>.<field>``, expected and actual value."""
+        n, i = is_number, is_int
+        check_fields(key, self, [
+            ("max_helpers", i(self.max_helpers, 0, 1024), "an integer in [0, 1024]"),
+            ("max_influences", i(self.max_influences, 1, 64), "an integer in [1, 64]"),
+            ("candidates", self.candidates == 0 or i(self.candidates, self.max_influences, 1024),
+             "0 or an integer in [max_influences, 1024]"),
+            ("weights_iterations", i(self.weights_iterations, 1, 1_000_000), "an integer in [1, 1e6]"),
+            ("helper_iterations", i(self.helper_iterations, 1, 1_000_000), "an integer in [1, 1e6]"),
+            ("tol", n(self.tol, 0), "a finite number >= 0"),
+            ("patience", i(self.patience, 1), "an integer >= 1"),
+            ("max_rounds", i(self.max_rounds, 1, 100_000), "an integer in [1, 1e5]"),
+            ("max_rounds_per_helper", i(self.max_rounds_per_helper, 1), "an integer >= 1"),
+            ("target_rmse", n(self.target_rmse, 0), "a finite number >= 0"),
+            ("region_vertices", i(self.region_vertices, 1), "an integer >= 1"),
+            ("region_error_ratio", n(self.region_error_ratio, 0, 1), "in [0, 1]"),
+            ("region_max_fraction", n(self.region_max_fraction, 0, 1, lo_open=True), "in (0, 1]"),
+            ("helper_reach", n(self.helper_reach, 0, lo_open=True), "a finite number > 0"),
+            ("helper_init_weight", n(self.helper_init_weight, 0, 1, lo_open=True) and self.helper_init_weight < 1,
+             "in (0, 1)"),
+            ("smoothness", n(self.smoothness, 0), "a finite number >= 0"),
+            ("smoothness_sweeps", i(self.smoothness_sweeps, 1, 10_000), "an integer in [1, 1e4]"),
             ("dtype", self.dtype in ("float32", "float64"), "'float32' or 'float64'"),
-            ("num_threads", self.num_threads >= 0, ">= 0"),
-        ]
-        for name, ok, want in checks:
-            if not ok:
-                raise ValueError(f"SSDSConfig.{name} must be {want}, got {getattr(self, name)!r}")
-        for name in ("weights_lr", "helper_lr"):
-            v = getattr(self, name)
-            if v is not None and not v > 0:
-                raise ValueError(f"SSDSConfig.{name} must be > 0 or None, got {v!r}")
+            ("num_threads", i(self.num_threads, 0, 4096), "an integer in [0, 4096] (0: torch's setting)"),
+            ("seed", i(self.seed, 0, 2**63 - 1), "an integer in [0, 2^63)"),
+            ("weights_lr", self.weights_lr is None or n(self.weights_lr, 0, lo_open=True), "null or a number > 0"),
+            ("helper_lr", self.helper_lr is None or n(self.helper_lr, 0, lo_open=True), "null or a number > 0"),
+        ])  # fmt: skip
+        check_device(f"{key}.device", self.device)
 
     def learning_rates(self) -> dict[str, float]:
         """Effective learning rates of the autograd blocks (no ``weights_lr`` for the exact ``qp`` step).

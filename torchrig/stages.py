@@ -1,0 +1,392 @@
+"""The conversion's stages, one function each, with typed inputs and outputs (docs/design.md section 1).
+
+::
+
+    load_source(SourceConfig)                 -> Deformer
+    sample(source, SamplingConfig, seed)      -> PoseSets        (TrainingPoses + held-out poses)
+    fit(source, TrainingPoses, SSDSConfig)    -> FitResult       (rig + per-pose helper motion)
+    fit_controller(poses, source, FitResult's rig and motion, ControllerConfig) -> ControllerModule
+    refine(Converted, TrainingPoses, RefineConfig)               -> Converted (rig + controller)
+    export(folder, source, Converted, ExportConfig, units)       -> source info (rig.glb, controller.onnx, rig.json)
+    evaluate(folder, source, PoseSets, Converted, ...)           -> the metrics.json report
+
+:func:`torchrig.pipeline.convert` calls them in this order, with checkpoints between them; the benchmark
+(:mod:`torchrig.bench`) composes the same functions. Each stage takes its own section of the config (the
+dataclass its component owns), never the whole :class:`~torchrig.config.TrainConfig`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from torchrig.config import EvaluateConfig, ExportConfig, SamplingConfig, SourceConfig
+from torchrig.configtools import ConfigError
+from torchrig.controller import ControllerConfig, ControllerModule, LassoController
+from torchrig.deformers.base import Deformer
+from torchrig.errors import RunError
+from torchrig.fit.refine import RefineConfig
+from torchrig.fit.ssds import SSDSConfig, SSDSFitter
+from torchrig.rig import ConvertedRig
+
+__all__ = [
+    "TrainingPoses",
+    "PoseSets",
+    "HelperMotion",
+    "FitResult",
+    "Converted",
+    "load_source",
+    "sample_training",
+    "sample_test",
+    "sample",
+    "clip_sets",
+    "evaluation_sets",
+    "check_enough_poses",
+    "fit",
+    "restore_fit",
+    "fit_controller",
+    "refine",
+    "predict",
+    "error_table",
+    "export",
+    "runtime_metrics",
+    "evaluate",
+]
+
+PoseSet = tuple[Tensor, Tensor]  # (poses (Q, J, 4), source vertices (Q, V, 3))
+
+
+# ============================================================================================ values
+@dataclass
+class TrainingPoses:
+    """What the fit trains on: ``poses (Q, J, 4)``, the source's ``vertices (Q, V, 3)``, the sampling's
+    ``dependency (V, J)`` (None for random or baked poses) and ``kind`` (``two_step``, ``random``, ``baked``).
+
+    The field names are also the keys of the benchmark's stored pose sets (``TrainingPoses(**d)``).
+    """
+
+    poses: Tensor
+    vertices: Tensor
+    dependency: Tensor | None = None
+    kind: str = "two_step"
+
+
+@dataclass
+class PoseSets:
+    """The training poses and the held-out ones: ``test_poses (Qt, J, 4)``, ``test_vertices (Qt, V, 3)``."""
+
+    train: TrainingPoses
+    test_poses: Tensor
+    test_vertices: Tensor
+
+    def to_state(self) -> dict:
+        """The checkpoint's ``sets`` dict (``train_poses``, ``train_vertices``, ``test_poses``, ...)."""
+        t = self.train
+        return {"train_poses": t.poses, "train_vertices": t.vertices, "test_poses": self.test_poses,
+                "test_vertices": self.test_vertices, "dependency": t.dependency, "kind": t.kind}  # fmt: skip
+
+    @classmethod
+    def from_state(cls, d: dict) -> PoseSets:
+        """Inverse of :meth:`to_state`."""
+        train = TrainingPoses(d["train_poses"], d["train_vertices"], d["dependency"], d["kind"])
+        return cls(train, d["test_poses"], d["test_vertices"])
+
+
+@dataclass
+class HelperMotion:
+    """Per-pose helper local TRS: ``translation (Q, H, 3)``, ``rotation (Q, H, 4)`` xyzw, ``scale (Q, H, 3)``."""
+
+    translation: Tensor
+    rotation: Tensor
+    scale: Tensor
+
+
+@dataclass
+class FitResult:
+    """The SSDS fit: ``rig`` (weights over J + H bones), the per-pose helper ``motion`` of the training poses,
+    ``history`` (one dict per round), ``stage_seconds``; ``fitter`` keeps the :class:`SSDSFitter` for its
+    ``state_dict()`` (checkpoints) and diagnostics."""
+
+    rig: ConvertedRig
+    motion: HelperMotion
+    history: list[dict]
+    stage_seconds: dict[str, float]
+    fitter: SSDSFitter = field(repr=False)
+
+    @classmethod
+    def of(cls, fitter: SSDSFitter) -> FitResult:
+        m = HelperMotion(fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_)
+        return cls(fitter.rig_, m, fitter.history_, dict(fitter.stage_seconds_), fitter)
+
+
+@dataclass
+class Converted:
+    """A converted rig: LBS + helpers ``rig`` driven by the controller ``module`` (None: no controller)."""
+
+    rig: ConvertedRig
+    module: ControllerModule | None
+
+
+# ============================================================================================ stages
+def load_source(cfg: SourceConfig, device: str = "cpu", dtype: str = "float32") -> Deformer:
+    """Build the source rig ``cfg`` names (a demo, a glTF asset or baked samples) in ``dtype`` on ``device``.
+
+    Raises:
+        RunError: ``source.path`` does not exist; GltfError / NpzError: the file is not a valid asset.
+    """
+    dt = getattr(torch, dtype)
+    if cfg.kind == "demo":
+        from torchrig.demos import make_demo
+
+        src = make_demo(cfg.demo, dtype=dt)
+    else:
+        path = Path(cfg.path)
+        if not path.is_file():
+            raise RunError(f"source.path: file not found: {path}")
+        if cfg.kind == "gltf":
+            from torchrig.io.gltf import load_gltf
+
+            kwargs = {"mesh": cfg.mesh}
+            if cfg.deformer == "delta_mush":
+                kwargs.update(iterations=cfg.delta_mush_iterations, step=cfg.delta_mush_step)
+            src = load_gltf(path, deformer=cfg.deformer, **kwargs).to(dt)
+        else:
+            from torchrig.io.npz import load_baked
+
+            src = load_baked(path).to(dt)
+    return src.to(device)
+
+
+def sample_training(source: Deformer, cfg: SamplingConfig, seed: int, method: str | None = None) -> TrainingPoses:
+    """``cfg.budget`` training poses of an evaluable source by ``method`` (default ``cfg.method``): two-step
+    selection (:func:`torchrig.sampling.select_poses`) or random (:func:`torchrig.sampling.random_sampling`)."""
+    from torchrig import sampling
+
+    if (method or cfg.method) == "two_step":
+        res = sampling.select_poses(source, cfg.budget, seed=seed, n_per_joint=cfg.per_joint)
+    else:
+        res = sampling.random_sampling(source, cfg.budget, seed=seed)
+    return TrainingPoses(res.poses, res.vertices, res.dependency, res.kind)
+
+
+def sample_test(source: Deformer, cfg: SamplingConfig, n: int | None = None) -> PoseSet:
+    """``n`` (default ``cfg.test_poses``) held-out random in-limit poses (seed ``cfg.test_seed``) and their meshes."""
+    from torchrig.sampling import random_poses
+
+    poses = random_poses(source.skeleton, cfg.test_poses if n is None else int(n), seed=cfg.test_seed)
+    poses = poses.to(source.bind_vertices)
+    with torch.no_grad():
+        return poses, source.deform(poses)
+
+
+def sample(source: Deformer, cfg: SamplingConfig, seed: int) -> PoseSets:
+    """The sampling stage: training poses and held-out poses (a baked source's stored poses, split)."""
+    if not source.evaluable:  # baked: split the stored poses, every k-th one held out
+        Q = source.poses.shape[0]
+        step = max(2, round(1.0 / cfg.baked_test_fraction))
+        test = torch.arange(Q) % step == step - 1
+        if int((~test).sum()) < 2 or int(test.sum()) < 1:
+            raise RunError(f"source {source.name!r}: {Q} baked poses are too few to split into train and test")
+        train = TrainingPoses(source.poses[~test], source.vertices[~test], None, "baked")
+        return PoseSets(train, source.poses[test], source.vertices[test])
+    train = sample_training(source, cfg, seed)
+    return PoseSets(train, *sample_test(source, cfg))
+
+
+def clip_sets(source: Deformer) -> dict[str, PoseSet]:
+    """``{"clip:<name>": (poses, source vertices)}`` of the source's animation clips (none for a baked rig)."""
+    out = {}
+    if source.evaluable:  # a baked rig cannot deform its clips
+        for name, clip in source.animations.items():
+            clip = clip.to(source.bind_vertices)
+            with torch.no_grad():
+                out[f"clip:{name}"] = (clip, source.deform(clip))
+    return out
+
+
+def evaluation_sets(source: Deformer, sets: PoseSets) -> dict[str, PoseSet]:
+    """``{"train", "test", "clip:<name>"...}`` -> ``(poses (Q, J, 4), source vertices (Q, V, 3))``."""
+    t = sets.train
+    return {"train": (t.poses, t.vertices), "test": (sets.test_poses, sets.test_vertices), **clip_sets(source)}
+
+
+def check_enough_poses(train: TrainingPoses, source: Deformer, cfg: ControllerConfig, max_helpers: int) -> None:
+    """RunError unless there are more training poses than the controller has pose features (with helpers)."""
+    from torchrig.features import num_features
+
+    P = num_features(source.num_joints, cfg.degree, cfg.interactions, source.skeleton.parents)
+    if train.poses.shape[0] < P + 1 and max_helpers > 0:
+        raise RunError(
+            f"{train.poses.shape[0]} training poses are fewer than the controller's {P} pose features (+1): "
+            f"raise sampling.budget to at least {P + 1}, or lower controller.degree / use controller.interactions=joint"
+        )
+
+
+def fit(
+    source: Deformer,
+    train: TrainingPoses,
+    cfg: SSDSConfig,
+    callbacks: Sequence[Callable[[SSDSFitter, dict], None]] = (),
+    resume_state: dict | None = None,
+) -> FitResult:
+    """The SSDS fit (weights + per-pose helper transforms, helpers inserted one by one) on ``train``.
+
+    ``callbacks`` are called after every round (``f(fitter, info)``); ``resume_state`` (a fitter
+    ``state_dict()``) continues an interrupted fit.
+
+    Raises:
+        ConfigError: ``fit.init_weights`` asks for skin weights or a dependency matrix the inputs lack.
+        FitDivergedError: the fit diverged.
+    """
+    if cfg.init_weights == "source" and source.weight_indices is None:
+        raise ConfigError(f"fit.init_weights is 'source' but the source rig {source.name!r} has no skin weights; "
+                          "use 'auto' or 'proximity'")  # fmt: skip
+    if cfg.init_weights == "dependency" and train.dependency is None:
+        raise ConfigError(f"fit.init_weights is 'dependency' but {train.kind} training poses give no dependency "
+                          "matrix; use 'auto' or sampling.method=two_step")  # fmt: skip
+    fitter = SSDSFitter(cfg, callbacks=list(callbacks))
+    fitter.fit(source, train.poses, train.vertices, dependency=train.dependency, resume_state=resume_state)
+    return FitResult.of(fitter)
+
+
+def restore_fit(cfg: SSDSConfig, state: dict) -> FitResult:
+    """A finished fit from its ``state_dict()`` (a checkpoint), without fitting again."""
+    fitter = SSDSFitter(cfg, callbacks=[])
+    fitter.load_state_dict(state)
+    return FitResult.of(fitter)
+
+
+def fit_controller(
+    poses: Tensor, source: Deformer, rig: ConvertedRig, motion: HelperMotion, cfg: ControllerConfig
+) -> ControllerModule:
+    """The controller stage: a LASSO map from the poses ``(Q, J, 4)`` to the helpers' ``motion``; float32 module."""
+    controller = LassoController(cfg)
+    controller.fit(
+        poses, source.skeleton, motion.translation, motion.rotation, motion.scale,
+        rig.helper_rest_translation, rig.helper_rest_rotation, rig.helper_rest_scale, helper_names=rig.helper_names,
+    )  # fmt: skip
+    return controller.to_module()
+
+
+def refine(
+    converted: Converted, train: TrainingPoses, cfg: RefineConfig, tb=None, bbox_diagonal: float = 1.0
+) -> Converted:
+    """The refine stage: weights and controller end to end through the controller (:func:`torchrig.fit.refine.refine`).
+
+    A rig without helpers (or without a controller) is returned as it is. ``cfg.enabled`` is the caller's
+    decision (the pipeline skips the stage when it is False).
+    """
+    from torchrig.fit.refine import refine as refine_rig
+
+    if converted.module is None or converted.rig.num_helpers == 0:
+        return converted
+    rig, module = refine_rig(
+        converted.rig, converted.module, train.poses, train.vertices, cfg, tb=tb, bbox_diagonal=bbox_diagonal
+    )
+    return Converted(rig, module)
+
+
+def predict(rig: ConvertedRig, module: ControllerModule | None, poses: Tensor, chunk: int = 2_000_000) -> Tensor:
+    """The converted rig's vertices ``(N, V, 3)`` for poses ``(N, J, 4)``, helpers driven by ``module``.
+
+    Chunked over poses (about ``chunk`` (pose, vertex) pairs at a time); no autograd.
+    """
+    poses = poses.to(rig.bind_vertices)
+    step = max(1, chunk // max(1, rig.bind_vertices.shape[0]))
+    out = []
+    with torch.no_grad():
+        for a in range(0, poses.shape[0], step):
+            p = poses[a : a + step]
+            out.append(rig.deform(p) if module is None or rig.num_helpers == 0 else rig.deform(p, *module(p)))
+    return torch.cat(out, 0)
+
+
+def error_table(converted: Converted, sets: dict[str, PoseSet], diag: float) -> dict[str, dict]:
+    """``{set: error_metrics}`` of the converted rig (in memory, through its controller) on each pose set."""
+    from torchrig.evaluate import error_metrics
+
+    rig, module = converted.rig, converted.module
+    return {name: error_metrics(predict(rig, module, p), y, diag) for name, (p, y) in sets.items()}
+
+
+def export(folder: Path, source: Deformer, converted: Converted, cfg: ExportConfig, units: str) -> dict:
+    """The export stage: ``folder/{rig.glb, controller.onnx, rig.json}``, the source's clips baked when asked.
+
+    Returns the ``source`` info written to rig.json (what was converted).
+    """
+    from torchrig.export.bundle import write_export
+
+    rig, module = converted.rig, converted.module
+    animations = {}
+    if cfg.bake_animations:
+        for name, clip in source.animations.items():
+            with torch.no_grad():
+                t, q, s = module(clip.to(rig.bind_vertices))
+            times = torch.arange(clip.shape[0], dtype=torch.float64) / cfg.fps
+            animations[name] = {"times": times, "rotations": clip, "helper_translation": t,
+                                "helper_rotation": q, "helper_scale": s}  # fmt: skip
+    source_info = dict(getattr(source, "source_info", {"kind": type(source).__name__}))
+    source_info.update(name=source.name, deformer=type(source).__name__)
+    write_export(Path(folder), rig, module, source=source_info, units=units, animations=animations)
+    return source_info
+
+
+def runtime_metrics(runtime, pose_sets: dict[str, PoseSet], bbox_diagonal: float) -> dict[str, dict]:
+    """Error metrics of the exported rig (``RuntimeRig``: rig.glb + controller.onnx) on every pose set."""
+    from torchrig.evaluate import error_metrics
+
+    influences = int((runtime.weight_values > 0).sum(1).max())  # most non-zero weights on one vertex
+    out = {}
+    for name, (poses, targets) in pose_sets.items():
+        m = error_metrics(runtime.deform(poses.detach().cpu().numpy()), targets, bbox_diagonal)
+        m.update(helpers=runtime.num_helpers, influences=influences)
+        out[name] = m
+    return out
+
+
+def evaluate(
+    folder: Path,
+    source: Deformer,
+    sets: PoseSets,
+    converted: Converted,
+    cfg: EvaluateConfig,
+    fit_cfg: SSDSConfig,
+) -> dict:
+    """The evaluate stage: the exported rig in ``folder/export`` through the runtime path on every pose set.
+
+    With ``cfg.baseline`` also the LBS-only rig (the fit with ``max_helpers=0``), with ``cfg.image`` the
+    worst held-out pose as ``folder/worst_pose.png``. Returns the evaluation part of the metrics.json report.
+    """
+    from torchrig.evaluate import render_error_png
+    from torchrig.runtime import RuntimeRig
+
+    diag = source.bbox_diagonal()
+    runtime = RuntimeRig(Path(folder) / "export")
+    pose_sets = evaluation_sets(source, sets)
+    metrics = runtime_metrics(runtime, pose_sets, diag)
+    rig = converted.rig
+    report = {
+        "bbox_diagonal": diag,
+        "num_vertices": source.num_vertices,
+        "num_joints": source.num_joints,
+        "helpers": rig.num_helpers,
+        "influences": rig.max_influences,
+        "sampling": sets.train.kind,
+        "sets": metrics,
+    }
+    if cfg.baseline:
+        base = fit(source, sets.train, replace(fit_cfg, max_helpers=0))
+        report["baseline_lbs"] = error_table(Converted(base.rig, None), pose_sets, diag)
+    if cfg.image:
+        worst = metrics["test"]["worst_pose"]
+        p = sets.test_poses[worst : worst + 1]
+        render_error_png(
+            Path(folder) / "worst_pose.png", sets.test_vertices[worst], runtime.deform(p.cpu().numpy())[0],
+            source.faces, source.rest_vertices(), title=f"{source.name}: worst held-out pose #{worst}",
+            unit_scale=diag / 100.0, unit_label="vertex error, % of bbox diagonal",
+        )  # fmt: skip
+    return report
