@@ -85,7 +85,13 @@ def main(argv: list[str] | None = None) -> int:
     if any("=" not in o for o in opts.overrides):
         p.error(f"overrides must be key=value, got {opts.overrides}")
 
-    summary = run_benchmark(opts, log=lambda s: print(s, flush=True))
+    from torchrig.errors import TorchrigError
+
+    try:
+        summary = run_benchmark(opts, log=lambda s: print(s, flush=True))
+    except TorchrigError as e:  # a bad override or config: a clear message, no traceback
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     summary["command"] = ("python scripts/bench.py " + " ".join(shlex.quote(a) for a in argv)).strip()
     work = Path(opts.work)
     work.mkdir(parents=True, exist_ok=True)

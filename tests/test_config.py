@@ -69,7 +69,7 @@ def test_relative_source_path_is_resolved_against_the_config(tmp_path):
     "override, match",
     [
         ("run.checkpoint_every=0", r"run\.checkpoint_every must be an integer >= 1.*got 0$"),
-        ("fit.device=bogus", r"run\.device must be 'cpu', 'cuda' or 'cuda:<index>', got 'bogus' \(fit\.device is the old"),
+        ("fit.device=bogus", r"run\.device must be 'cpu', 'cuda' or 'cuda:<index>', got 'bogus' \(fit\.device is"),
         ("run.device=tpu", r"run\.device must be 'cpu', 'cuda' or 'cuda:<index>', got 'tpu'"),
         ("sampling.test_poses=0", r"sampling\.test_poses must be an integer in \[1, 20000\], got 0$"),
         ("export.fps=0", r"export\.fps must be a number in \(0, 10000\], got 0\.0$"),

@@ -4,7 +4,6 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import pytest
-
 import torch
 
 from torchrig.configtools import (

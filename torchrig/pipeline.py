@@ -181,7 +181,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
 
         # 4. controller: LASSO from pose features to each helper's local TRS
         with _stage("controller", seconds, tb, 0):
-            module = stages.fit_controller(train.poses, source, fit.rig, fit.motion, cfg.controller)
+            module = stages.fit_controller(train.poses, source.skeleton, fit.rig, fit.motion, cfg.controller)
         converted = Converted(fit.rig, module)
         held_out = {"train": (train.poses, train.vertices), "test": (sets.test_poses, sets.test_vertices)}
         before = stages.error_table(converted, held_out, diag)

@@ -5,7 +5,7 @@
     load_source(SourceConfig)                 -> Deformer
     sample(source, SamplingConfig, seed)      -> PoseSets        (TrainingPoses + held-out poses)
     fit(source, TrainingPoses, SSDSConfig)    -> FitResult       (rig + per-pose helper motion)
-    fit_controller(poses, source, FitResult's rig and motion, ControllerConfig) -> ControllerModule
+    fit_controller(poses, skeleton, FitResult's rig and motion, ControllerConfig) -> ControllerModule
     refine(Converted, TrainingPoses, RefineConfig)               -> Converted (rig + controller)
     export(folder, source, Converted, ExportConfig, units)       -> source info (rig.glb, controller.onnx, rig.json)
     evaluate(folder, source, PoseSets, Converted, ...)           -> the metrics.json report
@@ -32,6 +32,7 @@ from torchrig.errors import RunError
 from torchrig.fit.refine import RefineConfig
 from torchrig.fit.ssds import SSDSConfig, SSDSFitter
 from torchrig.rig import ConvertedRig
+from torchrig.skeleton import Skeleton
 
 __all__ = [
     "TrainingPoses",
@@ -261,12 +262,12 @@ def restore_fit(cfg: SSDSConfig, state: dict) -> FitResult:
 
 
 def fit_controller(
-    poses: Tensor, source: Deformer, rig: ConvertedRig, motion: HelperMotion, cfg: ControllerConfig
+    poses: Tensor, skeleton: Skeleton, rig: ConvertedRig, motion: HelperMotion, cfg: ControllerConfig
 ) -> ControllerModule:
     """The controller stage: a LASSO map from the poses ``(Q, J, 4)`` to the helpers' ``motion``; float32 module."""
     controller = LassoController(cfg)
     controller.fit(
-        poses, source.skeleton, motion.translation, motion.rotation, motion.scale,
+        poses, skeleton, motion.translation, motion.rotation, motion.scale,
         rig.helper_rest_translation, rig.helper_rest_rotation, rig.helper_rest_scale, helper_names=rig.helper_names,
     )  # fmt: skip
     return controller.to_module()

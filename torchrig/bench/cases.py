@@ -5,17 +5,18 @@ helper budget, controller, refine): the five demo rigs and the two shared assets
 as a Delta Mush source. Every method of a case is trained and evaluated on the *same* pose sets,
 computed once by :func:`prepare_sets` and stored in the benchmark's work directory:
 
-- ``two_step``: the pipeline's training poses (:func:`torchrig.sampling.select_poses`);
-- ``random``: uniformly random in-limit poses of the same budget (:func:`torchrig.sampling.random_sampling`),
-  with the same seed as ``two_step`` (the sampling ablation);
-- ``eval``: held-out random in-limit poses (``sampling.test_seed``, different from the training seed)
-  and every animation clip of the source, with the source's deformations.
+- ``two_step``: the pipeline's training poses (:func:`torchrig.stages.sample_training`, two-step selection);
+- ``random``: uniformly random in-limit poses of the same budget, with the same seed as ``two_step``
+  (the sampling ablation; the same stage with ``method="random"``);
+- ``eval``: held-out random in-limit poses (:func:`torchrig.stages.sample_test`, ``sampling.test_seed``,
+  different from the training seed) and every animation clip of the source (:func:`torchrig.stages.clip_sets`),
+  with the source's deformations.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 __all__ = ["Case", "CASES", "get_case", "configs_dir", "case_config", "prepare_sets", "load_sets", "set_path"]
@@ -114,12 +115,10 @@ def prepare_sets(case: Case, cfg, work: Path, test_poses: int | None = None) -> 
     """
     import torch
 
-    from torchrig import sampling
+    from torchrig import stages
     from torchrig.pipeline import load_source
 
-    sc = cfg.sampling
-    if sc.test_seed == cfg.run.seed:
-        raise ValueError(f"case {case.name}: sampling.test_seed must differ from run.seed")
+    cfg.validate()  # the whole config, sampling.test_seed != run.seed among others
     source = load_source(cfg)
     diag = float(source.bbox_diagonal())
     out = Path(work) / "sets"
@@ -127,22 +126,12 @@ def prepare_sets(case: Case, cfg, work: Path, test_poses: int | None = None) -> 
     info = {"vertices": source.num_vertices, "joints": source.num_joints, "bbox_diagonal": diag}
     for kind in ("two_step", "random"):
         t0 = time.perf_counter()
-        if kind == "two_step":
-            res = sampling.select_poses(source, sc.budget, seed=cfg.run.seed, n_per_joint=sc.per_joint)
-        else:
-            res = sampling.random_sampling(source, sc.budget, seed=cfg.run.seed)
+        train = stages.sample_training(source, cfg.sampling, cfg.run.seed, method=kind)
         info[f"{kind}_seconds"] = time.perf_counter() - t0
-        data = {"poses": res.poses, "vertices": res.vertices, "dependency": res.dependency, "kind": res.kind}
-        torch.save(data, set_path(work, case.name, kind))
-    n_test = sc.test_poses if test_poses is None else int(test_poses)
-    test = sampling.random_poses(source.skeleton, n_test, seed=sc.test_seed).to(source.bind_vertices)
-    with torch.no_grad():
-        sets = {"test": (test, source.deform(test))}
-        for name, clip in source.animations.items():
-            clip = clip.to(source.bind_vertices)
-            sets[f"clip:{name}"] = (clip, source.deform(clip))
+        torch.save({f.name: getattr(train, f.name) for f in fields(train)}, set_path(work, case.name, kind))
+    sets = {"test": stages.sample_test(source, cfg.sampling, test_poses), **stages.clip_sets(source)}
     torch.save({"sets": sets, "bbox_diagonal": diag}, set_path(work, case.name, "eval"))
-    info.update(train_poses=int(res.poses.shape[0]), test_poses=n_test, clips=len(sets) - 1)
+    info.update(train_poses=int(train.poses.shape[0]), test_poses=int(sets["test"][0].shape[0]), clips=len(sets) - 1)
     return info
 
 

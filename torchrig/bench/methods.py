@@ -18,7 +18,10 @@ row                    what it is
 
 A *method* (``lbs``, ``rigid``, ``nonrigid``, ``dembones``) is one fit; ``rigid`` and ``nonrigid`` yield
 two rows (before and after refine). Every row is evaluated on held-out poses **through its controller**
-(never with per-pose fitted helper transforms): :func:`predict`.
+(never with per-pose fitted helper transforms): :func:`torchrig.stages.predict`.
+
+The methods compose the conversion's own stages (:mod:`torchrig.stages`: ``fit``, ``fit_controller``,
+``refine``) with the case's config sections; only Dem Bones replaces the fit stage.
 """
 
 from __future__ import annotations
@@ -29,6 +32,9 @@ from dataclasses import dataclass, field, replace
 import torch
 from torch import Tensor
 
+from torchrig import stages
+from torchrig.stages import Converted, HelperMotion, TrainingPoses, predict
+
 __all__ = [
     "METHODS",
     "ROW_LABELS",
@@ -37,7 +43,6 @@ __all__ = [
     "predict",
     "evaluate_rows",
     "fit_controller",
-    "controller_kwargs",
 ]
 
 #: method -> the rows it produces
@@ -85,31 +90,11 @@ class Result:
         return int(self.rig.max_influences)
 
 
-def controller_kwargs(controller_cfg) -> dict:
-    """Every field of the config's ``controller`` section that :class:`LassoController` accepts (as the pipeline)."""
-    import inspect
-    from dataclasses import asdict
-
-    from torchrig.controller import LassoController
-
-    accepted = set(inspect.signature(LassoController.__init__).parameters) - {"self"}
-    return {k: v for k, v in asdict(controller_cfg).items() if k in accepted}
-
-
 def fit_controller(cfg, poses: Tensor, skeleton, t: Tensor, q: Tensor, s: Tensor, rig):
-    """The pipeline's LASSO controller (``cfg.controller``) fitted to per-pose helper TRS ``(Q, H, 3|4|3)``.
-
-    Returns ``(ControllerModule (float32), seconds)``.
-    """
-    from torchrig.controller import LassoController
-
+    """The controller stage (:func:`torchrig.stages.fit_controller`, ``cfg.controller``) on per-pose helper TRS
+    ``(Q, H, 3|4|3)``, timed. Returns ``(ControllerModule (float32), seconds)``."""
     t0 = time.perf_counter()
-    controller = LassoController(**controller_kwargs(cfg.controller))
-    controller.fit(
-        poses, skeleton, t, q, s, rig.helper_rest_translation, rig.helper_rest_rotation, rig.helper_rest_scale,
-        helper_names=rig.helper_names,
-    )  # fmt: skip
-    module = controller.to_module()
+    module = stages.fit_controller(poses, skeleton, rig, HelperMotion(t, q, s), cfg.controller)
     return module, time.perf_counter() - t0
 
 
@@ -119,40 +104,37 @@ def _noop(stage: str) -> None:
 
 def _torchrig(source, train: dict, cfg, helpers: int, rigid: bool, names: tuple[str, ...], probe) -> list[Result]:
     """SSDS fit (+ controller, + refine when ``names`` has a second row): one Result per name."""
-    from torchrig.fit.refine import refine
-    from torchrig.fit.ssds import SSDSFitter
-
-    poses, targets = train["poses"], train["vertices"]
-    fit_cfg = replace(cfg.fit, max_helpers=int(helpers), rigid_helpers=bool(rigid))
+    train = TrainingPoses(**train)
+    fit_cfg = replace(cfg.fit_config(), max_helpers=int(helpers), rigid_helpers=bool(rigid))
     t0 = time.perf_counter()
-    fitter = SSDSFitter(fit_cfg, callbacks=[]).fit(source, poses, targets, dependency=train.get("dependency"))
+    fit = stages.fit(source, train, fit_cfg)
     fit_s = time.perf_counter() - t0
     probe("fit")
-    rig = fitter.rig_
-    last = fitter.history_[-1] if fitter.history_ else {}
+    rig, history = fit.rig, fit.history
+    last = history[-1] if history else {}
     detail = {
-        "fit_stages": dict(fitter.stage_seconds_),
-        "rounds": len(fitter.history_),
+        "fit_stages": dict(fit.stage_seconds),
+        "rounds": len(history),
         "fit_train_rmse_pct": last.get("rmse_pct_bbox", float("nan")),
-        "rmse_per_helper_count": _rmse_per_count(fitter.history_),
+        "rmse_per_helper_count": _rmse_per_count(history),
     }
     if rig.num_helpers == 0:  # nothing to control or refine (the pipeline skips refine too)
         return [Result(n, rig, None, {"fit": fit_s}, detail) for n in names]
-    module, ctrl_s = fit_controller(
-        cfg, poses, source.skeleton, fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_, rig
-    )
+    m = fit.motion
+    module, ctrl_s = fit_controller(cfg, train.poses, source.skeleton, m.translation, m.rotation, m.scale, rig)
     probe("controller")
-    del fitter
+    del fit, m  # the fitter's state is not needed any more (peak memory of refine)
     rows = [Result(names[0], rig, module, {"fit": fit_s, "controller": ctrl_s}, detail)]
     if len(names) > 1:
         t0 = time.perf_counter()
-        r_rig, r_module = refine(rig, module, poses, targets, cfg.refine, bbox_diagonal=float(source.bbox_diagonal()))
+        refined = stages.refine(Converted(rig, module), train, cfg.refine, bbox_diagonal=float(source.bbox_diagonal()))
         ref_s = time.perf_counter() - t0
         probe("refine")
+        r_rig, r_module = refined.rig, refined.module
         r_detail = dict(detail)
         if rigid:  # a rigid rig must stay rigid: refine may train the scale intercepts of a centred controller
             with torch.no_grad():
-                dev = float((r_module(poses.to(r_rig.bind_vertices))[2] - 1.0).abs().max())
+                dev = float((r_module(train.poses.to(r_rig.bind_vertices))[2] - 1.0).abs().max())
             r_detail["max_scale_deviation"] = dev
             if dev > 1e-5:
                 detail["rigid_refine_skipped"] = f"refine moved a helper scale by {dev:.3g} (not rigid any more)"
@@ -225,24 +207,6 @@ def run_method(method: str, source, train: dict, cfg, helpers: int, probe=None) 
     raise KeyError(f"unknown benchmark method {method!r}; valid methods: {', '.join(METHODS)}")
 
 
-def predict(rig, module, poses: Tensor, chunk: int = 2_000_000) -> Tensor:
-    """The converted rig's vertices ``(N, V, 3)`` for poses ``(N, J, 4)``, helpers driven by ``module``.
-
-    Chunked over poses (about ``chunk`` (pose, vertex) pairs at a time); no autograd.
-    """
-    poses = poses.to(rig.bind_vertices)
-    step = max(1, chunk // max(1, rig.bind_vertices.shape[0]))
-    out = []
-    with torch.no_grad():
-        for a in range(0, poses.shape[0], step):
-            p = poses[a : a + step]
-            out.append(rig.deform(p) if module is None or rig.num_helpers == 0 else rig.deform(p, *module(p)))
-    return torch.cat(out, 0)
-
-
 def evaluate_rows(results: list[Result], sets: dict[str, tuple[Tensor, Tensor]], diag: float) -> dict[str, dict]:
     """``{row: {set: error_metrics}}`` of each result on each pose set ``{name: (poses, vertices)}``."""
-    from torchrig.evaluate import error_metrics
-
-    return {r.row: {name: error_metrics(predict(r.rig, r.module, p), y, diag) for name, (p, y) in sets.items()}
-            for r in results}  # fmt: skip
+    return {r.row: stages.error_table(Converted(r.rig, r.module), sets, diag) for r in results}

@@ -68,12 +68,13 @@ def _prepare(job: dict, case, cfg) -> dict:
 
 def _runtime_checks(job: dict, source, cfg, row, ev: dict, diag: float) -> dict:
     """Export ``row``'s rig, evaluate the exported files with RuntimeRig (parity), time the runtime cost."""
+    from dataclasses import replace
+
     import numpy as np
 
-    from torchrig.bench.methods import predict
+    from torchrig import stages
     from torchrig.bench.timing import runtime_cost
     from torchrig.evaluate import error_metrics
-    from torchrig.export.bundle import write_export
     from torchrig.runtime import RuntimeRig
     from torchrig.sampling import random_poses
 
@@ -81,12 +82,13 @@ def _runtime_checks(job: dict, source, cfg, row, ev: dict, diag: float) -> dict:
     runtime = None
     with tempfile.TemporaryDirectory(prefix="torchrig-bench-") as tmp:
         if row.module is not None:
-            info = dict(getattr(source, "source_info", {"kind": type(source).__name__}), name=source.name)
-            write_export(Path(tmp) / "export", row.rig, row.module, source=info, units=cfg.source.units)
+            no_clips = replace(cfg.export, bake_animations=False)
+            converted = stages.Converted(row.rig, row.module)
+            stages.export(Path(tmp) / "export", source, converted, no_clips, cfg.source.units)
             runtime = RuntimeRig(Path(tmp) / "export", threads=job.get("threads") or None)
             test_p, test_y = ev["test"]
             got = runtime.deform(test_p.double().cpu().numpy())
-            ref = predict(row.rig, row.module, test_p).double().cpu().numpy()
+            ref = stages.predict(row.rig, row.module, test_p).double().cpu().numpy()
             out["parity"] = {
                 "row": row.row,
                 "max_abs_vs_torch": float(np.abs(got - ref).max()),
