@@ -169,3 +169,65 @@ def test_tensorboard_has_losses_histograms_and_the_error_mesh(finished_run: Path
     assert any(t.startswith("fit/") and "lr" in t for t in scalars), "learning rates are logged"
     assert "weights/nonzero" in acc.Tags()["histograms"]
     assert any("error_mesh" in t for t in acc.Tags()["tensors"])  # add_mesh writes tensor summaries
+
+
+def _script(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"script_{name}", ROOT / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [("run.checkpoint_every=0", "run.checkpoint_every"), ("export.fps=0", "export.fps"),
+     ("refine.lr=nan", "refine.lr"), ("sampling.test_poses=0", "sampling.test_poses"),
+     ("fit.device=bogus", "run.device"), ("sampling.budget=1000000000", "sampling.budget")],
+)  # fmt: skip
+def test_cli_refuses_bad_values_before_any_work(tmp_path, capsys, override, key):
+    rc = _script("train").main(
+        ["--config", str(ROOT / "configs" / "cylinder.yaml"), override, f"run.dir={tmp_path / 'x'}"]
+    )
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("error: ") and key in err and "Traceback" not in err
+    assert _leftovers(tmp_path) == []  # refused before the run directory is created
+
+
+def test_convert_validates_a_programmatic_config_first(tmp_path):
+    cfg = _cfg(tmp_path)
+    cfg.export.fps = 0.0  # used to fail only after the whole fit, at export
+    with pytest.raises(ConfigError, match=r"export\.fps must be a number in \(0, 10000\], got 0\.0"):
+        convert(cfg)
+    assert _leftovers(tmp_path) == []
+
+
+def test_cli_catches_only_the_package_errors(tmp_path, monkeypatch, capsys):
+    import torchrig.pipeline
+
+    args = ["--config", str(ROOT / "configs" / "cylinder.yaml"), f"run.dir={tmp_path / 'x'}"]
+
+    def bug(cfg):
+        raise ValueError("a real bug")
+
+    monkeypatch.setattr(torchrig.pipeline, "convert", bug)
+    with pytest.raises(ValueError, match="a real bug"):  # not swallowed: its traceback shows
+        _script("train").main(args)
+
+    def refused(cfg):
+        raise RunError("cannot go on")
+
+    monkeypatch.setattr(torchrig.pipeline, "convert", refused)
+    assert _script("train").main(args) == 2 and "error: cannot go on" in capsys.readouterr().err
+    monkeypatch.setattr(torchrig.pipeline, "evaluate_run", bug)
+    with pytest.raises(ValueError, match="a real bug"):
+        _script("evaluate").main([str(tmp_path)])
+
+
+def test_old_fit_dtype_key_sets_the_run_precision(tmp_path):
+    from torchrig.pipeline import load_source
+
+    cfg = _cfg(tmp_path, "fit.dtype=float64")
+    assert cfg.run.dtype == "float64" and load_source(cfg).bind_vertices.dtype == torch.float64
+    assert cfg.fit_config().dtype == "float64"

@@ -230,6 +230,9 @@ class TrainConfig:
                 f"sampling.test_seed must differ from run.seed ({self.run.seed}) so the test poses are held out, "
                 f"got {self.sampling.test_seed}"
             )
+        if self.fit.init_weights == "dependency" and self.sampling.method == "random":
+            raise ConfigError("fit.init_weights must not be 'dependency' with sampling.method='random' (random poses "
+                              "give no dependency matrix), got 'dependency'")  # fmt: skip
         if not isinstance(self.resume, bool):
             raise ConfigError(f"resume must be true or false, got {self.resume!r}")
 

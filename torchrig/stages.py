@@ -216,9 +216,11 @@ def evaluation_sets(source: Deformer, sets: PoseSets) -> dict[str, PoseSet]:
 
 
 def check_enough_poses(train: TrainingPoses, source: Deformer, cfg: ControllerConfig, max_helpers: int) -> None:
-    """RunError unless there are more training poses than the controller has pose features (with helpers)."""
+    """RunError unless there are at least 2 training poses and, with helpers, more than the controller's features."""
     from torchrig.features import num_features
 
+    if train.poses.shape[0] < 2:
+        raise RunError(f"{train.poses.shape[0]} training pose: the fit and the controller need at least 2")
     P = num_features(source.num_joints, cfg.degree, cfg.interactions, source.skeleton.parents)
     if train.poses.shape[0] < P + 1 and max_helpers > 0:
         raise RunError(

@@ -118,7 +118,7 @@ def prepare_sets(case: Case, cfg, work: Path, test_poses: int | None = None) -> 
     from torchrig import stages
     from torchrig.pipeline import load_source
 
-    cfg.validate()  # the whole config, sampling.test_seed != run.seed among others
+    cfg.validate()  # the whole config (the held-out seed differs from the training seed, among others)
     source = load_source(cfg)
     diag = float(source.bbox_diagonal())
     out = Path(work) / "sets"
