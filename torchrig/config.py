@@ -65,8 +65,9 @@ __all__ = [
 ]
 
 #: Largest ``sampling.budget`` accepted. Two-step selection grows about quadratically with the budget
-#: (cylinder demo, 2050 vertices, one thread: 300 poses 0.7 s, 1000 poses 2.7 s, 3000 poses 19 s), and the
-#: training set ``(Q, V, 3)`` is held in memory and in the checkpoint; the shipped configs use 60-400.
+#: (cylinder demo, 2050 vertices, one thread: 300 poses 0.7 s, 1000 poses 2.7 s, 3000 poses 19 s, 10000 poses
+#: 239 s; docs/design.md section 5 has the command), and the training set ``(Q, V, 3)`` is held in memory and
+#: in the checkpoint; the shipped configs use 60-400.
 MAX_BUDGET = 10_000
 #: Largest ``sampling.test_poses`` accepted (the held-out set ``(Q, V, 3)`` is kept in the checkpoint).
 MAX_TEST_POSES = 20_000
