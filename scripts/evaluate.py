@@ -19,15 +19,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON instead of a table")
     args = parser.parse_args(argv)
 
-    from torchrig.config import ConfigError
+    from torchrig.errors import TorchrigError
     from torchrig.evaluate import format_table
-    from torchrig.pipeline import RunError, evaluate_run
+    from torchrig.pipeline import evaluate_run
 
     try:
         metrics = evaluate_run(args.run_dir)
-    except (RunError, ConfigError, ValueError, FileNotFoundError) as e:
+    except TorchrigError as e:  # the package's own, expected failures; anything else is a bug: its traceback shows
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        return 130
     print(json.dumps(metrics, indent=2) if args.json else format_table(metrics, title=f"{args.run_dir} (runtime path)"))
     return 0
 

@@ -22,14 +22,14 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("torchrig").setLevel(logging.INFO)
 
-    from torchrig.config import ConfigError, load_config
-    from torchrig.fit.ssds import FitDivergedError
-    from torchrig.pipeline import RunError, convert
+    from torchrig.config import load_config
+    from torchrig.errors import TorchrigError
+    from torchrig.pipeline import convert
 
     try:
         cfg = load_config(args.config, args.overrides)
         run_dir = convert(cfg)
-    except (ConfigError, RunError, FitDivergedError, ValueError, FileNotFoundError) as e:  # clear, expected failures
+    except TorchrigError as e:  # the package's own, expected failures; anything else is a bug: its traceback shows
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

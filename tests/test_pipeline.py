@@ -231,3 +231,14 @@ def test_old_fit_dtype_key_sets_the_run_precision(tmp_path):
     cfg = _cfg(tmp_path, "fit.dtype=float64")
     assert cfg.run.dtype == "float64" and load_source(cfg).bind_vertices.dtype == torch.float64
     assert cfg.fit_config().dtype == "float64"
+
+
+def test_float64_run_goes_through_every_stage(tmp_path):
+    """run.dtype=float64 (formerly fit.dtype): a float32 controller drives the float64 rig (used to crash)."""
+    simple = ROOT / "tests" / "assets" / "SimpleSkin.gltf"
+    cfg = load_config(None, ["source.kind=gltf", f"source.path={simple}", "sampling.budget=30", "sampling.per_joint=6",
+                             "sampling.test_poses=8", "fit.max_helpers=1", "fit.max_rounds=4", "refine.iterations=5",
+                             "run.progress=false", "evaluate.baseline=false", "evaluate.image=false",
+                             "run.dtype=float64", f"run.dir={tmp_path / 'f64'}"])  # fmt: skip
+    m = json.loads((convert(cfg) / "metrics.json").read_text())
+    assert m["helpers"] == 1 and m["sets"]["test"]["rmse_pct"] < 5

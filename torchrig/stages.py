@@ -304,7 +304,10 @@ def predict(rig: ConvertedRig, module: ControllerModule | None, poses: Tensor, c
     with torch.no_grad():
         for a in range(0, poses.shape[0], step):
             p = poses[a : a + step]
-            out.append(rig.deform(p) if module is None or rig.num_helpers == 0 else rig.deform(p, *module(p)))
+            if module is None or rig.num_helpers == 0:
+                out.append(rig.deform(p))
+            else:  # the module's outputs in the rig's precision (a float32 controller on a float64 rig)
+                out.append(rig.deform(p, *(x.to(rig.bind_vertices) for x in module(p))))
     return torch.cat(out, 0)
 
 
