@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchrig.config import load_config
+from torchrig.config import ConfigError, load_config
 from torchrig.pipeline import RunError, convert, evaluate_run
 from torchrig.rundir import MARKER, is_run_dir, load_checkpoint, open_run, resolve_run_dir
 
@@ -85,7 +85,7 @@ def test_run_name_must_be_a_plain_folder_name(name, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "runs" / "earlier").mkdir(parents=True)
     (tmp_path / "runs" / "earlier" / "metrics.json").write_text("{}")
-    with pytest.raises(RunError, match=r"run\.name"):
+    with pytest.raises((RunError, ConfigError), match=r"run\.name"):  # ConfigError at load, RunError at the run
         convert(load_config(None, [*TINY, f"run.name={name!r}", "run.overwrite=true"]))
     assert (tmp_path / "runs" / "earlier" / "metrics.json").is_file()  # `run.name=''` once wiped every run
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["earlier"]

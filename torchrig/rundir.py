@@ -28,7 +28,7 @@ from pathlib import Path
 
 import yaml
 
-from torchrig.errors import TorchrigError
+from torchrig.errors import RunError
 
 try:  # POSIX; elsewhere runs are not locked
     import fcntl
@@ -56,10 +56,6 @@ PARTIAL = ".partial"
 EXPORT_LEFTOVERS = (".export.tmp-*", ".export.old-*")
 # config keys that only say where/how the run is written; every other key can change the results
 BOOKKEEPING_KEYS = frozenset({"run.name", "run.dir", "run.overwrite", "run.progress", "run.checkpoint_every", "resume"})
-
-
-class RunError(TorchrigError, RuntimeError):
-    """The run cannot start or cannot go on; the message says why and what to do."""
 
 
 def resolve_run_dir(cfg) -> Path:
