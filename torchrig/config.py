@@ -17,6 +17,7 @@ import yaml
 
 from torchrig.configtools import ConfigError, apply_overrides, from_dict, load_yaml, to_dict
 from torchrig.fit.ssds import SSDSConfig
+from torchrig.sampling.rom import RomConfig, RomMode
 
 __all__ = [
     "ConfigError",
@@ -64,6 +65,7 @@ class SourceConfig:
     delta_mush_iterations, delta_mush_step: Delta Mush smoothing (defaults 10, 0.5).
     mesh: node name of the skinned mesh when a glTF has several (default None).
     units: units of the asset, reported in rig.json (default ``"asset units"``).
+    sha256: expected SHA-256 of the file at ``path``, checked on load when set (a run's ``config.yaml`` sets it).
     """
 
     kind: Literal["demo", "gltf", "npz"] = "demo"
@@ -74,6 +76,7 @@ class SourceConfig:
     delta_mush_step: float = 0.5
     mesh: str | None = None
     units: str = "asset units"
+    sha256: str | None = None
 
     def validate(self) -> None:
         if self.kind in ("gltf", "npz") and not self.path:
@@ -90,6 +93,10 @@ class SamplingConfig:
     test_poses: random held-out poses inside the limits (default 200).
     test_seed: seed of the held-out poses; must differ from ``run.seed`` (default 1234).
     baked_test_fraction: for baked sources, share of stored poses held out (default 0.2).
+    rom: range of motion of training and test poses: ``"skeleton"`` (the source's limits, default) or
+        ``"clips"`` (each joint's range in the animation clips plus ``limits.margin``); see
+        :mod:`torchrig.sampling.rom`.
+    limits: global cone, clip margin and per-joint limits in degrees (:class:`~torchrig.sampling.rom.RomConfig`).
     """
 
     method: Literal["two_step", "random"] = "two_step"
@@ -98,6 +105,8 @@ class SamplingConfig:
     test_poses: int = 200
     test_seed: int = 1234
     baked_test_fraction: float = 0.2
+    rom: RomMode = "skeleton"
+    limits: RomConfig = field(default_factory=RomConfig)
 
     def validate(self) -> None:
         if self.budget < 1:
@@ -164,10 +173,15 @@ class ExportConfig:
 
 @dataclass
 class EvaluateConfig:
-    """Evaluation: baseline fits the LBS-only rig for comparison (default True); image writes a PNG."""
+    """Evaluation: baseline fits the LBS-only rig for comparison (default True); image writes a PNG.
+
+    poses: an ``.npz`` of extra evaluation sets (poses + source vertices, e.g. a baked source's clips; format in
+    :mod:`torchrig.report.posesets`), evaluated as ``poses:<name>``; relative to the config file's folder.
+    """
 
     baseline: bool = True
     image: bool = True
+    poses: str | None = None
 
 
 @dataclass
@@ -196,6 +210,8 @@ def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> Train
     cfg: TrainConfig = from_dict(TrainConfig, data, where=where)
     if cfg.source.path and path is not None and not Path(cfg.source.path).is_absolute():
         cfg.source.path = str((Path(path).resolve().parent / cfg.source.path).resolve())
+    if cfg.evaluate.poses and path is not None and not Path(cfg.evaluate.poses).is_absolute():
+        cfg.evaluate.poses = str((Path(path).resolve().parent / cfg.evaluate.poses).resolve())
     return cfg
 
 

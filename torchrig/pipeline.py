@@ -17,9 +17,10 @@ from pathlib import Path
 
 import torch
 
-from torchrig.config import TrainConfig, dump_config
+from torchrig.config import TrainConfig
 from torchrig.deformers.base import Deformer
 from torchrig.errors import TorchrigError
+from torchrig.portable import check_sha256, portable_config, portable_source_info
 
 __all__ = [
     "RunError",
@@ -56,6 +57,7 @@ def load_source(cfg: TrainConfig) -> Deformer:
         path = Path(s.path)
         if not path.is_file():
             raise RunError(f"source.path: file not found: {path}")
+        check_sha256(path, s.sha256)
         if s.kind == "gltf":
             from torchrig.io.gltf import load_gltf
 
@@ -139,6 +141,7 @@ def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
     """Re-evaluate a finished run from its files: the source rig named by ``config.yaml``, the pose sets
     saved in ``checkpoints/state.pt``, and the exported ``rig.glb`` + ``controller.onnx``."""
     from torchrig.config import load_config
+    from torchrig.report.posesets import load_pose_sets
     from torchrig.runtime import RuntimeRig
 
     run_dir = Path(run_dir)
@@ -148,7 +151,9 @@ def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
     cfg = load_config(run_dir / "config.yaml")
     source = load_source(cfg)
     sets = torch.load(run_dir / "checkpoints" / "state.pt", weights_only=False)["sets"]
-    return runtime_metrics(RuntimeRig(run_dir / "export"), evaluation_sets(source, sets), source.bbox_diagonal())
+    pose_sets = evaluation_sets(source, sets)
+    pose_sets.update(load_pose_sets(cfg.evaluate.poses, source.num_joints, source.num_vertices))
+    return runtime_metrics(RuntimeRig(run_dir / "export"), pose_sets, source.bbox_diagonal())
 
 
 class _Checkpoints:
@@ -192,7 +197,7 @@ def convert(cfg: TrainConfig, on_round: Callable[[dict], None] | None = None) ->
     if not cfg.resume and work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
-    (work / "config.yaml").write_text(dump_config(cfg))
+    (work / "config.yaml").write_text(portable_config(cfg, work))
     try:
         _run(cfg, work, on_round)
     except KeyboardInterrupt:
@@ -221,7 +226,10 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
     from torchrig.fit.refine import refine
     from torchrig.fit.ssds import SSDSFitter
     from torchrig.monitor import TrainMonitor
+    from torchrig.report import write_report
+    from torchrig.report.posesets import load_pose_sets
     from torchrig.runtime import RuntimeRig
+    from torchrig.sampling.rom import apply_rom
 
     torch.manual_seed(cfg.run.seed)
     ckpt = _Checkpoints(work / "checkpoints")
@@ -238,6 +246,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
             source.num_joints,
             diag,
         )
+        apply_rom(cfg.sampling, source, work, tb)  # sampling.rom / sampling.limits -> limits.json, TensorBoard
 
         # 2. sampling: training poses (two-step) and held-out poses ------------------------------
         with _stage("sampling", seconds, tb, 0):
@@ -324,7 +333,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
                         "helper_scale": s,
                     }
             source_info = dict(getattr(source, "source_info", {"kind": type(source).__name__}))
-            source_info.update(name=source.name, deformer=type(source).__name__)
+            source_info = portable_source_info({**source_info, "name": source.name, "deformer": type(source).__name__})
             write_export(
                 work / "export", rig, module, source=source_info, units=cfg.source.units, animations=animations
             )
@@ -333,6 +342,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
         with _stage("evaluate", seconds, tb, 0):
             runtime = RuntimeRig(work / "export")
             pose_sets = evaluation_sets(source, sets)
+            pose_sets.update(load_pose_sets(cfg.evaluate.poses, source.num_joints, source.num_vertices))
             metrics = runtime_metrics(runtime, pose_sets, diag)
             report = {
                 "source": source_info,
@@ -369,6 +379,9 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
                 )
         report["fit_seconds"] = dict(seconds)
         (work / "metrics.json").write_text(json.dumps(report, indent=2))
+        write_report(
+            work, runtime, pose_sets, source, base.rig_.deform if cfg.evaluate.baseline else None, poses, cfg.export.fps
+        )
         print(
             format_table(
                 metrics,

@@ -1,0 +1,200 @@
+"""The ``torchrig`` command: convert an asset, re-evaluate a run, inspect an asset, view a run.
+
+    torchrig convert ASSET [--config FILE] [key=value ...]   convert a .glb/.gltf/.npz (no config file needed)
+    torchrig evaluate RUN_DIR [--json]                       re-evaluate a run from its files, rebuild report/
+    torchrig inspect ASSET [--json]                          what an asset holds (meshes, skins, joints, clips)
+    torchrig view RUN_DIR [--port N]                         serve the run directory for report/viewer.html
+
+Errors torchrig raises on purpose (:class:`torchrig.errors.TorchrigError`: bad config, bad file, a run that
+cannot start) print ``error: ...`` and exit with status 2; anything else is a bug and shows its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from torchrig.errors import TorchrigError
+
+__all__ = ["main", "convert_config"]
+
+_KINDS = {".glb": "gltf", ".gltf": "gltf", ".npz": "npz"}
+
+
+def convert_config(asset: str | None, config: str | None, overrides: Sequence[str]):
+    """The :class:`~torchrig.config.TrainConfig` of ``torchrig convert``.
+
+    With an ``asset``: ``source.kind`` from its suffix (``.glb``/``.gltf`` -> gltf, ``.npz`` -> npz),
+    ``source.path`` the asset (relative to the working directory), ``run.name`` its stem (unless the config
+    file or an override names the run). Precedence: the config file (if any) < the asset < the overrides.
+    """
+    from torchrig.config import ConfigError, load_config
+
+    pre: list[str] = []
+    if asset is not None:
+        path = Path(asset)
+        kind = _KINDS.get(path.suffix.lower())
+        if kind is None:
+            raise ConfigError(f"ASSET {asset!r}: expected a .glb, .gltf or .npz file, got suffix {path.suffix!r}")
+        if not path.is_file():
+            raise ConfigError(f"ASSET {asset!r}: file not found")
+        # quoted YAML scalars: a path or name is a string whatever it looks like
+        pre = [f"source.kind={kind}", f"source.path={json.dumps(str(path.resolve()))}"]
+        if not any(o.split("=", 1)[0].strip() == "run.name" for o in overrides):
+            pre.append(f"run.name={json.dumps(path.stem)}")
+    elif config is None:
+        raise ConfigError("torchrig convert: give an ASSET (.glb, .gltf, .npz) or --config FILE")
+    if config is not None and asset is not None and "run.name" in _explicit_keys(config):
+        pre = [o for o in pre if not o.startswith("run.name=")]  # the config file names its run
+    return load_config(config, [*pre, *overrides])
+
+
+def _explicit_keys(config: str) -> set[str]:
+    """Dotted keys a config file sets (``{"run": {"name": x}}`` -> ``{"run", "run.name"}``)."""
+    from torchrig.configtools import load_yaml
+
+    out: set[str] = set()
+
+    def walk(d: dict, prefix: str) -> None:
+        for k, v in d.items():
+            out.add(f"{prefix}{k}")
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}.")
+
+    walk(load_yaml(config), "")
+    return out
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from torchrig.pipeline import convert
+
+    items = list(args.items)
+    asset = None
+    if items and "=" not in items[0]:
+        asset = items.pop(0)
+    bad = [o for o in items if "=" not in o]
+    if bad:
+        from torchrig.config import ConfigError
+
+        raise ConfigError(f"torchrig convert: expected key=value overrides after ASSET, got {bad}")
+    cfg = convert_config(asset, args.config, items)
+    run_dir = convert(cfg)
+    print(f"done: {run_dir}")
+    print(f"report: {run_dir / 'report' / 'index.html'}")
+    if (run_dir / "report" / "viewer.html").is_file():
+        print(f"viewer: torchrig view {run_dir}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from torchrig.evaluate import format_table
+    from torchrig.report import report_from_run
+
+    metrics, index = report_from_run(args.run_dir)
+    if args.json:
+        print(json.dumps(metrics, indent=2))
+    else:
+        print(format_table(metrics, title=f"{args.run_dir} (runtime path: rig.glb + controller.onnx)"))
+        print(f"report: {index}")
+    return 0
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from torchrig.report.inspect import format_inspection, inspect_asset
+
+    info = inspect_asset(args.asset, fps=args.fps)
+    print(json.dumps(info, indent=2) if args.json else format_inspection(info))
+    return 0
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    import functools
+    import http.server
+
+    from torchrig.pipeline import RunError
+
+    run_dir = Path(args.run_dir)
+    if not (run_dir / "report" / "viewer.html").is_file():
+        raise RunError(f"{run_dir}: no report/viewer.html (a run with animation clips has one; rebuild it with "
+                       f"torchrig evaluate {run_dir})")  # fmt: skip
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(run_dir))
+    with http.server.ThreadingHTTPServer((args.host, args.port), handler) as httpd:
+        print(f"viewer: http://{args.host}:{httpd.server_address[1]}/report/viewer.html (Ctrl-C to stop)")
+        try:
+            httpd.serve_forever()
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``torchrig`` (one subcommand each, each with ``--help``)."""
+    p = argparse.ArgumentParser(
+        prog="torchrig", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="{convert,evaluate,inspect,view}")
+    c = sub.add_parser(
+        "convert",
+        help="convert an asset into LBS + helper bones + an ONNX controller",
+        description="Convert ASSET (.glb/.gltf: source.kind=gltf; .npz baked samples: source.kind=npz) into "
+        "runs/<asset stem>/ (run.name=..., run.dir=... to choose). Overrides are section.key=value as in the "
+        "config files, e.g. sampling.rom=clips fit.max_helpers=4 source.deformer=lbs; every key is documented "
+        "in torchrig/config.py. --config FILE starts from a config file instead of the defaults.",
+    )
+    c.add_argument("items", nargs="*", metavar="ASSET [key=value ...]", help="the asset, then overrides")
+    c.add_argument("--config", help="YAML config file (optional; ASSET and overrides take precedence)")
+    c.set_defaults(fn=_cmd_convert)
+    e = sub.add_parser(
+        "evaluate",
+        help="re-evaluate a finished run from its files and rebuild its report",
+        description="Evaluate RUN_DIR through its exported files (rig.glb + controller.onnx) against the source "
+        "recorded in its config.yaml (the copy in RUN_DIR/source/, checked by SHA-256) on the held-out poses, "
+        "every clip and evaluate.poses; print the table and rebuild RUN_DIR/report/ (plots, index.html, viewer).",
+    )
+    e.add_argument("run_dir", metavar="RUN_DIR")
+    e.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    e.set_defaults(fn=_cmd_evaluate)
+    i = sub.add_parser(
+        "inspect",
+        help="show what an asset holds",
+        description="Show ASSET's skinned meshes, skins, the joint tree, animation clips with durations, vertex "
+        "and distinct-position counts, whether the bind pose equals the rest pose, and how far each joint moves "
+        "in the clips (max swing, twist range, degrees, about the joint's twist axis).",
+    )
+    i.add_argument("asset", metavar="ASSET")
+    i.add_argument("--json", action="store_true", help="print JSON")
+    i.add_argument("--fps", type=float, default=30.0, help="clip sampling rate for the range of motion (30)")
+    i.set_defaults(fn=_cmd_inspect)
+    v = sub.add_parser(
+        "view",
+        help="serve a run directory for its viewer",
+        description="Serve RUN_DIR over http (browsers block the viewer's file loads from file://) and print "
+        "the address of report/viewer.html.",
+    )
+    v.add_argument("run_dir", metavar="RUN_DIR")
+    v.add_argument("--port", type=int, default=8000, help="port (8000; 0 = any free port)")
+    v.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1)")
+    v.set_defaults(fn=_cmd_view)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``torchrig`` console script; returns the exit status."""
+    args = build_parser().parse_args(None if argv is None else list(argv))
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("torchrig").setLevel(logging.INFO)
+    try:
+        return int(args.fn(args) or 0)
+    except TorchrigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

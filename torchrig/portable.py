@@ -1,0 +1,114 @@
+"""Portable run directories: the source is recorded by file name and SHA-256, never by an absolute path.
+
+A run directory moves between machines (and is handed to other people), so none of its files may name
+a path of the machine that wrote it. The pipeline therefore
+
+- copies the source file(s) into ``<run dir>/source/`` (a ``.gltf`` with the relative files its
+  ``uri`` fields name, kept at the same relative place) and writes ``config.yaml`` with
+  ``source.path: source/<file name>`` -- relative to the config file's folder, which
+  :func:`torchrig.config.load_config` resolves as for any config -- and ``source.sha256``;
+  ``evaluate.poses`` likewise;
+- records the source in ``rig.json`` and ``metrics.json`` as ``{"file": <name>, "sha256": ...}``
+  (:func:`portable_source_info`), never a path.
+
+Loading a source whose config gives ``source.sha256`` checks the file against it
+(:func:`check_sha256`): a rerun or a re-evaluation never silently uses another file.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+from torchrig.errors import TorchrigError
+
+__all__ = ["SourceMismatchError", "file_sha256", "portable_source_info", "check_sha256", "portable_config"]
+
+SOURCE_DIR = "source"
+
+
+class SourceMismatchError(TorchrigError, ValueError):
+    """A source file is not the one the run recorded (its SHA-256 differs)."""
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def portable_source_info(info: dict) -> dict:
+    """``info`` with its ``"path"`` replaced by ``"file"`` (the file name) and ``"sha256"``."""
+    out = dict(info)
+    path = out.pop("path", None)
+    if path:
+        out["file"] = Path(path).name
+        if Path(path).is_file():
+            out["sha256"] = file_sha256(path)
+    return out
+
+
+def check_sha256(path: str | Path, expected: str | None, key: str = "source.path") -> None:
+    """Raise :class:`SourceMismatchError` when ``expected`` is set and the file's SHA-256 differs."""
+    if expected and Path(path).is_file():
+        got = file_sha256(path)
+        if got != expected.lower():
+            raise SourceMismatchError(f"{key}: {path} has SHA-256 {got}, but the run recorded {expected}")
+
+
+def _gltf_resources(path: Path) -> list[str]:
+    """Relative file URIs (buffers, images) a ``.gltf`` names; data URIs and absolute ones are skipped."""
+    if path.suffix.lower() != ".gltf":
+        return []
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return []  # the reader reports a broken file when the source is loaded
+    uris = [x.get("uri") for key in ("buffers", "images") for x in doc.get(key, []) if isinstance(x, dict)]
+    out = []
+    for uri in uris:
+        if isinstance(uri, str) and uri and not uri.startswith("data:") and "://" not in uri:
+            rel = Path(uri)
+            if not rel.is_absolute() and ".." not in rel.parts:
+                out.append(uri)
+    return out
+
+
+def _stage(path: Path, folder: Path) -> Path:
+    """Copy ``path`` (and a .gltf's relative resources) into ``folder``; returns the copy."""
+    folder.mkdir(parents=True, exist_ok=True)
+    dest = folder / path.name
+    if not dest.exists() or file_sha256(dest) != file_sha256(path):
+        shutil.copyfile(path, dest)
+    for uri in _gltf_resources(path):
+        src = path.parent / uri
+        if src.is_file():
+            (folder / uri).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, folder / uri)
+    return dest
+
+
+def portable_config(cfg, run_dir: str | Path) -> str:
+    """``config.yaml`` text for ``run_dir``: source files copied into ``run_dir/source/``, paths relative, hashes.
+
+    ``cfg`` (a :class:`~torchrig.config.TrainConfig`) is not modified; ``load_config`` of the written file
+    finds the copies (relative paths resolve against the config file's folder).
+    """
+    from torchrig.config import dump_config
+
+    run_dir = Path(run_dir)
+    out = copy.deepcopy(cfg)
+    out.run.dir = None  # where the run was written is a path of this machine; run.name stays
+    if cfg.source.path and Path(cfg.source.path).is_file():
+        src = Path(cfg.source.path)
+        out.source.sha256 = file_sha256(src)
+        out.source.path = (_stage(src, run_dir / SOURCE_DIR)).relative_to(run_dir).as_posix()
+    if cfg.evaluate.poses and Path(cfg.evaluate.poses).is_file():
+        out.evaluate.poses = _stage(Path(cfg.evaluate.poses), run_dir / SOURCE_DIR).relative_to(run_dir).as_posix()
+    return dump_config(out)

@@ -1,0 +1,10 @@
+"""What a user looks at after a conversion: ``<run dir>/report/`` (plots, HTML page, viewer).
+
+:mod:`~torchrig.report.plots` (error over time, range of motion), :mod:`~torchrig.report.html` (the
+self-contained page), :mod:`~torchrig.report.viewer` (the three.js viewer and its baked data),
+:mod:`~torchrig.report.posesets` (``evaluate.poses`` sets), :mod:`~torchrig.report.build` (all of it for a run).
+"""
+
+from torchrig.report.build import report_from_run, write_report
+
+__all__ = ["write_report", "report_from_run"]

@@ -1,0 +1,123 @@
+"""Build a run's ``report/``: per-clip error plots, the range-of-motion plot, the viewer, the HTML page.
+
+Called once at the end of the pipeline's evaluate stage (:func:`write_report`) and by ``torchrig evaluate
+RUN_DIR`` (:func:`report_from_run`). Files (in ``<run dir>/report/``):
+
+- ``clip_<name>.png``: RMSE and max vertex error per frame of each clip (and each ``poses:<name>`` set of
+  ``evaluate.poses``), converted rig and LBS-only refit against the source, % of the bbox diagonal;
+- ``clip_errors.json``: those curves as numbers (``{set: {"fps", "converted": {"rmse_pct", "max_pct"},
+  "LBS-only": {...}}}``); the LBS-only refit is not part of the export, so a re-evaluation from the run
+  directory's files keeps the curves the conversion recorded;
+- ``rom.png``: each joint's limits, the range the training poses sample and the clips' range;
+- ``viewer.html`` + ``viewer/`` + ``vendor/`` (:mod:`torchrig.report.viewer`);
+- ``index.html``: the self-contained page (:mod:`torchrig.report.html`).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrig.evaluate import vertex_errors
+from torchrig.report.html import write_html
+from torchrig.report.plots import frame_errors, plot_clip_errors, plot_rom, safe_name
+from torchrig.report.viewer import write_viewer
+
+__all__ = ["write_report", "report_from_run", "is_sequence_set"]
+
+
+def is_sequence_set(name: str) -> bool:
+    """Pose sets plotted over time: animation clips and ``evaluate.poses`` sets."""
+    return name.startswith(("clip:", "poses:"))
+
+
+def _np(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def write_report(
+    run_dir: str | Path,
+    runtime,
+    pose_sets: dict[str, tuple],
+    source,
+    baseline: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    train_poses: torch.Tensor | None = None,
+    fps: float = 30.0,
+    viewer: bool = True,
+) -> Path:
+    """Write ``run_dir/report/`` (module docstring); ``run_dir/metrics.json`` must exist. Returns index.html.
+
+    Args:
+        runtime: the exported rig (:class:`~torchrig.runtime.RuntimeRig`), deforming ``(Q, J, 4)`` numpy poses.
+        pose_sets: ``{set name: (poses (Q, J, 4), source vertices (Q, V, 3))}`` (the pipeline's evaluation sets).
+        source: the source rig (faces, rest mesh, bbox diagonal, skeleton).
+        baseline: the LBS-only refit, ``poses -> vertices``; None keeps the recorded LBS-only curves.
+        train_poses: ``(Q, J, 4)`` training poses, for the range-of-motion plot.
+        fps: frames per second of the clips (``export.fps``).
+    """
+    from torchrig.sampling.rom import clip_ranges
+
+    run_dir = Path(run_dir)
+    report = run_dir / "report"
+    report.mkdir(parents=True, exist_ok=True)
+    diag = source.bbox_diagonal()
+    old_path = report / "clip_errors.json"
+    old = json.loads(old_path.read_text()) if old_path.is_file() else {}
+    curves, clips = {}, {}
+    for f in report.glob("clip_*.png"):
+        f.unlink()
+    for name, (poses, target) in pose_sets.items():
+        if not is_sequence_set(name):
+            continue
+        converted = runtime.deform(_np(poses).astype(np.float32))
+        c = {"fps": fps, "converted": frame_errors(converted, target, diag)}
+        if baseline is not None:
+            with torch.no_grad():
+                c["LBS-only"] = frame_errors(baseline(poses), target, diag)
+        elif "LBS-only" in old.get(name, {}):
+            c["LBS-only"] = old[name]["LBS-only"]
+        curves[name] = c
+        plot_clip_errors(report / f"clip_{safe_name(name)}.png", name, fps, {k: v for k, v in c.items() if k != "fps"})
+        if name.startswith("clip:"):
+            clips[name.split(":", 1)[1]] = (_np(target), vertex_errors(converted, target))
+    old_path.write_text(json.dumps(curves))
+    lim_path = run_dir / "limits.json"
+    if lim_path.is_file() and train_poses is not None:
+        sampled = clip_ranges(source.skeleton, {"train": train_poses})
+        plot_rom(report / "rom.png", json.loads(lim_path.read_text()), {k: _np(v) for k, v in sampled.items()})
+    if viewer:
+        with torch.no_grad():
+            rest = _np(source.rest_vertices())
+        write_viewer(report, clips, _np(source.faces), rest, diag, fps)
+    return write_html(run_dir)
+
+
+def report_from_run(run_dir: str | Path) -> tuple[dict, Path]:
+    """Re-evaluate a finished run from its files and rebuild its report: ``(metrics per set, index.html)``.
+
+    The source rig is the one ``config.yaml`` names (its copy in ``source/``, checked by SHA-256), the pose
+    sets those of ``checkpoints/state.pt`` plus ``evaluate.poses``, the rig ``export/rig.glb`` +
+    ``export/controller.onnx``. ``metrics.json`` is left as the conversion wrote it.
+    """
+    from torchrig.config import load_config
+    from torchrig.pipeline import RunError, evaluation_sets, load_source, runtime_metrics
+    from torchrig.report.posesets import load_pose_sets
+    from torchrig.runtime import RuntimeRig
+
+    run_dir = Path(run_dir)
+    for f in ("config.yaml", "metrics.json", "checkpoints/state.pt", "export/rig.glb", "export/controller.onnx"):
+        if not (run_dir / f).is_file():
+            raise RunError(f"{run_dir} is not a finished run directory: {f} is missing")
+    cfg = load_config(run_dir / "config.yaml")
+    source = load_source(cfg)
+    sets = torch.load(run_dir / "checkpoints" / "state.pt", weights_only=False)["sets"]
+    pose_sets = evaluation_sets(source, sets)
+    pose_sets.update(load_pose_sets(cfg.evaluate.poses, source.num_joints, source.num_vertices))
+    runtime = RuntimeRig(run_dir / "export")
+    metrics = runtime_metrics(runtime, pose_sets, source.bbox_diagonal())
+    index = write_report(run_dir, runtime, pose_sets, source, None, sets["train_poses"], cfg.export.fps)
+    return metrics, index

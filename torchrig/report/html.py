@@ -1,0 +1,124 @@
+"""The one-page, self-contained HTML report ``report/index.html``: metrics tables and pictures inline.
+
+Everything is in the one file (pictures as base64 ``data:`` URIs, no script, no network), so it opens
+in any browser, offline, from ``file://`` or mailed as an attachment.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from pathlib import Path
+
+__all__ = ["render_html", "write_html"]
+
+_CSS = """
+body{font-family:system-ui,sans-serif;margin:2em auto;max-width:1100px;color:#222}
+table{border-collapse:collapse;margin:0.5em 0 1.5em}
+td,th{border:1px solid #ccc;padding:3px 8px;text-align:right;font-size:13px}
+th{background:#f0f0f0} td:first-child,th:first-child{text-align:left}
+img{max-width:100%;border:1px solid #ddd;margin:0.3em 0}
+code{background:#f4f4f4;padding:0 3px}
+"""
+
+
+def _img(path: Path, alt: str) -> str:
+    data = base64.b64encode(path.read_bytes()).decode("ascii")
+    alt = html.escape(alt)
+    return f'<figure><img alt="{alt}" src="data:image/png;base64,{data}"><figcaption>{alt}</figcaption></figure>'
+
+
+def _table(rows: list[list], head: list[str]) -> str:
+    out = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
+    for r in rows:
+        out.append("<tr>" + "".join(f"<td>{html.escape(_fmt(v))}</td>" for v in r) + "</tr>")
+    return "\n".join(out) + "</table>"
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return "-" if v is None else str(v)
+
+
+def _metrics_rows(sets: dict, baseline: dict) -> list[list]:
+    rows = []
+    for name, m in sets.items():
+        b = baseline.get(name, {})
+        rows.append([
+            name, m.get("poses"), m.get("rmse"), m.get("max"), m.get("rmse_pct"), m.get("max_pct"),
+            b.get("rmse_pct"), b.get("max_pct"),
+        ])  # fmt: skip
+    return rows
+
+
+def render_html(run_dir: str | Path) -> str:
+    """The report page of a run directory (reads ``metrics.json``, ``limits.json``, ``report/*.png``)."""
+    run_dir = Path(run_dir)
+    m = json.loads((run_dir / "metrics.json").read_text())
+    src = m.get("source", {})
+    title = f"torchrig report: {run_dir.name}"
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"]
+    parts.append(f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>")
+    summary = [
+        ["source", src.get("name")],
+        ["source file", src.get("file", src.get("kind"))],
+        ["source SHA-256", src.get("sha256")],
+        ["deformer", src.get("deformer")],
+        ["vertices", m.get("num_vertices")],
+        ["joints", m.get("num_joints")],
+        ["helpers", m.get("helpers")],
+        ["influences (K)", m.get("influences")],
+        ["sampling", m.get("sampling")],
+        ["units", m.get("units")],
+        ["bbox diagonal", m.get("bbox_diagonal")],
+        ["conversion seconds", sum(m.get("fit_seconds", {}).values()) or None],
+    ]
+    parts.append("<h2>Summary</h2>" + _table(summary, ["", ""]))
+    head = ["set", "poses", "RMSE", "max", "RMSE %", "max %", "LBS-only RMSE %", "LBS-only max %"]
+    parts.append("<h2>Error vs the source (runtime path: rig.glb + controller.onnx)</h2>")
+    parts.append("<p>% = percent of the rest mesh's bounding-box diagonal; LBS-only = the same skeleton refit "
+                 "without helpers.</p>")  # fmt: skip
+    parts.append(_table(_metrics_rows(m.get("sets", {}), m.get("baseline_lbs", {})), head))
+    if "before_refine" in m:
+        rows = [[k, v.get("rmse_pct"), v.get("max_pct")] for k, v in m["before_refine"].items()]
+        parts.append("<h3>Before refine (through the controller)</h3>" + _table(rows, ["set", "RMSE %", "max %"]))
+    if m.get("fit_seconds"):
+        rows = [[k, v] for k, v in m["fit_seconds"].items()]
+        parts.append("<h3>Seconds per stage</h3>" + _table(rows, ["stage", "seconds"]))
+    report = run_dir / "report"
+    clips = sorted(report.glob("clip_*.png"))
+    if clips:
+        parts.append("<h2>Error over time, per clip</h2>")
+        parts += [_img(p, p.stem[len("clip_") :]) for p in clips]
+    lim_path = run_dir / "limits.json"
+    if lim_path.is_file():
+        lim = json.loads(lim_path.read_text())
+        parts.append(f"<h2>Range of motion (rom: {html.escape(str(lim.get('rom')))})</h2>")
+        rows = [
+            [r["name"], r["parent"], r["swing_deg"], r["twist_min_deg"], r["twist_max_deg"],
+             r.get("clip_swing_deg"), r.get("clip_twist_min_deg"), r.get("clip_twist_max_deg")]
+            for r in lim["joints"]
+        ]  # fmt: skip
+        parts.append(_table(rows, ["joint", "parent", "swing", "twist min", "twist max", "clip swing",
+                                   "clip twist min", "clip twist max"]))  # fmt: skip
+        if (report / "rom.png").is_file():
+            parts.append(_img(report / "rom.png", "each joint's limit, sampled range and clip range"))
+    if (run_dir / "worst_pose.png").is_file():
+        parts.append("<h2>Worst held-out pose</h2>" + _img(run_dir / "worst_pose.png", "worst held-out pose"))
+    if (report / "viewer.html").is_file():
+        parts.append("<h2>Viewer</h2><p><code>viewer.html</code> (next to this file) plays each clip, source and "
+                     "converted rig side by side. It loads files, so serve the run directory: "
+                     "<code>torchrig view RUN_DIR</code> or <code>python -m http.server</code> in it, then open "
+                     "<code>http://localhost:8000/report/viewer.html</code>.</p>")  # fmt: skip
+    parts.append("</body></html>\n")
+    return "\n".join(parts)
+
+
+def write_html(run_dir: str | Path) -> Path:
+    """Write ``run_dir/report/index.html``; returns its path."""
+    out = Path(run_dir) / "report" / "index.html"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(render_html(run_dir), encoding="utf-8")
+    return out

@@ -1,0 +1,197 @@
+"""``torchrig inspect ASSET``: what a skinned glTF (or a baked ``.npz``) holds, before converting it.
+
+Reported: the meshes (primitives, vertices), the skins (joint counts), the skinned mesh nodes; per skinned
+mesh node: the joint tree (parents), the animation clips (frames, duration), vertex and distinct-position
+counts (glTF splits vertices at UV/normal seams: positions shared by several vertices), whether the bind
+pose (inverse bind matrices) equals the nodes' rest pose (max distance of the bind mesh from the rest mesh,
+% of the bbox diagonal), and how far each joint moves in the clips (max swing, twist range, degrees,
+:func:`torchrig.sampling.rom.clip_ranges`) -- what ``sampling.rom=clips`` would start from.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrig.errors import TorchrigError
+
+__all__ = ["inspect_asset", "format_inspection"]
+
+_DEG = 180.0 / math.pi
+
+
+def _distinct(positions: np.ndarray, diag: float) -> int:
+    """Number of distinct positions ``(V, 3)`` (equal within 1e-6 of the bbox diagonal)."""
+    q = np.round(np.asarray(positions, dtype=np.float64) / max(diag * 1e-6, 1e-30)).astype(np.int64)
+    return int(np.unique(q, axis=0).shape[0])
+
+
+def _skeleton_info(skeleton, clips: dict[str, torch.Tensor]) -> list[dict]:
+    from torchrig.sampling.rom import clip_ranges
+
+    r = clip_ranges(skeleton, clips) if clips else None
+    out = []
+    for j, name in enumerate(skeleton.names):
+        p = int(skeleton.parents[j])
+        row = {"name": name, "parent": skeleton.names[p] if p >= 0 else None}
+        if r is not None:
+            row.update(
+                max_swing_deg=round(float(r["swing"][j]) * _DEG, 3) + 0.0,
+                twist_min_deg=round(float(r["twist_min"][j]) * _DEG, 3) + 0.0,
+                twist_max_deg=round(float(r["twist_max"][j]) * _DEG, 3) + 0.0,
+            )
+        out.append(row)
+    return out
+
+
+def _deformer_info(src, clips: dict, durations: dict) -> dict:
+    with torch.no_grad():
+        rest = src.rest_vertices().double()
+    bind = src.bind_vertices.double()
+    diag = float(torch.linalg.norm(rest.max(0).values - rest.min(0).values)) or 1.0
+    bind_dist = float(torch.linalg.norm(bind - rest, dim=-1).max())
+    return {
+        "vertices": src.num_vertices,
+        "distinct_positions": _distinct(bind.numpy(), diag),
+        "faces": int(src.faces.shape[0]),
+        "bbox_diagonal": diag,
+        "bind_equals_rest": bind_dist <= 1e-5 * diag,
+        "bind_vs_rest_max_pct": 100.0 * bind_dist / diag,
+        "clips": [{"name": k, "frames": int(v.shape[0]), "duration_s": durations.get(k)} for k, v in clips.items()],
+        "joints": _skeleton_info(src.skeleton, clips),
+    }
+
+
+def _inspect_gltf(path: Path, fps: float) -> dict:
+    import pygltflib
+
+    from torchrig.io.gltf import read_gltf
+
+    doc = pygltflib.GLTF2().load(str(path))
+    nodes, meshes, skins = doc.nodes or [], doc.meshes or [], doc.skins or []
+    accessors = doc.accessors or []
+
+    def count(prim) -> int | None:
+        a = getattr(prim.attributes, "POSITION", None)
+        return accessors[a].count if a is not None and a < len(accessors) else None
+
+    info = {
+        "file": path.name,
+        "meshes": [
+            {
+                "name": m.name or f"mesh_{i}",
+                "primitives": len(m.primitives),
+                "vertices": sum(count(p) or 0 for p in m.primitives),
+            }
+            for i, m in enumerate(meshes)
+        ],  # fmt: skip
+        "skins": [{"name": s.name or f"skin_{i}", "joints": len(s.joints or [])} for i, s in enumerate(skins)],
+        "skinned_mesh_nodes": [],
+    }
+    for i, n in enumerate(nodes):
+        if n.mesh is None or n.skin is None:
+            continue
+        name = n.name or f"node_{i}"
+        entry = {"node": name, "mesh": meshes[n.mesh].name if n.mesh < len(meshes) else None, "skin": n.skin}
+        try:
+            rig = read_gltf(path, mesh=name if n.name else None, fps=fps, dtype=torch.float64)
+            durations = {k: float(t[-1] - t[0]) if len(t) else 0.0 for k, t in rig.clip_times.items()}
+            entry.update(_deformer_info(rig.to_deformer("lbs"), rig.animations, durations))
+        except TorchrigError as e:  # a mesh torchrig cannot read: say why, go on with the others
+            entry["error"] = str(e)
+        info["skinned_mesh_nodes"].append(entry)
+    return info
+
+
+def _inspect_npz(path: Path) -> dict:
+    from torchrig.io.npz import load_baked
+
+    src = load_baked(path).to(torch.float64)
+    entry = _deformer_info(src, {"baked poses": src.poses}, {})
+    entry["node"] = "(baked samples)"
+    return {
+        "file": path.name,
+        "meshes": [],
+        "skins": [],
+        "skinned_mesh_nodes": [entry],
+        "baked_poses": int(src.poses.shape[0]),
+    }
+
+
+def inspect_asset(path: str | Path, fps: float = 30.0) -> dict:
+    """Everything ``torchrig inspect`` prints, as a JSON-able dict (module docstring).
+
+    Raises:
+        GltfError / NpzError / ConfigError: a missing, malformed or unsupported file.
+    """
+    from torchrig.configtools import ConfigError
+
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"ASSET {str(path)!r}: file not found")
+    suffix = path.suffix.lower()
+    if suffix in (".glb", ".gltf"):
+        return _inspect_gltf(path, fps)
+    if suffix == ".npz":
+        return _inspect_npz(path)
+    raise ConfigError(f"ASSET {str(path)!r}: expected a .glb, .gltf or .npz file, got suffix {suffix!r}")
+
+
+def _tree(joints: list[dict]) -> list[str]:
+    children: dict[str | None, list[dict]] = {}
+    for r in joints:
+        children.setdefault(r["parent"], []).append(r)
+    lines: list[str] = []
+
+    def walk(r: dict, depth: int) -> None:
+        motion = ""
+        if "max_swing_deg" in r:
+            motion = f"  swing <= {r['max_swing_deg']:.1f}, twist {r['twist_min_deg']:.1f} .. {r['twist_max_deg']:.1f}"
+        lines.append(f"    {'  ' * depth}{r['name']}{motion}")
+        for c in children.get(r["name"], []):
+            walk(c, depth + 1)
+
+    for root in children.get(None, []):
+        walk(root, 0)
+    return lines
+
+
+def format_inspection(info: dict) -> str:
+    """The readable text of :func:`inspect_asset`."""
+    lines = [f"{info['file']}"]
+    if info["meshes"]:
+        lines.append("meshes:")
+        lines += [f"  {m['name']}: {m['primitives']} primitive(s), {m['vertices']} vertices" for m in info["meshes"]]
+    if info["skins"]:
+        lines.append("skins:")
+        lines += [f"  {s['name']}: {s['joints']} joints" for s in info["skins"]]
+    if "baked_poses" in info:
+        lines.append(f"baked poses: {info['baked_poses']}")
+    for e in info["skinned_mesh_nodes"]:
+        lines.append(
+            f"skinned mesh node {e['node']!r}" + (f" (mesh {e['mesh']!r}, skin {e['skin']})" if "skin" in e else "")
+        )
+        if "error" in e:
+            lines.append(f"  cannot be read: {e['error']}")
+            continue
+        lines.append(f"  vertices {e['vertices']}, distinct positions {e['distinct_positions']}, faces {e['faces']}")
+        same = (
+            "yes"
+            if e["bind_equals_rest"]
+            else f"no (bind mesh up to {e['bind_vs_rest_max_pct']:.3g} % of the bbox diagonal from the rest mesh)"
+        )
+        lines.append(f"  bind pose equals rest pose: {same}")
+        if e["clips"]:
+            lines.append("  clips:")
+            for c in e["clips"]:
+                dur = f", {c['duration_s']:.3f} s" if c["duration_s"] is not None else ""
+                lines.append(f"    {c['name']}: {c['frames']} frames{dur}")
+        else:
+            lines.append("  clips: none")
+        what = " (range in the clips, degrees, about each joint's twist axis)" if e["clips"] else ""
+        lines.append(f"  joints ({len(e['joints'])}){what}:")
+        lines += _tree(e["joints"])
+    return "\n".join(lines)
