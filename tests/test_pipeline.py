@@ -56,7 +56,8 @@ def test_run_directory_contract(finished_run: Path):
     assert not (d.parent / (d.name + ".partial")).exists()
     # config.yaml is the resolved config, enough to rerun
     cfg = load_config(d / "config.yaml")
-    assert cfg.fit.max_helpers == 1 and cfg.source.path == str(ASSET)
+    assert cfg.fit.max_helpers == 1 and cfg.source.path == str((d / "source" / ASSET.name).resolve())
+    assert Path(cfg.source.path).read_bytes() == ASSET.read_bytes()  # a copy in the run directory, by name
     rig_json = json.loads((d / "export" / "rig.json").read_text())
     for key in ["joint_names", "helper_names", "helper_parents", "max_influences", "onnx", "units", "source",
                 "torchrig_version"]:  # fmt: skip

@@ -152,7 +152,7 @@ def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
     source = load_source(cfg)
     sets = torch.load(run_dir / "checkpoints" / "state.pt", weights_only=False)["sets"]
     pose_sets = evaluation_sets(source, sets)
-    pose_sets.update(load_pose_sets(cfg.evaluate.poses, source.num_joints, source.num_vertices))
+    pose_sets.update(load_pose_sets(cfg.evaluate.poses, source))
     return runtime_metrics(RuntimeRig(run_dir / "export"), pose_sets, source.bbox_diagonal())
 
 
@@ -342,7 +342,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
         with _stage("evaluate", seconds, tb, 0):
             runtime = RuntimeRig(work / "export")
             pose_sets = evaluation_sets(source, sets)
-            pose_sets.update(load_pose_sets(cfg.evaluate.poses, source.num_joints, source.num_vertices))
+            pose_sets.update(load_pose_sets(cfg.evaluate.poses, source))
             metrics = runtime_metrics(runtime, pose_sets, diag)
             report = {
                 "source": source_info,

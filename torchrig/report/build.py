@@ -116,7 +116,7 @@ def report_from_run(run_dir: str | Path) -> tuple[dict, Path]:
     source = load_source(cfg)
     sets = torch.load(run_dir / "checkpoints" / "state.pt", weights_only=False)["sets"]
     pose_sets = evaluation_sets(source, sets)
-    pose_sets.update(load_pose_sets(cfg.evaluate.poses, source.num_joints, source.num_vertices))
+    pose_sets.update(load_pose_sets(cfg.evaluate.poses, source))
     runtime = RuntimeRig(run_dir / "export")
     metrics = runtime_metrics(runtime, pose_sets, source.bbox_diagonal())
     index = write_report(run_dir, runtime, pose_sets, source, None, sets["train_poses"], cfg.export.fps)

@@ -40,14 +40,16 @@ def save_pose_sets(path: str | Path, sets: dict[str, tuple[np.ndarray, np.ndarra
     np.savez_compressed(path, **arrays)
 
 
-def load_pose_sets(path: str | Path | None, num_joints: int, num_vertices: int) -> dict[str, tuple]:
-    """``{"poses:<name>": (poses (Q, J, 4), vertices (Q, V, 3))}`` float64 tensors from ``path`` (None: ``{}``).
+def load_pose_sets(path: str | Path | None, source) -> dict[str, tuple]:
+    """``{"poses:<name>": (poses (Q, J, 4), vertices (Q, V, 3))}`` from ``path`` (None: ``{}``), checked against
+    ``source`` (its ``J`` joints and ``V`` vertices) and in its dtype and device (its ``bind_vertices``').
 
     Raises:
         NpzError: missing file, unpaired keys, wrong shapes or non-finite values (naming file, key, shapes).
     """
     if not path:
         return {}
+    num_joints, num_vertices, like = source.num_joints, source.num_vertices, source.bind_vertices
     path = Path(path)
     if not path.is_file():
         raise NpzError(f"evaluate.poses: file not found: {path}")
@@ -58,7 +60,7 @@ def load_pose_sets(path: str | Path | None, num_joints: int, num_vertices: int) 
         raise NpzError(f"{path}: not a readable .npz file ({e})") from None
     if set(arrays) == {"poses", "vertices"}:
         arrays = {f"poses_{path.stem}": arrays["poses"], f"vertices_{path.stem}": arrays["vertices"]}
-    names = sorted(k[len("poses_") :] for k in arrays if k.startswith("poses_"))
+    names = sorted(k[len("poses_") :] for k in arrays if k.startswith("poses_") and f"vertices_{k[6:]}" in arrays)
     extra = sorted(set(arrays) - {f"{p}_{n}" for n in names for p in ("poses", "vertices")})
     if not names or extra:
         raise NpzError(
@@ -78,5 +80,5 @@ def load_pose_sets(path: str | Path | None, num_joints: int, num_vertices: int) 
         norm = torch.linalg.norm(q, dim=-1, keepdim=True)
         if bool((norm < 1e-6).any()):
             raise NpzError(f"{path}: 'poses_{n}' holds a zero quaternion")
-        out[f"poses:{n}"] = (q / norm, torch.from_numpy(v.astype(np.float64)))
+        out[f"poses:{n}"] = ((q / norm).to(like), torch.from_numpy(v.astype(np.float64)).to(like))
     return out
