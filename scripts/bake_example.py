@@ -83,8 +83,8 @@ def external_deform(rotations: np.ndarray, rest_vertices: np.ndarray) -> np.ndar
         L = np.zeros((Q, 4, 4))
         L[:, :3, :3], L[:, :3, 3], L[:, 3, 3] = R[:, j], REST_TRANSLATIONS[j], 1.0
         G[:, j] = L if p < 0 else G[:, p] @ L
-    bind = np.stack([np.eye(4)] * 3)
-    for j, p in enumerate(PARENTS):
+    bind = np.stack([np.eye(4)] * 3)  # the rest globals of the chain (identity rest rotations)
+    for j in range(len(PARENTS)):
         bind[j, :3, 3] = REST_TRANSLATIONS[: j + 1].sum(0)
     M = G @ np.linalg.inv(bind)  # skinning matrices (Q, J, 4, 4)
     x = rest_vertices[:, 0]

@@ -9,7 +9,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -51,9 +50,9 @@ def test_help_of_each_command(cmd, capsys):
 
 
 def test_console_script_is_declared():
-    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    assert meta["project"]["scripts"]["torchrig"] == "torchrig.cli:main"
-    assert "vendor/*" in meta["tool"]["setuptools"]["package-data"]["torchrig.report"]
+    text = (ROOT / "pyproject.toml").read_text()
+    assert '[project.scripts]\ntorchrig = "torchrig.cli:main"\n' in text
+    assert '"torchrig.report" = ["viewer.html", "vendor/*"]' in text  # the viewer's files ship with the package
 
 
 def test_inspect_shared_assets(capsys):
