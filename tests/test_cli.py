@@ -166,3 +166,25 @@ def test_evaluate_a_moved_run_as_a_subprocess(converted: Path, tmp_path, capsys)
     assert main(["evaluate", str(moved)]) == 2
     err = capsys.readouterr().err
     assert "SHA-256" in err and "RiggedSimple.glb" in err
+
+
+def test_view_serves_the_run_directory(converted: Path):
+    """``torchrig view RUN_DIR --port 0`` serves the run directory; the viewer page and rig.glb load over http."""
+    import urllib.request
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+    p = subprocess.Popen(
+        [sys.executable, "-m", "torchrig.cli", "view", str(converted), "--port", "0"],
+        stdout=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    try:
+        line = p.stdout.readline()
+        assert line.startswith("viewer: http://127.0.0.1:") and "/report/viewer.html" in line, line
+        url = line.split()[1]
+        with urllib.request.urlopen(url, timeout=30) as r:
+            assert b"three-viewer.min.js" in r.read()
+        with urllib.request.urlopen(url.replace("report/viewer.html", "export/rig.glb"), timeout=30) as r:
+            assert r.read(4) == b"glTF"
+    finally:
+        p.terminate()
+        p.wait(timeout=30)
