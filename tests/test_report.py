@@ -154,3 +154,15 @@ def test_bake_example_converts_with_its_clip_as_evaluation_set(tmp_path, capsys)
     assert (d / "report" / "clip_bend.png").read_bytes()[:8] == PNG
     assert (d / "source" / "arm_clips.npz").is_file()  # the run directory carries its evaluation set
     assert "poses:bend" in (d / "report" / "index.html").read_text()
+
+
+def test_evaluate_poses_path_is_relative_to_the_config_file(tmp_path):
+    from torchrig.config import load_config
+
+    (tmp_path / "cfg").mkdir()
+    f = tmp_path / "cfg" / "c.yaml"
+    f.write_text("source: {kind: npz, path: baked.npz}\nevaluate: {poses: clips/walk.npz}\n")
+    cfg = load_config(f)
+    assert cfg.evaluate.poses == str(tmp_path.resolve() / "cfg" / "clips" / "walk.npz")
+    assert cfg.source.path == str(tmp_path.resolve() / "cfg" / "baked.npz")
+    assert load_config(None, []).evaluate.poses is None

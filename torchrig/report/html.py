@@ -29,8 +29,8 @@ def _img(path: Path, alt: str) -> str:
     return f'<figure><img alt="{alt}" src="data:image/png;base64,{data}"><figcaption>{alt}</figcaption></figure>'
 
 
-def _table(rows: list[list], head: list[str]) -> str:
-    out = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
+def _table(rows: list[list], head: list[str] | None) -> str:
+    out = ["<table>" + ("<tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>" if head else "")]
     for r in rows:
         out.append("<tr>" + "".join(f"<td>{html.escape(_fmt(v))}</td>" for v in r) + "</tr>")
     return "\n".join(out) + "</table>"
@@ -38,7 +38,7 @@ def _table(rows: list[list], head: list[str]) -> str:
 
 def _fmt(v) -> str:
     if isinstance(v, float):
-        return f"{v:.4g}"
+        return "0" if abs(v) < 1e-9 else f"{v:.4g}"
     return "-" if v is None else str(v)
 
 
@@ -58,7 +58,7 @@ def render_html(run_dir: str | Path) -> str:
     run_dir = Path(run_dir)
     m = json.loads((run_dir / "metrics.json").read_text())
     src = m.get("source", {})
-    title = f"torchrig report: {run_dir.name}"
+    title = f"torchrig report: {run_dir.name.removesuffix('.partial')}"  # written just before the rename
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"]
     parts.append(f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>")
     summary = [
@@ -75,7 +75,7 @@ def render_html(run_dir: str | Path) -> str:
         ["bbox diagonal", m.get("bbox_diagonal")],
         ["conversion seconds", sum(m.get("fit_seconds", {}).values()) or None],
     ]
-    parts.append("<h2>Summary</h2>" + _table(summary, ["", ""]))
+    parts.append("<h2>Summary</h2>" + _table(summary, None))
     head = ["set", "poses", "RMSE", "max", "RMSE %", "max %", "LBS-only RMSE %", "LBS-only max %"]
     parts.append("<h2>Error vs the source (runtime path: rig.glb + controller.onnx)</h2>")
     parts.append("<p>% = percent of the rest mesh's bounding-box diagonal; LBS-only = the same skeleton refit "

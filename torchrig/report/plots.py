@@ -95,6 +95,6 @@ def plot_rom(path: str | Path, limits: dict, sampled: dict[str, np.ndarray]) -> 
     margin = f", margin {limits['margin_deg']:g} deg" if limits.get("margin_deg") is not None else ""
     fig.suptitle(f"range of motion: rom={limits['rom']}{margin}", fontsize=10)
     fig.legend(*a1.get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=8)
-    fig.tight_layout(rect=(0, 0.9 / (1.8 + 0.32 * J), 1, 1))
+    fig.tight_layout(rect=(0, 0.45 / (1.8 + 0.32 * J), 1, 1))
     fig.savefig(path)
     plt.close(fig)

@@ -160,7 +160,6 @@ def resolve_limits(
 
 def limits_table(skeleton: Skeleton, limits: JointLimits, clips: dict[str, Tensor], mode: str, rom: RomConfig) -> dict:
     """The content of ``limits.json``: per joint its parent, twist axis, limits and clip range (degrees)."""
-    deg = 180.0 / math.pi
     r = clip_ranges(skeleton, clips) if clips else None
     joints = []
     for j, name in enumerate(skeleton.names):
@@ -169,14 +168,14 @@ def limits_table(skeleton: Skeleton, limits: JointLimits, clips: dict[str, Tenso
             "name": name,
             "parent": skeleton.names[p] if p >= 0 else None,
             "twist_axis": [round(float(x), 6) for x in limits.twist_axis[j]],
-            "swing_deg": float(limits.swing[j]) * deg,
-            "twist_min_deg": float(limits.twist_min[j]) * deg,
-            "twist_max_deg": float(limits.twist_max[j]) * deg,
+            "swing_deg": _deg(limits.swing[j]),
+            "twist_min_deg": _deg(limits.twist_min[j]),
+            "twist_max_deg": _deg(limits.twist_max[j]),
         }
         if r is not None:
-            row["clip_swing_deg"] = float(r["swing"][j]) * deg
-            row["clip_twist_min_deg"] = float(r["twist_min"][j]) * deg
-            row["clip_twist_max_deg"] = float(r["twist_max"][j]) * deg
+            row["clip_swing_deg"] = _deg(r["swing"][j])
+            row["clip_twist_min_deg"] = _deg(r["twist_min"][j])
+            row["clip_twist_max_deg"] = _deg(r["twist_max"][j])
         joints.append(row)
     return {
         "rom": mode,
@@ -186,6 +185,11 @@ def limits_table(skeleton: Skeleton, limits: JointLimits, clips: dict[str, Tenso
         "clips": sorted(clips),
         "joints": joints,
     }
+
+
+def _deg(radians: Tensor) -> float:
+    """Degrees, rounded to 1e-6 (float32 limits and round-off leave noise like 1e-17 or 9.99999971)."""
+    return round(float(radians) * 180.0 / math.pi, 6) + 0.0
 
 
 def write_limits(path: str | Path, table: dict) -> None:
