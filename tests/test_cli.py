@@ -114,6 +114,19 @@ def test_convert_without_a_config_file(converted: Path):
     assert cfg["sampling"]["rom"] == "clips"
     lim = json.loads((d / "limits.json").read_text())
     assert lim["rom"] == "clips" and {r["name"] for r in lim["joints"]} == {"Bone", "Bone.001"}
+    # training and held-out poses of the run stay within those limits (clip range + 10 degrees)
+    import torch
+
+    from torchrig.io.gltf import load_gltf
+    from torchrig.rotations import swing_twist
+
+    sk = load_gltf(RIGGED, "lbs", dtype=torch.float64).skeleton
+    sets = torch.load(d / "checkpoints" / "state.pt", weights_only=False)["sets"]
+    swing_max = torch.tensor([r["swing_deg"] for r in lim["joints"]], dtype=torch.float64) * (torch.pi / 180)
+    for key in ("train_poses", "test_poses"):
+        sw, _ = swing_twist(sk.relative_rotations(sets[key].double()), sk.limits.twist_axis)
+        assert bool((sw <= swing_max + 1e-4).all()), key
+    assert lim["joints"][1]["swing_deg"] == pytest.approx(lim["joints"][1]["clip_swing_deg"] + 10, abs=1e-4)
 
 
 def _forbidden() -> list[bytes]:
