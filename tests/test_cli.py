@@ -201,3 +201,35 @@ def test_view_serves_the_run_directory(converted: Path):
     finally:
         p.terminate()
         p.wait(timeout=30)
+
+
+def test_portable_config_copies_a_gltf_with_its_external_buffers(tmp_path):
+    """A .gltf whose buffers are separate files: they are copied beside it into source/, and the copy loads."""
+    import base64
+
+    import torch
+
+    from torchrig.config import load_config
+    from torchrig.io.gltf import load_gltf
+    from torchrig.portable import portable_config
+
+    doc = json.loads(SIMPLE.read_text())
+    asset = tmp_path / "asset"
+    (asset / "bin").mkdir(parents=True)
+    for i, b in enumerate(doc["buffers"]):
+        (asset / "bin" / f"b{i}.bin").write_bytes(base64.b64decode(b["uri"].split(",", 1)[1]))
+        b["uri"] = f"bin/b{i}.bin"
+    (asset / "skin.gltf").write_text(json.dumps(doc))
+    cfg = load_config(None, ["source.kind=gltf", f"source.path={asset / 'skin.gltf'}"])
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text(portable_config(cfg, run))
+    assert cfg.source.path == str(asset / "skin.gltf")  # the config in memory is unchanged
+    shutil.rmtree(asset)  # the run no longer needs the original
+    again = load_config(run / "config.yaml")
+    assert again.source.path == str((run / "source" / "skin.gltf").resolve())
+    assert sorted(p.name for p in (run / "source" / "bin").iterdir()) == [
+        f"b{i}.bin" for i in range(len(doc["buffers"]))
+    ]
+    src = load_gltf(again.source.path, "lbs", dtype=torch.float64)
+    assert src.num_vertices == 10 and "animation_0" in src.animations
