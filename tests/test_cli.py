@@ -233,3 +233,11 @@ def test_portable_config_copies_a_gltf_with_its_external_buffers(tmp_path):
     ]
     src = load_gltf(again.source.path, "lbs", dtype=torch.float64)
     assert src.num_vertices == 10 and "animation_0" in src.animations
+
+
+def test_source_info_is_recorded_by_name_and_hash():
+    from torchrig.portable import portable_source_info
+
+    info = portable_source_info({"path": str(RIGGED), "kind": "dqs"})
+    assert info == {"kind": "dqs", "file": "RiggedSimple.glb", "sha256": file_sha256(RIGGED)}
+    assert portable_source_info({"kind": "demo", "name": "cylinder"}) == {"kind": "demo", "name": "cylinder"}

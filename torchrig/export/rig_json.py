@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torchrig
 from torchrig.export.gltf import influence_warning
+from torchrig.portable import portable_source_info
 from torchrig.rig import ConvertedRig
 
 __all__ = ["write_rig_json", "read_onnx_io", "RIG_JSON_KEYS"]
@@ -76,6 +77,8 @@ def write_rig_json(
     if note and note not in notes:
         notes.append(note)
     names = list(rig.skeleton.names)
+    if isinstance(source, dict):  # a source path becomes its file name + SHA-256 (docs/design.md section 4)
+        source = portable_source_info(source)
     content = {
         "joint_names": names,
         "helper_names": list(rig.helper_names),
