@@ -90,6 +90,17 @@ def test_errors_exit_2_with_a_message(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
+def test_overrides_may_follow_the_config_option(tmp_path, capsys):
+    f = tmp_path / "c.yaml"
+    f.write_text("fit: {max_helpers: 3}\n")
+    # parsed in full (the unknown key fails after parsing, before any work): ASSET --config FILE key=value
+    assert main(["convert", str(RIGGED), "--config", str(f), "fit.max_helperz=4"]) == 2
+    assert "unknown key 'fit.max_helperz'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["inspect", str(RIGGED), "extra"])
+    assert e.value.code == 2 and "unrecognized arguments: extra" in capsys.readouterr().err
+
+
 def test_convert_config_precedence(tmp_path):
     cfg = convert_config(str(RIGGED), None, ["source.deformer=lbs"])
     assert (cfg.source.kind, cfg.source.path, cfg.run.name) == ("gltf", str(RIGGED), "RiggedSimple")

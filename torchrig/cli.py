@@ -184,7 +184,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``torchrig`` console script; returns the exit status."""
-    args = build_parser().parse_args(None if argv is None else list(argv))
+    parser = build_parser()
+    args, rest = parser.parse_known_args(None if argv is None else list(argv))
+    # overrides may follow --config (argparse ends a positional list at the first option)
+    if rest and (args.command != "convert" or any(r.startswith("-") for r in rest)):
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
+    if rest:
+        args.items = [*args.items, *rest]
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("torchrig").setLevel(logging.INFO)
     try:
