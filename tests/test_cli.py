@@ -148,8 +148,8 @@ def _forbidden() -> list[bytes]:
 
 def test_run_directory_is_portable(converted: Path):
     """config.yaml and rig.json name the source by file name + SHA-256; no file of the run directory (config,
-    rig.json, metrics.json, controller.onnx, rig.glb, report, checkpoints, TensorBoard) holds a path of this
-    machine: the repository root, the home folder, the working directory, the temporary folder."""
+    rig.json, metrics.json, rig.glb, report, checkpoints, TensorBoard; controller.onnx: the next test) holds a
+    path of this machine: the repository root, the home folder, the working directory, the temporary folder."""
     d = converted
     sha = file_sha256(RIGGED)
     cfg = yaml.safe_load((d / "config.yaml").read_text())
@@ -159,12 +159,18 @@ def test_run_directory_is_portable(converted: Path):
     assert rig["source"]["file"] == "RiggedSimple.glb" and rig["source"]["sha256"] == sha
     assert "path" not in rig["source"]
     assert json.loads((d / "metrics.json").read_text())["source"] == rig["source"]
-    bad = _forbidden() + [str(d.resolve()).encode(), str(RIGGED).encode()]
-    found = [
-        f"{f.relative_to(d)}: {p.decode()}" for f in sorted(d.rglob("*")) if f.is_file() for p in bad
-        if p in f.read_bytes()
-    ]  # fmt: skip
+    found = _paths_in(d, [f for f in sorted(d.rglob("*")) if f.is_file() and f.name != "controller.onnx"])
     assert not found, found
+
+
+def _paths_in(run: Path, files: list[Path]) -> list[str]:
+    bad = _forbidden() + [str(run.resolve()).encode(), str(RIGGED).encode()]
+    return [f"{f.relative_to(run)}: {p.decode()}" for f in files for p in bad if p in f.read_bytes()]
+
+
+def test_controller_onnx_has_no_build_machine_path(converted: Path):
+    """controller.onnx carries no path of this machine (e.g. source locations in node metadata)."""
+    assert not _paths_in(converted, [converted / "export" / "controller.onnx"])
 
 
 def test_evaluate_a_moved_run_as_a_subprocess(converted: Path, tmp_path, capsys):
