@@ -83,12 +83,14 @@ def plot_rom(path: str | Path, limits: dict, sampled: dict[str, np.ndarray]) -> 
     for r, yy in zip(joints, y, strict=True):
         a2.plot([r["twist_min_deg"], r["twist_max_deg"]], [yy - h, yy - h], color="0.7", lw=5, solid_capstyle="butt")
         if "clip_twist_min_deg" in r:
-            a2.plot([r["clip_twist_min_deg"], r["clip_twist_max_deg"]], [yy + h, yy + h], color="tab:red", lw=3)
+            a2.plot([r["clip_twist_min_deg"], r["clip_twist_max_deg"]], [yy + h, yy + h], color="tab:red", lw=3,
+                    marker="|", markersize=8, solid_capstyle="butt")  # fmt: skip
     a2.plot(
         np.stack([np.asarray(sampled["twist_min"]) * deg, np.asarray(sampled["twist_max"]) * deg]),
         np.stack([y, y]),
         color="tab:blue",
         lw=3,
+        solid_capstyle="butt",
     )
     a2.axvline(0, color="k", lw=0.5)
     a2.set_xlabel("twist range (deg): limit (grey), sampled (blue), clips (red)")
