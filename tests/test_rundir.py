@@ -130,7 +130,7 @@ def test_overwrite_replaces_a_run_and_nothing_beside_it(tmp_path):
     second = open_run(_cfg(final, "run.overwrite=true"))
     (second.work / "new.txt").write_text("second run")
     second.finish()
-    assert sorted(p.name for p in final.iterdir()) == [MARKER, "config.yaml", "new.txt"]
+    assert sorted(p.name for p in final.iterdir()) == [MARKER, "config.yaml", "new.txt", "source"]  # source: its copy
     assert (tmp_path / "run.old" / "keep.txt").read_text() == "keep"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run", "run.old"]
     marker = json.loads((final / MARKER).read_text())

@@ -46,6 +46,7 @@ from torchrig.configtools import (
 from torchrig.controller import ControllerConfig
 from torchrig.fit.refine import RefineConfig
 from torchrig.fit.ssds_config import SSDSConfig
+from torchrig.sampling.rom import RomConfig, RomMode
 
 __all__ = [
     "ConfigError",
@@ -123,6 +124,7 @@ class SourceConfig:
     delta_mush_iterations, delta_mush_step: Delta Mush smoothing (defaults 10, 0.5; in [0, 1000], (0, 1]).
     mesh: node name of the skinned mesh when a glTF has several (default None).
     units: units of the asset, reported in rig.json (default ``"asset units"``).
+    sha256: expected SHA-256 of the file at ``path``, checked on load when set (a run's ``config.yaml`` sets it).
     """
 
     kind: Literal["demo", "gltf", "npz"] = "demo"
@@ -133,6 +135,7 @@ class SourceConfig:
     delta_mush_step: float = 0.5
     mesh: str | None = None
     units: str = "asset units"
+    sha256: str | None = None
 
     def validate(self, key: str = "source") -> None:
         if self.kind in ("gltf", "npz") and not self.path:
@@ -157,6 +160,10 @@ class SamplingConfig:
     test_poses: random held-out poses inside the limits (default 200; at most :data:`MAX_TEST_POSES`).
     test_seed: seed of the held-out poses; must differ from ``run.seed`` (default 1234).
     baked_test_fraction: for baked sources, share of stored poses held out (default 0.2, in (0, 1)).
+    rom: range of motion of training and test poses: ``"skeleton"`` (the source's limits, default) or
+        ``"clips"`` (each joint's range in the animation clips plus ``limits.margin``); see
+        :mod:`torchrig.sampling.rom`.
+    limits: global cone, clip margin and per-joint limits in degrees (:class:`~torchrig.sampling.rom.RomConfig`).
     """
 
     method: Literal["two_step", "random"] = "two_step"
@@ -165,6 +172,8 @@ class SamplingConfig:
     test_poses: int = 200
     test_seed: int = 1234
     baked_test_fraction: float = 0.2
+    rom: RomMode = "skeleton"
+    limits: RomConfig = field(default_factory=RomConfig)
 
     def validate(self, key: str = "sampling") -> None:
         check_fields(key, self, [
@@ -176,6 +185,12 @@ class SamplingConfig:
             ("baked_test_fraction", is_number(self.baked_test_fraction, 0, 1, lo_open=True)
              and self.baked_test_fraction < 1, "in (0, 1)"),
         ])  # fmt: skip
+        try:  # the range of motion checks its own degrees (torchrig.sampling.rom)
+            self.limits.validate()
+            for entry in self.limits.joints:
+                entry.validate()
+        except ValueError as e:
+            raise ConfigError(f"{key}.{e}") from None
 
 
 @dataclass
@@ -191,10 +206,15 @@ class ExportConfig:
 
 @dataclass
 class EvaluateConfig:
-    """Evaluation: baseline fits the LBS-only rig for comparison (default True); image writes a PNG."""
+    """Evaluation: baseline fits the LBS-only rig for comparison (default True); image writes a PNG.
+
+    poses: an ``.npz`` of extra evaluation sets (poses + source vertices, e.g. a baked source's clips; format in
+    :mod:`torchrig.report.posesets`), evaluated as ``poses:<name>``; relative to the config file's folder.
+    """
 
     baseline: bool = True
     image: bool = True
+    poses: str | None = None
 
     def validate(self, key: str = "evaluate") -> None:
         pass  # two booleans, typed on loading
@@ -287,6 +307,8 @@ def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> Train
         raise
     if cfg.source.path and path is not None and not Path(cfg.source.path).is_absolute():
         cfg.source.path = str((Path(path).resolve().parent / cfg.source.path).resolve())
+    if cfg.evaluate.poses and path is not None and not Path(cfg.evaluate.poses).is_absolute():
+        cfg.evaluate.poses = str((Path(path).resolve().parent / cfg.evaluate.poses).resolve())
     return cfg
 
 

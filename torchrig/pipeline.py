@@ -60,6 +60,7 @@ def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
     """Re-evaluate a finished run from its files: the source rig named by ``config.yaml``, the pose sets
     saved in ``checkpoints/state.pt``, and the exported ``rig.glb`` + ``controller.onnx``."""
     from torchrig.config import load_config
+    from torchrig.report.posesets import load_pose_sets
     from torchrig.runtime import RuntimeRig
 
     run_dir = Path(run_dir)
@@ -71,8 +72,9 @@ def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
     state = load_checkpoint(run_dir / "checkpoints" / "state.pt")  # weights_only=True: plain data, never code
     if "sets" not in state:
         raise RunError(f"{run_dir / 'checkpoints' / 'state.pt'}: no 'sets' (pose sets) in this checkpoint")
-    sets = state["sets"]
-    return runtime_metrics(RuntimeRig(run_dir / "export"), evaluation_sets(source, sets), source.bbox_diagonal())
+    pose_sets = evaluation_sets(source, state["sets"])
+    pose_sets.update(load_pose_sets(cfg.evaluate.poses, source))
+    return runtime_metrics(RuntimeRig(run_dir / "export"), pose_sets, source.bbox_diagonal())
 
 
 @contextmanager
@@ -110,6 +112,8 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
     from torch.utils.tensorboard import SummaryWriter
 
     from torchrig.monitor import TrainMonitor
+    from torchrig.report import write_report
+    from torchrig.sampling.rom import apply_rom
 
     torch.manual_seed(cfg.run.seed)
     ckpt = _Checkpoints(work / "checkpoints")
@@ -121,6 +125,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
         diag = source.bbox_diagonal()
         log.info("source %s: %d vertices, %d joints, bbox diagonal %.4g",
                  source.name, source.num_vertices, source.num_joints, diag)  # fmt: skip
+        apply_rom(cfg.sampling, source, work, tb)  # sampling.rom / sampling.limits -> limits.json, TensorBoard
 
         # 2. sampling: training poses (two-step) and held-out poses
         with _stage("sampling", seconds, tb, 0):
@@ -170,10 +175,13 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
 
         # 7. evaluate through the runtime path (rig.glb + controller.onnx alone)
         with _stage("evaluate", seconds, tb, 0):
-            metrics = stages.evaluate(work, source, sets, converted, cfg.evaluate, cfg.fit_config())
-        report = {"source": source_info, "units": cfg.source.units, **metrics, "before_refine": before,
+            ev = stages.evaluate(work, source, sets, converted, cfg.evaluate, cfg.fit_config())
+        report = {"source": source_info, "units": cfg.source.units, **ev.report, "before_refine": before,
                   "fit_history": fit.history, "fit_seconds": dict(seconds)}  # fmt: skip
         (work / "metrics.json").write_text(json.dumps(report, indent=2))
+        # 8. report/: per-clip error plots, the HTML page and the viewer (torchrig.report)
+        baseline = ev.baseline.deform if ev.baseline is not None else None
+        write_report(work, ev.runtime, ev.pose_sets, source, baseline, train.poses, cfg.export.fps)
         _print_report(source.name, report)
     finally:
         tb.close()

@@ -56,6 +56,9 @@ PARTIAL = ".partial"
 EXPORT_LEFTOVERS = (".export.tmp-*", ".export.old-*")
 # config keys that only say where/how the run is written; every other key can change the results
 BOOKKEEPING_KEYS = frozenset({"run.name", "run.dir", "run.overwrite", "run.progress", "run.checkpoint_every", "resume"})
+# where the source files lie (config.yaml names the run's copies in source/); the source itself is compared by
+# its SHA-256 in the marker
+LOCATION_KEYS = frozenset({"source.path", "source.sha256", "evaluate.poses"})
 
 
 def resolve_run_dir(cfg) -> Path:
@@ -109,13 +112,13 @@ def _result_config(cfg) -> dict:
     from torchrig.config import dump_config
 
     flat = _flat(yaml.safe_load(dump_config(cfg)))
-    return {k: v for k, v in flat.items() if k not in BOOKKEEPING_KEYS}
+    return {k: v for k, v in flat.items() if k not in BOOKKEEPING_KEYS | LOCATION_KEYS}
 
 
 def config_differences(stored: dict, cfg) -> list[str]:
     """Keys (``section.key``) whose value in ``cfg`` differs from the stored config mapping (a ``config.yaml``);
     the bookkeeping keys (run name/dir/overwrite/progress/checkpoint_every, resume) are ignored."""
-    old = {k: v for k, v in _flat(stored).items() if k not in BOOKKEEPING_KEYS}
+    old = {k: v for k, v in _flat(stored).items() if k not in BOOKKEEPING_KEYS | LOCATION_KEYS}
     new = _result_config(cfg)
     return sorted(k for k in old.keys() | new.keys() if old.get(k, "<missing>") != new.get(k, "<missing>"))
 
@@ -271,10 +274,11 @@ class RunDirectory:
             log.warning("discarding the interrupted run in %s (resume=true would have continued it)", self.work)
         for p in stale:
             _remove(p)
-        from torchrig.config import dump_config
+        from torchrig.portable import portable_config
 
         (self.work / MARKER).write_text(json.dumps(_marker_data(self.cfg), indent=2) + "\n")
-        (self.work / "config.yaml").write_text(dump_config(self.cfg))
+        # file names and SHA-256 only, the source copied into source/ (torchrig.portable)
+        (self.work / "config.yaml").write_text(portable_config(self.cfg, self.work))
 
     def _prepare_resume(self) -> None:
         work = self.work

@@ -20,6 +20,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -31,6 +32,8 @@ from torchrig.deformers.base import Deformer
 from torchrig.errors import RunError
 from torchrig.fit.refine import RefineConfig
 from torchrig.fit.ssds import SSDSConfig, SSDSFitter
+from torchrig.portable import check_sha256, portable_source_info
+from torchrig.report.posesets import load_pose_sets
 from torchrig.rig import ConvertedRig
 from torchrig.skeleton import Skeleton
 
@@ -133,6 +136,18 @@ class Converted:
 
 
 # ============================================================================================ stages
+@dataclass
+class Evaluation:
+    """The evaluate stage's result: ``report`` (the evaluation part of metrics.json), the pose sets
+    ``{name: (poses (Q, J, 4), source vertices (Q, V, 3))}``, the exported ``runtime`` rig, and the
+    LBS-only ``baseline`` rig (None without ``evaluate.baseline``)."""
+
+    report: dict
+    pose_sets: dict[str, PoseSet]
+    runtime: Any
+    baseline: ConvertedRig | None
+
+
 def load_source(cfg: SourceConfig, device: str = "cpu", dtype: str = "float32") -> Deformer:
     """Build the source rig ``cfg`` names (a demo, a glTF asset or baked samples) in ``dtype`` on ``device``.
 
@@ -148,6 +163,7 @@ def load_source(cfg: SourceConfig, device: str = "cpu", dtype: str = "float32") 
         path = Path(cfg.path)
         if not path.is_file():
             raise RunError(f"source.path: file not found: {path}")
+        check_sha256(path, cfg.sha256)  # a run's config.yaml records the file's SHA-256
         if cfg.kind == "gltf":
             from torchrig.io.gltf import load_gltf
 
@@ -336,7 +352,7 @@ def export(folder: Path, source: Deformer, converted: Converted, cfg: ExportConf
             animations[name] = {"times": times, "rotations": clip, "helper_translation": t,
                                 "helper_rotation": q, "helper_scale": s}  # fmt: skip
     source_info = dict(getattr(source, "source_info", {"kind": type(source).__name__}))
-    source_info.update(name=source.name, deformer=type(source).__name__)
+    source_info = portable_source_info({**source_info, "name": source.name, "deformer": type(source).__name__})
     write_export(Path(folder), rig, module, source=source_info, units=units, animations=animations)
     return source_info
 
@@ -361,11 +377,12 @@ def evaluate(
     converted: Converted,
     cfg: EvaluateConfig,
     fit_cfg: SSDSConfig,
-) -> dict:
+) -> Evaluation:
     """The evaluate stage: the exported rig in ``folder/export`` through the runtime path on every pose set.
 
     With ``cfg.baseline`` also the LBS-only rig (the fit with ``max_helpers=0``), with ``cfg.image`` the
-    worst held-out pose as ``folder/worst_pose.png``. Returns the evaluation part of the metrics.json report.
+    worst held-out pose as ``folder/worst_pose.png``. ``cfg.poses`` adds the named sets of an ``.npz``
+    (``poses:<name>``). Returns the evaluation part of the metrics.json report with what the HTML report uses.
     """
     from torchrig.evaluate import render_error_png
     from torchrig.runtime import RuntimeRig
@@ -373,6 +390,7 @@ def evaluate(
     diag = source.bbox_diagonal()
     runtime = RuntimeRig(Path(folder) / "export")
     pose_sets = evaluation_sets(source, sets)
+    pose_sets.update(load_pose_sets(cfg.poses, source))  # evaluate.poses: extra named sets (poses:<name>)
     metrics = runtime_metrics(runtime, pose_sets, diag)
     rig = converted.rig
     report = {
@@ -384,9 +402,10 @@ def evaluate(
         "sampling": sets.train.kind,
         "sets": metrics,
     }
+    baseline = None
     if cfg.baseline:
-        base = fit(source, sets.train, replace(fit_cfg, max_helpers=0))
-        report["baseline_lbs"] = error_table(Converted(base.rig, None), pose_sets, diag)
+        baseline = fit(source, sets.train, replace(fit_cfg, max_helpers=0)).rig
+        report["baseline_lbs"] = error_table(Converted(baseline, None), pose_sets, diag)
     if cfg.image:
         worst = metrics["test"]["worst_pose"]
         p = sets.test_poses[worst : worst + 1]
@@ -395,4 +414,4 @@ def evaluate(
             source.faces, source.rest_vertices(), title=f"{source.name}: worst held-out pose #{worst}",
             unit_scale=diag / 100.0, unit_label="vertex error, % of bbox diagonal",
         )  # fmt: skip
-    return report
+    return Evaluation(report, pose_sets, runtime, baseline)

@@ -142,4 +142,4 @@ def load_sets(work: Path, case: str, kind: str) -> dict:
     p = set_path(work, case, kind)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: pose set not prepared (run the case's 'prepare' job first)")
-    return torch.load(p, weights_only=False)
+    return torch.load(p, weights_only=True)
