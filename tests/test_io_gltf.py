@@ -561,6 +561,9 @@ def test_truncated_and_missing_buffers(tmp_path):
     with pytest.raises(GltfError, match="truncated"):
         read_gltf(glb)
     glb.write_bytes(b"glTF\x02\x00\x00\x00garbage")
+    with pytest.raises(GltfError, match="GLB header says 1651663207 bytes but the file has 15"):
+        read_gltf(glb)
+    glb.write_bytes(b"glTF\x02\x00\x00\x00" + (28).to_bytes(4, "little") + (8).to_bytes(4, "little") + b"JSON{garbage")
     with pytest.raises(GltfError, match="cannot parse"):
         read_gltf(glb)
     with pytest.raises(GltfError, match="no such file"):

@@ -45,7 +45,7 @@ def test_runtime_matches_in_memory_rig(tmp_path, K, H, dtype):
     assert (rt.num_joints, rt.num_helpers, rt.num_vertices) == (4, H, 32)
     assert rt.joint_names == rig.skeleton.names and rt.helper_names == rig.helper_names
     r = poses(6)
-    t, q, s = rt.controller(r.numpy())
+    t, q, s = rt.predict_helpers(r.numpy())
     assert t.shape == (6, H, 3) and q.shape == (6, H, 4) and s.shape == (6, H, 3)
     if H:
         with torch.no_grad():
@@ -157,7 +157,7 @@ def test_runtime_with_the_real_controller_export(tmp_path):
     test = poses(5, seed=4)
     with torch.no_grad():
         want = module(test.float())
-    got = rt.controller(test.numpy())
+    got = rt.predict_helpers(test.numpy())
     for a, b in zip(got, want, strict=True):
         np.testing.assert_allclose(a, b.numpy(), atol=1e-5)
     with torch.no_grad():

@@ -3,7 +3,7 @@
 Only numpy, onnxruntime and pygltflib are used: this module must not import torch nor any
 training module of torchrig (a test runs it in a subprocess and checks ``sys.modules``). It
 stands for a game engine, so its rotation math is numpy by necessity and kept minimal
-(quaternion -> matrix and ``T @ R @ S``, in :mod:`torchrig.rig_glb`); everywhere else torchrig's
+(quaternion -> matrix and ``T @ R @ S``, in :mod:`torchrig.gltf.nodes`); everywhere else torchrig's
 rotation math lives in :mod:`torchrig.rotations`.
 
 One evaluation (docs/design.md section 4): write the joint rotations to the skin's first ``J`` joint
@@ -11,6 +11,11 @@ nodes, run the controller, write its outputs to the ``H`` helper nodes' local TR
 global transforms over the glTF node tree, then skin exactly as glTF does:
 ``M_b = inv(G_mesh) @ G_b @ IBM_b`` and ``v' = sum_n sum_k w_k M_{j_k} v`` over
 ``JOINTS_n``/``WEIGHTS_n`` (linear blend skinning), batched over poses and vertices.
+
+Input rotations must be finite and of non-zero norm (else :class:`PoseError`); unnormalised ones
+are normalised (the controller's features and the node transforms both divide by the norm).
+Broken files raise :class:`RigFileError`: a truncated or malformed ``rig.glb``, a ``controller.onnx``
+that onnxruntime cannot load or run, or one whose inputs/outputs are not :mod:`torchrig.contract`'s.
 """
 
 from __future__ import annotations
@@ -21,22 +26,47 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from torchrig.rig_glb import GlbRig, RigFileError, read_rig_glb, trs_np
+from torchrig.contract import EXPORT_FILES, ONNX_DTYPE, ONNX_INPUT, ONNX_OUTPUT_TAILS, ONNX_OUTPUTS, check_onnx_io
+from torchrig.errors import TorchrigError
+from torchrig.rig_glb import RigFile, RigFileError, read_rig_glb, trs_np
 
-__all__ = ["RuntimeRig", "OnnxController", "RigFileError", "read_rig_glb", "ONNX_INPUT", "ONNX_OUTPUTS"]
+__all__ = ["RuntimeRig", "OnnxController", "RigFileError", "PoseError", "read_rig_glb", "ONNX_INPUT", "ONNX_OUTPUTS"]
 
-ONNX_INPUT = "rotations"
-ONNX_OUTPUTS = ("helper_translation", "helper_rotation", "helper_scale")
-_OUT_DIMS = {"helper_translation": 3, "helper_rotation": 4, "helper_scale": 3}
+_ORT_TYPES = {"tensor(float)": "float32", "tensor(double)": "float64", "tensor(float16)": "float16"}
+
+
+class PoseError(TorchrigError, ValueError):
+    """Rotations or helper TRS given to the runtime that it cannot evaluate (shape, NaN/inf, zero quaternion)."""
+
+
+def check_quaternions(q: np.ndarray, name: str) -> None:
+    """Raise :class:`PoseError` unless every quaternion ``(..., 4)`` is finite and of non-zero norm.
+
+    Merely unnormalised quaternions are accepted: the controller and the node transforms normalise them.
+    """
+    if not np.isfinite(q).all():
+        first = tuple(int(i) for i in np.argwhere(~np.isfinite(q))[0])
+        raise PoseError(f"{name}: non-finite value (NaN or inf) at index {first}")
+    norm = np.linalg.norm(q, axis=-1)
+    if q.size and not (norm > 1e-6).all():
+        first = tuple(int(i) for i in np.argwhere(~(norm > 1e-6))[0])
+        raise PoseError(f"{name}: zero-norm quaternion at index {first} (not a rotation)")
 
 
 # --------------------------------------------------------------------------- controller
+def _describe(args) -> list[dict]:
+    return [{"name": a.name, "dtype": _ORT_TYPES.get(a.type, a.type), "shape": list(a.shape)} for a in args]
+
+
 class OnnxController:
     """The exported controller: ``rotations (N, J, 4)`` -> helper local TRS, checked against the contract.
 
     Args:
         path: ``controller.onnx``.
         threads: onnxruntime intra-op threads (default: onnxruntime's choice).
+
+    Raises:
+        RigFileError: a missing or unreadable file, or inputs/outputs that are not :mod:`torchrig.contract`'s.
     """
 
     def __init__(self, path: str | os.PathLike, threads: int | None = None) -> None:
@@ -46,43 +76,40 @@ class OnnxController:
         opts = ort.SessionOptions()
         if threads:
             opts.intra_op_num_threads = threads
-        self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
-        ins = self.session.get_inputs()
-        if len(ins) != 1 or ins[0].name != ONNX_INPUT or ins[0].type != "tensor(float)" or len(ins[0].shape) != 3:
-            got = [(i.name, i.type, i.shape) for i in ins]
-            raise RigFileError(f"{self.path}: expected one input 'rotations' float32 (N, J, 4), got {got}")
-        if ins[0].shape[2] != 4:
-            raise RigFileError(f"{self.path}: input 'rotations' must end in 4 (xyzw), got shape {ins[0].shape}")
-        self.num_joints = ins[0].shape[1] if isinstance(ins[0].shape[1], int) else None
-        outs = {o.name: o for o in self.session.get_outputs()}
-        hs = set()
-        for name in ONNX_OUTPUTS:
-            o = outs.get(name)
-            if o is None or len(o.shape) != 3 or o.shape[2] != _OUT_DIMS[name]:
-                got = None if o is None else o.shape
-                raise RigFileError(f"{self.path}: output {name!r} must be (N, H, {_OUT_DIMS[name]}), got {got}")
-            if isinstance(o.shape[1], int):
-                hs.add(o.shape[1])
-        if len(hs) > 1:
-            raise RigFileError(f"{self.path}: outputs disagree on the helper count H: {sorted(hs)}")
-        self.num_helpers = hs.pop() if hs else None
+        try:
+            self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime's pybind errors (InvalidProtobuf, Fail, InvalidGraph, ...) share no base
+            first = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
+            raise RigFileError(f"{self.path}: not a loadable ONNX model ({type(e).__name__}: {first})") from None
+        try:
+            self.num_joints, self.num_helpers = check_onnx_io(
+                _describe(self.session.get_inputs()), _describe(self.session.get_outputs())
+            )
+        except ValueError as e:
+            raise RigFileError(f"{self.path}: not a torchrig controller: {e}") from None
 
     def __call__(self, rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Helper ``translation (N, H, 3)``, ``rotation (N, H, 4)``, ``scale (N, H, 3)`` (float32)."""
         r = np.ascontiguousarray(rotations, dtype=np.float32)
         if r.ndim != 3 or r.shape[2] != 4 or (self.num_joints is not None and r.shape[1] != self.num_joints):
-            raise ValueError(f"rotations: expected shape (N, {self.num_joints or 'J'}, 4), got {r.shape}")
+            raise PoseError(f"rotations: expected shape (N, {self.num_joints or 'J'}, 4), got {r.shape}")
         if self.num_helpers == 0:
             N = r.shape[0]
             return np.zeros((N, 0, 3), np.float32), np.zeros((N, 0, 4), np.float32), np.zeros((N, 0, 3), np.float32)
-        outs = self.session.run(list(ONNX_OUTPUTS), {ONNX_INPUT: r})
+        try:
+            outs = self.session.run(list(ONNX_OUTPUTS), {ONNX_INPUT: r})
+        except Exception as e:  # onnxruntime's pybind errors: a graph that loads but cannot run
+            first = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
+            raise RigFileError(f"{self.path}: the controller failed to run ({type(e).__name__}: {first})") from None
         H = self.num_helpers if self.num_helpers is not None else outs[0].shape[1]
         for name, o in zip(ONNX_OUTPUTS, outs, strict=True):
-            if o.shape != (r.shape[0], H, _OUT_DIMS[name]):
+            if o.shape != (r.shape[0], H, ONNX_OUTPUT_TAILS[name]) or o.dtype != np.dtype(ONNX_DTYPE):
                 raise RigFileError(
-                    f"{self.path}: output {name!r} has shape {o.shape}, expected {(r.shape[0], H)} + "
-                    f"({_OUT_DIMS[name]},)"
+                    f"{self.path}: output {name!r} is {o.dtype} {o.shape}, expected {ONNX_DTYPE} "
+                    f"{(r.shape[0], H, ONNX_OUTPUT_TAILS[name])}"
                 )
+            if not np.isfinite(o).all():
+                raise RigFileError(f"{self.path}: output {name!r} is not finite for finite input rotations")
         return tuple(np.asarray(o, dtype=np.float32) for o in outs)
 
 
@@ -98,7 +125,7 @@ class RuntimeRig:
 
     def __init__(self, export_dir: str | os.PathLike, threads: int | None = None) -> None:
         d = Path(export_dir)
-        self._setup(d / "rig.glb", d / "controller.onnx", threads)
+        self._setup(d / EXPORT_FILES["glb"], d / EXPORT_FILES["onnx"], threads)
 
     @classmethod
     def load(cls, glb_path: str | os.PathLike, onnx_path: str | os.PathLike, threads: int | None = None) -> RuntimeRig:
@@ -109,7 +136,7 @@ class RuntimeRig:
 
     def _setup(self, glb: Path, onnx: Path, threads: int | None) -> None:
         self.controller_model = OnnxController(onnx, threads)
-        self.glb = GlbRig(glb, self.controller_model.num_joints)
+        self.glb = RigFile(glb, self.controller_model.num_joints)
         g = self.glb
         if self.controller_model.num_helpers not in (None, g.num_helpers):
             raise RigFileError(
@@ -128,13 +155,18 @@ class RuntimeRig:
         return int(self.bind_vertices.shape[0])
 
     def _check_rotations(self, rotations: np.ndarray) -> np.ndarray:
+        """``rotations`` as float64 ``(N, J, 4)``: finite, non-zero quaternions (else :class:`PoseError`)."""
         r = np.asarray(rotations, dtype=np.float64)
         if r.ndim != 3 or r.shape[1:] != (self.num_joints, 4):
-            raise ValueError(f"rotations: expected shape (N, {self.num_joints}, 4), got {r.shape}")
+            raise PoseError(f"rotations: expected shape (N, {self.num_joints}, 4), got {r.shape}")
+        check_quaternions(r, "rotations")
         return r
 
-    def controller(self, rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``rotations (N, J, 4)`` -> helper T ``(N, H, 3)``, R ``(N, H, 4)``, S ``(N, H, 3)``."""
+    def predict_helpers(self, rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Run ``controller.onnx``: ``rotations (N, J, 4)`` -> helper T ``(N, H, 3)``, R ``(N, H, 4)``, S ``(N, H, 3)``.
+
+        (Named ``controller`` before; ``controller_model`` is the :class:`OnnxController` it runs.)
+        """
         return self.controller_model(self._check_rotations(rotations))
 
     def node_globals(
@@ -158,7 +190,10 @@ class RuntimeRig:
         ht, hq, hs = (np.asarray(x, dtype=np.float64) for x in (helper_translation, helper_rotation, helper_scale))
         for name, x, c in [("helper_translation", ht, 3), ("helper_rotation", hq, 4), ("helper_scale", hs, 3)]:
             if x.shape != (N, self.num_helpers, c):
-                raise ValueError(f"{name}: expected shape ({N}, {self.num_helpers}, {c}), got {x.shape}")
+                raise PoseError(f"{name}: expected shape ({N}, {self.num_helpers}, {c}), got {x.shape}")
+            if not np.isfinite(x).all():
+                raise PoseError(f"{name}: non-finite value (NaN or inf)")
+        check_quaternions(hq, "helper_rotation")
         local = np.repeat(g.base_local[None], N, axis=0)
         # an engine writes the pose and the controller outputs to the nodes' TRS, then recomputes globals
         local[:, g.skin_nodes[:J]] = trs_np(g.rest_t[:J], r, g.rest_s[:J])
@@ -183,7 +218,7 @@ class RuntimeRig:
         """Skinned vertices ``(N, V, 3)`` float64 for joint rotations ``(N, J, 4)``.
 
         Args:
-            rotations: local joint rotations, xyzw, skin joint order.
+            rotations: local joint rotations, xyzw, skin joint order (finite, non-zero; normalised).
             helper_translation, helper_rotation, helper_scale: optional helper TRS
                 ``(N, H, 3 | 4 | 3)`` overriding the controller (default: run ``controller.onnx``).
             chunk: about how many (pose, vertex) pairs to blend at once (bounds memory).

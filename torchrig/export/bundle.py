@@ -18,11 +18,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from torchrig.contract import EXPORT_FILES, ONNX_OUTPUT_TAILS, ONNX_OUTPUTS, check_onnx_io
 from torchrig.export.gltf import write_rig_glb
 from torchrig.export.rig_json import read_onnx_io, write_rig_json
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import random_quat
-from torchrig.runtime import ONNX_INPUT, ONNX_OUTPUTS, OnnxController, RuntimeRig
+from torchrig.runtime import OnnxController, RuntimeRig
 
 __all__ = ["write_export", "check_onnx_contract", "probe_controller", "verify_export"]
 
@@ -30,30 +31,16 @@ log = logging.getLogger(__name__)
 
 
 def check_onnx_contract(io: dict, num_joints: int, num_helpers: int, where: str = "controller.onnx") -> None:
-    """Raise a ValueError unless ``io`` (see :func:`read_onnx_io`) is the docs/design.md section 4 contract:
-    input ``rotations`` float32 ``(N, J, 4)``, outputs ``helper_translation (N, H, 3)``,
-    ``helper_rotation (N, H, 4)``, ``helper_scale (N, H, 3)``, with a dynamic batch ``N``.
+    """Raise a ValueError unless ``io`` (see :func:`read_onnx_io`) is the docs/design.md section 4 contract
+    (:func:`torchrig.contract.check_onnx_io`): input ``rotations`` float32 ``(N, J, 4)``, outputs
+    ``helper_translation (N, H, 3)``, ``helper_rotation (N, H, 4)``, ``helper_scale (N, H, 3)``, dynamic ``N``.
 
     Dimensions the exporter left symbolic (other than ``N``) are accepted here; :func:`probe_controller`
     checks them by running the model."""
-    ins = {d["name"]: d for d in io["inputs"]}
-    outs = {d["name"]: d for d in io["outputs"]}
-    if list(ins) != [ONNX_INPUT]:
-        raise ValueError(f"{where}: expected exactly one input {ONNX_INPUT!r}, got {list(ins)}")
-    expected = [(ins, ONNX_INPUT, (num_joints, 4))]
-    expected += [(outs, name, (num_helpers, c)) for name, c in zip(ONNX_OUTPUTS, (3, 4, 3), strict=True)]
-    for table, name, tail in expected:
-        d = table.get(name)
-        if d is None:
-            raise ValueError(f"{where}: missing {name!r}; has {list(table)}")
-        shape = d["shape"]
-        ok = d["dtype"] == "float32" and len(shape) == 3 and not isinstance(shape[0], int)
-        ok = ok and all(not isinstance(a, int) or a == b for a, b in zip(shape[1:], tail, strict=True))
-        if not ok:
-            raise ValueError(
-                f"{where}: {name!r} must be float32 (N, {tail[0]}, {tail[1]}) with a dynamic N, "
-                f"got {d['dtype']} {shape}"
-            )
+    try:
+        check_onnx_io(io["inputs"], io["outputs"], num_joints, num_helpers)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
 
 
 def probe_controller(onnx_path: Path, num_joints: int, num_helpers: int) -> None:
@@ -64,7 +51,8 @@ def probe_controller(onnx_path: Path, num_joints: int, num_helpers: int) -> None
     for n in (1, 3):
         r = np.zeros((n, num_joints, 4), dtype=np.float32)
         r[..., 3] = 1.0
-        for name, out, c in zip(ONNX_OUTPUTS, controller(r), (3, 4, 3), strict=True):
+        for name, out in zip(ONNX_OUTPUTS, controller(r), strict=True):
+            c = ONNX_OUTPUT_TAILS[name]
             if out.shape != (n, num_helpers, c):
                 raise ValueError(
                     f"{onnx_path}: {name!r} has shape {out.shape} for {n} poses, expected {(n, num_helpers, c)}"
@@ -98,7 +86,7 @@ def verify_export(rig: ConvertedRig, glb: Path, onnx: Path, num_poses: int = 4, 
     g = torch.Generator().manual_seed(seed)
     J = rig.skeleton.num_joints
     poses = torch.cat([rig64.skeleton.rest_pose(1), random_quat(num_poses - 1, J, generator=g, dtype=torch.float64)])
-    t, q, s = (torch.from_numpy(x).double() for x in rt.controller(poses.numpy()))
+    t, q, s = (torch.from_numpy(x).double() for x in rt.predict_helpers(poses.numpy()))
     with torch.no_grad():
         ref = rig64.deform(poses, t, q, s).numpy()
     got = rt.deform(poses.numpy(), t.numpy(), q.numpy(), s.numpy())
@@ -142,7 +130,7 @@ def write_export(
     J, H = rig.skeleton.num_joints, rig.num_helpers
     tmp = Path(tempfile.mkdtemp(prefix=f".{export_dir.name}.tmp-", dir=export_dir.parent))
     try:
-        onnx_path, glb_path, json_path = tmp / "controller.onnx", tmp / "rig.glb", tmp / "rig.json"
+        onnx_path, glb_path, json_path = (tmp / EXPORT_FILES[k] for k in ("onnx", "glb", "json"))
         export_onnx(controller_module, onnx_path)
         io = read_onnx_io(onnx_path)
         check_onnx_contract(io, J, H, str(onnx_path.name))
@@ -175,4 +163,4 @@ def write_export(
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-    return {"glb": export_dir / "rig.glb", "onnx": export_dir / "controller.onnx", "json": export_dir / "rig.json"}
+    return {k: export_dir / name for k, name in EXPORT_FILES.items()}

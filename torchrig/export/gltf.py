@@ -26,7 +26,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import struct
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +34,9 @@ import torch
 from torch import Tensor
 
 import torchrig
+from torchrig.contract import EXTRAS_KEY, ROOT_NODE_NAME
+from torchrig.gltf.components import ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER
+from torchrig.gltf.writer import BufferBuilder, glb_bytes
 from torchrig.helper_bones import helper_inverse_bind
 from torchrig.rig import ConvertedRig
 from torchrig.rig_glb import read_rig_glb
@@ -44,10 +46,6 @@ __all__ = ["write_rig_glb", "read_rig_glb", "gltf_skin_weights", "influence_warn
 
 log = logging.getLogger(__name__)
 
-UBYTE, USHORT, UINT, FLOAT = 5121, 5123, 5125, 5126
-ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
-#: name of the node above the root joints (suffixed with ``_`` while it clashes with a bone name)
-ROOT_NODE_NAME = "torchrig_root"
 _ANIM_KEYS = ("rotations", "helper_translation", "helper_rotation", "helper_scale")
 
 
@@ -135,40 +133,6 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return n.astype(np.float32)
 
 
-class _Builder:
-    """Accumulates one binary buffer, its bufferViews and accessors (every view 4-byte aligned)."""
-
-    def __init__(self) -> None:
-        self.blob = bytearray()
-        self.views: list[pygltflib.BufferView] = []
-        self.accessors: list[pygltflib.Accessor] = []
-
-    def view(self, data: bytes, target: int | None = None) -> int:
-        self.blob.extend(b"\0" * (-len(self.blob) % 4))
-        self.views.append(
-            pygltflib.BufferView(buffer=0, byteOffset=len(self.blob), byteLength=len(data), target=target)
-        )
-        self.blob.extend(data)
-        return len(self.views) - 1
-
-    def accessor(self, array: np.ndarray, type_: str, target: int | None = None, minmax: bool = False) -> int:
-        ctype = {np.uint8: UBYTE, np.uint16: USHORT, np.uint32: UINT, np.float32: FLOAT}[array.dtype.type]
-        array = np.ascontiguousarray(array)
-        acc = pygltflib.Accessor(
-            bufferView=self.view(array.astype(array.dtype.newbyteorder("<")).tobytes(), target),
-            byteOffset=0,
-            componentType=ctype,
-            count=int(array.shape[0]),
-            type=type_,
-        )
-        if minmax:  # the stored values themselves (float32 -> Python float is exact)
-            flat = array.reshape(array.shape[0], -1)
-            acc.min = [float(x) for x in flat.min(0)]
-            acc.max = [float(x) for x in flat.max(0)]
-        self.accessors.append(acc)
-        return len(self.accessors) - 1
-
-
 def _unit_quats(q: np.ndarray, what: str) -> np.ndarray:
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     if not np.isfinite(q).all() or (n < 1e-6).any():
@@ -222,7 +186,7 @@ def _check_animation(name: str, clip: dict, J: int, H: int) -> dict[str, np.ndar
     return out
 
 
-def _animations(b: _Builder, animations: dict[str, dict], J: int, H: int) -> list[pygltflib.Animation]:
+def _animations(b: BufferBuilder, animations: dict[str, dict], J: int, H: int) -> list[pygltflib.Animation]:
     result = []
     for name, clip in animations.items():
         c = _check_animation(name, clip, J, H)
@@ -241,22 +205,6 @@ def _animations(b: _Builder, animations: dict[str, dict], J: int, H: int) -> lis
                 anim.channels.append(pygltflib.AnimationChannel(sampler=len(anim.samplers) - 1, target=target))
         result.append(anim)
     return result
-
-
-def _glb_bytes(json_chunk: bytes, bin_chunk: bytes) -> bytes:
-    """GLB container: 12-byte header, JSON chunk (space-padded), BIN chunk (zero-padded), all 4-aligned."""
-    json_chunk += b" " * (-len(json_chunk) % 4)
-    bin_chunk += b"\0" * (-len(bin_chunk) % 4)
-    total = 12 + 8 + len(json_chunk) + 8 + len(bin_chunk)
-    return b"".join(
-        [
-            struct.pack("<4sII", b"glTF", 2, total),
-            struct.pack("<I4s", len(json_chunk), b"JSON"),
-            json_chunk,
-            struct.pack("<I4s", len(bin_chunk), b"BIN\0"),
-            bin_chunk,
-        ]
-    )
 
 
 def _nodes(rig: ConvertedRig, mesh_name: str) -> tuple[list[pygltflib.Node], int, int]:
@@ -291,7 +239,7 @@ def _nodes(rig: ConvertedRig, mesh_name: str) -> tuple[list[pygltflib.Node], int
     return [*nodes, root, mesh_node], J + H, J + H + 1
 
 
-def _primitive(b: _Builder, rig: ConvertedRig, normals: bool) -> pygltflib.Primitive:
+def _primitive(b: BufferBuilder, rig: ConvertedRig, normals: bool) -> pygltflib.Primitive:
     """POSITION (min/max of the stored float32), NORMAL, JOINTS_n/WEIGHTS_n and indices."""
     pos = _np64(rig.bind_vertices).astype(np.float32)
     faces = rig.faces.detach().cpu().numpy().astype(np.int64)
@@ -309,7 +257,7 @@ def _primitive(b: _Builder, rig: ConvertedRig, normals: bool) -> pygltflib.Primi
     return primitive
 
 
-def _skin(b: _Builder, rig: ConvertedRig, root_index: int) -> pygltflib.Skin:
+def _skin(b: BufferBuilder, rig: ConvertedRig, root_index: int) -> pygltflib.Skin:
     """The skin over the ``B`` bones; IBMs in float32 with the last row forced to exactly ``0 0 0 1``,
     in a bufferView without ``byteStride``/``target``."""
     J, H, B = rig.skeleton.num_joints, rig.num_helpers, rig.num_bones
@@ -331,7 +279,7 @@ def _skin(b: _Builder, rig: ConvertedRig, root_index: int) -> pygltflib.Skin:
         inverseBindMatrices=acc,
         skeleton=root_index,
         joints=list(range(B)),
-        extras={"torchrig": {"num_joints": J, "num_helpers": H, "max_influences": rig.max_influences}},
+        extras={EXTRAS_KEY: {"num_joints": J, "num_helpers": H, "max_influences": rig.max_influences}},
     )
 
 
@@ -366,7 +314,7 @@ def write_rig_glb(
         log.warning("%s: %s", path.name, note)
         warnings.append(note)
 
-    b = _Builder()
+    b = BufferBuilder()
     nodes, root_index, mesh_index = _nodes(rig, mesh_name)
     primitive = _primitive(b, rig, normals)
     skin = _skin(b, rig, root_index)
@@ -380,10 +328,10 @@ def write_rig_glb(
         skins=[skin],
         accessors=b.accessors,
         bufferViews=b.views,
-        buffers=[pygltflib.Buffer(byteLength=len(b.blob) + (-len(b.blob) % 4))],
+        buffers=[b.buffer()],
         animations=anims,
     )
-    data = _glb_bytes(gltf.gltf_to_json(separators=(",", ":"), indent=None).encode("utf-8"), bytes(b.blob))
+    data = glb_bytes(gltf.gltf_to_json(separators=(",", ":"), indent=None).encode("utf-8"), bytes(b.blob))
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         tmp.write_bytes(data)

@@ -13,15 +13,11 @@ import os
 from pathlib import Path
 
 import torchrig
+from torchrig.contract import RIG_JSON_KEYS
 from torchrig.export.gltf import influence_warning
 from torchrig.rig import ConvertedRig
 
 __all__ = ["write_rig_json", "read_onnx_io", "RIG_JSON_KEYS"]
-
-RIG_JSON_KEYS = (
-    "joint_names", "helper_names", "helper_parents", "max_influences", "onnx", "units", "source",
-    "torchrig_version", "warnings",
-)  # fmt: skip
 
 
 def read_onnx_io(path: str | os.PathLike) -> dict[str, list[dict]]:

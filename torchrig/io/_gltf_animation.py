@@ -21,7 +21,8 @@ from collections.abc import Collection, Sequence
 import numpy as np
 import torch
 
-from torchrig.io._gltf_file import BYTE, FLOAT, SHORT, UBYTE, USHORT, GltfFile, get
+from torchrig.gltf.components import BYTE, FLOAT, SHORT, UBYTE, USHORT
+from torchrig.gltf.reader import GltfFile, get
 from torchrig.rotations import quat_normalize, quat_slerp
 
 __all__ = ["sample_keyframes", "clip_sample_times", "read_clips"]

@@ -6,7 +6,8 @@ import warnings
 
 import numpy as np
 
-from torchrig.io._gltf_file import FLOAT, UBYTE, UINT, USHORT, GltfFile, attributes, get
+from torchrig.gltf.components import FLOAT, UBYTE, UINT, USHORT
+from torchrig.gltf.reader import GltfFile, attributes, get
 
 __all__ = ["read_primitives", "check_weights", "QUANTIZATION"]
 

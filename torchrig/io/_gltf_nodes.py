@@ -3,53 +3,22 @@
 from __future__ import annotations
 
 import heapq
-from typing import Any
 
 import numpy as np
 import torch
 
-from torchrig.io._gltf_file import GltfFile, get
+from torchrig.gltf.nodes import node_parents, node_trs_vectors, node_vector
+from torchrig.gltf.reader import GltfFile, get
 from torchrig.rotations import matrix_to_quat, trs_to_matrix
 
 __all__ = ["Hierarchy", "node_trs", "node_name", "joint_names", "topological_order", "skeleton_parents"]
-
-
-def node_parents(f: GltfFile) -> list[int]:
-    """Parent node of every node (-1 for scene roots); refuses bad children, shared children, cycles."""
-    nodes = f.doc.nodes or []
-    parent = [-1] * len(nodes)
-    for i, node in enumerate(nodes):
-        for c in get(node, "children", []):
-            if not isinstance(c, int) or not 0 <= c < len(nodes):
-                raise f.error(f"node {i}: child {c!r} does not exist ({len(nodes)} nodes)")
-            if parent[c] != -1 or c == i:
-                raise f.error(f"node {c} has several parents ({parent[c]} and {i}): not a tree")
-            parent[c] = i
-    for i in range(len(nodes)):
-        chain, p = [i], parent[i]
-        while p != -1:
-            if p in chain:
-                raise f.error(f"cycle in the node hierarchy: nodes {chain[chain.index(p) :] + [p]}")
-            chain.append(p)
-            p = parent[p]
-    return parent
-
-
-def _vector(f: GltfFile, i: int, node: Any, key: str, n: int, default: list[float]) -> np.ndarray:
-    value = get(node, key)
-    if value is None:
-        return np.array(default, dtype=np.float64)
-    arr = np.asarray(value, dtype=np.float64) if isinstance(value, list | tuple) else np.zeros(0)
-    if arr.shape != (n,) or not np.isfinite(arr).all():
-        raise f.error(f"node {i}: {key} must be {n} finite numbers, got {value!r}")
-    return arr
 
 
 def node_trs(f: GltfFile, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Local rest ``(t (3,), q (4,), s (3,))`` of node ``i`` (a ``matrix`` is decomposed)."""
     node = f.doc.nodes[i]
     if get(node, "matrix") is not None:
-        m = _vector(f, i, node, "matrix", 16, []).reshape(4, 4).T  # glTF matrices are column-major
+        m = node_vector(f, i, "matrix", 16, []).reshape(4, 4).T  # glTF matrices are column-major
         a = m[:3, :3]
         s = np.linalg.norm(a, axis=0)
         if (s < 1e-12).any():
@@ -61,12 +30,7 @@ def node_trs(f: GltfFile, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if np.abs(back - m).max() > 1e-5 * max(1.0, np.abs(m).max()) or np.abs(m[3] - [0, 0, 0, 1]).max() > 1e-6:
             raise f.error(f"node {i}: matrix is not a translation-rotation-scale (shear or projection)")
         return m[:3, 3].copy(), q, s
-    t = _vector(f, i, node, "translation", 3, [0.0, 0.0, 0.0])
-    q = _vector(f, i, node, "rotation", 4, [0.0, 0.0, 0.0, 1.0])
-    s = _vector(f, i, node, "scale", 3, [1.0, 1.0, 1.0])
-    if np.linalg.norm(q) < 1e-6:
-        raise f.error(f"node {i}: rotation {q.tolist()} is not a unit quaternion")
-    return t, q / np.linalg.norm(q), s
+    return node_trs_vectors(f, i)
 
 
 class Hierarchy:

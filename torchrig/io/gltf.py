@@ -45,8 +45,9 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer
+from torchrig.gltf.components import FLOAT
+from torchrig.gltf.reader import GltfError, GltfFile, get
 from torchrig.io._gltf_animation import read_clips
-from torchrig.io._gltf_file import FLOAT, GltfError, GltfFile, get
 from torchrig.io._gltf_mesh import QUANTIZATION, check_weights, read_primitives
 from torchrig.io._gltf_nodes import (
     Hierarchy,
