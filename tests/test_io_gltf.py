@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+import re
 import warnings
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import pytest
 import torch
 
 from torchrig.deformers import DQSDeformer, LBSDeformer
+from torchrig.gltf.reader import GltfFile
 from torchrig.io import GltfError, load_gltf, read_gltf
 
 ASSETS = Path(__file__).parent / "assets"
@@ -573,3 +575,78 @@ def test_truncated_and_missing_buffers(tmp_path):
     g.save_json(str(tmp_path / "mime.gltf"))
     with pytest.raises(GltfError, match="MIME type 'text/plain'"):
         read_gltf(tmp_path / "mime.gltf")
+
+
+# --- issue 9: buffers are read only from inside the asset's folder; singular inverse binds ------------
+def _external_asset(tmp_path: Path) -> tuple[dict, Path, Path, bytes]:
+    """SimpleSkin with buffer 2 (the inverse bind matrices) in ``asset/ibm.bin``, and a file outside the
+    folder that would also be a valid buffer (the same bytes plus a tail), so only confinement refuses it."""
+    doc = json.loads(SIMPLE.read_text())
+    data = base64.b64decode(doc["buffers"][2]["uri"].split(",", 1)[1])
+    folder = tmp_path / "asset"
+    folder.mkdir()
+    (folder / "ibm.bin").write_bytes(data)
+    secret = tmp_path / "outside" / "secret.bin"
+    secret.parent.mkdir()
+    secret.write_bytes(data + b"SECRET" * 111)
+    return doc, folder, secret, data
+
+
+def _with_uri(doc: dict, folder: Path, uri: str) -> Path:
+    doc = json.loads(json.dumps(doc))
+    doc["buffers"][2]["uri"] = uri
+    path = folder / "asset.gltf"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_external_buffer_inside_the_folder_is_read(tmp_path):
+    doc, folder, _, _ = _external_asset(tmp_path)
+    (folder / "sub dir").mkdir()
+    (folder / "sub dir" / "ibm.bin").write_bytes((folder / "ibm.bin").read_bytes())
+    want = read_gltf(SIMPLE, dtype=torch.float64).inverse_bind
+    for uri in ("ibm.bin", "./ibm.bin", "sub%20dir/ibm.bin"):
+        got = read_gltf(_with_uri(doc, folder, uri), dtype=torch.float64).inverse_bind
+        torch.testing.assert_close(got, want)
+
+
+def test_buffer_uris_outside_the_folder_are_refused(tmp_path):
+    doc, folder, secret, _ = _external_asset(tmp_path)
+    (folder / "link.bin").symlink_to(secret)
+    (folder / "linked_dir").symlink_to(secret.parent, target_is_directory=True)
+    size = str(secret.stat().st_size)
+    cases = {
+        "../outside/secret.bin": "leaves the asset's folder",
+        "%2E%2E/outside/secret.bin": "leaves the asset's folder",
+        "sub/../../outside/secret.bin": "leaves the asset's folder",
+        str(secret): "absolute path",
+        secret.as_uri(): "has a scheme",
+        "file:secret.bin": "has a scheme",
+        "https://example.invalid/secret.bin": "has a scheme",
+        "link.bin": "outside the folder",
+        "linked_dir/secret.bin": "outside the folder",
+    }
+    for uri, why in cases.items():
+        with pytest.raises(GltfError, match=re.escape(f"buffer 2: URI {uri!r} refused: it") + ".*" + re.escape(why)):
+            read_gltf(_with_uri(doc, folder, uri))
+        message = str(pytest.raises(GltfError, read_gltf, _with_uri(doc, folder, uri)).value)
+        assert size not in message and "SECRET" not in message, message
+
+
+def test_external_buffer_is_read_only_up_to_its_byte_length(tmp_path):
+    doc, folder, _, data = _external_asset(tmp_path)
+    (folder / "big.bin").write_bytes(data + b"\0" * 4096)
+    path = _with_uri(doc, folder, "big.bin")
+    f = GltfFile(path)
+    assert len(f.buffer(2)) == len(data)  # byteLength bytes, not the whole file
+
+
+def test_singular_inverse_bind_matrix_names_the_joint(tmp_path):
+    doc = json.loads(SIMPLE.read_text())
+    data = bytearray(base64.b64decode(doc["buffers"][2]["uri"].split(",", 1)[1]))
+    data[64:128] = np.zeros(16, "<f4").tobytes()  # joint 1's inverse bind matrix: all zeros
+    doc["buffers"][2]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(bytes(data)).decode()
+    path = tmp_path / "singular.gltf"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(GltfError, match=r"skin 0 inverseBindMatrices\[1\] of joint 'joint_1' \(node 2\) is singular"):
+        read_gltf(path)

@@ -148,6 +148,38 @@ BAD = [
     ),
     ("weights shape", _set("weights", np.ones((4, 3))), r"weights: expected shape \(V=4, J=2\)"),
     ("root", _set("root_transform", np.ones((4, 4))), "root_transform: last row must be"),
+    # issue 9: these gave tracebacks (or a rig that could not be evaluated) instead of a clear error
+    (
+        "zero rest scale",
+        _set("rest_scales", np.array([[1.0, 1.0, 1.0], [1.0, 0.0, 1.0]])),
+        r"rest_scales: zero scale at index \(1, 1\)",
+    ),
+    (
+        "singular root",
+        _set("root_transform", np.diag([1.0, 0.0, 1.0, 1.0])),
+        r"root_transform: singular matrix \(det 0\)",
+    ),
+    (
+        "no vertices",
+        lambda a: a.update(rest_vertices=np.zeros((0, 3)), vertices=np.zeros((3, 0, 3)), faces=np.zeros((0, 3), int)),
+        r"rest_vertices: expected at least one vertex, got shape \(0, 3\)",
+    ),
+    (
+        "no poses",
+        lambda a: a.update(poses=np.zeros((0, 2, 4)), vertices=np.zeros((0, 4, 3))),
+        r"poses: expected at least one pose",
+    ),
+    (
+        "no joints",
+        lambda a: a.update(
+            joint_names=np.array([], dtype=str),
+            parents=np.zeros(0, int),
+            rest_translations=np.zeros((0, 3)),
+            rest_rotations=np.zeros((0, 4)),
+            poses=np.zeros((3, 0, 4)),
+        ),  # fmt: skip
+        r"joint_names: expected at least one joint",
+    ),
 ]
 
 

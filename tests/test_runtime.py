@@ -87,10 +87,17 @@ def test_runtime_imports_no_torch(tmp_path):
         "import json, sys\n"
         "import numpy as np\n"
         "from torchrig.runtime import RuntimeRig\n"
+        "import torchrig.contract, torchrig.gltf.components, torchrig.gltf.writer\n"
+        "from torchrig.gltf.nodes import node_levels, node_parents\n"
+        "from torchrig.gltf.reader import GltfFile\n"
         f"rt = RuntimeRig({str(paths['glb'].parent)!r})\n"
         f"out = rt.deform(np.array({r.tolist()!r}))\n"
+        # the shared glTF layer reads a source asset too, still without torch
+        f"f = GltfFile({str(ROOT / 'tests' / 'assets' / 'SimpleSkin.gltf')!r})\n"
+        "assert f.accessor(1, 'POSITION', {'VEC3'}, {5126}).shape == (10, 3)\n"
+        "assert [len(x) for x in node_levels(f, node_parents(f))[0]] == [1, 1, 1]\n"
         "training = {'torch', 'torchrig.export', 'torchrig.rig', 'torchrig.skeleton', 'torchrig.rotations',"
-        " 'torchrig.fit', 'torchrig.controller', 'torchrig.helper_bones'}\n"
+        " 'torchrig.fit', 'torchrig.controller', 'torchrig.helper_bones', 'torchrig.io'}\n"
         "bad = sorted(m for m in sys.modules if m in training or m.split('.')[0] == 'torch'"
         " or any(m.startswith(t + '.') for t in training))\n"
         "print(json.dumps({'bad': bad, 'out': out.tolist()}))\n"
@@ -192,3 +199,97 @@ def test_runtime_reproduces_real_assets(tmp_path, asset):
     require_validator()
     report = validate_file(paths["glb"])
     assert report["issues"]["numErrors"] == 0, messages(report, 0)
+
+
+# --- issue 9: bad poses and broken files end in the package's own errors ------------------------------
+def test_runtime_refuses_nan_inf_and_zero_quaternions(tmp_path):
+    from torchrig.errors import TorchrigError
+    from torchrig.runtime import PoseError
+
+    _, _, paths = export(tmp_path)
+    rt = RuntimeRig(paths["glb"].parent)
+    r = poses(3).numpy()
+    for value, what in [(np.nan, "non-finite"), (np.inf, "non-finite"), (0.0, "zero-norm quaternion")]:
+        bad = r.copy()
+        bad[1, 2] = value
+        for call in (rt.deform, rt.predict_helpers, rt.node_globals):
+            with pytest.raises(PoseError, match=rf"rotations: {what}.*index \(1, 2"):
+                call(bad)
+    assert issubclass(PoseError, TorchrigError) and issubclass(PoseError, ValueError)
+    helpers = [np.repeat(x.numpy(), 3, 0) for x in make_rig().rest_helper_pose(1)]
+    helpers[1] = helpers[1] * 0
+    with pytest.raises(PoseError, match="helper_rotation: zero-norm quaternion"):
+        rt.deform(r, *(np.asarray(h) for h in helpers))
+    # merely unnormalised quaternions are normalised (documented): the same vertices
+    np.testing.assert_allclose(rt.deform(3.0 * r), rt.deform(r), atol=1e-6)
+
+
+def test_truncated_rig_glb_is_a_rig_file_error(tmp_path):
+    _, _, paths = export(tmp_path)
+    data = paths["glb"].read_bytes()
+    for cut in (len(data) // 2, len(data) - 4, 20, 5):
+        bad = tmp_path / f"cut{cut}.glb"
+        bad.write_bytes(data[:cut])
+        with pytest.raises(RigFileError, match=rf"cut{cut}.glb: .*(truncated|GLB header says)"):
+            RuntimeRig.load(bad, paths["onnx"])
+
+
+def test_corrupt_controller_is_a_rig_file_error(tmp_path):
+    _, _, paths = export(tmp_path)
+    data = paths["onnx"].read_bytes()
+    flipped = bytearray(data)
+    for i in range(0, len(flipped), 7):
+        flipped[i] ^= 0xA5
+    for name, content in [("half", data[: len(data) // 2]), ("flipped", bytes(flipped)), ("text", b"not onnx")]:
+        bad = tmp_path / f"{name}.onnx"
+        bad.write_bytes(content)
+        with pytest.raises(RigFileError, match=rf"{name}.onnx: not a loadable ONNX model"):
+            RuntimeRig.load(paths["glb"], bad)
+
+
+def _onnx_model(path: Path, inputs: list, outputs: list) -> Path:
+    """A model whose outputs are casts of its first input (names, dtypes and shapes as declared)."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    x = inputs[0][0]
+    nodes, inits = [], [numpy_helper.from_array(np.array([0, 0]), "zeros"), numpy_helper.from_array(np.array([1, 2]),
+                                                                                                     "axes")]  # fmt: skip
+    for name, t, shape in outputs:
+        inits.append(numpy_helper.from_array(np.array(shape[1:]), f"{name}_end"))
+        nodes.append(helper.make_node("Cast", [x], [f"{name}_cast"], to=t))
+        nodes.append(helper.make_node("Slice", [f"{name}_cast", "zeros", f"{name}_end", "axes"], [name]))
+    graph = helper.make_graph(
+        nodes,
+        "g",
+        [helper.make_tensor_value_info(n, t, s) for n, t, s in inputs],
+        [helper.make_tensor_value_info(n, t, s) for n, t, s in outputs],
+        initializer=inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)], ir_version=8)
+    onnx.save(model, str(path))
+    return path
+
+
+def test_controller_not_following_the_contract_is_a_rig_file_error(tmp_path):
+    from onnx import TensorProto
+
+    _, _, paths = export(tmp_path)
+    F, D = TensorProto.FLOAT, TensorProto.DOUBLE
+    outs = [
+        ("helper_translation", F, ["N", 2, 3]),
+        ("helper_rotation", F, ["N", 2, 4]),
+        ("helper_scale", F, ["N", 2, 3]),
+    ]
+    cases = {
+        "input_name": ([("quats", F, ["N", 4, 4])], outs, "expected exactly one input 'rotations'"),
+        "input_dtype": ([("rotations", D, ["N", 4, 4])], outs, "'rotations' must be float32"),
+        "fixed_batch": ([("rotations", F, [2, 4, 4])], outs, "with a dynamic N"),
+        "missing_output": ([("rotations", F, ["N", 4, 4])], outs[:2], r"missing output\(s\) \['helper_scale'\]"),
+        "output_tail": ([("rotations", F, ["N", 4, 4])], [*outs[:2], ("helper_scale", F, ["N", 2, 4])],
+                        "'helper_scale' must be float32"),
+    }  # fmt: skip
+    for name, (ins, o, message) in cases.items():
+        path = _onnx_model(tmp_path / f"{name}.onnx", ins, o)
+        with pytest.raises(RigFileError, match=rf"{name}.onnx: not a torchrig controller: .*{message}"):
+            RuntimeRig.load(paths["glb"], path)

@@ -222,6 +222,10 @@ class RigFile:
         return out
 
 
+#: the old name of :class:`RigFile`; kept for callers not yet renamed
+GlbRig = RigFile
+
+
 def read_rig_glb(path: str | os.PathLike, num_joints: int | None = None) -> dict:
     """Read an exported ``rig.glb`` back into numpy arrays (float64 of the stored values).
 

@@ -13,7 +13,7 @@ global transforms over the glTF node tree, then skin exactly as glTF does:
 ``JOINTS_n``/``WEIGHTS_n`` (linear blend skinning), batched over poses and vertices.
 
 Input rotations must be finite and of non-zero norm (else :class:`PoseError`); unnormalised ones
-are normalised (the controller's features and the node transforms both divide by the norm).
+are normalised before the controller and the skinning see them.
 Broken files raise :class:`RigFileError`: a truncated or malformed ``rig.glb``, a ``controller.onnx``
 that onnxruntime cannot load or run, or one whose inputs/outputs are not :mod:`torchrig.contract`'s.
 """
@@ -42,7 +42,7 @@ class PoseError(TorchrigError, ValueError):
 def check_quaternions(q: np.ndarray, name: str) -> None:
     """Raise :class:`PoseError` unless every quaternion ``(..., 4)`` is finite and of non-zero norm.
 
-    Merely unnormalised quaternions are accepted: the controller and the node transforms normalise them.
+    Merely unnormalised quaternions are accepted (callers normalise them).
     """
     if not np.isfinite(q).all():
         first = tuple(int(i) for i in np.argwhere(~np.isfinite(q))[0])
@@ -155,12 +155,13 @@ class RuntimeRig:
         return int(self.bind_vertices.shape[0])
 
     def _check_rotations(self, rotations: np.ndarray) -> np.ndarray:
-        """``rotations`` as float64 ``(N, J, 4)``: finite, non-zero quaternions (else :class:`PoseError`)."""
+        """``rotations`` as unit float64 ``(N, J, 4)``: finite, non-zero quaternions (else :class:`PoseError`),
+        normalised here so that the controller and the skinning see the same rotation."""
         r = np.asarray(rotations, dtype=np.float64)
         if r.ndim != 3 or r.shape[1:] != (self.num_joints, 4):
             raise PoseError(f"rotations: expected shape (N, {self.num_joints}, 4), got {r.shape}")
         check_quaternions(r, "rotations")
-        return r
+        return r / np.linalg.norm(r, axis=-1, keepdims=True)
 
     def predict_helpers(self, rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Run ``controller.onnx``: ``rotations (N, J, 4)`` -> helper T ``(N, H, 3)``, R ``(N, H, 4)``, S ``(N, H, 3)``.

@@ -12,7 +12,7 @@ drop the skin):
   skeleton roots (all roots must agree on it).
 - **Joint order**: skeleton order is the skin order whenever that is topological (parents
   first), the usual case. Otherwise the joints are **reordered** (a stable topological sort that
-  keeps the skin order where it can) and :attr:`GltfRig.skin_joint_order` records the
+  keeps the skin order where it can) and :attr:`GltfSource.skin_joint_order` records the
   permutation; ``JOINTS_n`` indices, inverse bind matrices and animations are remapped to it.
 - **Skinning**: skin matrix = ``inv(global of the skinned mesh node) @ global of the joint @ IBM``
   (``mesh_transform`` and ``inverse_bind`` are handed to the :class:`~torchrig.deformers.Deformer`),
@@ -60,7 +60,7 @@ from torchrig.io._gltf_nodes import (
 from torchrig.rotations import quat_normalize
 from torchrig.skeleton import Skeleton
 
-__all__ = ["GltfError", "GltfRig", "read_gltf", "load_gltf", "make_deformer", "DEFORMER_KINDS"]
+__all__ = ["GltfError", "GltfSource", "read_gltf", "load_gltf", "make_deformer", "DEFORMER_KINDS"]
 
 #: deformer kinds :func:`load_gltf` builds
 DEFORMER_KINDS = ("lbs", "dqs", "delta_mush")
@@ -69,8 +69,8 @@ _HARMLESS_EXTENSION_PREFIXES = ("KHR_materials_", "KHR_texture_", "EXT_texture_"
 
 
 @dataclass
-class GltfRig:
-    """Everything torchrig reads from a skinned glTF asset (tensors in the requested dtype).
+class GltfSource:
+    """A source asset as read from a skinned glTF file (tensors in the requested dtype); formerly ``GltfRig``.
 
     Attributes:
         path: the file.
@@ -145,8 +145,8 @@ def _select_mesh_node(f: GltfFile, mesh: str | None) -> int:
 # --- the reader --------------------------------------------------------------------------------------
 def read_gltf(
     path: str | Path, mesh: str | None = None, fps: float | None = 30.0, dtype: torch.dtype = torch.float32
-) -> GltfRig:
-    """Read a skinned glTF asset into a :class:`GltfRig` (see the module docstring for the rules).
+) -> GltfSource:
+    """Read a skinned glTF asset into a :class:`GltfSource` (see the module docstring for the rules).
 
     Args:
         path: ``.glb`` or ``.gltf`` file.
@@ -201,6 +201,15 @@ def read_gltf(
     else:
         ibm = f.accessor(ibm_index, f"skin {skin_index} inverseBindMatrices", {"MAT4"}, {FLOAT}, min_count=J)
         ibm = ibm[:J].reshape(J, 4, 4).transpose(0, 2, 1)[order]  # column-major
+    # a bind matrix is the inverse of a joint's bind global: it must itself be invertible and affine
+    det = np.linalg.det(ibm[:, :3, :3])
+    for j in range(J):
+        if not abs(det[j]) > 1e-12 or np.abs(ibm[j, 3] - [0, 0, 0, 1]).max() > 1e-6:
+            why = f"singular (det {det[j]:.3g})" if not abs(det[j]) > 1e-12 else f"not affine (last row {ibm[j, 3]})"
+            raise f.error(
+                f"skin {skin_index} inverseBindMatrices[{order[j]}] of joint {names[j]!r} (node {joint_nodes[j]}) "
+                f"is {why}"
+            )
 
     mesh_global = h.globl(mesh_node)
     if abs(np.linalg.det(mesh_global[:3, :3])) < 1e-12:
@@ -222,7 +231,7 @@ def read_gltf(
         rest_scales=tens(rest_s),
         root_transform=tens(root_globals[0]),
     )
-    return GltfRig(
+    return GltfSource(
         path=Path(path),
         skeleton=skeleton,
         bind_vertices=tens(positions),
@@ -239,7 +248,11 @@ def read_gltf(
     )
 
 
-def make_deformer(rig: GltfRig, deformer: str = "lbs", **deformer_kwargs: Any) -> Deformer:
+#: the old name (it clashed with the runtime reader's ``GlbRig``, now :class:`torchrig.rig_glb.RigFile`); for old callers
+GltfRig = GltfSource
+
+
+def make_deformer(rig: GltfSource, deformer: str = "lbs", **deformer_kwargs: Any) -> Deformer:
     """Build the source rig of a read asset.
 
     Args:

@@ -17,8 +17,9 @@ Keys (docs/design.md section 3; ``V`` vertices, ``F`` faces, ``J`` joints, ``Q``
 | ``root_transform`` | ``(4, 4)`` float | optional: transform above the skeleton roots, in the mesh's space (identity) |
 
 Quaternions more than ``1e-3`` away from unit length are renormalised with a warning; a (near)
-zero quaternion, a wrong shape, a non-finite value or a bad hierarchy raises :class:`NpzError`
-naming the file, the key, and the expected and actual value.
+zero quaternion, a wrong shape, a non-finite value, a bad hierarchy, no vertex / joint / pose, a
+zero rest scale or a singular ``root_transform`` raises :class:`NpzError` naming the file, the key,
+and the expected and actual value. Object arrays (pickles) are never loaded.
 """
 
 from __future__ import annotations
@@ -171,11 +172,15 @@ def load_baked(
         warnings.warn(f"{path}: unknown keys {unknown} ignored (known: {REQUIRED_KEYS + OPTIONAL_KEYS})", stacklevel=2)
     r = _Reader(path, arrays)
     rest_vertices = r.shaped("rest_vertices", ("V", 3), "fiu")
+    if rest_vertices.shape[0] == 0:
+        raise r.error("rest_vertices", "expected at least one vertex, got shape (0, 3)")
     faces = r.shaped("faces", ("F", 3), "iu").astype(np.int64)
     V = rest_vertices.shape[0]
     if faces.size and (faces.min() < 0 or faces.max() >= V):
         raise r.error("faces", f"vertex indices must lie in [0, {V}), got range [{faces.min()}, {faces.max()}]")
     names_arr = r.shaped("joint_names", ("J",), "US")
+    if names_arr.shape[0] == 0:
+        raise r.error("joint_names", "expected at least one joint, got shape (0,)")
     names = [n.decode() if isinstance(n, bytes) else str(n) for n in names_arr.tolist()]
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})
@@ -184,13 +189,22 @@ def load_baked(
     rest_t = r.shaped("rest_translations", ("J", 3), "fiu")
     rest_q = r.quaternions("rest_rotations", r.shaped("rest_rotations", ("J", 4), "fiu"))
     rest_s = r.shaped("rest_scales", ("J", 3), "fiu") if "rest_scales" in arrays else None
-    poses = r.quaternions("poses", r.shaped("poses", ("Q", "J", 4), "fiu"))
+    if rest_s is not None and not (np.abs(rest_s) > 1e-12).all():
+        first = tuple(int(i) for i in np.argwhere(~(np.abs(rest_s) > 1e-12))[0])
+        raise r.error("rest_scales", f"zero scale at index {first} (a joint's local transform must be invertible)")
+    poses = r.shaped("poses", ("Q", "J", 4), "fiu")
+    if poses.shape[0] == 0:
+        raise r.error("poses", f"expected at least one pose, got shape {poses.shape}")
+    poses = r.quaternions("poses", poses)
     vertices = r.shaped("vertices", ("Q", "V", 3), "fiu")
     root = None
     if "root_transform" in arrays:
         root = r.shaped("root_transform", (4, 4), "fiu")
         if np.abs(root[3] - [0, 0, 0, 1]).max() > 1e-6:
             raise r.error("root_transform", f"last row must be (0, 0, 0, 1), got {root[3].tolist()}")
+        det = float(np.linalg.det(root[:3, :3].astype(np.float64)))
+        if not abs(det) > 1e-12:
+            raise r.error("root_transform", f"singular matrix (det {det:.3g}): it must be invertible")
     wi = wv = None
     if "weights" in arrays:
         w = r.shaped("weights", ("V", "J"), "fiu").astype(np.float64)
