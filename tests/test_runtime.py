@@ -253,8 +253,8 @@ def _onnx_model(path: Path, inputs: list, outputs: list) -> Path:
     from onnx import helper, numpy_helper
 
     x = inputs[0][0]
-    nodes, inits = [], [numpy_helper.from_array(np.array([0, 0]), "zeros"), numpy_helper.from_array(np.array([1, 2]),
-                                                                                                     "axes")]  # fmt: skip
+    nodes = []
+    inits = [numpy_helper.from_array(np.array([0, 0]), "zeros"), numpy_helper.from_array(np.array([1, 2]), "axes")]
     for name, t, shape in outputs:
         inits.append(numpy_helper.from_array(np.array(shape[1:]), f"{name}_end"))
         nodes.append(helper.make_node("Cast", [x], [f"{name}_cast"], to=t))

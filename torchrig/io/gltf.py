@@ -248,7 +248,7 @@ def read_gltf(
     )
 
 
-#: the old name (it clashed with the runtime reader's ``GlbRig``, now :class:`torchrig.rig_glb.RigFile`); for old callers
+#: the old name (it clashed with the runtime reader's ``GlbRig``, now :class:`torchrig.rig_glb.RigFile`)
 GltfRig = GltfSource
 
 
