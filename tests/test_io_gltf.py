@@ -650,3 +650,21 @@ def test_singular_inverse_bind_matrix_names_the_joint(tmp_path):
     path.write_text(json.dumps(doc))
     with pytest.raises(GltfError, match=r"skin 0 inverseBindMatrices\[1\] of joint 'joint_1' \(node 2\) is singular"):
         read_gltf(path)
+
+
+def test_clip_spanning_absurd_time_is_refused(tmp_path):
+    doc = json.loads(SIMPLE.read_text())
+    view = doc["bufferViews"][4]
+    buf = doc["buffers"][view["buffer"]]
+    data = bytearray(base64.b64decode(buf["uri"].split(",", 1)[1]))
+    start = view.get("byteOffset", 0) + 44  # the last of the 12 float32 keyframe times
+    data[start : start + 4] = np.array([1e9], "<f4").tobytes()
+    buf["uri"] = "data:application/octet-stream;base64," + base64.b64encode(bytes(data)).decode()
+    for acc in doc["accessors"]:  # keep min/max consistent (the reader does not need them)
+        if acc.get("bufferView") == 4 and acc["type"] == "SCALAR":
+            acc["max"] = [1e9]
+    path = tmp_path / "long.gltf"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(GltfError, match=r"spans 1e\+09 s: at fps=30 that is more than 1000000 frames"):
+        read_gltf(path)
+    assert read_gltf(path, fps=None).clip_times["animation_0"][-1] == 1e9  # keyframe times only: fine

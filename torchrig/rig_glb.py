@@ -153,6 +153,10 @@ class RigFile:
             raise RigFileError(f"{path}: JOINTS_n index out of range [0, {B})")
         if (self.weights < 0).any():
             raise RigFileError(f"{path}: negative skin weight at vertex {int(np.argmax((self.weights < 0).any(1)))}")
+        off = np.abs(self.weights.sum(1) - 1.0)
+        if (off > 1e-3).any():  # glTF: the weights of a vertex sum to 1 (the writer makes it exact in float32)
+            v = int(np.argmax(off))
+            raise RigFileError(f"{path}: the skin weights of vertex {v} sum to {self.weights[v].sum():.6g}, not 1")
         indices = get(prims[0], "indices")
         if indices is not None:
             idx = f.accessor(indices, "indices", {"SCALAR"}, {UBYTE, USHORT, 5125})[:, 0]

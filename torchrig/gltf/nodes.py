@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from torchrig.gltf.reader import GltfFile, get
+from torchrig.gltf.reader import GltfFile, get, is_int
 
 __all__ = ["node_parents", "node_levels", "node_vector", "node_trs_vectors", "node_local", "quat_to_matrix_np",
            "trs_np"]  # fmt: skip
@@ -51,7 +51,7 @@ def node_parents(f: GltfFile) -> list[int]:
         if not isinstance(children, list):
             raise f.error(f"node {i}: children must be an array of node indices, got {children!r}")
         for c in children:
-            if not isinstance(c, int) or not 0 <= c < len(nodes):
+            if not is_int(c) or not 0 <= c < len(nodes):
                 raise f.error(f"node {i}: child {c!r} does not exist ({len(nodes)} nodes)")
             if parent[c] != -1 or c == i:
                 raise f.error(f"node {c} has several parents ({parent[c]} and {i}): not a tree")
@@ -78,10 +78,10 @@ def node_levels(f: GltfFile, parent: list[int]) -> tuple[list[np.ndarray], np.nd
     scenes = f.items("scenes")
     scene = get(f.doc, "scene", 0)
     if scenes:
-        if not isinstance(scene, int) or not 0 <= scene < len(scenes):
+        if not is_int(scene) or not 0 <= scene < len(scenes):
             raise f.error(f"scene {scene!r} does not exist ({len(scenes)} scenes)")
         roots = get(scenes[scene], "nodes", [])
-        if not isinstance(roots, list) or not all(isinstance(r, int) and 0 <= r < n for r in roots):
+        if not isinstance(roots, list) or not all(is_int(r) and 0 <= r < n for r in roots):
             raise f.error(f"scene {scene}: nodes must be indices in [0, {n}), got {roots!r}")
         if any(parent[r] != -1 for r in roots):
             raise f.error(f"scene {scene}: a root node {roots} has a parent")

@@ -28,7 +28,7 @@ import pygltflib
 from torchrig.errors import TorchrigError
 from torchrig.gltf.components import COMPONENTS, FLOAT, NORMALIZED_DIVISOR, NUM_COMPONENTS, UBYTE, UINT, USHORT
 
-__all__ = ["GltfError", "GltfFile", "split_glb", "get", "attributes", "MAX_ZERO_ACCESSOR"]
+__all__ = ["GltfError", "GltfFile", "split_glb", "get", "attributes", "is_int", "MAX_ZERO_ACCESSOR"]
 
 _DATA_URI_TYPES = ("application/octet-stream", "application/gltf-buffer")
 _GLB_MAGIC, _JSON, _BIN = b"glTF", 0x4E4F534A, 0x004E4942
@@ -40,6 +40,11 @@ class GltfError(TorchrigError, ValueError):
     """A glTF file that torchrig cannot read: the message names the file and what is wrong."""
 
 
+def is_int(x: object) -> bool:
+    """A JSON integer (``true``/``false`` are not counts or indices)."""
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
 def get(obj: Any, key: str, default: Any = None) -> Any:
     """Field ``key`` of a pygltflib object or of a plain dict (pygltflib leaves some as dicts)."""
     if obj is None:
@@ -49,8 +54,9 @@ def get(obj: Any, key: str, default: Any = None) -> Any:
 
 
 def attributes(obj: Any) -> dict[str, int]:
-    """A primitive's / morph target's attribute map ``name -> accessor index`` (set ones only)."""
-    if obj is None:
+    """A primitive's / morph target's attribute map ``name -> accessor index`` (set ones only; ``{}`` when
+    ``obj`` is not an object, so that the caller reports the attribute it needs as missing)."""
+    if obj is None or not (isinstance(obj, dict) or hasattr(obj, "__dict__")):
         return {}
     items = obj.items() if isinstance(obj, dict) else vars(obj).items()
     return {k: v for k, v in items if v is not None and not k.startswith("_")}
@@ -147,12 +153,12 @@ class GltfFile:
         if index in self._buffers:
             return self._buffers[index]
         buffers = self.items("buffers")
-        if not isinstance(index, int) or not 0 <= index < len(buffers):
+        if not is_int(index) or not 0 <= index < len(buffers):
             raise self.error(f"buffer {index!r} does not exist (the file has {len(buffers)} buffers)")
         buf = buffers[index]
         uri = get(buf, "uri")
         declared = get(buf, "byteLength")
-        if not isinstance(declared, int) or declared < 0:
+        if not is_int(declared) or declared < 0:
             raise self.error(f"buffer {index}: missing or invalid byteLength {declared!r}")
         if uri is None:
             if index != 0 or self.binary is None:
@@ -202,14 +208,14 @@ class GltfFile:
     def _view_bytes(self, view_index: int, what: str) -> tuple[bytes, int, int, int | None]:
         """(buffer data, view byteOffset, view byteLength, byteStride) with the view checked."""
         views = self.items("bufferViews")
-        if not isinstance(view_index, int) or not 0 <= view_index < len(views):
+        if not is_int(view_index) or not 0 <= view_index < len(views):
             raise self.error(f"{what}: bufferView {view_index!r} does not exist ({len(views)} bufferViews)")
         view = views[view_index]
         data = self.buffer(get(view, "buffer"))
         offset, length, stride = get(view, "byteOffset", 0), get(view, "byteLength"), get(view, "byteStride")
-        if not isinstance(length, int) or not isinstance(offset, int) or length < 0 or offset < 0:
+        if not is_int(length) or not is_int(offset) or length < 0 or offset < 0:
             raise self.error(f"{what}: bufferView {view_index} has invalid byteOffset/byteLength")
-        if stride is not None and (not isinstance(stride, int) or stride < 1):
+        if stride is not None and (not is_int(stride) or stride < 1):
             raise self.error(f"{what}: bufferView {view_index} has invalid byteStride {stride!r}")
         if offset + length > len(data):
             raise self.error(
@@ -227,7 +233,7 @@ class GltfFile:
         stride = stride if (strided and stride) else elem
         if stride < elem:
             raise self.error(f"{what}: byteStride {stride} is smaller than the element size {elem}")
-        if not isinstance(byte_offset, int) or byte_offset < 0:
+        if not is_int(byte_offset) or byte_offset < 0:
             raise self.error(f"{what}: invalid byteOffset {byte_offset!r}")
         need = byte_offset + (count - 1) * stride + elem if count else 0
         if need > vlen:
@@ -265,18 +271,18 @@ class GltfFile:
             ``(count, C)`` float64 array (or int64 for integer components without ``normalize``).
         """
         accessors = self.items("accessors")
-        if not isinstance(index, int) or not 0 <= index < len(accessors):
+        if not is_int(index) or not 0 <= index < len(accessors):
             raise self.error(f"{what}: accessor {index!r} does not exist ({len(accessors)} accessors)")
         acc = accessors[index]
         what = f"{what} (accessor {index})"
         atype, ctype, n = get(acc, "type"), get(acc, "componentType"), get(acc, "count")
         if not isinstance(atype, str) or atype not in types:
             raise self.error(f"{what}: type {atype!r}, expected {' or '.join(sorted(types))}")
-        if not isinstance(ctype, int) or ctype not in ctypes or ctype not in COMPONENTS:
+        if not is_int(ctype) or ctype not in ctypes or ctype not in COMPONENTS:
             names = [COMPONENTS[c][1] for c in sorted(ctypes)]
-            got = COMPONENTS[ctype][1] if isinstance(ctype, int) and ctype in COMPONENTS else repr(ctype)
+            got = COMPONENTS[ctype][1] if is_int(ctype) and ctype in COMPONENTS else repr(ctype)
             raise self.error(f"{what}: componentType {got}, expected {' or '.join(names)}")
-        if not isinstance(n, int) or n < 1:
+        if not is_int(n) or n < 1:
             raise self.error(f"{what}: invalid count {n!r}")
         if count is not None and n != count:
             raise self.error(f"{what}: count {n}, expected {count}")
@@ -309,7 +315,7 @@ class GltfFile:
         k = get(sparse, "count")
         ind, val = get(sparse, "indices"), get(sparse, "values")
         ictype = get(ind, "componentType")
-        if not isinstance(k, int) or k < 1 or ind is None or val is None:
+        if not is_int(k) or k < 1 or ind is None or val is None:
             raise self.error(f"{what}: malformed sparse accessor")
         if ictype not in (UBYTE, USHORT, UINT):
             raise self.error(f"{what}: sparse indices componentType {ictype!r}, expected an unsigned integer")

@@ -28,6 +28,8 @@ from torchrig.rotations import quat_normalize, quat_slerp
 __all__ = ["sample_keyframes", "clip_sample_times", "read_clips"]
 
 _INTERPOLATIONS = ("LINEAR", "STEP", "CUBICSPLINE")
+#: most samples of one clip (a corrupt keyframe time of 1e30 s would otherwise allocate without end)
+MAX_CLIP_FRAMES = 1_000_000
 
 
 def sample_keyframes(
@@ -228,6 +230,10 @@ def read_clips(
         all_times = [kt for kt, _, _ in rot.values()]
         t0 = min(float(kt[0]) for kt in all_times)
         t1 = max(float(kt[-1]) for kt in all_times)
+        if fps is not None and (t1 - t0) * fps > MAX_CLIP_FRAMES:
+            raise f.error(
+                f"animation {clip!r} spans {t1 - t0:.6g} s: at fps={fps:g} that is more than {MAX_CLIP_FRAMES} frames"
+            )
         t = clip_sample_times(t0, t1, fps, all_times)
         clip_poses = np.broadcast_to(rest_rotations, (t.shape[0],) + rest_rotations.shape).copy()
         for j, (kt, kv, interp) in rot.items():

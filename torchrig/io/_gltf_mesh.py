@@ -44,7 +44,8 @@ def read_primitives(f: GltfFile, mesh_index: int) -> tuple[np.ndarray, np.ndarra
         attrs = attributes(get(prim, "attributes"))
         if "POSITION" not in attrs:
             raise f.error(f"{what}: no POSITION attribute")
-        acc = f.doc.accessors[attrs["POSITION"]] if 0 <= attrs["POSITION"] < len(f.doc.accessors) else None
+        accessors, index = f.items("accessors"), attrs["POSITION"]
+        acc = accessors[index] if isinstance(index, int) and 0 <= index < len(accessors) else None
         p = f.accessor(
             attrs["POSITION"], f"{what} POSITION", {"VEC3"}, pos_types, normalize=bool(get(acc, "normalized"))
         )

@@ -25,8 +25,10 @@ and the expected and actual value. Object arrays (pickles) are never loaded.
 from __future__ import annotations
 
 import os
+import struct
 import warnings
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +54,8 @@ REQUIRED_KEYS = (
 )
 OPTIONAL_KEYS = ("rest_scales", "weights", "root_transform")
 _QUAT_TOL = 1e-3
+#: what a corrupt archive raises from numpy / zipfile / zlib (a bit flip in a header, a truncated member, ...)
+_ZIP_ERRORS = (OSError, ValueError, zipfile.BadZipFile, EOFError, NotImplementedError, zlib.error, struct.error)
 
 
 class NpzError(TorchrigError, ValueError):
@@ -124,7 +128,7 @@ def _open(path: Path) -> dict[str, np.ndarray]:
         raise NpzError(f"{path}: no such file")
     try:
         z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+    except _ZIP_ERRORS as e:
         raise NpzError(f"{path}: cannot read as .npz: {e}") from None
     if not isinstance(z, np.lib.npyio.NpzFile):
         raise NpzError(f"{path}: expected an .npz archive of named arrays, got a single array")
@@ -137,7 +141,7 @@ def _open(path: Path) -> dict[str, np.ndarray]:
                 raise NpzError(
                     f"{path}: {key}: cannot load without pickle ({e}); store strings as np.array(names, dtype=str)"
                 ) from None
-            except (OSError, zipfile.BadZipFile, EOFError) as e:
+            except _ZIP_ERRORS as e:
                 raise NpzError(f"{path}: {key}: corrupt entry: {e}") from None
     return arrays
 
