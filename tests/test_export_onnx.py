@@ -105,3 +105,56 @@ def test_no_helpers_and_atomic_overwrite(controller, tmp_path):
         assert [o.shape for o in outs] == [(n, 0, 3), (n, 0, 4), (n, 0, 3)]
     with pytest.raises(TypeError, match="ControllerModule"):
         export_controller(torch.nn.Linear(2, 2), tmp_path / "x.onnx")
+
+
+def test_no_exporter_metadata_and_no_build_paths(exported):
+    """The file is the graph and the contract only: no stack traces, no source paths, no exporter doc strings."""
+    from pathlib import Path
+
+    import torchrig
+    from torchrig.contract import ONNX_METADATA_KEYS
+
+    data = exported.read_bytes()
+    root = str(Path(torchrig.__file__).resolve().parents[1])
+    for needle in (root, str(Path.home()), "site-packages", ".py:", "File \"", "Traceback", "pkg.torch"):
+        assert needle.encode() not in data, needle
+    model = onnx.load(str(exported))
+    assert [p.key for p in model.metadata_props] == list(ONNX_METADATA_KEYS)
+    assert model.producer_name == "torchrig" and "/" not in model.doc_string
+    assert all(not n.doc_string and not n.metadata_props for n in model.graph.node)
+    assert all(not n.doc_string for n in [*model.graph.input, *model.graph.output, *model.graph.initializer])
+    assert not model.graph.value_info  # no exporter-annotated intermediate values either
+    assert len(data) < 20_000  # J = 4, H = 3: the constants and ~60 nodes
+
+
+def test_export_is_fast_for_a_character_sized_controller(tmp_path):
+    """24 joints, 8 helpers, degree 2 ("joint"): P = 216 features, 72 targets; the export takes well under 1 s."""
+    import time
+
+    from torchrig.controller import ControllerModule
+    from torchrig.features import monomials
+
+    g = torch.Generator().manual_seed(0)
+    J24, H8 = 24, 8
+    mono = monomials(J24, 2, "joint")
+    P, T = mono.shape[0], 9 * H8
+    coef = torch.randn(T, P, generator=g, dtype=F64) * (torch.rand(T, P, generator=g) < 0.1)
+    module = ControllerModule(
+        random_quat(J24, generator=g, dtype=F64), mono, torch.randn(P, generator=g, dtype=F64).abs() * 0.1,
+        torch.rand(P, generator=g, dtype=F64) + 0.5, coef, torch.randn(T, generator=g, dtype=F64) * 0.1,
+        torch.rand(T, generator=g, dtype=F64) * 0.1 + 0.01, torch.randn(H8, 3, generator=g, dtype=F64),
+        random_quat(H8, generator=g, dtype=F64), torch.rand(H8, 3, generator=g, dtype=F64) + 0.5,
+        feature_min=-torch.rand(P, dtype=F64), feature_max=torch.rand(P, dtype=F64),
+    )  # fmt: skip
+    start = time.perf_counter()
+    export_controller(module, tmp_path / "controller.onnx")
+    seconds = time.perf_counter() - start
+    assert seconds < 1.0, seconds
+    poses = random_quat(50, J24, generator=g)
+    outs = ort.InferenceSession(str(tmp_path / "controller.onnx"), providers=["CPUExecutionProvider"]).run(
+        None, {"rotations": poses.numpy()}
+    )
+    with torch.no_grad():
+        ref = module.float()(poses)
+    for got, want in zip(outs, ref, strict=True):
+        np.testing.assert_allclose(got, want.numpy(), atol=2e-5, rtol=1e-5)
