@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 import torchrig
-from torchrig.contract import EXTRAS_KEY, ROOT_NODE_NAME
+from torchrig.contract import EXTRAS_KEY, ROOT_NODE_NAME, SKIN_EXTRAS_KEYS, node_layout
 from torchrig.gltf.components import ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER
 from torchrig.gltf.writer import BufferBuilder, glb_bytes
 from torchrig.helper_bones import helper_inverse_bind
@@ -236,7 +236,8 @@ def _nodes(rig: ConvertedRig, mesh_name: str) -> tuple[list[pygltflib.Node], int
     # formula (docs/design.md section 3) maps the posed mesh back to the rig's mesh space.
     mesh_node = pygltflib.Node(name=mesh_name, mesh=0, skin=0)
     _set_transform(mesh_node, _np64(rig.mesh_transform), "rig.mesh_transform")
-    return [*nodes, root, mesh_node], J + H, J + H + 1
+    layout = node_layout(J, H)
+    return [*nodes, root, mesh_node], int(layout["root"]), int(layout["mesh"])
 
 
 def _primitive(b: BufferBuilder, rig: ConvertedRig, normals: bool) -> pygltflib.Primitive:
@@ -279,7 +280,7 @@ def _skin(b: BufferBuilder, rig: ConvertedRig, root_index: int) -> pygltflib.Ski
         inverseBindMatrices=acc,
         skeleton=root_index,
         joints=list(range(B)),
-        extras={EXTRAS_KEY: {"num_joints": J, "num_helpers": H, "max_influences": rig.max_influences}},
+        extras={EXTRAS_KEY: dict(zip(SKIN_EXTRAS_KEYS, (J, H, rig.max_influences), strict=True))},
     )
 
 

@@ -38,6 +38,7 @@ import torch
 from torchrig.contract import (
     BATCH_DIM,
     ONNX_INPUT,
+    ONNX_METADATA_KEYS,
     ONNX_OPSET,
     ONNX_OUTPUT_TAILS,
     ONNX_OUTPUTS,
@@ -184,12 +185,12 @@ def controller_graph(module: ControllerModule):
             f"helper_translation (N, {H}, 3), helper_rotation (N, {H}, 4) unit xyzw, helper_scale (N, {H}, 3)"
         ),
     )
-    meta = {
-        "torchrig.version": _version(),
-        "torchrig.joint_names": json.dumps(list(m.info.get("joint_names", []))),
-        "torchrig.helper_names": json.dumps(list(m.info.get("helper_names", []))),
-    }
-    for k, v in meta.items():
+    values = (
+        _version(),
+        json.dumps(list(m.info.get("joint_names", []))),
+        json.dumps(list(m.info.get("helper_names", []))),
+    )
+    for k, v in zip(ONNX_METADATA_KEYS, values, strict=True):
         model.metadata_props.add(key=k, value=v)
     return model
 
