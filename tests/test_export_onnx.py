@@ -116,7 +116,7 @@ def test_no_exporter_metadata_and_no_build_paths(exported):
 
     data = exported.read_bytes()
     root = str(Path(torchrig.__file__).resolve().parents[1])
-    for needle in (root, str(Path.home()), "site-packages", ".py:", "File \"", "Traceback", "pkg.torch"):
+    for needle in (root, str(Path.home()), "site-packages", ".py:", 'File "', "Traceback", "pkg.torch"):
         assert needle.encode() not in data, needle
     model = onnx.load(str(exported))
     assert [p.key for p in model.metadata_props] == list(ONNX_METADATA_KEYS)
