@@ -45,6 +45,7 @@ from torchrig.contract import (
     check_onnx_io,
 )
 from torchrig.controller import ControllerModule
+from torchrig.export.rig_json import describe_onnx_io, read_onnx_io
 
 __all__ = ["OPSET", "INPUT_NAME", "OUTPUT_NAMES", "export_controller", "controller_graph", "onnx_io_names",
            "onnx_io_spec"]  # fmt: skip
@@ -68,10 +69,6 @@ def _left_matrix(a: np.ndarray) -> np.ndarray:
     x, y, z, w = np.moveaxis(a, -1, 0)
     rows = [[w, -z, y, x], [z, w, -x, y], [-y, x, w, z], [-x, -y, -z, w]]
     return np.stack([np.stack(r, -1) for r in rows], -2)
-
-
-def _dims(value_info) -> list[int | str]:
-    return [d.dim_param if d.dim_param else int(d.dim_value) for d in value_info.type.tensor_type.shape.dim]
 
 
 class _Graph:
@@ -195,20 +192,6 @@ def controller_graph(module: ControllerModule):
     return model
 
 
-def _describe(model) -> dict[str, list[dict]]:
-    from onnx import helper
-
-    def spec(vi) -> dict:
-        dtype = helper.tensor_dtype_to_np_dtype(vi.type.tensor_type.elem_type).name
-        return {"name": vi.name, "shape": _dims(vi), "dtype": dtype}
-
-    inits = {i.name for i in model.graph.initializer}
-    return {
-        "inputs": [spec(v) for v in model.graph.input if v.name not in inits],
-        "outputs": [spec(v) for v in model.graph.output],
-    }
-
-
 def export_controller(module: ControllerModule, path: str | os.PathLike, opset: int = OPSET) -> None:
     """Write ``module`` as a single-file float32 ONNX model with a dynamic batch (module docstring).
 
@@ -226,7 +209,7 @@ def export_controller(module: ControllerModule, path: str | os.PathLike, opset: 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = controller_graph(module)
-    io = _describe(model)
+    io = describe_onnx_io(model)
     try:
         check_onnx_io(io["inputs"], io["outputs"], module.num_joints, module.num_helpers)
     except ValueError as e:  # the writer itself is wrong: not a user error
@@ -242,13 +225,12 @@ def export_controller(module: ControllerModule, path: str | os.PathLike, opset: 
 
 
 def onnx_io_spec(path: str | os.PathLike) -> dict[str, list[dict]]:
-    """Inputs and outputs of an ONNX file: ``{"inputs": [{"name", "shape", "dtype"}], "outputs": [...]}``.
+    """Inputs and outputs of an ONNX file: ``{"inputs": [{"name", "dtype", "shape"}], "outputs": [...]}``.
 
-    ``shape`` lists ints and symbolic names (``"N"``); ``dtype`` is the ONNX type name (``"float32"``).
+    ``shape`` lists ints and symbolic names (``"N"``); ``dtype`` is the numpy type name (``"float32"``).
+    The same as :func:`torchrig.export.rig_json.read_onnx_io` (what ``rig.json`` records).
     """
-    import onnx
-
-    return _describe(onnx.load(str(path), load_external_data=False))
+    return read_onnx_io(path)
 
 
 def onnx_io_names(path: str | os.PathLike) -> dict[str, list[str]]:

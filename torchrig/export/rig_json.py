@@ -17,7 +17,7 @@ from torchrig.contract import RIG_JSON_KEYS
 from torchrig.export.gltf import influence_warning
 from torchrig.rig import ConvertedRig
 
-__all__ = ["write_rig_json", "read_onnx_io", "RIG_JSON_KEYS"]
+__all__ = ["write_rig_json", "read_onnx_io", "describe_onnx_io", "RIG_JSON_KEYS"]
 
 
 def read_onnx_io(path: str | os.PathLike) -> dict[str, list[dict]]:
@@ -27,7 +27,13 @@ def read_onnx_io(path: str | os.PathLike) -> dict[str, list[dict]]:
     """
     import onnx  # lazy: only the exporter needs it
 
-    model = onnx.load(str(path), load_external_data=False)
+    return describe_onnx_io(onnx.load(str(path), load_external_data=False))
+
+
+def describe_onnx_io(model) -> dict[str, list[dict]]:
+    """:func:`read_onnx_io` of an in-memory ``onnx.ModelProto``."""
+    import onnx
+
     inits = {i.name for i in model.graph.initializer}
 
     def describe(v) -> dict:
