@@ -668,3 +668,18 @@ def test_clip_spanning_absurd_time_is_refused(tmp_path):
     with pytest.raises(GltfError, match=r"spans 1e\+09 s: at fps=30 that is more than 1000000 frames"):
         read_gltf(path)
     assert read_gltf(path, fps=None).clip_times["animation_0"][-1] == 1e9  # keyframe times only: fine
+
+
+def test_deep_node_hierarchy_reads_without_recursion(tmp_path):
+    """2,000 identity nodes between the scene root and the skeleton: no recursion limit (1,000), linear time."""
+    doc = json.loads(SIMPLE.read_text())
+    n0 = len(doc["nodes"])
+    depth = 2000
+    chain = [{"children": [n0 + k + 1]} for k in range(depth - 1)] + [{"children": [0]}]
+    doc["nodes"] += chain
+    doc["scenes"][0]["nodes"] = [n0]
+    path = tmp_path / "deep.gltf"
+    path.write_text(json.dumps(doc))
+    deep, flat = read_gltf(path, dtype=torch.float64), read_gltf(SIMPLE, dtype=torch.float64)
+    torch.testing.assert_close(deep.skeleton.root_transform, flat.skeleton.root_transform)
+    torch.testing.assert_close(deep.mesh_transform, flat.mesh_transform)

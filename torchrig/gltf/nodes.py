@@ -56,15 +56,16 @@ def node_parents(f: GltfFile) -> list[int]:
             if parent[c] != -1 or c == i:
                 raise f.error(f"node {c} has several parents ({parent[c]} and {i}): not a tree")
             parent[c] = i
+    rooted: set[int] = set()  # nodes whose chain of parents is known to end at a root: O(nodes) overall
     for i in range(len(nodes)):
-        chain, p = [i], parent[i]
-        seen = {i}
-        while p != -1:
+        chain, seen, p = [], set(), i
+        while p != -1 and p not in rooted:
             if p in seen:
                 raise f.error(f"cycle in the node hierarchy: nodes {chain[chain.index(p) :] + [p]}")
             chain.append(p)
             seen.add(p)
             p = parent[p]
+        rooted.update(chain)
     return parent
 
 

@@ -135,16 +135,20 @@ class GltfFile:
         if not isinstance(self.doc, pygltflib.GLTF2):
             raise self.error("the JSON is not a glTF object")
         self._buffers: dict[int, bytes] = {}
+        self._items: dict[str, list] = {}
 
     def error(self, message: str) -> TorchrigError:
         return self._error(f"{self.path}: {message}")
 
     def items(self, key: str) -> list:
-        """Top-level array ``key`` (``nodes``, ``accessors``, ...) checked to be a list of objects."""
+        """Top-level array ``key`` (``nodes``, ``accessors``, ...) checked to be a list of objects (once)."""
+        if key in self._items:
+            return self._items[key]
         value = get(self.doc, key, [])
         if not isinstance(value, list) or not all(x is not None and not isinstance(x, list | str | int | float)
                                                   for x in value):  # fmt: skip
             raise self.error(f"{key!r} must be an array of objects")
+        self._items[key] = value
         return value
 
     # --- buffers ------------------------------------------------------------------------------------

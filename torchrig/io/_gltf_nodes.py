@@ -51,9 +51,14 @@ class Hierarchy:
     def globl(self, i: int) -> np.ndarray:
         if i == -1:
             return np.eye(4)
-        if i not in self._global:
-            self._global[i] = self.globl(self.parent[i]) @ self.local(i)
-        return self._global[i]
+        chain = []  # ancestors without a memoised global, walked without recursion (deep hierarchies)
+        while i != -1 and i not in self._global:
+            chain.append(i)
+            i = self.parent[i]
+        glob = np.eye(4) if i == -1 else self._global[i]
+        for n in reversed(chain):
+            glob = self._global[n] = glob @ self.local(n)
+        return glob
 
 
 def node_name(f: GltfFile, i: int) -> str:
