@@ -4,6 +4,7 @@
 """
 
 from torchrig.io.gltf import GltfError, GltfSource, load_gltf, make_deformer, read_gltf
+from torchrig.io.gltf import GltfRig as GltfRig  # the old name of GltfSource, for callers not yet renamed
 from torchrig.io.npz import NpzError, load_baked, save_baked
 
 __all__ = [
