@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+import re
 import warnings
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import pytest
 import torch
 
 from torchrig.deformers import DeltaMushDeformer, DQSDeformer, LBSDeformer
+from torchrig.gltf.reader import GltfFile
 from torchrig.io import GltfError, load_gltf, read_gltf
 
 ASSETS = Path(__file__).parent / "assets"
@@ -561,6 +563,9 @@ def test_truncated_and_missing_buffers(tmp_path):
     with pytest.raises(GltfError, match="truncated"):
         read_gltf(glb)
     glb.write_bytes(b"glTF\x02\x00\x00\x00garbage")
+    with pytest.raises(GltfError, match="GLB header says 1651663207 bytes but the file has 15"):
+        read_gltf(glb)
+    glb.write_bytes(b"glTF\x02\x00\x00\x00" + (28).to_bytes(4, "little") + (8).to_bytes(4, "little") + b"JSON{garbage")
     with pytest.raises(GltfError, match="cannot parse"):
         read_gltf(glb)
     with pytest.raises(GltfError, match="no such file"):
@@ -570,3 +575,111 @@ def test_truncated_and_missing_buffers(tmp_path):
     g.save_json(str(tmp_path / "mime.gltf"))
     with pytest.raises(GltfError, match="MIME type 'text/plain'"):
         read_gltf(tmp_path / "mime.gltf")
+
+
+# --- issue 9: buffers are read only from inside the asset's folder; singular inverse binds ------------
+def _external_asset(tmp_path: Path) -> tuple[dict, Path, Path, bytes]:
+    """SimpleSkin with buffer 2 (the inverse bind matrices) in ``asset/ibm.bin``, and a file outside the
+    folder that would also be a valid buffer (the same bytes plus a tail), so only confinement refuses it."""
+    doc = json.loads(SIMPLE.read_text())
+    data = base64.b64decode(doc["buffers"][2]["uri"].split(",", 1)[1])
+    folder = tmp_path / "asset"
+    folder.mkdir()
+    (folder / "ibm.bin").write_bytes(data)
+    secret = tmp_path / "outside" / "secret.bin"
+    secret.parent.mkdir()
+    secret.write_bytes(data + b"SECRET" * 111)
+    return doc, folder, secret, data
+
+
+def _with_uri(doc: dict, folder: Path, uri: str) -> Path:
+    doc = json.loads(json.dumps(doc))
+    doc["buffers"][2]["uri"] = uri
+    path = folder / "asset.gltf"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_external_buffer_inside_the_folder_is_read(tmp_path):
+    doc, folder, _, _ = _external_asset(tmp_path)
+    (folder / "sub dir").mkdir()
+    (folder / "sub dir" / "ibm.bin").write_bytes((folder / "ibm.bin").read_bytes())
+    want = read_gltf(SIMPLE, dtype=torch.float64).inverse_bind
+    for uri in ("ibm.bin", "./ibm.bin", "sub%20dir/ibm.bin"):
+        got = read_gltf(_with_uri(doc, folder, uri), dtype=torch.float64).inverse_bind
+        torch.testing.assert_close(got, want)
+
+
+def test_buffer_uris_outside_the_folder_are_refused(tmp_path):
+    doc, folder, secret, _ = _external_asset(tmp_path)
+    (folder / "link.bin").symlink_to(secret)
+    (folder / "linked_dir").symlink_to(secret.parent, target_is_directory=True)
+    size = str(secret.stat().st_size)
+    cases = {
+        "../outside/secret.bin": "leaves the asset's folder",
+        "%2E%2E/outside/secret.bin": "leaves the asset's folder",
+        "sub/../../outside/secret.bin": "leaves the asset's folder",
+        str(secret): "absolute path",
+        secret.as_uri(): "has a scheme",
+        "file:secret.bin": "has a scheme",
+        "https://example.invalid/secret.bin": "has a scheme",
+        "link.bin": "outside the folder",
+        "linked_dir/secret.bin": "outside the folder",
+    }
+    for uri, why in cases.items():
+        with pytest.raises(GltfError, match=re.escape(f"buffer 2: URI {uri!r} refused: it") + ".*" + re.escape(why)):
+            read_gltf(_with_uri(doc, folder, uri))
+        message = str(pytest.raises(GltfError, read_gltf, _with_uri(doc, folder, uri)).value)
+        assert size not in message and "SECRET" not in message, message
+
+
+def test_external_buffer_is_read_only_up_to_its_byte_length(tmp_path):
+    doc, folder, _, data = _external_asset(tmp_path)
+    (folder / "big.bin").write_bytes(data + b"\0" * 4096)
+    path = _with_uri(doc, folder, "big.bin")
+    f = GltfFile(path)
+    assert len(f.buffer(2)) == len(data)  # byteLength bytes, not the whole file
+
+
+def test_singular_inverse_bind_matrix_names_the_joint(tmp_path):
+    doc = json.loads(SIMPLE.read_text())
+    data = bytearray(base64.b64decode(doc["buffers"][2]["uri"].split(",", 1)[1]))
+    data[64:128] = np.zeros(16, "<f4").tobytes()  # joint 1's inverse bind matrix: all zeros
+    doc["buffers"][2]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(bytes(data)).decode()
+    path = tmp_path / "singular.gltf"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(GltfError, match=r"skin 0 inverseBindMatrices\[1\] of joint 'joint_1' \(node 2\) is singular"):
+        read_gltf(path)
+
+
+def test_clip_spanning_absurd_time_is_refused(tmp_path):
+    doc = json.loads(SIMPLE.read_text())
+    view = doc["bufferViews"][4]
+    buf = doc["buffers"][view["buffer"]]
+    data = bytearray(base64.b64decode(buf["uri"].split(",", 1)[1]))
+    start = view.get("byteOffset", 0) + 44  # the last of the 12 float32 keyframe times
+    data[start : start + 4] = np.array([1e9], "<f4").tobytes()
+    buf["uri"] = "data:application/octet-stream;base64," + base64.b64encode(bytes(data)).decode()
+    for acc in doc["accessors"]:  # keep min/max consistent (the reader does not need them)
+        if acc.get("bufferView") == 4 and acc["type"] == "SCALAR":
+            acc["max"] = [1e9]
+    path = tmp_path / "long.gltf"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(GltfError, match=r"spans 1e\+09 s: at fps=30 that is more than 1000000 frames"):
+        read_gltf(path)
+    assert read_gltf(path, fps=None).clip_times["animation_0"][-1] == 1e9  # keyframe times only: fine
+
+
+def test_deep_node_hierarchy_reads_without_recursion(tmp_path):
+    """2,000 identity nodes between the scene root and the skeleton: no recursion limit (1,000), linear time."""
+    doc = json.loads(SIMPLE.read_text())
+    n0 = len(doc["nodes"])
+    depth = 2000
+    chain = [{"children": [n0 + k + 1]} for k in range(depth - 1)] + [{"children": [0]}]
+    doc["nodes"] += chain
+    doc["scenes"][0]["nodes"] = [n0]
+    path = tmp_path / "deep.gltf"
+    path.write_text(json.dumps(doc))
+    deep, flat = read_gltf(path, dtype=torch.float64), read_gltf(SIMPLE, dtype=torch.float64)
+    torch.testing.assert_close(deep.skeleton.root_transform, flat.skeleton.root_transform)
+    torch.testing.assert_close(deep.mesh_transform, flat.mesh_transform)

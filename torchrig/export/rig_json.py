@@ -13,16 +13,12 @@ import os
 from pathlib import Path
 
 import torchrig
+from torchrig.contract import RIG_JSON_KEYS
 from torchrig.export.gltf import influence_warning
 from torchrig.portable import portable_source_info
 from torchrig.rig import ConvertedRig
 
-__all__ = ["write_rig_json", "read_onnx_io", "RIG_JSON_KEYS"]
-
-RIG_JSON_KEYS = (
-    "joint_names", "helper_names", "helper_parents", "max_influences", "onnx", "units", "source",
-    "torchrig_version", "warnings",
-)  # fmt: skip
+__all__ = ["write_rig_json", "read_onnx_io", "describe_onnx_io", "RIG_JSON_KEYS"]
 
 
 def read_onnx_io(path: str | os.PathLike) -> dict[str, list[dict]]:
@@ -32,7 +28,13 @@ def read_onnx_io(path: str | os.PathLike) -> dict[str, list[dict]]:
     """
     import onnx  # lazy: only the exporter needs it
 
-    model = onnx.load(str(path), load_external_data=False)
+    return describe_onnx_io(onnx.load(str(path), load_external_data=False))
+
+
+def describe_onnx_io(model) -> dict[str, list[dict]]:
+    """:func:`read_onnx_io` of an in-memory ``onnx.ModelProto``."""
+    import onnx
+
     inits = {i.name for i in model.graph.initializer}
 
     def describe(v) -> dict:
