@@ -32,6 +32,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from torchrig.lasso_newton import duality_gap, newton_solve, padded_gram
+
 __all__ = ["LassoConvergenceWarning", "LassoCVResult", "lasso", "lasso_cv", "alpha_max", "gram"]
 
 
@@ -227,12 +229,47 @@ def _one_thread():
         torch.set_num_threads(threads)
 
 
-def _solve(G: Tensor, c: Tensor, yy: Tensor, alpha: float, W0: Tensor | None, max_iter: int, tol: float) -> Tensor:
-    """Batched solve: ``G (B, P, P)``, ``c (B, P, T)``, ``yy (B, T)``, ``W0 (B, P, T)`` -> ``W (B, P, T)``."""
+def _solve(
+    G: Tensor,
+    c: Tensor,
+    yy: Tensor,
+    alpha: float,
+    W0: Tensor | None,
+    max_iter: int,
+    tol: float,
+    V0: Tensor | None = None,
+    dalpha: float = 0.0,
+    Ge: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Batched solve: ``G (B, P, P)``, ``c (B, P, T)``, ``yy (B, T)``, ``W0 (B, P, T)`` -> ``W (B, P, T)``.
+
+    Active-set Newton steps first (:func:`torchrig.lasso_newton.newton_solve`: exact, 1-3 Cholesky solves
+    per problem from a warm start); the problems they leave (no fixed point, a singular support, or a
+    duality gap above the tolerance) are finished by coordinate descent, target column by column.
+    Also returns each solution's face direction ``(B, P, T)`` (0 where coordinate descent finished);
+    ``V0`` is that of ``W0``, found at ``alpha + dalpha`` (a path step), ``Ge`` the padded Gram matrices
+    (:func:`torchrig.lasso_newton.padded_gram`, built here if None).
+    """
+    B, P, T = c.shape
     W = c.new_zeros(c.shape) if W0 is None else W0.to(c).clone()
     with _one_thread():
-        cp, Wp = c.permute(1, 0, 2).contiguous(), W.permute(1, 0, 2).contiguous()
-        W, _, ok = _coordinate_descent(G, cp, yy, alpha, Wp, max_iter, tol)
+        need = torch.ones(B, T, dtype=torch.bool)
+        V = torch.zeros_like(W)
+        if alpha > 0.0 and P and T:
+            cm, Wm = c.transpose(1, 2).contiguous(), W.transpose(1, 2).contiguous()  # (B, T, P): one row per problem
+            Vm = None if V0 is None else V0.transpose(1, 2).contiguous()
+            done, Vm = newton_solve(G, cm, alpha, Wm, Vm, dalpha, Ge=Ge)
+            thr = tol * yy + 1e-13 * (1.0 + yy)
+            need = ~(done & (duality_gap(G, cm, yy, Wm, alpha) <= thr))
+            W, V = Wm.transpose(1, 2).contiguous(), (Vm * ~need[:, :, None]).transpose(1, 2).contiguous()
+        cols = torch.nonzero(need.any(0))[:, 0]
+        ok = True
+        if cols.numel():
+            cp = c[:, :, cols].permute(1, 0, 2).contiguous()
+            Wp = W[:, :, cols].permute(1, 0, 2).contiguous()
+            Wp, _, ok = _coordinate_descent(G, cp, yy[:, cols], alpha, Wp, max_iter, tol)
+            W[:, :, cols] = Wp.permute(1, 0, 2)
+            V[:, :, cols] *= ~need[:, None, cols]
     if not ok:
         warnings.warn(
             f"lasso: coordinate descent did not reach the duality gap tol={tol} in max_iter={max_iter} sweeps "
@@ -240,7 +277,22 @@ def _solve(G: Tensor, c: Tensor, yy: Tensor, alpha: float, W0: Tensor | None, ma
             LassoConvergenceWarning,
             stacklevel=3,
         )
-    return W.permute(1, 0, 2).contiguous()
+    return W, V
+
+
+def _solve_cold(G: Tensor, c: Tensor, yy: Tensor, alpha: float, max_iter: int, tol: float) -> Tensor:
+    """:func:`_solve` from zero, through a short warm-started path ``alpha_max -> alpha`` (halving steps),
+    where the Newton steps start close to each solution. Shapes as in :func:`_solve`."""
+    a_max = alpha_max(c)
+    if not (alpha > 0.0 and a_max > 2.0 * alpha):
+        return _solve(G, c, yy, alpha, None, max_iter, tol)[0]
+    steps = min(40, math.ceil(math.log2(a_max / alpha)))
+    path = torch.logspace(math.log10(a_max), math.log10(alpha), steps + 1, dtype=torch.float64).tolist()
+    Ge = padded_gram(G)
+    W, V = None, None
+    for prev, a in zip(path[:-1], path[1:], strict=True):
+        W, V = _solve(G, c, yy, a, W, max_iter, tol if a == path[-1] else max(tol, 1e-4), V, prev - a, Ge)
+    return W
 
 
 def _check_solver_args(alpha: float, max_iter: int, tol: float) -> None:
@@ -282,8 +334,11 @@ def lasso(
     if coef_init is not None and tuple(coef_init.shape) != (T, P):
         raise ValueError(f"lasso: coef_init must have shape ({T}, {P}), got {tuple(coef_init.shape)}")
     G, c, yy, x_mean, y_mean = gram(X, Y, fit_intercept)
-    W0 = None if coef_init is None else coef_init.double().T[None]
-    W = _solve(G[None], c[None], yy[None], float(alpha), W0, int(max_iter), float(tol))[0]  # (P, T)
+    if coef_init is None:
+        W = _solve_cold(G[None], c[None], yy[None], float(alpha), int(max_iter), float(tol))[0]  # (P, T)
+    else:
+        W0 = coef_init.double().T[None]
+        W = _solve(G[None], c[None], yy[None], float(alpha), W0, int(max_iter), float(tol))[0][0]
     intercept = y_mean - x_mean @ W
     return W.T.to(X.dtype).contiguous(), intercept.to(X.dtype)
 
@@ -387,18 +442,30 @@ def lasso_cv(
         for k in range(K):
             train = torch.cat(val_sets[:k] + val_sets[k + 1 :])
             stats.append(gram(X[train], Y[train], fit_intercept))
-        G, c, yy = (torch.stack([st[i] for st in stats]) for i in range(3))
-        Xd, Yd = X.double(), Y.double()
-        mse = torch.full((K, alphas.numel(), T), math.inf, dtype=torch.float64)
-        W = torch.zeros(G.shape[0], P, T, dtype=torch.float64)
+        # block k < K: fold k's training set; block K: all the data (its path gives the final fit)
+        G = torch.stack([st[0] for st in stats] + [G_all])
+        c = torch.stack([st[1] for st in stats] + [c_all])
+        yy = torch.stack([st[2] for st in stats] + [yy_all])
+        Xv = [X.double()[idx] - stats[k][3] for k, idx in enumerate(val_sets)]  # centered as fold k's fit
+        Yv = [Y.double()[idx] - stats[k][4] for k, idx in enumerate(val_sets)]
+        A = alphas.numel()
+        mse = torch.full((K, A, T), math.inf, dtype=torch.float64)
+        path = torch.zeros(A, P, T, dtype=torch.float64)  # the all-data solution at every alpha (live targets)
+        W = torch.zeros(K + 1, P, T, dtype=torch.float64)
+        V = torch.zeros_like(W)  # each solution's face direction: W + (alpha_prev - alpha) V predicts the next
+        prev = float(alphas[0])
+        Ge = padded_gram(G)
         live = torch.arange(T)  # targets still on the path (all of them unless per_target)
         best = torch.full((T if per_target else 1,), math.inf, dtype=torch.float64)
         since = torch.zeros_like(best, dtype=torch.long)  # alphas since the last new minimum
         for a, alpha in enumerate(alphas.tolist()):
-            W[:, :, live] = _solve(G, c[:, :, live], yy[:, live], alpha, W[:, :, live], max_iter, tol)
-            for k, idx in enumerate(val_sets):
-                _, _, _, xm, ym = stats[k]
-                res = Yd[idx][:, live] - (Xd[idx] - xm) @ W[k][:, live] - ym[live]
+            sel = slice(None) if live.numel() == T else live
+            Wp, Vp = W[:, :, sel], V[:, :, sel]
+            Wl, Vl = _solve(G, c[:, :, sel], yy[:, sel], alpha, Wp, max_iter, tol, Vp, prev - alpha, Ge)
+            W[:, :, live], V[:, :, live], prev = Wl, Vl, alpha
+            path[a][:, live] = Wl[K]
+            for k in range(K):
+                res = Yv[k][:, live] - Xv[k] @ Wl[k]
                 mse[k, a, live] = (res**2).mean(0)
             err = mse[:, a].mean(0) if per_target else mse[:, a].mean().reshape(1)
             improved = err < best * (1.0 - _CV_IMPROVEMENT)
@@ -406,7 +473,7 @@ def lasso_cv(
             since = torch.where(improved, torch.zeros_like(since), since + 1)
             if patience is not None:
                 if bool((since >= int(patience)).all()):
-                    alphas, mse = alphas[: a + 1], mse[:, : a + 1]
+                    alphas, mse, path = alphas[: a + 1], mse[:, : a + 1], path[: a + 1]
                     break
                 if per_target:
                     live = torch.nonzero(since < int(patience))[:, 0]
@@ -414,16 +481,9 @@ def lasso_cv(
             index = torch.tensor([_select(mse[:, :, t], rule) for t in range(T)], dtype=torch.long)
         else:
             index = torch.full((T,), _select(mse.mean(-1), rule), dtype=torch.long)
-        # the fit on all data, warm-started along the path down to each target's chosen alpha
-        Wf = torch.zeros(1, P, T, dtype=torch.float64)
-        coef = torch.zeros(P, T, dtype=torch.float64)
-        for a, alpha in enumerate(alphas[: int(index.max()) + 1 if T else 0].tolist()):
-            live = torch.nonzero(index >= a)[:, 0]
-            Wf[:, :, live] = _solve(
-                G_all[None], c_all[None][:, :, live], yy_all[None][:, live], alpha, Wf[:, :, live], max_iter, tol
-            )
-            pick = index == a
-            coef[:, pick] = Wf[0][:, pick]
+        # the fit on all data at each target's alpha: read from the path (a target leaves the path only
+        # after its chosen alpha, so that solution is there)
+        coef = path[index, :, torch.arange(T)].T if T else torch.zeros(P, 0, dtype=torch.float64)  # (P, T)
         intercept = ym_all - xm_all @ coef
     if per_target:
         alpha, index_out = alphas[index], index
