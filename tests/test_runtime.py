@@ -64,7 +64,8 @@ def test_runtime_matches_in_memory_rig(tmp_path, K, H, dtype):
         assert np.abs(still - got).max() > 1e3 * np.abs(got - ref).max()
     # load(glb, onnx) is the same rig; a small chunk gives the same result
     rt2 = RuntimeRig.load(paths["glb"], paths["onnx"])
-    np.testing.assert_array_equal(rt2.deform(r.numpy(), chunk=40), got)
+    tol = 1e-12 * np.abs(got).max()  # round-off only: the LBS GEMM's blocking depends on the chunk
+    np.testing.assert_allclose(rt2.deform(r.numpy(), chunk=40), got, rtol=0, atol=tol)
 
 
 def test_runtime_at_bind_pose_gives_bind_vertices(tmp_path):

@@ -172,3 +172,75 @@ def test_weight_helpers():
         lbs(v, torch.zeros(4, 3, 3), torch.zeros(3, 1, dtype=torch.long), torch.ones(3, 1))
     with pytest.raises(ValueError, match=r"inverse_bind must have shape \(2, 4, 4\)"):
         skinning_transforms(torch.zeros(5, 2, 4, 4), torch.zeros(3, 4, 4))
+
+
+def _random_skin(V: int, B: int, K: int, Q: int, dtype, seed: int = 0):
+    """Random bind vertices, skinning matrices with scale/shear, and top-K weights with padding slots."""
+    g = torch.Generator().manual_seed(seed)
+    v = torch.randn(V, 3, generator=g, dtype=torch.float64)
+    M = torch.randn(Q, B, 4, 4, generator=g, dtype=torch.float64)
+    M[..., 3, :] = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)
+    dense = torch.rand(V, B, generator=g, dtype=torch.float64) ** 4
+    idx, val = top_k_weights(dense, K)
+    if K > 1:
+        val[::3, -1] = 0.0  # padding slots (weight 0) on a third of the vertices
+        val = val / val.sum(1, keepdim=True)
+    return v.to(dtype), M.to(dtype), idx, val.to(dtype)
+
+
+@pytest.mark.parametrize("K", range(1, 9))
+def test_gemm_lbs_equals_the_gather_kernel(K):
+    """LBS as one GEMM gives the gather kernel's vertices: float64 to round-off, float32 to 1e-6 relative."""
+    from torchrig.skinning import lbs_gather, lbs_gemm
+
+    for dtype, tol in [(torch.float64, 1e-13), (torch.float32, 1e-6)]:
+        v, M, idx, val = _random_skin(V=97, B=11, K=K, Q=5, dtype=dtype, seed=K)
+        ref = lbs_gather(v, M, idx, val)
+        out = lbs_gemm(v, M, idx, val)
+        assert out.shape == ref.shape == (5, 97, 3) and out.dtype == dtype and out.is_contiguous()
+        scale = float(ref.abs().max())
+        torch.testing.assert_close(out, ref, atol=tol * scale, rtol=0)
+        torch.testing.assert_close(lbs(v, M, idx, val), ref, atol=tol * scale, rtol=0)  # dispatches to the GEMM
+        # leading dimensions and a single pose (the gather path)
+        lead = lbs_gemm(v, M.reshape(5, 1, 11, 4, 4), idx, val)[:, 0]
+        torch.testing.assert_close(lead, ref, atol=tol * scale, rtol=0)
+        torch.testing.assert_close(lbs(v, M[:1], idx, val), ref[:1], atol=tol * scale, rtol=0)
+
+
+def test_gemm_lbs_gradients_match_the_gather_kernel():
+    from torchrig.skinning import lbs_gather, lbs_gemm
+
+    v, M, idx, val = _random_skin(V=40, B=6, K=3, Q=4, dtype=torch.float64)
+    grads = []
+    for kernel in (lbs_gather, lbs_gemm):
+        Mg, wg = M.clone().requires_grad_(True), val.clone().requires_grad_(True)
+        (kernel(v, Mg, idx, wg) ** 2).sum().backward()
+        grads.append((Mg.grad, wg.grad))
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10)
+
+
+def test_converted_rig_deform_uses_the_gemm_with_helpers():
+    """ConvertedRig.deform (the evaluation path: J joints + H helpers, many poses) equals the gather LBS."""
+    from torchrig.rig import ConvertedRig
+    from torchrig.skinning import lbs_gather
+
+    sk, v, f, _, _ = _two_bone_cylinder()
+    g = torch.Generator().manual_seed(3)
+    dense = torch.rand(len(v), 4, generator=g, dtype=torch.float64) ** 3  # 2 joints + 2 helpers
+    idx, val = top_k_weights(dense, 4)
+    rig = ConvertedRig(
+        skeleton=sk, bind_vertices=v, faces=f, inverse_bind=torch.linalg.inv(sk.rest_globals()),
+        mesh_transform=torch.eye(4, dtype=torch.float64), weight_indices=idx, weight_values=val,
+        helper_parents=torch.tensor([0, 1]),
+        helper_rest_translation=torch.tensor([[0.5, 0.1, 0], [0.5, 0, 0.1]], dtype=torch.float64),
+        helper_rest_rotation=R.quat_identity(2, dtype=torch.float64), helper_rest_scale=torch.ones(2, 3).double(),
+    )  # fmt: skip
+    Q = 12
+    poses = torch.cat([_bend(sk, a) for a in torch.linspace(-1.0, 1.0, Q).tolist()])
+    ht = rig.helper_rest_translation + 0.05 * torch.randn(Q, 2, 3, generator=g, dtype=torch.float64)
+    hs = torch.exp(0.2 * torch.randn(Q, 2, 3, generator=g, dtype=torch.float64))
+    hq = R.random_quat(Q, 2, generator=g, dtype=torch.float64)
+    out = rig.deform(poses, ht, hq, hs)
+    ref = lbs_gather(v, rig.bone_transforms(poses, ht, hq, hs), idx, val)
+    torch.testing.assert_close(out, ref, atol=1e-12, rtol=0)

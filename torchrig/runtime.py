@@ -193,14 +193,16 @@ class RuntimeRig:
         V = self.num_vertices
         step = max(1, chunk // max(1, V))
         out = np.empty((r.shape[0], V, 3))
+        # LBS as one GEMM (torchrig.skinning.lbs_gemm): v'_ni = sum_{b,c} M_nb[:, c] U_{i,4b+c}, U = W_ib [v_i; 1]_c
+        B = self.num_joints + self.num_helpers
+        dense = np.zeros((V, B))
+        np.add.at(dense, (np.arange(V)[:, None], self.weight_indices), self.weight_values)
+        U = (dense[:, :, None] * np.concatenate([self.bind_vertices, np.ones((V, 1))], 1)[:, None, :]).reshape(V, 4 * B)
         for a in range(0, r.shape[0], step):
             sl = slice(a, a + step)
             m = self.skin_matrices(r[sl], *(None if x is None else np.asarray(x)[sl] for x in helpers))[:, :, :3]
-            # LBS: A_i = sum_k w_ik M_{j_ik} (N, V, 3, 4), then v'_i = A_i [v_i; 1]
-            blended = np.zeros((m.shape[0], V, 3, 4))
-            for k in range(self.weight_indices.shape[1]):
-                blended += self.weight_values[:, k, None, None] * m[:, self.weight_indices[:, k]]
-            out[sl] = np.einsum("nvij,vj->nvi", blended[..., :3], self.bind_vertices) + blended[..., 3]
+            n = m.shape[0]
+            out[sl] = (U @ m.transpose(1, 3, 0, 2).reshape(4 * B, 3 * n)).reshape(V, n, 3).transpose(1, 0, 2)
         return out
 
     def animations(self) -> dict[str, dict[str, np.ndarray]]:

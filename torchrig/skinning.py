@@ -1,8 +1,18 @@
 """Skinning kernels: skinning matrices, linear blend skinning (LBS) and dual-quaternion skinning (DQS).
 
 Weights are **sparse**: per vertex ``K`` bone indices ``(V, K)`` and values ``(V, K)``
-(non-negative, summing to one; padding slots have weight 0). Kernels gather the ``K``
-transforms each vertex uses; no dense ``(V, B)`` product is formed.
+(non-negative, summing to one; padding slots have weight 0).
+
+:func:`lbs` has two kernels with the same result. The gather kernel blends the ``K`` matrices each
+vertex uses (``(Q, V, 3, 4)`` gathered per influence: memory-bound, linear in ``K``); the GEMM
+kernel writes LBS as one matrix product over all poses::
+
+    v'_qi = sum_b W_ib M_qb [v_i; 1] = sum_{b, c} M_qb[:, c] U_{i, 4b + c},   U_{i, 4b + c} = W_ib [v_i; 1]_c
+
+i.e. ``(V, 4B) @ (4B, 3Q)`` with the dense weights ``W (V, B)`` folded into ``U``. It does ``B / K`` times
+the multiply-adds but runs at BLAS speed: measured (``python -m torchrig.bench.lbs_timing``) 10-50x
+faster from 16 poses on and about even at 4, slower for one pose (building ``U`` dominates), so
+:func:`lbs` uses it for shared bind vertices and at least ``GEMM_MIN_POSES`` poses.
 """
 
 from __future__ import annotations
@@ -13,8 +23,11 @@ from torch import Tensor
 from torchrig.rotations import matrix_to_dual_quat, quat_conjugate, quat_multiply, quat_rotate
 
 __all__ = [
+    "GEMM_MIN_POSES",
     "skinning_transforms",
     "lbs",
+    "lbs_gather",
+    "lbs_gemm",
     "dqs",
     "check_sparse_weights",
     "top_k_weights",
@@ -64,8 +77,44 @@ def _check_transforms(transforms: Tensor) -> None:
         raise ValueError(f"transforms: expected shape (..., B, 4, 4), got {tuple(transforms.shape)}")
 
 
+GEMM_MIN_POSES = 4  # poses from which lbs uses the GEMM kernel (module docstring)
+
+
 def lbs(vertices: Tensor, transforms: Tensor, indices: Tensor, weights: Tensor) -> Tensor:
-    """Linear blend skinning ``v'_i = sum_k w_ik M_{idx_ik} v_i``.
+    """Linear blend skinning ``v'_i = sum_k w_ik M_{idx_ik} v_i``: :func:`lbs_gemm` for ``(V, 3)`` vertices
+    and at least ``GEMM_MIN_POSES`` poses, else :func:`lbs_gather` (same arguments and result).
+    """
+    Q = transforms[..., 0, 0, 0].numel() if transforms.dim() >= 3 else 0
+    if vertices.dim() == 2 and Q >= GEMM_MIN_POSES:
+        return lbs_gemm(vertices, transforms, indices, weights)
+    return lbs_gather(vertices, transforms, indices, weights)
+
+
+def lbs_gemm(vertices: Tensor, transforms: Tensor, indices: Tensor, weights: Tensor) -> Tensor:
+    """LBS as one GEMM ``(V, 4B) @ (4B, 3Q)`` (module docstring); ``vertices (V, 3)`` shared by all poses.
+
+    Args:
+        vertices: ``(V, 3)`` bind-space vertices.
+        transforms: ``(..., B, 4, 4)`` skinning matrices (``Q`` = the product of the leading dimensions).
+        indices, weights: ``(V, K)`` sparse weights.
+
+    Returns:
+        ``(..., V, 3)`` skinned vertices (contiguous).
+    """
+    _check_transforms(transforms)
+    check_sparse_weights(vertices, indices, weights, transforms.shape[-3])
+    lead, B, V = transforms.shape[:-3], transforms.shape[-3], vertices.shape[0]
+    M = transforms[..., :3, :].reshape(-1, B, 3, 4)  # (Q, B, 3, 4)
+    Q = M.shape[0]
+    dense = torch.zeros(V, B, dtype=weights.dtype, device=weights.device).scatter_add(1, indices, weights)
+    vh = torch.cat([vertices, torch.ones_like(vertices[:, :1])], dim=1)  # (V, 4) homogeneous
+    U = (dense.to(vertices.dtype)[:, :, None] * vh[:, None, :]).reshape(V, 4 * B)  # U_{i, 4b+c} = W_ib vh_ic
+    out = U @ M.permute(1, 3, 0, 2).reshape(4 * B, Q * 3)  # (V, 3Q)
+    return out.reshape(V, Q, 3).transpose(0, 1).contiguous().reshape(*lead, V, 3)
+
+
+def lbs_gather(vertices: Tensor, transforms: Tensor, indices: Tensor, weights: Tensor) -> Tensor:
+    """Linear blend skinning by gathering each vertex's ``K`` matrices.
 
     Args:
         vertices: ``(V, 3)`` bind-space vertices, or ``(..., V, 3)`` per pose (broadcast against the
