@@ -11,7 +11,7 @@ kernel writes LBS as one matrix product over all poses::
 
 i.e. ``(V, 4B) @ (4B, 3Q)`` with the dense weights ``W (V, B)`` folded into ``U``. It does ``B / K`` times
 the multiply-adds but runs at BLAS speed: measured (``python -m torchrig.bench.lbs_timing``) 10-50x
-faster from 16 poses on and about even at 4, slower for one pose (building ``U`` dominates), so
+faster from 16 poses on, about even at 4-8 and slower for one pose (building ``U`` dominates), so
 :func:`lbs` uses it for shared bind vertices and at least ``GEMM_MIN_POSES`` poses.
 """
 
@@ -77,7 +77,7 @@ def _check_transforms(transforms: Tensor) -> None:
         raise ValueError(f"transforms: expected shape (..., B, 4, 4), got {tuple(transforms.shape)}")
 
 
-GEMM_MIN_POSES = 4  # poses from which lbs uses the GEMM kernel (module docstring)
+GEMM_MIN_POSES = 8  # poses from which lbs uses the GEMM kernel (module docstring)
 
 
 def lbs(vertices: Tensor, transforms: Tensor, indices: Tensor, weights: Tensor) -> Tensor:
