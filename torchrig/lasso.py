@@ -1,4 +1,4 @@
-"""LASSO in torch: coordinate descent on the Gram matrix, vectorised over targets, and K-fold CV.
+"""LASSO in torch: exact active-set solves on one Gram matrix per fold, vectorised over targets, and K-fold CV.
 
 Objective, per target column ``y`` of ``Y`` (exactly scikit-learn's ``Lasso``)::
 
@@ -8,16 +8,28 @@ with the intercept ``b`` obtained by centering ``X`` and ``Y`` (``fit_intercept=
 
 Solver (float64, every target and every CV fold solved together, one problem per ``(fold, target)``):
 
-- cyclic coordinate descent on ``G = Xc^T Xc / N`` and ``c = Xc^T yc / N`` with soft thresholding
-  (coefficients become exactly zero), one coordinate at a time for all problems at once;
-- an active set: at most 10 sweeps over the coordinates that are nonzero somewhere, then a full sweep;
-- after each full sweep an active-set Newton step ("polish", :func:`_polish`): on each problem's
-  current support and signs the objective is a quadratic, solved exactly (batched Cholesky) and
-  stepped towards without crossing zero. Plain coordinate descent converges slowly on correlated
-  features (here ``x`` and ``x^2`` terms, parent and child joints); this makes the solve exact
-  once the support is right;
-- scikit-learn's stopping rule: stop when every problem's duality gap is at most
+- **active-set Newton steps** first (:mod:`torchrig.lasso_newton`, a primal-dual active-set /
+  semismooth Newton method): guess the support and signs from ``d w + g``, solve the quadratic on
+  that face exactly (batched Cholesky, problems packed by support size), repeat until the face
+  repeats, which is an exact KKT point (exact zeros, gap at round-off). Along a regularisation path
+  each solution also gives its face direction ``G_AA^{-1} s_A``, so the next alpha starts from the
+  previous solution moved along its face (exact when no kink lies between the two alphas): 1-2
+  solves per problem and alpha. Uncentered polynomial features (``fit_intercept=False``, the
+  controller's default) make ``G`` ill-conditioned (condition ~1e3 on a 24-joint case), where
+  coordinate descent needs hundreds of sweeps and this needs none;
+- what the Newton steps leave (no fixed point in 12 steps, e.g. a cold start far from the solution,
+  or a singular support when ``P > N``) is finished by the coordinate descent below, target columns
+  that need it only: cyclic coordinate descent on ``G = Xc^T Xc / N`` and ``c = Xc^T yc / N`` with
+  soft thresholding (coefficients become exactly zero), one coordinate at a time for all problems
+  at once; an active set (at most 10 sweeps over the coordinates that are nonzero somewhere, then a
+  full sweep); after each full sweep a monotone Newton step on the current support ("polish",
+  :func:`_polish`);
+- scikit-learn's stopping rule throughout: a problem is solved when its duality gap is at most
   ``tol * ||yc||^2 / N`` (the gap of ``sklearn.linear_model._cd_fast``); a warning past ``max_iter``.
+
+:func:`lasso` from zero runs a short path from ``alpha_max`` (halving steps) so the Newton steps
+start close; :func:`lasso_cv` solves the folds and the full data (one more block) along one path and
+reads each target's final coefficients from the full-data path at its chosen alpha (no refit).
 
 The solver runs on one intra-op thread (thousands of tiny ops: threads only add overhead).
 """
@@ -403,8 +415,8 @@ def lasso_cv(
     is within one standard error (fold std / sqrt(K)) of that minimum (sparser). The path stops
     early once ``patience`` consecutive alphas brought no new minimum of the mean error (for every
     target, with ``per_target``): small alphas give dense, slow solves that CV rarely picks
-    (``patience=None`` runs the whole path). The returned fit uses all the data, warm-started
-    along the path.
+    (``patience=None`` runs the whole path). The returned fit uses all the data: it is solved along
+    the same path as the folds (one more block of the batch) and read off at each target's alpha.
 
     Args:
         X: ``(N, P)``, Y: ``(N, T)``; other arguments as in :func:`lasso`.
