@@ -8,7 +8,8 @@ jaw, two 4-joint arms from the upper spine, two 4-joint legs and a tail from the
 poses uniformly random within the joint limits (swing cone 70 degrees, twist +-40 degrees), and
 ``H`` helpers whose 9 targets each are a sparse linear function of the controller's degree-2 pose
 features (3 features of each of 2 random joints) plus Gaussian noise of ``noise`` times the
-target's std, decoded to helper TRS. Features ``P = 216``, targets ``T = 9H``.
+target's std (``--offset``: minus its mean over the poses), decoded to helper TRS. Features
+``P = 216``, targets ``T = 9H``.
 
 Timed in one process, one thread (CPU seconds of the process; wall seconds beside them):
 
@@ -47,8 +48,12 @@ BIPED_NAMES = [
 BIPED_PARENTS = [-1, 0, 1, 2, 3, 4, 5, 3, 7, 8, 9, 3, 11, 12, 13, 0, 15, 16, 17, 0, 19, 20, 21, 0]
 
 
-def character_case(poses: int = 700, helpers: int = 8, noise: float = 0.05, seed: int = 0):
-    """The synthetic case (module docstring): ``(skeleton, rotations (Q, J, 4), (t, q, s) (Q, H, 3|4|3), rest TRS)``."""
+def character_case(poses: int = 700, helpers: int = 8, noise: float = 0.05, seed: int = 0, offset: bool = False):
+    """The synthetic case (module docstring): ``(skeleton, rotations (Q, J, 4), (t, q, s) (Q, H, 3|4|3), rest TRS)``.
+
+    ``offset``: subtract each target's mean over the poses, so targets are no longer 0 at rest and the
+    anchored controller (no intercept) is misspecified, as real helpers often are: denser, slower fits.
+    """
     from torchrig.features import evaluate_monomials, monomials, relative_vector
     from torchrig.rotations import rotvec_to_quat
     from torchrig.sampling.grid import random_poses
@@ -72,6 +77,7 @@ def character_case(poses: int = 700, helpers: int = 8, noise: float = 0.05, seed
         for j in torch.randint(0, J, (2,), generator=g).tolist():
             W[9 * j + torch.randperm(9, generator=g)[:3], t] = 0.3 * torch.randn(3, generator=g, dtype=f64)
     Y = F @ W
+    Y = Y - Y.mean(0) if offset else Y
     Y = Y + noise * Y.std(0) * torch.randn(poses, T, generator=g, dtype=f64)
     Y = Y.reshape(poses, helpers, 9)
     rest = (torch.zeros(helpers, 3, dtype=f64), rotvec_to_quat(torch.zeros(helpers, 3, dtype=f64)),
@@ -108,18 +114,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--poses", type=int, default=700)
     p.add_argument("--helpers", type=int, default=8)
     p.add_argument("--noise", type=float, default=0.05, help="target noise, times each target's std")
+    p.add_argument("--offset", action="store_true", help="targets not 0 at rest (see character_case)")
     p.add_argument("--sklearn-targets", type=int, default=None, help="targets timed with sklearn (default all)")
     p.add_argument("--baseline-commit", default=None, help="also time torchrig/lasso.py of this git revision")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(1)
     print("command: python -m torchrig.bench.controller_timing " + " ".join(sys.argv[1:] if argv is None else argv))
-    sk, rot, trs, rest = character_case(args.poses, args.helpers, args.noise)
+    sk, rot, trs, rest = character_case(args.poses, args.helpers, args.noise, offset=args.offset)
     kw = dict(alpha="cv", fit_intercept=False, max_iter=5000, tol=1e-6)  # the pipeline's controller settings
     ctrl, cpu, wall = _timed(lambda: LassoController(**kw).fit(rot, sk, *trs, *rest))
     Z, Y = ctrl.transform(rot), ctrl.transform_targets(*trs)
     N, P = Z.shape
     T = Y.shape[1]
-    print(f"case: J={sk.num_joints} Q={N} P={P} T={T} noise={args.noise}; 5 folds, {ctrl.cv_alphas_.numel()} alphas")
+    print(f"case: J={sk.num_joints} Q={N} P={P} T={T} noise={args.noise} offset={args.offset}; "
+          f"5 folds, {ctrl.cv_alphas_.numel()} alphas")  # fmt: skip
     rows = [("controller (LassoController.fit)", cpu, wall)]
     cv = dict(fit_intercept=False, rule="1se", per_target=True, max_iter=5000, tol=1e-6)
     new, cpu, wall = _timed(lambda: lasso_cv(Z, Y, **cv))

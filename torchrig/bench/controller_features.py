@@ -1,0 +1,90 @@
+"""Controller feature sets on the held-out error through the controller (issue 11, item 5).
+
+    python -m torchrig.bench.controller_features [--cases muscle_leg psd_arm cylinder] [--work runs/bench]
+
+Per case: the case's pose sets (:func:`torchrig.bench.cases.prepare_sets`, computed into ``--work`` if
+missing), one SSDS fit with the case's config (non-rigid helpers, no refine), then the LASSO
+controller with each feature set, its alpha chosen per target by 5-fold CV on the training poses
+(the held-back poses; the pipeline's 1-SE rule), and the converted rig evaluated through each
+controller on the held-out random poses. Feature sets (:mod:`torchrig.features`):
+
+- ``linear``: the 3J base features only (``interactions="none"``);
+- ``joint d2`` (the default), ``joint d3``: monomials within a joint, degree 2 / 3;
+- ``parent d2``, ``parent d3``: plus the mixed monomials of each joint and its parent.
+
+Reported: held-out RMSE (% of the bbox diagonal) through the controller, the training-pose RMSE
+through it, the number of features and of nonzero coefficients, and the controller fit time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+__all__ = ["FEATURE_SETS", "main"]
+
+FEATURE_SETS = {
+    "linear": dict(degree=1, interactions="none"),
+    "joint d2": dict(degree=2, interactions="joint"),
+    "joint d3": dict(degree=3, interactions="joint"),
+    "parent d2": dict(degree=2, interactions="parent"),
+    "parent d3": dict(degree=3, interactions="parent"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from torchrig.bench.cases import case_config, get_case, load_sets, prepare_sets, set_path
+    from torchrig.bench.methods import controller_kwargs, predict
+    from torchrig.controller import LassoController
+    from torchrig.evaluate import error_metrics
+    from torchrig.fit.ssds import SSDSFitter
+    from torchrig.pipeline import load_source
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cases", nargs="+", default=["muscle_leg", "psd_arm", "cylinder"])
+    p.add_argument("--work", default="runs/bench")
+    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    torch.set_num_threads(1)
+    print("command: python -m torchrig.bench.controller_features " + " ".join(sys.argv[1:] if argv is None else argv))
+    rows = []
+    for name in args.cases:
+        case = get_case(name)
+        cfg = case_config(case)
+        if not set_path(Path(args.work), name, "eval").is_file():
+            prepare_sets(case, cfg, Path(args.work))
+        src = load_source(cfg)
+        train, ev = load_sets(args.work, name, "two_step"), load_sets(args.work, name, "eval")
+        tp, ty = ev["sets"]["test"]
+        t0 = time.perf_counter()
+        fit = SSDSFitter(cfg.fit).fit(src, train["poses"], train["vertices"], dependency=train["dependency"])
+        fit_s = time.perf_counter() - t0
+        rig = fit.rig_
+        trs = (fit.helper_translation_, fit.helper_rotation_, fit.helper_scale_)
+        print(f"{name}: J={src.skeleton.num_joints} H={rig.num_helpers} Q={train['poses'].shape[0]} fit {fit_s:.1f} s")
+        for label, opts in FEATURE_SETS.items():
+            kw = {**controller_kwargs(cfg.controller), **opts}
+            t0 = time.perf_counter()
+            c = LassoController(**kw).fit(
+                train["poses"], src.skeleton, *trs, rig.helper_rest_translation, rig.helper_rest_rotation,
+                rig.helper_rest_scale, helper_names=rig.helper_names,
+            )  # fmt: skip
+            secs = time.perf_counter() - t0
+            module = c.to_module()
+            held = error_metrics(predict(rig, module, tp), ty, ev["bbox_diagonal"])["rmse_pct"]
+            tr = error_metrics(predict(rig, module, train["poses"]), train["vertices"], ev["bbox_diagonal"])["rmse_pct"]
+            rows.append((name, label, c.coef_.shape[1], int(c.mask_.sum()), held, tr, secs))
+            print(f"  {label}: P={c.coef_.shape[1]} nonzero={int(c.mask_.sum())} held-out {held:.4f}% "
+                  f"train {tr:.4f}% ({secs:.2f} s)", flush=True)  # fmt: skip
+    print("\n| case | features | P | nonzero coef | held-out RMSE % | train RMSE % | controller s |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]:.4f} | {r[5]:.4f} | {r[6]:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
