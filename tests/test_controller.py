@@ -303,3 +303,16 @@ def rotvec_small(relative, factor):
     from torchrig.rotations import quat_to_rotvec, rotvec_to_quat
 
     return rotvec_to_quat(quat_to_rotvec(relative) * factor)
+
+
+def test_character_timing_case_and_benchmark_smoke(capsys):
+    """The benchmark's 24-joint case has the documented sizes; its timing script runs and agrees with sklearn."""
+    from torchrig.bench.controller_timing import BIPED_NAMES, character_case, main
+
+    sk, rot, (t, q, s), rest = character_case(poses=40, helpers=2)
+    assert sk.num_joints == len(BIPED_NAMES) == 24 and rot.shape == (40, 24, 4)
+    assert t.shape == (40, 2, 3) and q.shape == (40, 2, 4) and s.shape == (40, 2, 3)
+    assert bool(sk.limits.contains(sk.relative_rotations(rot)).all())
+    assert main(["--poses", "300", "--helpers", "1", "--sklearn-targets", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "same alpha for 2/2 targets" in out and "| controller (LassoController.fit) |" in out
