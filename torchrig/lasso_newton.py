@@ -84,7 +84,7 @@ def _solve_on_supports(Ge: Tensor, rhs: Tensor, act: Tensor, prob: Tensor, T: in
         b = rhs[rows].gather(1, idx.clamp(max=P - 1)[:, :, None].expand(-1, -1, R))  # (r, n, R)
         b = b * (slot < k[rows][:, None])[:, :, None]
         L, info = torch.linalg.cholesky_ex(M)
-        sol = torch.cholesky_solve(b, L)
+        sol = torch.linalg.solve_triangular(L.mT, torch.linalg.solve_triangular(L, b, upper=False), upper=True)
         good = (info == 0) & torch.isfinite(sol).flatten(1).all(-1)
         xr = torch.zeros(len(rows), P + n, R, dtype=rhs.dtype)
         xr.scatter_(1, idx[:, :, None].expand(-1, -1, R), sol * good[:, None, None])
@@ -133,8 +133,15 @@ def newton_solve(
         W += dalpha * V
         V = V.clone()
     Wf, Vf, cf = W.view(B * T, P), V.view(B * T, P), c.reshape(B * T, P)
+    z = W * d[:, None, :] + (c - W @ G)  # d w + g: the coordinate-descent fixed point argument, scaled
+    zf = z.view(B * T, P)
+    todo = torch.zeros(0, dtype=torch.long)  # the rows solved in the previous step
     for step in range(steps + 1):
-        z = W * d[:, None, :] + (c - W @ G)  # d w + g: the coordinate-descent fixed point argument, scaled
+        if step:  # only the rows solved in the last step changed
+            for blk in range(B):
+                rows = todo[(todo // T) == blk]
+                if rows.numel():
+                    zf[rows] = Wf[rows] * d[blk] + (cf[rows] - Wf[rows] @ G[blk])
         act = (z.abs() > alpha) & usable
         sgn = torch.where(act, torch.sign(z), torch.zeros((), dtype=z.dtype))
         same = (act == prev_act).all(-1) & (sgn == prev_sgn).all(-1)
