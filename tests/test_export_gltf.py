@@ -533,7 +533,7 @@ def test_write_export_verifies_files_against_rig(tmp_path, monkeypatch):
     rig = make_rig(K=4, H=2)
     other = make_rig(K=4, H=2, seed=5)  # same structure, other weights: files that disagree with `rig`
     real = bundle_mod.write_rig_glb
-    monkeypatch.setattr(bundle_mod, "write_rig_glb", lambda path, _rig, anim=None: real(path, other, anim))
+    monkeypatch.setattr(bundle_mod, "write_rig_glb", lambda path, _rig, anim=None, **kw: real(path, other, anim, **kw))
     with pytest.raises(RuntimeError, match="disagree with the in-memory rig"):
         write_export(tmp_path / "export", rig, TinyController(rig), {}, export_onnx=export_tiny)
     assert not (tmp_path / "export").exists() and list(tmp_path.iterdir()) == []

@@ -415,16 +415,24 @@ def test_mesh_and_root_transforms(tmp_path):
     np.testing.assert_allclose(rest, POSITIONS - [5, 0, 0], atol=1e-7)
 
 
-def test_several_skinned_meshes_need_a_selection(tmp_path):
+def test_several_skinned_meshes_on_one_skin_read_together(tmp_path):
     b = tiny_rig()
     b.g.nodes.append(pygltflib.Node(name="body2", mesh=0, skin=0, translation=[1, 0, 0]))
     b.g.scenes[0].nodes.append(3)
     path = b.save(tmp_path / "two.glb")
-    with pytest.raises(GltfError, match=r"mesh=.*\['body', 'body2'\]"):
-        read_gltf(path)
+    both = read_gltf(path, dtype=torch.float64)
+    assert [p.name for p in both.meshes] == ["body", "body2"] and both.bind_vertices.shape == (8, 3)
+    assert both.meshes[1].vertex_offset == 4 and both.meshes[1].face_offset == both.meshes[0].face_count
+    assert int(both.faces[both.meshes[1].faces].min()) >= 4  # faces offset into the second mesh's vertices
+    # glTF skins to the world as G @ IBM @ v whatever the mesh node: in the common space both copies coincide
+    rest = both.to_deformer().rest_vertices()
+    torch.testing.assert_close(rest[4:], rest[:4])
     assert read_gltf(path, mesh="body2").mesh_node_name == "body2"
+    assert [p.name for p in read_gltf(path, mesh=["body2", "body"]).meshes] == ["body", "body2"]  # file order
     with pytest.raises(GltfError, match="no skinned mesh node of that name"):
         read_gltf(path, mesh="nope")
+    with pytest.raises(GltfError, match="distinct names"):
+        read_gltf(path, mesh=["body", "body"])
 
 
 def test_load_gltf_builds_deformers():

@@ -122,7 +122,8 @@ class SourceConfig:
     path: asset path for gltf/npz; relative paths are resolved against the config file's folder.
     deformer: how a glTF asset deforms: ``"lbs"``, ``"dqs"`` (default) or ``"delta_mush"``.
     delta_mush_iterations, delta_mush_step: Delta Mush smoothing (defaults 10, 0.5; in [0, 1000], (0, 1]).
-    mesh: node name of the skinned mesh when a glTF has several (default None).
+    mesh: the glTF's skinned mesh node(s) to convert, by node or mesh name: one name or a list (default None:
+        every skinned mesh node; they must share one skeleton).
     units: units of the asset, reported in rig.json (default ``"asset units"``).
     sha256: expected SHA-256 of the file at ``path``, checked on load when set (a run's ``config.yaml`` sets it).
     """
@@ -133,7 +134,7 @@ class SourceConfig:
     deformer: Literal["lbs", "dqs", "delta_mush"] = "dqs"
     delta_mush_iterations: int = 10
     delta_mush_step: float = 0.5
-    mesh: str | None = None
+    mesh: str | list[str] | None = None
     units: str = "asset units"
     sha256: str | None = None
 

@@ -11,13 +11,16 @@ readers (:mod:`torchrig.runtime`, :mod:`torchrig.rig_glb`). Pure Python: no nump
   (unit xyzw), ``helper_scale (N, H, 3)`` (positive): each helper node's local TRS.
 
 ``rig.glb`` node layout (:func:`node_layout`): joints ``0 .. J-1``, helpers ``J .. J+H-1``, the
-skeleton root node ``J+H`` (:data:`ROOT_NODE_NAME`), the skinned mesh node ``J+H+1``; one skin over
-the ``J + H`` bones whose ``extras[EXTRAS_KEY]`` holds :data:`SKIN_EXTRAS_KEYS`.
+skeleton root node ``J+H`` (:data:`ROOT_NODE_NAME`), the ``M`` skinned mesh nodes ``J+H+1 .. J+H+M``
+(one per source mesh, in the source's order, each with its primitives); one skin over the ``J + H``
+bones whose ``extras[EXTRAS_KEY]`` holds :data:`SKIN_EXTRAS_KEYS`. :class:`MeshPart` is one mesh's
+range of the concatenated vertex and face lists (the reader's, the writer's and the runtime's).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 
 __all__ = [
     "ONNX_OPSET",
@@ -35,7 +38,10 @@ __all__ = [
     "SKIN_EXTRAS_KEYS",
     "node_layout",
     "RIG_JSON_KEYS",
+    "RIG_JSON_OPTIONAL_KEYS",
     "EXPORT_FILES",
+    "MeshPart",
+    "check_mesh_parts",
 ]
 
 ONNX_OPSET = 18
@@ -61,6 +67,8 @@ RIG_JSON_KEYS = (
     "joint_names", "helper_names", "helper_parents", "max_influences", "onnx", "units", "source",
     "torchrig_version", "warnings",
 )  # fmt: skip
+#: keys written only when they apply: ``meshes`` (the mesh names in order) with several meshes
+RIG_JSON_OPTIONAL_KEYS = ("meshes",)
 #: the files of an export directory, by role
 EXPORT_FILES = {"glb": "rig.glb", "onnx": "controller.onnx", "json": "rig.json"}
 
@@ -120,7 +128,63 @@ def check_onnx_io(
     return J, H
 
 
-def node_layout(num_joints: int, num_helpers: int) -> dict[str, object]:
-    """Node indices of an exported ``rig.glb``: ``{"joints": range, "helpers": range, "root": int, "mesh": int}``."""
-    J, H = int(num_joints), int(num_helpers)
-    return {"joints": range(0, J), "helpers": range(J, J + H), "root": J + H, "mesh": J + H + 1}
+def node_layout(num_joints: int, num_helpers: int, num_meshes: int = 1) -> dict[str, object]:
+    """Node indices of an exported ``rig.glb``: ``{"joints": range, "helpers": range, "root": int, "mesh": int
+    (the first mesh node), "meshes": range}``."""
+    J, H, M = int(num_joints), int(num_helpers), int(num_meshes)
+    return {"joints": range(0, J), "helpers": range(J, J + H), "root": J + H, "mesh": J + H + 1,
+            "meshes": range(J + H + 1, J + H + 1 + M)}  # fmt: skip
+
+
+@dataclass
+class MeshPart:
+    """One skinned mesh of a character: its range of the concatenated ``(V, 3)`` vertices and ``(F, 3)`` faces.
+
+    Attributes:
+        name: the mesh node's name (unique among the parts).
+        mesh_name: the glTF mesh's name.
+        vertex_offset, vertex_count: the part's vertices ``[vertex_offset, vertex_offset + vertex_count)``.
+        face_offset, face_count: its faces, likewise; they index only the part's vertices.
+        primitives: ``[(vertex_count, face_count)]`` of its primitives, consecutive within the part.
+        transform: ``(4, 4)`` row-major rest global transform of the mesh node (nested lists).
+        node: the node index in the file it was read from (-1 when not from a file).
+    """
+
+    name: str
+    mesh_name: str
+    vertex_offset: int
+    vertex_count: int
+    face_offset: int
+    face_count: int
+    primitives: list[tuple[int, int]] = field(default_factory=list)
+    transform: list[list[float]] | None = None
+    node: int = -1
+
+    @property
+    def vertices(self) -> slice:
+        return slice(self.vertex_offset, self.vertex_offset + self.vertex_count)
+
+    @property
+    def faces(self) -> slice:
+        return slice(self.face_offset, self.face_offset + self.face_count)
+
+
+def check_mesh_parts(parts: Sequence[MeshPart], num_vertices: int, num_faces: int) -> None:
+    """Raise a ValueError unless ``parts`` tile ``[0, V)`` and ``[0, F)`` in order, with unique names and
+    primitives that tile each part."""
+    v = f = 0
+    names = [p.name for p in parts]
+    if not parts or len(set(names)) != len(names):
+        raise ValueError(f"mesh parts: expected at least one part with unique names, got {names}")
+    for p in parts:
+        prim_v = sum(a for a, _ in p.primitives) if p.primitives else p.vertex_count
+        prim_f = sum(b for _, b in p.primitives) if p.primitives else p.face_count
+        if (p.vertex_offset, p.face_offset) != (v, f) or (prim_v, prim_f) != (p.vertex_count, p.face_count):
+            raise ValueError(
+                f"mesh part {p.name!r}: expected vertices from {v} and faces from {f}, primitives summing to "
+                f"({p.vertex_count}, {p.face_count}); got offsets ({p.vertex_offset}, {p.face_offset}), "
+                f"primitives {p.primitives}"
+            )
+        v, f = v + p.vertex_count, f + p.face_count
+    if (v, f) != (num_vertices, num_faces):
+        raise ValueError(f"mesh parts cover {v} vertices and {f} faces, the mesh has {num_vertices} and {num_faces}")

@@ -34,7 +34,7 @@ class RigFile:
     """Parsed ``rig.glb``: node tree, skin, mesh, animations (numpy).
 
     Args:
-        path: the ``.glb`` (one embedded binary buffer, one skin, one skinned mesh node).
+        path: the ``.glb`` (one embedded binary buffer, one skin, one or more skinned mesh nodes on it).
         num_joints: ``J`` (default: the skin's ``extras.torchrig.num_joints``); the remaining skin
             joints are the ``H`` helper bones.
 
@@ -42,7 +42,10 @@ class RigFile:
         skin_nodes ``(J + H,)`` node of each bone; mesh_node; node_parent ``(n_nodes,)``; levels (nodes by
         depth); base_local ``(n_nodes, 4, 4)``; rest_t / rest_q / rest_s ``(J + H, 3 | 4 | 3)``; names;
         bone_parent ``(J + H,)``; ibm ``(J + H, 4, 4)``; positions ``(V, 3)``; normals ``(V, 3)`` or None;
-        joints / weights ``(V, 4n)``; faces ``(F, 3)``.
+        joints / weights ``(V, 4n)``; faces ``(F, 3)`` -- every skinned mesh node's primitives concatenated, in
+        file order; mesh_nodes (those nodes; mesh_node the first, whose space the runtime deforms into);
+        meshes (per mesh node ``{"name", "node", "mesh_name", "vertex_offset", "vertex_count", "face_offset",
+        "face_count", "primitives": [(V, F)]}``).
     """
 
     def __init__(self, path: str | os.PathLike, num_joints: int | None = None) -> None:
@@ -56,8 +59,10 @@ class RigFile:
             raise RigFileError(f"{path}: expected exactly one skin, found {len(skins)}")
         nodes = f.items("nodes")
         skinned = [i for i, n in enumerate(nodes) if get(n, "mesh") is not None and get(n, "skin") is not None]
-        if len(skinned) != 1 or get(nodes[skinned[0]], "skin") != 0:
-            raise RigFileError(f"{path}: expected exactly one skinned mesh node (skin 0), found {len(skinned)}")
+        if not skinned or any(get(nodes[i], "skin") != 0 for i in skinned):
+            raise RigFileError(f"{path}: expected skinned mesh nodes all with skin 0, found nodes {skinned}")
+        #: the skinned mesh nodes in file order; the first one's space is the rig's (the runtime's output)
+        self.mesh_nodes = skinned
         self.mesh_node = skinned[0]
         skin = skins[0]
         joints = get(skin, "joints", [])
@@ -95,8 +100,8 @@ class RigFile:
         nodes = f.items("nodes")
         self.node_parent = np.asarray(node_parents(f), dtype=np.int64)
         self.levels, depth = node_levels(f, self.node_parent.tolist())
-        if (depth[self.skin_nodes] < 0).any() or depth[self.mesh_node] < 0:
-            raise RigFileError(f"{path}: every skin joint and the skinned mesh node must be in the scene")
+        if (depth[self.skin_nodes] < 0).any() or (depth[self.mesh_nodes] < 0).any():
+            raise RigFileError(f"{path}: every skin joint and every skinned mesh node must be in the scene")
         for b in self.skin_nodes:
             if get(nodes[b], "matrix") is not None:
                 raise RigFileError(f"{path}: skin joint node {b} uses a matrix; animated nodes must use TRS")
@@ -129,42 +134,72 @@ class RigFile:
             )
 
     def _read_mesh(self) -> None:
-        """Bind positions, normals, faces and the ``JOINTS_n``/``WEIGHTS_n`` sets side by side."""
+        """Every skinned mesh node's primitives, concatenated: bind positions, normals, faces (offset) and the
+        ``JOINTS_n``/``WEIGHTS_n`` sets side by side (padded to the most sets); :attr:`meshes` their ranges."""
+        path, f = self.path, self.file
+        meshes, nodes = f.items("meshes"), f.items("nodes")
+        prims, self.meshes = [], []
+        v0 = f0 = 0
+        for node in self.mesh_nodes:
+            mesh = get(nodes[node], "mesh")
+            if not isinstance(mesh, int) or not 0 <= mesh < len(meshes):
+                raise RigFileError(f"{path}: the skinned mesh node {node}'s mesh {mesh!r} does not exist")
+            plist = get(meshes[mesh], "primitives", [])
+            if not isinstance(plist, list) or not plist:
+                raise RigFileError(f"{path}: mesh {mesh} has no primitives")
+            counts = []
+            for k, prim in enumerate(plist):
+                p = self._read_primitive(prim, f"mesh {mesh} primitive {k}")
+                counts.append((p[0].shape[0], p[3].shape[0]))
+                prims.append(p)
+            nv, nf = sum(c[0] for c in counts), sum(c[1] for c in counts)
+            self.meshes.append({
+                "name": str(get(nodes[node], "name") or f"node_{node}"), "node": int(node),
+                "mesh_name": str(get(meshes[mesh], "name") or f"mesh_{mesh}"), "vertex_offset": v0,
+                "vertex_count": nv, "face_offset": f0, "face_count": nf, "primitives": counts,
+            })  # fmt: skip
+            v0, f0 = v0 + nv, f0 + nf
+        n = max(p[2].shape[1] for p in prims)
+        self.positions = np.concatenate([p[0] for p in prims])
+        normals = [p[1] for p in prims]
+        self.normals = None if any(x is None for x in normals) else np.concatenate(normals)
+        self.joints = np.concatenate([np.pad(p[2], ((0, 0), (0, n - p[2].shape[1]))) for p in prims])
+        self.weights = np.concatenate([np.pad(p[4], ((0, 0), (0, n - p[4].shape[1]))) for p in prims])
+        offsets = np.cumsum([0] + [p[0].shape[0] for p in prims])[:-1]
+        self.faces = np.concatenate([p[3] + o for p, o in zip(prims, offsets, strict=True)])
+
+    def _read_primitive(self, prim, what: str) -> tuple:
+        """``(positions (V, 3), normals (V, 3) | None, joints (V, 4n), faces (F, 3), weights (V, 4n))`` of one."""
         path, f, B = self.path, self.file, len(self.skin_nodes)
-        meshes = f.items("meshes")
-        mesh = get(f.items("nodes")[self.mesh_node], "mesh")
-        if not isinstance(mesh, int) or not 0 <= mesh < len(meshes):
-            raise RigFileError(f"{path}: the skinned mesh node's mesh {mesh!r} does not exist")
-        prims = get(meshes[mesh], "primitives", [])
-        if not isinstance(prims, list) or len(prims) != 1:
-            raise RigFileError(f"{path}: expected one mesh primitive, found {prims!r:.60}")
-        attrs = attributes(get(prims[0], "attributes"))
-        self.positions = f.accessor(attrs.get("POSITION"), "POSITION", {"VEC3"}, {FLOAT})
-        V = self.positions.shape[0]
-        self.normals = f.accessor(attrs["NORMAL"], "NORMAL", {"VEC3"}, {FLOAT}, count=V) if "NORMAL" in attrs else None
+        attrs = attributes(get(prim, "attributes"))
+        positions = f.accessor(attrs.get("POSITION"), f"{what} POSITION", {"VEC3"}, {FLOAT})
+        V = positions.shape[0]
+        normals = (f.accessor(attrs["NORMAL"], f"{what} NORMAL", {"VEC3"}, {FLOAT}, count=V)
+                   if "NORMAL" in attrs else None)  # fmt: skip
         sets = sorted(int(k[7:]) for k in attrs if k.startswith("JOINTS_") and k[7:].isdigit())
         if not sets or sets != list(range(len(sets))) or any(f"WEIGHTS_{n}" not in attrs for n in sets):
-            raise RigFileError(f"{path}: expected JOINTS_0..n with matching WEIGHTS_0..n, got {sorted(attrs)}")
-        js = [f.accessor(attrs[f"JOINTS_{n}"], f"JOINTS_{n}", {"VEC4"}, {UBYTE, USHORT}, count=V) for n in sets]
-        ws = [f.accessor(attrs[f"WEIGHTS_{n}"], f"WEIGHTS_{n}", {"VEC4"}, {FLOAT, UBYTE, USHORT}, count=V,
+            raise RigFileError(f"{path}: {what}: expected JOINTS_0..n with matching WEIGHTS_0..n, got {sorted(attrs)}")
+        js = [f.accessor(attrs[f"JOINTS_{n}"], f"{what} JOINTS_{n}", {"VEC4"}, {UBYTE, USHORT}, count=V) for n in sets]
+        ws = [f.accessor(attrs[f"WEIGHTS_{n}"], f"{what} WEIGHTS_{n}", {"VEC4"}, {FLOAT, UBYTE, USHORT}, count=V,
                          normalize=True) for n in sets]  # fmt: skip
-        self.joints, self.weights = np.concatenate(js, 1), np.concatenate(ws, 1)
-        if self.joints.min() < 0 or self.joints.max() >= B:
-            raise RigFileError(f"{path}: JOINTS_n index out of range [0, {B})")
-        if (self.weights < 0).any():
-            raise RigFileError(f"{path}: negative skin weight at vertex {int(np.argmax((self.weights < 0).any(1)))}")
-        off = np.abs(self.weights.sum(1) - 1.0)
+        joints, weights = np.concatenate(js, 1), np.concatenate(ws, 1)
+        if joints.min() < 0 or joints.max() >= B:
+            raise RigFileError(f"{path}: {what}: JOINTS_n index out of range [0, {B})")
+        if (weights < 0).any():
+            raise RigFileError(f"{path}: {what}: negative skin weight at vertex {int(np.argmax((weights < 0).any(1)))}")
+        off = np.abs(weights.sum(1) - 1.0)
         if (off > 1e-3).any():  # glTF: the weights of a vertex sum to 1 (the writer makes it exact in float32)
             v = int(np.argmax(off))
-            raise RigFileError(f"{path}: the skin weights of vertex {v} sum to {self.weights[v].sum():.6g}, not 1")
-        indices = get(prims[0], "indices")
+            raise RigFileError(f"{path}: {what}: the skin weights of vertex {v} sum to {weights[v].sum():.6g}, not 1")
+        indices = get(prim, "indices")
         if indices is not None:
-            idx = f.accessor(indices, "indices", {"SCALAR"}, {UBYTE, USHORT, 5125})[:, 0]
+            idx = f.accessor(indices, f"{what} indices", {"SCALAR"}, {UBYTE, USHORT, 5125})[:, 0]
             if idx.shape[0] % 3 or idx.max(initial=0) >= V:
-                raise RigFileError(f"{path}: triangle indices: {idx.shape[0]} indices, largest {idx.max()}, V={V}")
-            self.faces = idx.reshape(-1, 3)
+                raise RigFileError(f"{path}: {what}: triangle indices: {idx.shape[0]} indices, largest {idx.max()}, V={V}")
+            faces = idx.reshape(-1, 3).astype(np.int64)
         else:
-            self.faces = np.zeros((0, 3), dtype=np.int64)
+            faces = np.zeros((0, 3), dtype=np.int64)
+        return positions, normals, joints, faces, weights
 
     def globals(self, local: np.ndarray) -> np.ndarray:
         """Global transforms ``(N, n_nodes, 4, 4)`` of local ``(N, n_nodes, 4, 4)``: ``G = G_parent @ L``."""
@@ -238,11 +273,12 @@ def read_rig_glb(path: str | os.PathLike, num_joints: int | None = None) -> dict
         ``helper_parents`` ``(H,)``, ``rest_translations`` / ``rest_rotations`` / ``rest_scales``
         ``(J, 3 | 4 | 3)``, ``helper_rest_translation`` / ``helper_rest_rotation`` /
         ``helper_rest_scale`` ``(H, 3 | 4 | 3)``, ``root_transform`` ``(4, 4)`` (global of the
-        root joints' parent node), ``mesh_transform`` ``(4, 4)`` (global of the mesh node),
+        root joints' parent node), ``mesh_transform`` ``(4, 4)`` (global of the first mesh node),
         ``inverse_bind`` ``(J + H, 4, 4)``, ``bind_vertices`` ``(V, 3)``, ``normals`` ``(V, 3)`` or
         None, ``faces`` ``(F, 3)``, ``weight_indices`` / ``weight_values`` ``(V, 4n)`` (all
         ``JOINTS_n``/``WEIGHTS_n`` sets side by side), ``animations`` (see
-        :meth:`RuntimeRig.animations`), ``skin_nodes`` ``(J + H,)``, ``mesh_node``.
+        :meth:`RuntimeRig.animations`), ``skin_nodes`` ``(J + H,)``, ``mesh_node`` (the first),
+        ``mesh_nodes``, ``mesh_transforms`` ``(M, 4, 4)`` and ``meshes`` (:attr:`RigFile.meshes`).
     """
     g = RigFile(path, num_joints)
     J = g.num_joints
@@ -274,4 +310,7 @@ def read_rig_glb(path: str | os.PathLike, num_joints: int | None = None) -> dict
         "animations": g.animations(),
         "skin_nodes": g.skin_nodes.copy(),
         "mesh_node": g.mesh_node,
+        "mesh_nodes": list(g.mesh_nodes),
+        "mesh_transforms": rest[g.mesh_nodes],
+        "meshes": [dict(m) for m in g.meshes],
     }

@@ -120,7 +120,10 @@ class RuntimeRig:
     Attributes:
         joint_names, helper_names: ``J`` and ``H`` names (skin order).
         num_joints, num_helpers: ``J``, ``H``.
-        bind_vertices: ``(V, 3)``; faces ``(F, 3)``; weight_indices / weight_values ``(V, 4n)``.
+        bind_vertices: ``(V, 3)``; faces ``(F, 3)``; weight_indices / weight_values ``(V, 4n)``: every skinned
+            mesh of ``rig.glb`` concatenated (file order), deformed together into the first mesh node's space.
+        meshes: per mesh ``{"name", "node", "mesh_name", "vertex_offset", "vertex_count", "face_offset",
+            "face_count", "primitives"}`` (its rows of ``bind_vertices`` / ``faces`` and of :meth:`deform`).
     """
 
     def __init__(self, export_dir: str | os.PathLike, threads: int | None = None) -> None:
@@ -149,6 +152,7 @@ class RuntimeRig:
         self.joint_names, self.helper_names = g.names[: g.num_joints], g.names[g.num_joints :]
         self.bind_vertices, self.faces = g.positions, g.faces
         self.weight_indices, self.weight_values = g.joints, g.weights
+        self.meshes = [dict(m) for m in g.meshes]
 
     @property
     def num_vertices(self) -> int:

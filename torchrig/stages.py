@@ -353,19 +353,34 @@ def export(folder: Path, source: Deformer, converted: Converted, cfg: ExportConf
                                 "helper_rotation": q, "helper_scale": s}  # fmt: skip
     source_info = dict(getattr(source, "source_info", {"kind": type(source).__name__}))
     source_info = portable_source_info({**source_info, "name": source.name, "deformer": type(source).__name__})
-    write_export(Path(folder), rig, module, source=source_info, units=units, animations=animations)
+    meshes = getattr(source, "meshes", None)  # a glTF source's meshes: one mesh node each in rig.glb
+    write_export(Path(folder), rig, module, source=source_info, units=units, animations=animations, meshes=meshes)
     return source_info
 
 
 def runtime_metrics(runtime, pose_sets: dict[str, PoseSet], bbox_diagonal: float) -> dict[str, dict]:
-    """Error metrics of the exported rig (``RuntimeRig``: rig.glb + controller.onnx) on every pose set."""
+    """Error metrics of the exported rig (``RuntimeRig``: rig.glb + controller.onnx) on every pose set.
+
+    The keys of each set describe the whole mesh. With several meshes in ``rig.glb``, ``meshes`` adds
+    ``{name: metrics + "vertices"}`` per mesh (the same bbox diagonal for the % values): the overall
+    RMSE² is the vertex-weighted mean of the per-mesh RMSE², the overall max the largest per-mesh max.
+    """
     from torchrig.evaluate import error_metrics
 
     influences = int((runtime.weight_values > 0).sum(1).max())  # most non-zero weights on one vertex
+    parts = list(getattr(runtime, "meshes", []))
     out = {}
     for name, (poses, targets) in pose_sets.items():
-        m = error_metrics(runtime.deform(poses.detach().cpu().numpy()), targets, bbox_diagonal)
+        predicted = runtime.deform(poses.detach().cpu().numpy())
+        m = error_metrics(predicted, targets, bbox_diagonal)
         m.update(helpers=runtime.num_helpers, influences=influences)
+        if len(parts) > 1:
+            target = targets.detach().cpu().numpy() if hasattr(targets, "detach") else targets
+            m["meshes"] = {}
+            for p in parts:
+                rows = slice(p["vertex_offset"], p["vertex_offset"] + p["vertex_count"])
+                per = error_metrics(predicted[:, rows], target[:, rows], bbox_diagonal)
+                m["meshes"][p["name"]] = {"vertices": int(p["vertex_count"]), **per}
         out[name] = m
     return out
 
@@ -397,6 +412,8 @@ def evaluate(
         "bbox_diagonal": diag,
         "num_vertices": source.num_vertices,
         "num_joints": source.num_joints,
+        "meshes": [{"name": p["name"], "vertices": int(p["vertex_count"]), "faces": int(p["face_count"])}
+                   for p in runtime.meshes],
         "helpers": rig.num_helpers,
         "influences": rig.max_influences,
         "sampling": sets.train.kind,

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from torchrig.contract import EXPORT_FILES, ONNX_OUTPUT_TAILS, ONNX_OUTPUTS, check_onnx_io
+from torchrig.contract import EXPORT_FILES, MeshPart, ONNX_OUTPUT_TAILS, ONNX_OUTPUTS, check_onnx_io
 from torchrig.export.gltf import write_rig_glb
 from torchrig.export.rig_json import read_onnx_io, write_rig_json
 from torchrig.rig import ConvertedRig
@@ -105,6 +105,7 @@ def write_export(
     export_onnx: Callable[[nn.Module, Path], object] | None = None,
     verify: bool = True,
     tolerance: float = 1e-4,
+    meshes: list[MeshPart] | None = None,
 ) -> dict[str, Path]:
     """Write ``export_dir/{rig.glb, controller.onnx, rig.json}`` atomically.
 
@@ -119,6 +120,8 @@ def write_export(
         export_onnx: ``(module, path)`` writer (default :func:`torchrig.export.onnx.export_controller`).
         verify: check the standalone runtime on the written files against ``rig.deform``.
         tolerance: allowed runtime-vs-rig error, as a fraction of the rest bbox diagonal.
+        meshes: the source's meshes (ranges of the rig's vertices and faces): one mesh node each in
+            ``rig.glb``, their names in ``rig.json`` ``meshes`` when there are several (default: one mesh).
 
     Returns:
         ``{"glb": .../rig.glb, "onnx": .../controller.onnx, "json": .../rig.json}`` (final paths).
@@ -137,8 +140,9 @@ def write_export(
         probe_controller(onnx_path, J, H)
         if animations:
             animations = _fill_helper_tracks(animations, onnx_path, H)
-        warnings = write_rig_glb(glb_path, rig, animations)
-        write_rig_json(json_path, rig, io, units, source, rig.max_influences, warnings)
+        warnings = write_rig_glb(glb_path, rig, animations, meshes=meshes)
+        names = [p.name for p in meshes] if meshes and len(meshes) > 1 else None
+        write_rig_json(json_path, rig, io, units, source, rig.max_influences, warnings, meshes=names)
         if verify:
             err = verify_export(rig, glb_path, onnx_path)
             if not err <= tolerance:

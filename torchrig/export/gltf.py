@@ -6,8 +6,11 @@ Layout of the file (docs/design.md section 4):
 - nodes ``J .. J+H-1``: the helper bones, each a child of its parent joint with its rest TRS;
 - node ``J+H``: the skeleton root, carrying ``skeleton.root_transform``, parent of every root
   joint (``skin.skeleton`` points at it, so all skin joints share one common root);
-- node ``J+H+1``: the skinned mesh node, a scene root (never under a joint), carrying
-  ``rig.mesh_transform``.
+- nodes ``J+H+1 .. J+H+M``: the skinned mesh nodes, one per source mesh (:class:`~torchrig.contract.MeshPart`,
+  in order, names kept, one primitive per source primitive), scene roots (never under a joint), all with
+  the one skin; the first carries ``rig.mesh_transform``, the others their source node's global
+  transform. glTF skins a vertex to the world as ``G_b @ IBM_b @ v`` whatever its mesh node, so every
+  mesh stores its bind vertices as the rig has them (the rig's vertex list, split at the parts).
 
 One skin holds the ``B = J + H`` bones in that order; inverse bind matrices are
 ``rig.inverse_bind`` then ``rig.helper_inverse_bind()``. Skinning is glTF's
@@ -34,7 +37,7 @@ import torch
 from torch import Tensor
 
 import torchrig
-from torchrig.contract import EXTRAS_KEY, ROOT_NODE_NAME, SKIN_EXTRAS_KEYS, node_layout
+from torchrig.contract import EXTRAS_KEY, ROOT_NODE_NAME, SKIN_EXTRAS_KEYS, MeshPart, check_mesh_parts, node_layout
 from torchrig.gltf.components import ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER
 from torchrig.gltf.writer import BufferBuilder, glb_bytes
 from torchrig.helper_bones import helper_inverse_bind
@@ -207,9 +210,9 @@ def _animations(b: BufferBuilder, animations: dict[str, dict], J: int, H: int) -
     return result
 
 
-def _nodes(rig: ConvertedRig, mesh_name: str) -> tuple[list[pygltflib.Node], int, int]:
+def _nodes(rig: ConvertedRig, parts: list[MeshPart]) -> tuple[list[pygltflib.Node], int, list[int]]:
     """Joint nodes ``0..J-1``, helper nodes ``J..J+H-1`` (children of their parent joints), the
-    skeleton root ``J+H`` (root_transform, parent of the root joints) and the mesh node ``J+H+1``."""
+    skeleton root ``J+H`` (root_transform, parent of the root joints) and the mesh nodes ``J+H+1..``."""
     sk = rig.skeleton
     J, H = sk.num_joints, rig.num_helpers
     names = list(sk.names) + list(rig.helper_names)
@@ -227,35 +230,57 @@ def _nodes(rig: ConvertedRig, mesh_name: str) -> tuple[list[pygltflib.Node], int
     for h, p in enumerate(rig.helper_parents.tolist()):
         nodes[p].children.append(J + h)
     root_name = ROOT_NODE_NAME
-    while root_name in names or root_name == mesh_name:
+    taken = set(names) | {p.name for p in parts}
+    while root_name in taken:
         root_name += "_"
     root = pygltflib.Node(name=root_name, children=[j for j, p in enumerate(parents) if p < 0])
     _set_transform(root, _np64(sk.root_transform), "skeleton.root_transform")
     # glTF ignores a skinned mesh node's own transform when skinning (validator warning
     # NODE_SKINNED_MESH_LOCAL_TRANSFORMS); it is written so that inv(G_mesh) in the skinning
     # formula (docs/design.md section 3) maps the posed mesh back to the rig's mesh space.
-    mesh_node = pygltflib.Node(name=mesh_name, mesh=0, skin=0)
-    _set_transform(mesh_node, _np64(rig.mesh_transform), "rig.mesh_transform")
-    layout = node_layout(J, H)
-    return [*nodes, root, mesh_node], int(layout["root"]), int(layout["mesh"])
+    mesh_nodes = []
+    for k, part in enumerate(parts):
+        node = pygltflib.Node(name=part.name, mesh=k, skin=0)
+        m = _np64(rig.mesh_transform) if k == 0 or part.transform is None else np.asarray(part.transform, np.float64)
+        _set_transform(node, m, f"the transform of mesh {part.name!r}")
+        mesh_nodes.append(node)
+    layout = node_layout(J, H, len(parts))
+    return [*nodes, root, *mesh_nodes], int(layout["root"]), list(layout["meshes"])
 
 
-def _primitive(b: BufferBuilder, rig: ConvertedRig, normals: bool) -> pygltflib.Primitive:
-    """POSITION (min/max of the stored float32), NORMAL, JOINTS_n/WEIGHTS_n and indices."""
-    pos = _np64(rig.bind_vertices).astype(np.float32)
-    faces = rig.faces.detach().cpu().numpy().astype(np.int64)
-    attributes = {"POSITION": b.accessor(pos, "VEC3", ARRAY_BUFFER, minmax=True)}
-    if normals:
-        attributes["NORMAL"] = b.accessor(_vertex_normals(pos.astype(np.float64), faces), "VEC3", ARRAY_BUFFER)
-    joints, weights = gltf_skin_weights(rig.weight_indices, rig.weight_values, rig.num_bones)
-    for n in range(joints.shape[1] // 4):
-        attributes[f"JOINTS_{n}"] = b.accessor(joints[:, 4 * n : 4 * n + 4], "VEC4", ARRAY_BUFFER)
-        attributes[f"WEIGHTS_{n}"] = b.accessor(weights[:, 4 * n : 4 * n + 4], "VEC4", ARRAY_BUFFER)
-    primitive = pygltflib.Primitive(attributes=pygltflib.Attributes(**attributes), mode=4 if len(faces) else 0)
-    if len(faces):
-        itype = np.uint16 if pos.shape[0] <= 65535 else np.uint32  # 65535 is USHORT's primitive restart value
-        primitive.indices = b.accessor(faces.reshape(-1).astype(itype), "SCALAR", ELEMENT_ARRAY_BUFFER)
-    return primitive
+def _primitives(
+    b: BufferBuilder, rig: ConvertedRig, part: MeshPart, skin_weights: tuple[np.ndarray, np.ndarray], normals: bool
+) -> list[pygltflib.Primitive]:
+    """One primitive per primitive of ``part``: POSITION (min/max of the stored float32), NORMAL,
+    JOINTS_n/WEIGHTS_n and indices (relative to the primitive's vertices)."""
+    pos_all = _np64(rig.bind_vertices).astype(np.float32)
+    faces_all = rig.faces.detach().cpu().numpy().astype(np.int64)
+    joints_all, weights_all = skin_weights
+    out = []
+    v0, f0 = part.vertex_offset, part.face_offset
+    for nv, nf in part.primitives or [(part.vertex_count, part.face_count)]:
+        pos = pos_all[v0 : v0 + nv]
+        faces = faces_all[f0 : f0 + nf] - v0
+        if faces.size and (faces.min() < 0 or faces.max() >= nv):
+            raise ValueError(
+                f"rig.glb: mesh {part.name!r}: a face of its primitive (vertices {v0}..{v0 + nv - 1}) uses a vertex "
+                "outside it"
+            )
+        attributes = {"POSITION": b.accessor(pos, "VEC3", ARRAY_BUFFER, minmax=True)}
+        if normals:
+            attributes["NORMAL"] = b.accessor(_vertex_normals(pos.astype(np.float64), faces), "VEC3", ARRAY_BUFFER)
+        joints, weights = joints_all[v0 : v0 + nv], weights_all[v0 : v0 + nv]
+        for n in range(joints.shape[1] // 4):
+            attributes[f"JOINTS_{n}"] = b.accessor(np.ascontiguousarray(joints[:, 4 * n : 4 * n + 4]), "VEC4", ARRAY_BUFFER)
+            attributes[f"WEIGHTS_{n}"] = b.accessor(np.ascontiguousarray(weights[:, 4 * n : 4 * n + 4]), "VEC4",
+                                                    ARRAY_BUFFER)  # fmt: skip
+        primitive = pygltflib.Primitive(attributes=pygltflib.Attributes(**attributes), mode=4 if len(faces) else 0)
+        if len(faces):
+            itype = np.uint16 if nv <= 65535 else np.uint32  # 65535 is USHORT's primitive restart value
+            primitive.indices = b.accessor(faces.reshape(-1).astype(itype), "SCALAR", ELEMENT_ARRAY_BUFFER)
+        out.append(primitive)
+        v0, f0 = v0 + nv, f0 + nf
+    return out
 
 
 def _skin(b: BufferBuilder, rig: ConvertedRig, root_index: int) -> pygltflib.Skin:
@@ -291,6 +316,7 @@ def write_rig_glb(
     *,
     normals: bool = True,
     mesh_name: str = "mesh",
+    meshes: list[MeshPart] | None = None,
 ) -> list[str]:
     """Write ``rig`` as ``rig.glb`` (atomically: a temporary name, then a rename).
 
@@ -302,7 +328,9 @@ def write_rig_glb(
             baked as LINEAR channels (rotation on joints, T/R/S on helpers; helper keys may be
             omitted only when ``H == 0``).
         normals: also write area-weighted vertex ``NORMAL``\\ s of the bind mesh.
-        mesh_name: name of the mesh and of its node.
+        mesh_name: name of the mesh and of its node (without ``meshes``).
+        meshes: the source's meshes, ranges of the rig's vertices and faces (default: one mesh
+            ``mesh_name``); each becomes a mesh node with its primitives, all on the one skin.
 
     Returns:
         The warnings issued (also logged), e.g. the ``K > 4`` note, for ``rig.json``.
@@ -315,17 +343,22 @@ def write_rig_glb(
         log.warning("%s: %s", path.name, note)
         warnings.append(note)
 
+    V, F = rig.bind_vertices.shape[0], rig.faces.shape[0]
+    parts = list(meshes) if meshes else [MeshPart(mesh_name, mesh_name, 0, V, 0, F, [(V, F)])]
+    check_mesh_parts(parts, V, F)
     b = BufferBuilder()
-    nodes, root_index, mesh_index = _nodes(rig, mesh_name)
-    primitive = _primitive(b, rig, normals)
+    nodes, root_index, mesh_indices = _nodes(rig, parts)
+    skin_weights = gltf_skin_weights(rig.weight_indices, rig.weight_values, rig.num_bones)
+    gltf_meshes = [pygltflib.Mesh(name=p.mesh_name, primitives=_primitives(b, rig, p, skin_weights, normals))
+                   for p in parts]  # fmt: skip
     skin = _skin(b, rig, root_index)
     anims = _animations(b, animations, J, H) if animations else []
     gltf = pygltflib.GLTF2(
         asset=pygltflib.Asset(version="2.0", generator=f"torchrig {torchrig.__version__}"),
         scene=0,
-        scenes=[pygltflib.Scene(name="scene", nodes=[root_index, mesh_index])],
+        scenes=[pygltflib.Scene(name="scene", nodes=[root_index, *mesh_indices])],
         nodes=nodes,
-        meshes=[pygltflib.Mesh(name=mesh_name, primitives=[primitive])],
+        meshes=gltf_meshes,
         skins=[skin],
         accessors=b.accessors,
         bufferViews=b.views,

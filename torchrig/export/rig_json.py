@@ -56,6 +56,7 @@ def write_rig_json(
     source: dict | str,
     max_influences: int,
     warnings: list[str] | None = None,
+    meshes: list[str] | None = None,
 ) -> dict:
     """Write ``rig.json`` atomically (temporary name, then rename) and return its content.
 
@@ -67,6 +68,7 @@ def write_rig_json(
         source: what was converted (JSON-serialisable).
         max_influences: ``K`` as written in ``rig.glb``.
         warnings: notes to carry (the ``K > 4`` note is added when missing).
+        meshes: the names of the meshes in ``rig.glb``, in order, written as ``meshes`` (None: one mesh, no key).
     """
     if not isinstance(onnx_io, dict):
         onnx_io = read_onnx_io(onnx_io)
@@ -92,6 +94,8 @@ def write_rig_json(
         "torchrig_version": torchrig.__version__,
         "warnings": notes,
     }
+    if meshes is not None:
+        content["meshes"] = [str(m) for m in meshes]
     text = json.dumps(content, indent=2, allow_nan=False) + "\n"
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")

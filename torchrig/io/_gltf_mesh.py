@@ -23,8 +23,11 @@ _MODES = {
 }
 
 
-def read_primitives(f: GltfFile, mesh_index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Concatenated positions ``(V, 3)``, faces ``(F, 3)``, joints ``(V, K)``, raw weights ``(V, K)``."""
+def read_primitives(
+    f: GltfFile, mesh_index: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[tuple[int, int]]]:
+    """Concatenated positions ``(V, 3)``, faces ``(F, 3)``, joints ``(V, K)``, raw weights ``(V, K)`` of a
+    mesh's primitives, and each primitive's ``(vertex count, face count)``."""
     meshes = f.doc.meshes or []
     if not 0 <= mesh_index < len(meshes):
         raise f.error(f"mesh {mesh_index} does not exist ({len(meshes)} meshes)")
@@ -34,7 +37,7 @@ def read_primitives(f: GltfFile, mesh_index: int) -> tuple[np.ndarray, np.ndarra
         raise f.error(f"mesh {mesh_index} has no primitives")
     quantized = QUANTIZATION in get(f.doc, "extensionsUsed", [])
     pos_types = {FLOAT} | ({5120, UBYTE, 5122, USHORT} if quantized else set())
-    pos, faces, jnt, wgt = [], [], [], []
+    pos, faces, jnt, wgt, counts = [], [], [], [], []
     offset = 0
     for pi, prim in enumerate(prims):
         what = f"mesh {mesh_index} primitive {pi}"
@@ -87,28 +90,32 @@ def read_primitives(f: GltfFile, mesh_index: int) -> tuple[np.ndarray, np.ndarra
         faces.append(idx.reshape(-1, 3) + offset)
         jnt.append(np.concatenate(js, axis=1))
         wgt.append(np.concatenate(ws, axis=1))
+        counts.append((int(V), int(idx.shape[0] // 3)))
         offset += V
     K = max(j.shape[1] for j in jnt)
     jnt = [np.pad(j, ((0, 0), (0, K - j.shape[1]))) for j in jnt]
     wgt = [np.pad(w, ((0, 0), (0, K - w.shape[1]))) for w in wgt]
-    return np.concatenate(pos), np.concatenate(faces), np.concatenate(jnt), np.concatenate(wgt)
+    return np.concatenate(pos), np.concatenate(faces), np.concatenate(jnt), np.concatenate(wgt), counts
 
 
-def check_weights(f: GltfFile, joints: np.ndarray, weights: np.ndarray, J: int) -> tuple[np.ndarray, np.ndarray]:
-    """Validate skin-index joints ``(V, K)`` and weights ``(V, K)``; renormalise to sum 1."""
+def check_weights(
+    f: GltfFile, joints: np.ndarray, weights: np.ndarray, J: int, what: str = ""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Validate skin-index joints ``(V, K)`` and weights ``(V, K)`` (of ``what``, for messages); renormalise to sum 1."""
+    at = f"{what}: " if what else ""
     if (weights < 0).any():
         v = int(np.nonzero((weights < 0).any(1))[0][0])
-        raise f.error(f"negative skin weight at vertex {v}: {weights[v].tolist()}")
+        raise f.error(f"{at}negative skin weight at vertex {v}: {weights[v].tolist()}")
     bad = (joints >= J) & (weights > 0)
     if bad.any():
         v = int(np.nonzero(bad.any(1))[0][0])
         raise f.error(
-            f"joint index out of range: vertex {v} uses joint {int(joints[v][bad[v]][0])} with a non-zero "
+            f"{at}joint index out of range: vertex {v} uses joint {int(joints[v][bad[v]][0])} with a non-zero "
             f"weight but the skin has {J} joints"
         )
     joints = np.where(joints >= J, 0, joints)  # unused padding slots
     total = weights.sum(1)
     if (total <= 0).any():
         zero = np.nonzero(total <= 0)[0]
-        raise f.error(f"{zero.shape[0]} vertices have all skin weights zero (first: vertex {int(zero[0])})")
+        raise f.error(f"{at}{zero.shape[0]} vertices have all skin weights zero (first: vertex {int(zero[0])})")
     return joints, weights / total[:, None]

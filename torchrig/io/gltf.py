@@ -16,9 +16,18 @@ drop the skin):
   permutation; ``JOINTS_n`` indices, inverse bind matrices and animations are remapped to it.
 - **Skinning**: skin matrix = ``inv(global of the skinned mesh node) @ global of the joint @ IBM``
   (``mesh_transform`` and ``inverse_bind`` are handed to the :class:`~torchrig.deformers.Deformer`),
-  so deformed vertices live in the mesh node's space. The bind pose need not be the rest pose:
+  so deformed vertices live in the (first) mesh node's space. The bind pose need not be the rest pose:
   the rest mesh is the skinning of the nodes' rest TRS.
-- **Mesh**: all primitives of the skinned mesh concatenated (face indices offset); TRIANGLES
+- **Meshes** (:mod:`torchrig.io._gltf_skins`): every skinned mesh node (file order), or those named by
+  ``mesh`` (one name or a list), is read into one vertex list: a character of several meshes on one
+  skeleton converts as one mesh, its ranges kept in :attr:`GltfSource.meshes`. The skeleton is the skin
+  with the most joints; every other skin must list the same joint nodes (any order) or a subset of them,
+  else the meshes are on different skeletons and refused, naming the meshes and the skins. A mesh of
+  another skin is mapped into the reference skin's bind space (``IBM_own = IBM_ref @ D``, one ``D`` for
+  the joints it uses; a skin binding them in another pose is refused). Vertices are expressed in the
+  first mesh node's space (``mesh_transform``): glTF skins a vertex to the world as ``G_j @ IBM_j @ v``
+  whatever the mesh node, so each mesh's deformation is exact in that common space.
+- **Primitives**: all primitives of a mesh concatenated (face indices offset); TRIANGLES
   only; indices optional. All ``JOINTS_n/WEIGHTS_n`` sets are concatenated into ``(V, K)``,
   float or normalized ``UNSIGNED_BYTE``/``UNSIGNED_SHORT`` weights, renormalised to sum 1.
   Morph targets are ignored when the mesh's default ``weights`` are zero and refused otherwise
@@ -36,7 +45,7 @@ Anything malformed or unsupported raises :class:`GltfError` naming the file and 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -45,10 +54,11 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer
-from torchrig.gltf.components import FLOAT
+from torchrig.contract import MeshPart
 from torchrig.gltf.reader import GltfError, GltfFile, get
 from torchrig.io._gltf_animation import read_clips
 from torchrig.io._gltf_mesh import QUANTIZATION, check_weights, read_primitives
+from torchrig.io._gltf_skins import bind_offset, check_ibm, part_names, read_ibm, reference_skin, select_mesh_nodes, skin_joints
 from torchrig.io._gltf_nodes import (
     Hierarchy,
     joint_names,
@@ -83,10 +93,12 @@ class GltfSource:
         weight_values: ``(V, K)`` weights, non-negative, summing to 1 per vertex.
         animations: clip name -> ``(T, J, 4)`` local joint rotations (xyzw).
         clip_times: clip name -> ``(T,)`` sample times in seconds.
-        mesh_node_name: name of the skinned mesh node (``node_<i>`` if unnamed).
+        mesh_node_name: name of the (first) skinned mesh node (``node_<i>`` if unnamed).
         joint_node_indices: ``J`` node index of each skeleton joint.
         skin_joint_order: ``J`` skin index of each skeleton joint (identity unless the skin's
             order was not topological).
+        meshes: the skinned mesh nodes read, in file order, with their ranges of ``bind_vertices`` and
+            ``faces`` (:class:`~torchrig.contract.MeshPart`).
     """
 
     path: Path
@@ -102,86 +114,54 @@ class GltfSource:
     mesh_node_name: str
     joint_node_indices: list[int]
     skin_joint_order: list[int]
+    meshes: list[MeshPart] = field(default_factory=list)
 
     def to_deformer(self, deformer: str = "lbs", **deformer_kwargs: Any) -> Deformer:
         """The source rig of this asset; see :func:`make_deformer`."""
         return make_deformer(self, deformer, **deformer_kwargs)
 
 
-# --- selection and skeleton --------------------------------------------------------------------------
+# --- the reader --------------------------------------------------------------------------------------
 def _check_extensions(f: GltfFile) -> None:
     for ext in get(f.doc, "extensionsRequired", []):
         if ext != QUANTIZATION and not ext.startswith(_HARMLESS_EXTENSION_PREFIXES):
             raise f.error(f"required extension {ext!r} is not supported")
 
 
-def _select_mesh_node(f: GltfFile, mesh: str | None) -> int:
-    nodes = f.doc.nodes or []
-    if not f.doc.skins:
-        raise f.error("no skin: this is not a skinned asset (the file defines no skins)")
-    cands = [i for i, n in enumerate(nodes) if get(n, "mesh") is not None and get(n, "skin") is not None]
-    if not cands:
-        raise f.error("no skinned mesh: no node has both a mesh and a skin")
-    names = [node_name(f, i) for i in cands]
-    if mesh is not None:
-        hits = [i for i, name in zip(cands, names, strict=True) if name == mesh]
-        if not hits:  # fall back to the mesh's own name
-            meshes = f.doc.meshes or []
-            hits = [i for i in cands if nodes[i].mesh < len(meshes) and get(meshes[nodes[i].mesh], "name") == mesh]
-        if len(hits) != 1:
-            what = "no" if not hits else "several"
-            raise f.error(f"mesh={mesh!r}: {what} skinned mesh node of that name; skinned mesh nodes are {names}")
-        return hits[0]
-    if len(cands) > 1:
-        by_mesh: dict[int, set[int]] = {}
-        for i in cands:
-            by_mesh.setdefault(nodes[i].mesh, set()).add(nodes[i].skin)
-        multi = [m for m, s in by_mesh.items() if len(s) > 1]
-        why = f"mesh {multi[0]} is bound to several skins" if multi else "several skinned meshes"
-        raise f.error(f"{why}; select one with mesh=<node name> among {names}")
-    return cands[0]
-
-
-# --- the reader --------------------------------------------------------------------------------------
 def read_gltf(
-    path: str | Path, mesh: str | None = None, fps: float | None = 30.0, dtype: torch.dtype = torch.float32
+    path: str | Path,
+    mesh: str | list[str] | None = None,
+    fps: float | None = 30.0,
+    dtype: torch.dtype = torch.float32,
 ) -> GltfSource:
     """Read a skinned glTF asset into a :class:`GltfSource` (see the module docstring for the rules).
 
     Args:
         path: ``.glb`` or ``.gltf`` file.
-        mesh: name of the skinned mesh node to read (needed when the file has several), or of its mesh.
+        mesh: the skinned mesh node(s) to read, by node name or mesh name: one name, a list of names, or
+            None for every skinned mesh node (they must share one skeleton).
         fps: animation sampling rate (end time included), or None to sample at the keyframe times.
         dtype: floating dtype of the returned tensors (decoding is float64 throughout).
 
     Raises:
-        GltfError: malformed or unsupported input (the message names the file and the problem).
+        GltfError: malformed or unsupported input (the message names the file and the problem), or meshes
+            on different skeletons (named, with their skins).
     """
     f = GltfFile(path)
     _check_extensions(f)
     h = Hierarchy(f)
     nodes = f.doc.nodes
-    mesh_node = _select_mesh_node(f, mesh)
-    skin_index = nodes[mesh_node].skin
-    if not 0 <= skin_index < len(f.doc.skins):
-        raise f.error(f"node {mesh_node}: skin {skin_index} does not exist")
-    skin = f.doc.skins[skin_index]
-    skin_joints = list(get(skin, "joints", []))
-    if not skin_joints:
-        raise f.error(f"skin {skin_index} has no joints")
-    for n in skin_joints:
-        if not isinstance(n, int) or not 0 <= n < len(nodes):
-            raise f.error(f"skin {skin_index}: joint node {n!r} does not exist ({len(nodes)} nodes)")
-    if len(set(skin_joints)) != len(skin_joints):
-        raise f.error(f"skin {skin_index}: a node is listed twice in joints {skin_joints}")
-    J = len(skin_joints)
-    skin_parents, above = skeleton_parents(f, h, skin_joints)
+    mesh_nodes = select_mesh_nodes(f, mesh)
+    skin_index = reference_skin(f, mesh_nodes)
+    skin_joints_ = skin_joints(f, skin_index)
+    J = len(skin_joints_)
+    skin_parents, above = skeleton_parents(f, h, skin_joints_)
     order = topological_order(skin_parents)  # skeleton joint j = skin joint order[j]
     to_skel = np.empty(J, dtype=np.int64)
     to_skel[order] = np.arange(J)
     parents = [-1 if skin_parents[k] < 0 else int(to_skel[skin_parents[k]]) for k in order]
-    joint_nodes = [skin_joints[k] for k in order]
-    names = [joint_names(f, skin_joints)[k] for k in order]
+    joint_nodes = [skin_joints_[k] for k in order]
+    names = [joint_names(f, skin_joints_)[k] for k in order]
 
     roots = sorted({above[k] for k in order if skin_parents[k] < 0})
     root_globals = [h.globl(r) for r in roots]
@@ -195,30 +175,43 @@ def read_gltf(
     trs = [node_trs(f, n) for n in joint_nodes]
     rest_t, rest_q, rest_s = (np.stack([x[i] for x in trs]) for i in range(3))
 
-    ibm_index = get(skin, "inverseBindMatrices")
-    if ibm_index is None:
-        ibm = np.broadcast_to(np.eye(4), (J, 4, 4)).copy()
-    else:
-        ibm = f.accessor(ibm_index, f"skin {skin_index} inverseBindMatrices", {"MAT4"}, {FLOAT}, min_count=J)
-        ibm = ibm[:J].reshape(J, 4, 4).transpose(0, 2, 1)[order]  # column-major
-    # a bind matrix is the inverse of a joint's bind global: it must itself be invertible and affine
-    det = np.linalg.det(ibm[:, :3, :3])
-    for j in range(J):
-        if not abs(det[j]) > 1e-12 or np.abs(ibm[j, 3] - [0, 0, 0, 1]).max() > 1e-6:
-            why = f"singular (det {det[j]:.3g})" if not abs(det[j]) > 1e-12 else f"not affine (last row {ibm[j, 3]})"
-            raise f.error(
-                f"skin {skin_index} inverseBindMatrices[{order[j]}] of joint {names[j]!r} (node {joint_nodes[j]}) "
-                f"is {why}"
-            )
+    ibm = read_ibm(f, skin_index, J)[order]
+    check_ibm(f, skin_index, ibm, [f"[{order[j]}] of joint {names[j]!r} (node {joint_nodes[j]})" for j in range(J)])
+    skel_of_node = {n: j for j, n in enumerate(joint_nodes)}
+    parts, pos, fcs, wjs, wvs = [], [], [], [], []
+    v0 = f0 = 0
+    for mesh_node, part_name in zip(mesh_nodes, part_names(f, mesh_nodes), strict=True):
+        what = f"skinned mesh node {part_name!r}"
+        glob = h.globl(mesh_node)
+        if abs(np.linalg.det(glob[:3, :3])) < 1e-12:
+            raise f.error(f"the {what} has a singular global transform")
+        s = nodes[mesh_node].skin
+        own_joints = skin_joints(f, s)
+        positions, faces, wj, wv, counts = read_primitives(f, nodes[mesh_node].mesh)
+        wj, wv = check_weights(f, wj, wv, len(own_joints), what)
+        to_ref = np.array([skel_of_node[n] for n in own_joints], dtype=np.int64)
+        if s != skin_index:  # another skin on the same joints: its bind space mapped to the reference's
+            own = read_ibm(f, s, len(own_joints))
+            check_ibm(f, s, own, [f"[{k}] of joint node {n}" for k, n in enumerate(own_joints)])
+            used = np.unique(wj[wv > 0])
+            d = bind_offset(f, what, ibm[to_ref[used]], own[used], [names[to_ref[k]] for k in used])
+            positions = positions @ d[:3, :3].T + d[:3, 3]
+        mesh_index = nodes[mesh_node].mesh
+        mesh_label = get((f.doc.meshes or [])[mesh_index], "name") or f"mesh_{mesh_index}"
+        parts.append(
+            MeshPart(part_name, mesh_label, v0, positions.shape[0], f0, faces.shape[0], counts, glob.tolist(), mesh_node)
+        )
+        pos.append(positions)
+        fcs.append(faces + v0)
+        wjs.append(to_ref[wj])
+        wvs.append(wv)
+        v0, f0 = v0 + positions.shape[0], f0 + faces.shape[0]
+    K = max(w.shape[1] for w in wjs)
+    wj = np.concatenate([np.pad(w, ((0, 0), (0, K - w.shape[1]))) for w in wjs])
+    wv = np.concatenate([np.pad(w, ((0, 0), (0, K - w.shape[1]))) for w in wvs])
+    mesh_global = h.globl(mesh_nodes[0])  # the common space: the first mesh node's
 
-    mesh_global = h.globl(mesh_node)
-    if abs(np.linalg.det(mesh_global[:3, :3])) < 1e-12:
-        raise f.error(f"the skinned mesh node {node_name(f, mesh_node)!r} has a singular global transform")
-    positions, faces, wj, wv = read_primitives(f, nodes[mesh_node].mesh)
-    wj, wv = check_weights(f, wj, wv, J)
-    wj = to_skel[wj]
-
-    poses, times = read_clips(f, joint_nodes, names, rest_q, rest_t, rest_s, {mesh_node}, fps)
+    poses, times = read_clips(f, joint_nodes, names, rest_q, rest_t, rest_s, set(mesh_nodes), fps)
 
     def tens(x: np.ndarray) -> Tensor:
         return torch.as_tensor(np.ascontiguousarray(x), dtype=dtype)
@@ -234,17 +227,18 @@ def read_gltf(
     return GltfSource(
         path=Path(path),
         skeleton=skeleton,
-        bind_vertices=tens(positions),
-        faces=torch.as_tensor(faces, dtype=torch.long),
+        bind_vertices=tens(np.concatenate(pos)),
+        faces=torch.as_tensor(np.concatenate(fcs), dtype=torch.long),
         inverse_bind=tens(ibm),
         mesh_transform=tens(mesh_global),
         weight_indices=torch.as_tensor(wj, dtype=torch.long),
         weight_values=tens(wv),
         animations={k: quat_normalize(tens(v)) for k, v in poses.items()},
         clip_times={k: tens(v) for k, v in times.items()},
-        mesh_node_name=node_name(f, mesh_node),
+        mesh_node_name=parts[0].name,
         joint_node_indices=joint_nodes,
         skin_joint_order=[int(k) for k in order],
+        meshes=parts,
     )
 
 
@@ -286,6 +280,7 @@ def make_deformer(rig: GltfSource, deformer: str = "lbs", **deformer_kwargs: Any
     else:
         raise ValueError(f"deformer: expected one of {DEFORMER_KINDS}, got {deformer!r}")
     result.animations = dict(rig.animations)
+    result.meshes = list(rig.meshes)  # the mesh parts, for the export (one mesh node each) and per-mesh metrics
     result.source_info = {"path": str(rig.path), "kind": deformer}
     return result
 
