@@ -87,10 +87,14 @@ def two_skins(path: Path) -> Path:
     shift[:3, 3] = OFFSET
     own = (ibm @ shift)[::-1]  # skin 1 lists the joints reversed
     rev = np.where(weights > 0, 1 - joints, 0).astype(np.uint8)
-    attrs = pygltflib.Attributes(POSITION=prim.attributes.POSITION, NORMAL=prim.attributes.NORMAL,
-                                 JOINTS_0=a.accessor(rev, 5121, "VEC4"), WEIGHTS_0=prim.attributes.WEIGHTS_0)  # fmt: skip
-    a.g.meshes.append(pygltflib.Mesh(name="CylinderCopy", primitives=[pygltflib.Primitive(attributes=attrs,
-                                                                                          indices=prim.indices)]))  # fmt: skip
+    attrs = pygltflib.Attributes(
+        POSITION=prim.attributes.POSITION,
+        NORMAL=prim.attributes.NORMAL,
+        JOINTS_0=a.accessor(rev, 5121, "VEC4"),
+        WEIGHTS_0=prim.attributes.WEIGHTS_0,
+    )
+    copy = pygltflib.Primitive(attributes=attrs, indices=prim.indices)
+    a.g.meshes.append(pygltflib.Mesh(name="CylinderCopy", primitives=[copy]))
     ibm_acc = a.accessor(own.transpose(0, 2, 1).reshape(2, 16).astype(np.float32), 5126, "MAT4")
     a.g.skins.append(pygltflib.Skin(joints=list(a.g.skins[0].joints[::-1]), inverseBindMatrices=ibm_acc))
     a.add_node(pygltflib.Node(name="Cylinder.copy", mesh=1, skin=1))
@@ -125,7 +129,9 @@ def other_skeleton(path: Path) -> Path:
     w[:, 0] = 1
     attrs = pygltflib.Attributes(POSITION=prim.attributes.POSITION, JOINTS_0=a.accessor(np.zeros((V, 4), np.uint8),
                                  5121, "VEC4"), WEIGHTS_0=a.accessor(w, 5126, "VEC4"))  # fmt: skip
-    a.g.meshes.append(pygltflib.Mesh(name="PropMesh", primitives=[pygltflib.Primitive(attributes=attrs, indices=prim.indices)]))
+    a.g.meshes.append(
+        pygltflib.Mesh(name="PropMesh", primitives=[pygltflib.Primitive(attributes=attrs, indices=prim.indices)])
+    )
     a.g.skins.append(pygltflib.Skin(name="PropRig", joints=[bone]))
     a.add_node(pygltflib.Node(name="Prop", mesh=1, skin=1))
     return a.save(path)

@@ -195,7 +195,9 @@ class RigFile:
         if indices is not None:
             idx = f.accessor(indices, f"{what} indices", {"SCALAR"}, {UBYTE, USHORT, 5125})[:, 0]
             if idx.shape[0] % 3 or idx.max(initial=0) >= V:
-                raise RigFileError(f"{path}: {what}: triangle indices: {idx.shape[0]} indices, largest {idx.max()}, V={V}")
+                raise RigFileError(
+                    f"{path}: {what}: triangle indices: {idx.shape[0]} indices, largest {idx.max()}, V={V}"
+                )
             faces = idx.reshape(-1, 3).astype(np.int64)
         else:
             faces = np.zeros((0, 3), dtype=np.int64)

@@ -412,8 +412,10 @@ def evaluate(
         "bbox_diagonal": diag,
         "num_vertices": source.num_vertices,
         "num_joints": source.num_joints,
-        "meshes": [{"name": p["name"], "vertices": int(p["vertex_count"]), "faces": int(p["face_count"])}
-                   for p in runtime.meshes],
+        "meshes": [
+            {"name": p["name"], "vertices": int(p["vertex_count"]), "faces": int(p["face_count"])}
+            for p in runtime.meshes
+        ],
         "helpers": rig.num_helpers,
         "influences": rig.max_influences,
         "sampling": sets.train.kind,

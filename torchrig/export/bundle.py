@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from torchrig.contract import EXPORT_FILES, MeshPart, ONNX_OUTPUT_TAILS, ONNX_OUTPUTS, check_onnx_io
+from torchrig.contract import EXPORT_FILES, ONNX_OUTPUT_TAILS, ONNX_OUTPUTS, MeshPart, check_onnx_io
 from torchrig.export.gltf import write_rig_glb
 from torchrig.export.rig_json import read_onnx_io, write_rig_json
 from torchrig.rig import ConvertedRig

@@ -271,7 +271,9 @@ def _primitives(
             attributes["NORMAL"] = b.accessor(_vertex_normals(pos.astype(np.float64), faces), "VEC3", ARRAY_BUFFER)
         joints, weights = joints_all[v0 : v0 + nv], weights_all[v0 : v0 + nv]
         for n in range(joints.shape[1] // 4):
-            attributes[f"JOINTS_{n}"] = b.accessor(np.ascontiguousarray(joints[:, 4 * n : 4 * n + 4]), "VEC4", ARRAY_BUFFER)
+            attributes[f"JOINTS_{n}"] = b.accessor(
+                np.ascontiguousarray(joints[:, 4 * n : 4 * n + 4]), "VEC4", ARRAY_BUFFER
+            )
             attributes[f"WEIGHTS_{n}"] = b.accessor(np.ascontiguousarray(weights[:, 4 * n : 4 * n + 4]), "VEC4",
                                                     ARRAY_BUFFER)  # fmt: skip
         primitive = pygltflib.Primitive(attributes=pygltflib.Attributes(**attributes), mode=4 if len(faces) else 0)

@@ -101,7 +101,7 @@ def read_primitives(
 def check_weights(
     f: GltfFile, joints: np.ndarray, weights: np.ndarray, J: int, what: str = ""
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Validate skin-index joints ``(V, K)`` and weights ``(V, K)`` (of ``what``, for messages); renormalise to sum 1."""
+    """Validate skin-index joints ``(V, K)`` and weights ``(V, K)`` of ``what`` (for messages); renormalise."""
     at = f"{what}: " if what else ""
     if (weights < 0).any():
         v = int(np.nonzero((weights < 0).any(1))[0][0])

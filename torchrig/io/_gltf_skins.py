@@ -45,7 +45,9 @@ def select_mesh_nodes(f: GltfFile, mesh: str | list[str] | tuple[str, ...] | Non
     for w in wanted:
         hits = [i for i, name in zip(cands, names, strict=True) if name == w]
         if not hits:  # fall back to the mesh's own name
-            hits = [i for i in cands if f.doc.nodes[i].mesh < len(meshes) and get(meshes[f.doc.nodes[i].mesh], "name") == w]
+            hits = [
+                i for i in cands if f.doc.nodes[i].mesh < len(meshes) and get(meshes[f.doc.nodes[i].mesh], "name") == w
+            ]
         if len(hits) != 1:
             what = "no" if not hits else "several"
             raise f.error(f"mesh={w!r}: {what} skinned mesh node of that name; skinned mesh nodes are {names}")
@@ -89,7 +91,9 @@ def reference_skin(f: GltfFile, mesh_nodes: list[int]) -> int:
     parts = []
     for s in skins:
         outside = [node_name(f, n) for n in joints[s] if n not in ref_set]
-        extra = f", {len(outside)} of them not joints of {_skin_label(f, ref)} (first: {outside[0]!r})" if outside else ""
+        extra = (
+            f", {len(outside)} of them not joints of {_skin_label(f, ref)} (first: {outside[0]!r})" if outside else ""
+        )
         parts.append(f"meshes {users[s]} use {_skin_label(f, s)} ({len(joints[s])} joints{extra})")
     raise f.error(
         "the skinned meshes use different skeletons: " + "; ".join(parts) + ". Convert the meshes of one skeleton: "

@@ -53,12 +53,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchrig.deformers.base import Deformer
 from torchrig.contract import MeshPart
+from torchrig.deformers.base import Deformer
 from torchrig.gltf.reader import GltfError, GltfFile, get
 from torchrig.io._gltf_animation import read_clips
 from torchrig.io._gltf_mesh import QUANTIZATION, check_weights, read_primitives
-from torchrig.io._gltf_skins import bind_offset, check_ibm, part_names, read_ibm, reference_skin, select_mesh_nodes, skin_joints
 from torchrig.io._gltf_nodes import (
     Hierarchy,
     joint_names,
@@ -66,6 +65,15 @@ from torchrig.io._gltf_nodes import (
     node_trs,
     skeleton_parents,
     topological_order,
+)
+from torchrig.io._gltf_skins import (
+    bind_offset,
+    check_ibm,
+    part_names,
+    read_ibm,
+    reference_skin,
+    select_mesh_nodes,
+    skin_joints,
 )
 from torchrig.rotations import quat_normalize
 from torchrig.skeleton import Skeleton
@@ -199,7 +207,9 @@ def read_gltf(
         mesh_index = nodes[mesh_node].mesh
         mesh_label = get((f.doc.meshes or [])[mesh_index], "name") or f"mesh_{mesh_index}"
         parts.append(
-            MeshPart(part_name, mesh_label, v0, positions.shape[0], f0, faces.shape[0], counts, glob.tolist(), mesh_node)
+            MeshPart(
+                part_name, mesh_label, v0, positions.shape[0], f0, faces.shape[0], counts, glob.tolist(), mesh_node
+            )
         )
         pos.append(positions)
         fcs.append(faces + v0)
