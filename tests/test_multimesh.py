@@ -238,12 +238,13 @@ def test_per_mesh_metrics_are_consistent_with_the_overall(converted):
     assert "clip:animation_0" in metrics["sets"]
 
 
-def test_runtime_reproduces_the_in_memory_rig_for_both_meshes(tmp_path):
+@pytest.mark.parametrize("build", [two_skins, second_node])
+def test_runtime_reproduces_the_in_memory_rig_for_both_meshes(tmp_path, build):
     from torchrig import stages
     from torchrig.config import load_config
     from torchrig.stages import Converted, predict
 
-    asset = two_skins(tmp_path / "two_skins.glb")
+    asset = build(tmp_path / "asset.glb")
     cfg = load_config(None, [f"source.path={asset}", "source.kind=gltf", "source.deformer=lbs", *SMALL[:5]])
     source = stages.load_source(cfg.source, dtype="float64")
     train = stages.sample_training(source, SamplingConfig(budget=40, per_joint=6), seed=0)
@@ -251,7 +252,8 @@ def test_runtime_reproduces_the_in_memory_rig_for_both_meshes(tmp_path):
     module = stages.fit_controller(train.poses, source.skeleton, fit.rig, fit.motion, cfg.controller)
     stages.export(tmp_path / "export", source, Converted(fit.rig, module), cfg.export, "m")
     rt = RuntimeRig(tmp_path / "export")
-    assert [m["name"] for m in rt.meshes] == ["Cylinder", "Cylinder.copy"] and fit.rig.num_helpers == 1
+    assert [m["name"] for m in rt.meshes] == [p.name for p in source.meshes] and fit.rig.num_helpers == 1
+    assert len(rt.meshes) == 2
     poses = source.animations["animation_0"][::7]
     ref = predict(fit.rig, module, poses).numpy()
     got = rt.deform(poses.numpy())
@@ -283,3 +285,54 @@ def test_two_primitive_asset_exports_one_mesh_with_two_primitives(tmp_path):
     assert back["meshes"][0]["primitives"] == src.meshes[0].primitives
     np.testing.assert_array_equal(back["faces"], src.faces.numpy())
     np.testing.assert_allclose(back["bind_vertices"], src.bind_vertices.numpy(), atol=1e-6)
+
+
+def test_inspect_reports_each_mesh_and_what_converts_together(tmp_path, capsys):
+    from torchrig.report.inspect import inspect_asset
+
+    info = inspect_asset(two_skins(tmp_path / "two_skins.glb"))
+    assert [e["node"] for e in info["skinned_mesh_nodes"]] == ["Cylinder", "Cylinder.copy"]
+    assert all("error" not in e for e in info["skinned_mesh_nodes"])
+    assert [m["name"] for m in info["convert"]["meshes"]] == ["Cylinder", "Cylinder.copy"]
+    with pytest.warns(UserWarning, match="not a skin joint"):
+        prop = inspect_asset(other_skeleton(tmp_path / "prop.glb"))
+    assert "different skeletons" in prop["convert"]["error"]
+    assert [e["node"] for e in prop["skinned_mesh_nodes"]] == ["Cylinder", "Prop"]
+    assert main(["inspect", str(tmp_path / "two_skins.glb")]) == 0
+    out = capsys.readouterr().out
+    assert "converted together: 2 mesh(es) on 2 joints: 'Cylinder'" in out
+    assert "skinned mesh node 'Cylinder.copy'" in out
+
+
+def test_viewer_plays_the_two_mesh_rig(converted, tmp_path):
+    """report/viewer.html on the two-mesh run in headless Chromium: no console errors, both skinned meshes loaded
+    (the page checks their vertex total against the source's), the converted side moves with the frame."""
+    import functools
+    import http.server
+    import os
+    import shutil
+    import subprocess
+    import threading
+
+    from test_viewer import CHROMIUM, PLAYWRIGHT, QuietHandler, _silhouette
+
+    if not Path(CHROMIUM).is_file():
+        pytest.skip(f"SKIPPED: Chromium is not installed ({CHROMIUM} missing)")
+    assert (PLAYWRIGHT / "playwright-core").is_dir() and shutil.which("node")
+    _, run = converted
+    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(QuietHandler, directory=str(run)))
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{httpd.server_address[1]}/report/viewer.html"
+        env = {**os.environ, "NODE_PATH": str(PLAYWRIGHT), "CHROMIUM": CHROMIUM}
+        r = subprocess.run(["node", str(ROOT / "tests" / "viewer_check.js"), url, str(tmp_path)],
+                           capture_output=True, text=True, env=env, timeout=180)  # fmt: skip
+    finally:
+        httpd.shutdown()
+        httpd.server_close()
+    assert r.returncode == 0, r.stdout + r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["errors"] == [] and out["failed"] == [], out
+    first, middle = (_silhouette(Path(p)) for p in out["shots"])
+    assert first.sum() > 500 and middle.sum() > 500
+    assert (first ^ middle).sum() / max(first.sum(), middle.sum()) > 0.2

@@ -1,8 +1,9 @@
 """``torchrig inspect ASSET``: what a skinned glTF (or a baked ``.npz``) holds, before converting it.
 
-Reported: the meshes (primitives, vertices), the skins (joint counts), the skinned mesh nodes; per skinned
-mesh node: the joint tree (parents), the animation clips (frames, duration), vertex and distinct-position
-counts (glTF splits vertices at UV/normal seams: positions shared by several vertices), whether the bind
+Reported: the meshes (primitives, vertices), the skins (joint counts), the skinned mesh nodes, which of them
+``torchrig convert`` reads together (one skeleton; or why they cannot be, naming the skins); per skinned mesh
+node: the joint tree (parents), the animation clips (frames, duration), vertex and distinct-position counts
+(glTF splits vertices at UV/normal seams: positions shared by several vertices), whether the bind
 pose (inverse bind matrices) equals the nodes' rest pose (max distance of the bind mesh from the rest mesh,
 % of the bbox diagonal), and how far each joint moves in the clips (max swing, twist range, degrees,
 :func:`torchrig.sampling.rom.clip_ranges`) -- what ``sampling.rom=clips`` would start from.
@@ -97,12 +98,22 @@ def _inspect_gltf(path: Path, fps: float) -> dict:
         name = n.name or f"node_{i}"
         entry = {"node": name, "mesh": meshes[n.mesh].name if n.mesh < len(meshes) else None, "skin": n.skin}
         try:
-            rig = read_gltf(path, mesh=name if n.name else None, fps=fps, dtype=torch.float64)
+            rig = read_gltf(path, mesh=name, fps=fps, dtype=torch.float64)
             durations = {k: float(t[-1] - t[0]) if len(t) else 0.0 for k, t in rig.clip_times.items()}
             entry.update(_deformer_info(rig.to_deformer("lbs"), rig.animations, durations))
         except TorchrigError as e:  # a mesh torchrig cannot read: say why, go on with the others
             entry["error"] = str(e)
         info["skinned_mesh_nodes"].append(entry)
+    # what `torchrig convert ASSET` reads: every skinned mesh node on one skeleton, as one mesh
+    try:
+        rig = read_gltf(path, fps=fps, dtype=torch.float64)
+        info["convert"] = {
+            "meshes": [{"name": p.name, "vertices": p.vertex_count, "faces": p.face_count} for p in rig.meshes],
+            "vertices": int(rig.bind_vertices.shape[0]),
+            "joints": rig.skeleton.num_joints,
+        }
+    except TorchrigError as e:
+        info["convert"] = {"error": str(e)}
     return info
 
 
@@ -170,6 +181,12 @@ def format_inspection(info: dict) -> str:
         lines += [f"  {s['name']}: {s['joints']} joints" for s in info["skins"]]
     if "baked_poses" in info:
         lines.append(f"baked poses: {info['baked_poses']}")
+    conv = info.get("convert")
+    if conv and "error" in conv:
+        lines.append(f"converted together: cannot be (give source.mesh): {conv['error']}")
+    elif conv:
+        names = ", ".join(f"{m['name']!r} ({m['vertices']} vertices)" for m in conv["meshes"])
+        lines.append(f"converted together: {len(conv['meshes'])} mesh(es) on {conv['joints']} joints: {names}")
     for e in info["skinned_mesh_nodes"]:
         lines.append(
             f"skinned mesh node {e['node']!r}" + (f" (mesh {e['mesh']!r}, skin {e['skin']})" if "skin" in e else "")
