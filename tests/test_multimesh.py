@@ -261,6 +261,16 @@ def test_runtime_reproduces_the_in_memory_rig_for_both_meshes(tmp_path, build):
     for m in rt.meshes:
         rows = slice(m["vertex_offset"], m["vertex_offset"] + m["vertex_count"])
         assert np.abs(got[:, rows] - ref[:, rows]).max() / diag < 1e-5, m["name"]
+    # the in-memory table (the LBS-only baseline's) splits per mesh the same way as the runtime's
+    sets = {"clip": (poses, source.deform(poses))}
+    table = stages.error_table(Converted(fit.rig, module), sets, diag, rt.meshes)["clip"]
+    runtime = stages.runtime_metrics(rt, sets, diag)["clip"]
+    for name, m in table["meshes"].items():
+        assert m["rmse"] == pytest.approx(runtime["meshes"][name]["rmse"], rel=1e-4, abs=1e-7 * diag)
+    V = sum(m["vertices"] for m in table["meshes"].values())
+    assert sum(m["vertices"] * m["rmse"] ** 2 for m in table["meshes"].values()) / V == pytest.approx(
+        table["rmse"] ** 2
+    )
 
 
 def test_khronos_validator_accepts_the_multi_mesh_rig(converted):
@@ -336,3 +346,28 @@ def test_viewer_plays_the_two_mesh_rig(converted, tmp_path):
     first, middle = (_silhouette(Path(p)) for p in out["shots"])
     assert first.sum() > 500 and middle.sum() > 500
     assert (first ^ middle).sum() / max(first.sum(), middle.sum()) > 0.2
+
+
+def test_evaluate_a_moved_run_reports_per_mesh_metrics(converted, tmp_path, capsys):
+    import shutil
+
+    _, run = converted
+    moved = tmp_path / "moved"
+    shutil.copytree(run, moved)
+    assert main(["evaluate", str(moved), "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    original = json.loads((run / "metrics.json").read_text())["sets"]
+    for name in ("test", "clip:animation_0"):
+        assert list(metrics[name]["meshes"]) == ["Cylinder", "Cylinder.copy"]
+        for mesh, m in metrics[name]["meshes"].items():
+            assert m["rmse"] == pytest.approx(original[name]["meshes"][mesh]["rmse"], rel=1e-6)
+
+
+def test_source_mesh_override_takes_a_list():
+    from torchrig.config import load_config
+
+    cfg = load_config(None, ["source.kind=gltf", f"source.path={RIGGED}", "source.mesh=[Cylinder, Other]"])
+    assert cfg.source.mesh == ["Cylinder", "Other"]
+    assert load_config(None, ["source.kind=gltf", f"source.path={RIGGED}", "source.mesh=Cylinder"]).source.mesh == (
+        "Cylinder"
+    )

@@ -327,12 +327,33 @@ def predict(rig: ConvertedRig, module: ControllerModule | None, poses: Tensor, c
     return torch.cat(out, 0)
 
 
-def error_table(converted: Converted, sets: dict[str, PoseSet], diag: float) -> dict[str, dict]:
-    """``{set: error_metrics}`` of the converted rig (in memory, through its controller) on each pose set."""
+def error_table(
+    converted: Converted, sets: dict[str, PoseSet], diag: float, meshes: Sequence[dict] | None = None
+) -> dict[str, dict]:
+    """``{set: error_metrics}`` of the converted rig (in memory, through its controller) on each pose set;
+    with several ``meshes`` (``{"name", "vertex_offset", "vertex_count"}``, e.g. ``RuntimeRig.meshes``) also
+    ``meshes: {name: metrics}`` per set, as :func:`runtime_metrics`."""
     from torchrig.evaluate import error_metrics
 
     rig, module = converted.rig, converted.module
-    return {name: error_metrics(predict(rig, module, p), y, diag) for name, (p, y) in sets.items()}
+    out = {}
+    for name, (p, y) in sets.items():
+        predicted = predict(rig, module, p)
+        out[name] = error_metrics(predicted, y, diag)
+        if meshes is not None and len(meshes) > 1:
+            out[name]["meshes"] = _per_mesh(predicted, y, meshes, diag)
+    return out
+
+
+def _per_mesh(predicted, target, meshes: Sequence[dict], diag: float) -> dict[str, dict]:
+    """``{mesh name: {"vertices", **error_metrics}}`` of ``(Q, V, 3)`` predictions on each mesh's rows."""
+    from torchrig.evaluate import error_metrics
+
+    def rows(x, m):
+        return x[:, m["vertex_offset"] : m["vertex_offset"] + m["vertex_count"]]
+
+    return {m["name"]: {"vertices": int(m["vertex_count"]), **error_metrics(rows(predicted, m), rows(target, m), diag)}
+            for m in meshes}  # fmt: skip
 
 
 def export(folder: Path, source: Deformer, converted: Converted, cfg: ExportConfig, units: str) -> dict:
@@ -375,12 +396,7 @@ def runtime_metrics(runtime, pose_sets: dict[str, PoseSet], bbox_diagonal: float
         m = error_metrics(predicted, targets, bbox_diagonal)
         m.update(helpers=runtime.num_helpers, influences=influences)
         if len(parts) > 1:
-            target = targets.detach().cpu().numpy() if hasattr(targets, "detach") else targets
-            m["meshes"] = {}
-            for p in parts:
-                rows = slice(p["vertex_offset"], p["vertex_offset"] + p["vertex_count"])
-                per = error_metrics(predicted[:, rows], target[:, rows], bbox_diagonal)
-                m["meshes"][p["name"]] = {"vertices": int(p["vertex_count"]), **per}
+            m["meshes"] = _per_mesh(predicted, targets, parts, bbox_diagonal)
         out[name] = m
     return out
 
@@ -397,7 +413,9 @@ def evaluate(
 
     With ``cfg.baseline`` also the LBS-only rig (the fit with ``max_helpers=0``), with ``cfg.image`` the
     worst held-out pose as ``folder/worst_pose.png``. ``cfg.poses`` adds the named sets of an ``.npz``
-    (``poses:<name>``). Returns the evaluation part of the metrics.json report with what the HTML report uses.
+    (``poses:<name>``). With several meshes in ``rig.glb`` every set (and the baseline's) also holds ``meshes``
+    (per-mesh metrics, :func:`runtime_metrics`). Returns the evaluation part of the metrics.json report with
+    what the HTML report uses.
     """
     from torchrig.evaluate import render_error_png
     from torchrig.runtime import RuntimeRig
@@ -424,7 +442,7 @@ def evaluate(
     baseline = None
     if cfg.baseline:
         baseline = fit(source, sets.train, replace(fit_cfg, max_helpers=0)).rig
-        report["baseline_lbs"] = error_table(Converted(baseline, None), pose_sets, diag)
+        report["baseline_lbs"] = error_table(Converted(baseline, None), pose_sets, diag, runtime.meshes)
     if cfg.image:
         worst = metrics["test"]["worst_pose"]
         p = sets.test_poses[worst : worst + 1]
