@@ -12,6 +12,7 @@ from torchrig.baselines.dembones import fit_dembones, import_dem_bones, to_conve
 from torchrig.deformers import LBSDeformer
 from torchrig.rotations import axis_angle_to_quat, quat_multiply, random_quat, trs_to_matrix, umeyama
 from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 from torchrig.skinning import lbs
 
 DT = torch.float64
@@ -65,7 +66,17 @@ def scene():
         return p @ bind_extra_inv[:3, :3].T + bind_extra_inv[:3, 3]
 
     bind = to_bind(world)
-    deformer = LBSDeformer(sk, bind, faces, inverse_bind, mesh, indices, weights)
+    deformer = LBSDeformer(
+        SkinnedMesh(
+            skeleton=sk,
+            bind_vertices=bind,
+            faces=faces,
+            inverse_bind=inverse_bind,
+            mesh_transform=mesh,
+            weight_indices=indices,
+            weight_values=weights,
+        )
+    )
     g = torch.Generator().manual_seed(0)
     Q = 30
     bend = (torch.rand(Q, generator=g, dtype=DT) * 2 - 1) * 1.2

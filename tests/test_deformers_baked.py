@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
+from torchrig import rotations as R
 from torchrig.deformers import BakedDeformer, Deformer, NotEvaluableError
 from torchrig.deformers.baked import sparse_from_dense
 from torchrig.rotations import random_quat
 from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh, SkinnedMeshError
 
 
 def skeleton(J: int = 3, dtype=torch.float64) -> Skeleton:
@@ -26,7 +30,8 @@ def baked(Q: int = 5, V: int = 6, J: int = 3, dtype=torch.float64, **kw) -> Bake
     faces = torch.tensor([[0, 1, 2], [0, 2, V - 1]])
     poses = random_quat(Q, J, generator=g, dtype=dtype)
     verts = torch.randn(Q, V, 3, generator=g, dtype=dtype)
-    return BakedDeformer(skeleton(J, dtype), rest, faces, poses, verts, name="toy", **kw)
+    mesh = SkinnedMesh(skeleton=skeleton(J, dtype), bind_vertices=rest, faces=faces)
+    return BakedDeformer(mesh, poses=poses, vertices=verts, name="toy", **kw)
 
 
 def test_replays_stored_poses_any_order_and_sign():
@@ -72,11 +77,18 @@ def test_rest_is_bind_and_inverse_bind_default():
 
 def test_shape_errors():
     sk = skeleton()
-    rest, faces = torch.zeros(6, 3, dtype=torch.float64), torch.tensor([[0, 1, 2]])
-    with pytest.raises(ValueError, match=r"poses: expected shape \(Q, 3, 4\), got \(2, 2, 4\)"):
-        BakedDeformer(sk, rest, faces, torch.zeros(2, 2, 4), torch.zeros(2, 6, 3))
+    mesh = SkinnedMesh(skeleton=sk, bind_vertices=torch.zeros(6, 3, dtype=torch.float64), faces=[[0, 1, 2]])
+    q = random_quat(2, 3, dtype=torch.float64)
+    with pytest.raises(SkinnedMeshError, match=r"BakedDeformer: poses: expected shape \(Q, 3, 4\), got \(2, 2, 4\)"):
+        BakedDeformer(mesh, poses=torch.zeros(2, 2, 4), vertices=torch.zeros(2, 6, 3))
     with pytest.raises(ValueError, match=r"vertices: expected shape \(2, 6, 3\), got \(2, 5, 3\)"):
-        BakedDeformer(sk, rest, faces, random_quat(2, 3, dtype=torch.float64), torch.zeros(2, 5, 3))
+        BakedDeformer(mesh, poses=q, vertices=torch.zeros(2, 5, 3))
+    with pytest.raises(ValueError, match="vertices: contain non-finite values"):
+        BakedDeformer(mesh, poses=q, vertices=torch.full((2, 6, 3), float("nan")))
+    # bind must be rest: another bind pose is refused, naming the difference
+    moved = replace(mesh, mesh_transform=R.trs_to_matrix(torch.tensor([0.0, 0.5, 0.0]), R.quat_identity()))
+    with pytest.raises(SkinnedMeshError, match=r"bind pose must be its rest pose .* differs by 0.5"):
+        BakedDeformer(moved, poses=q, vertices=torch.zeros(2, 6, 3))
     with pytest.raises(ValueError, match=r"expected shape \(\.\.\., 3, 4\)"):
         baked().deform(torch.zeros(1, 2, 4))
 

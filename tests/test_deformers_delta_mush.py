@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from torchrig.deformers import DeltaMushDeformer, LBSDeformer
 from torchrig.deformers.delta_mush import mesh_edges, umbrella_smooth, vertex_frames
 from torchrig.demo_meshes import segment_weights, tube
 from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 
 Z = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
 RADIUS = 0.2
@@ -28,9 +30,13 @@ def _cylinder(dtype=torch.float64, sections: int = 24, rings: int = 61):
     starts = np.array([[0.0, 0, 0], [1, 0, 0]])
     idx, val = segment_weights(v, starts, starts + np.array([1.0, 0, 0]), sigma=0.06)
     sk = Skeleton(["a", "b"], [-1, 0], torch.tensor([[0.0, 0, 0], [1, 0, 0]]), R.quat_identity(2)).to(dtype)
-    args = (sk, torch.from_numpy(v).to(dtype), torch.from_numpy(f))
-    kw = dict(weight_indices=torch.from_numpy(idx), weight_values=torch.from_numpy(val).to(dtype))
-    return args, kw
+    return SkinnedMesh(
+        skeleton=sk,
+        bind_vertices=torch.from_numpy(v),
+        faces=torch.from_numpy(f),
+        weight_indices=torch.from_numpy(idx),
+        weight_values=torch.from_numpy(val),
+    )
 
 
 def _bend(sk: Skeleton, degrees: float) -> torch.Tensor:
@@ -60,29 +66,29 @@ def _max_dihedral_near_joint(vertices: np.ndarray, faces: np.ndarray, rest: np.n
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_rest_pose_reproduces_the_rest_mesh(dtype):
-    args, kw = _cylinder(dtype, sections=16, rings=31)
-    d = DeltaMushDeformer(*args, **kw)
-    v = args[1]
+    mesh = _cylinder(dtype, sections=16, rings=31)
+    d = DeltaMushDeformer(mesh)
+    v = mesh.bind_vertices
     tol = 1e-5 if dtype == torch.float32 else 1e-12
     torch.testing.assert_close(d.rest_vertices(), v, atol=tol, rtol=0)
     torch.testing.assert_close(d.deform(d.skeleton.rest_pose(3)), v.expand(3, -1, -1), atol=tol, rtol=0)
     # the smoothing really does something at rest (the deltas carry the detail)
     assert float(d.deltas.norm(dim=-1).max()) > 0.01
     # a bind pose that differs from the rest pose: the rest mesh is what LBS gives at rest
-    sk = args[0]
+    sk = mesh.skeleton
     bind = R.trs_to_matrix(torch.tensor([0.2, 0.0, -0.1]), R.axis_angle_to_quat(Z.float(), torch.tensor(0.6))).to(dtype)
     ibm = torch.linalg.inv(bind @ sk.rest_globals())
-    d2 = DeltaMushDeformer(*args, inverse_bind=ibm, **kw)
-    lbs = LBSDeformer(*args, inverse_bind=ibm, **kw)
+    bound = replace(mesh, inverse_bind=ibm)
+    d2, lbs = DeltaMushDeformer(bound), LBSDeformer(bound)
     torch.testing.assert_close(d2.rest_vertices(), lbs.rest_vertices(), atol=tol, rtol=0)
 
 
 def test_differs_from_lbs_at_a_bend_and_reduces_the_collapse():
-    args, kw = _cylinder()
-    dm, lbs = DeltaMushDeformer(*args, **kw), LBSDeformer(*args, **kw)
-    pose = _bend(args[0], 90.0)
+    mesh = _cylinder()
+    dm, lbs = DeltaMushDeformer(mesh), LBSDeformer(mesh)
+    pose = _bend(mesh.skeleton, 90.0)
     a, b = lbs.deform(pose)[0].numpy(), dm.deform(pose)[0].numpy()
-    f, rest = args[2].numpy(), args[1].numpy()
+    f, rest = mesh.faces.numpy(), mesh.bind_vertices.numpy()
     assert float(np.linalg.norm(a - b, axis=1).max()) > 0.01
     # the cross-section in the bisecting plane of the 90-degree bend: pi r^2 at rest, LBS pinches it
     # to ~0.7 pi r^2 (the joint ring's radius in the bend plane shrinks by cos 45 deg)
@@ -97,11 +103,11 @@ def test_differs_from_lbs_at_a_bend_and_reduces_the_collapse():
 
 
 def test_zero_iterations_is_plain_lbs_and_batching():
-    args, kw = _cylinder(sections=12, rings=21)
-    d0, lbs = DeltaMushDeformer(*args, **kw, iterations=0), LBSDeformer(*args, **kw)
+    mesh = _cylinder(sections=12, rings=21)
+    d0, lbs = DeltaMushDeformer(mesh, iterations=0), LBSDeformer(mesh)
     pose = R.random_quat(4, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     torch.testing.assert_close(d0.deform(pose), lbs.deform(pose), atol=1e-12, rtol=0)
-    d = DeltaMushDeformer(*args, **kw, iterations=3, step=0.7)
+    d = DeltaMushDeformer(mesh, iterations=3, step=0.7)
     assert d.iterations == 3 and d.step == 0.7
     batch = d.deform(pose)
     for i in range(4):
@@ -109,9 +115,11 @@ def test_zero_iterations_is_plain_lbs_and_batching():
 
 
 def test_gradients_and_float32():
-    args, kw = _cylinder(sections=12, rings=21)
-    d = DeltaMushDeformer(*args, **kw, iterations=4)
-    pose = torch.cat([_bend(args[0], 60.0), R.random_quat(1, 2, generator=torch.Generator().manual_seed(1)).double()])
+    mesh = _cylinder(sections=12, rings=21)
+    d = DeltaMushDeformer(mesh, iterations=4)
+    pose = torch.cat(
+        [_bend(mesh.skeleton, 60.0), R.random_quat(1, 2, generator=torch.Generator().manual_seed(1)).double()]
+    )
     ref = d.deform(pose)
     out = copy.deepcopy(d).float().deform(pose.float())
     assert out.dtype == torch.float32
@@ -144,10 +152,10 @@ def test_graph_smoothing_and_frames():
 
 
 def test_bad_options_are_refused():
-    args, kw = _cylinder(sections=8, rings=5)
+    mesh = _cylinder(sections=8, rings=5)
     with pytest.raises(ValueError, match=r"step must lie in \(0, 1\]"):
-        DeltaMushDeformer(*args, **kw, step=1.5)
+        DeltaMushDeformer(mesh, step=1.5)
     with pytest.raises(ValueError, match="iterations must be an integer"):
-        DeltaMushDeformer(*args, **kw, iterations=-1)
+        DeltaMushDeformer(mesh, iterations=-1)
     with pytest.raises(ValueError, match="required"):
-        DeltaMushDeformer(*args)
+        DeltaMushDeformer(mesh.with_weights(None, None))

@@ -13,6 +13,7 @@ from torchrig.deformers import LBSDeformer, Muscle, MuscleDeformer
 from torchrig.deformers.muscles import axial_profile, wendland_c2
 from torchrig.demo_meshes import segment_weights, tube
 from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 
 Z = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
 
@@ -27,9 +28,14 @@ def _arm(muscles=(BICEPS,), dtype=torch.float64):
     idx, val = segment_weights(v, starts, starts + np.array([1.0, 0, 0]), sigma=0.04)
     sk = Skeleton(["shoulder", "elbow"], [-1, 0], torch.tensor([[0.0, 0, 0], [1, 0, 0]]), R.quat_identity(2))
     sk = sk.to(dtype)
-    args = (sk, torch.from_numpy(v).to(dtype), torch.from_numpy(f))
-    kw = dict(weight_indices=torch.from_numpy(idx), weight_values=torch.from_numpy(val).to(dtype))
-    return MuscleDeformer(*args, **kw, muscles=muscles), LBSDeformer(*args, **kw)
+    mesh = SkinnedMesh(
+        skeleton=sk,
+        bind_vertices=torch.from_numpy(v),
+        faces=torch.from_numpy(f),
+        weight_indices=torch.from_numpy(idx),
+        weight_values=torch.from_numpy(val),
+    )
+    return MuscleDeformer(mesh, muscles=muscles), LBSDeformer(mesh)
 
 
 def _flex(sk: Skeleton, degrees) -> torch.Tensor:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from torchrig.deformers import Corrective, LBSDeformer, PSDDeformer
 from torchrig.deformers.psd import pose_distance_sq
 from torchrig.demo_meshes import segment_weights, tube
 from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 
 Z = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
 Y = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
@@ -33,12 +35,15 @@ def _arm():
     t = torch.tensor([[0.0, 0, 0], [1, 0, 0], [1, 0, 0]], dtype=torch.float64)
     t[2] = R.quat_rotate(R.quat_conjugate(rest[1]), t[2])
     sk = Skeleton(["shoulder", "elbow", "wrist"], [-1, 0, 1], t, rest)
-    v = torch.from_numpy(v)
     # bind = rest: skin the straight tube into the rest pose's frame by construction
-    lbs = LBSDeformer(
-        sk, v, torch.from_numpy(f), weight_indices=torch.from_numpy(idx), weight_values=torch.from_numpy(val)
+    mesh = SkinnedMesh(
+        skeleton=sk,
+        bind_vertices=torch.from_numpy(v),
+        faces=torch.from_numpy(f),
+        weight_indices=torch.from_numpy(idx),
+        weight_values=torch.from_numpy(val),
     )
-    return sk, v, torch.from_numpy(f), torch.from_numpy(idx), torch.from_numpy(val), lbs
+    return mesh, LBSDeformer(mesh)
 
 
 def _correctives(sk: Skeleton, V: int):
@@ -61,9 +66,9 @@ def _correctives(sk: Skeleton, V: int):
 
 
 def _psd(**kw):
-    sk, v, f, idx, val, lbs = _arm()
-    cor = _correctives(sk, len(v))
-    return PSDDeformer(sk, v, f, weight_indices=idx, weight_values=val, correctives=cor, **kw), cor, lbs
+    mesh, lbs = _arm()
+    cor = _correctives(mesh.skeleton, mesh.num_vertices)
+    return PSDDeformer(mesh, correctives=cor, **kw), cor, lbs
 
 
 def _key_pose(sk: Skeleton, c: Corrective) -> torch.Tensor:
@@ -83,10 +88,7 @@ def test_each_key_pose_reproduces_exactly_its_own_corrective():
         # v = LBS(v_bind + delta_k), the delta taken from its joint's local bind frame into bind space
         frame = sk.index(c.frame or c.drivers[0])
         bind_rot = R.matrix_to_trs(torch.linalg.inv(d.inverse_bind[frame]))[1]
-        shaped = LBSDeformer(
-            sk, d.bind_vertices + R.quat_rotate(bind_rot, c.delta), d.faces,
-            weight_indices=d.weight_indices, weight_values=d.weight_values,
-        )  # fmt: skip
+        shaped = LBSDeformer(replace(d.mesh, bind_vertices=d.bind_vertices + R.quat_rotate(bind_rot, c.delta)))
         torch.testing.assert_close(d.deform(pose), shaped.deform(pose), atol=1e-10, rtol=0)
         assert float((d.deform(pose) - lbs.deform(pose)).abs().max()) > 0.01
 
@@ -145,21 +147,18 @@ def test_pose_distance_is_the_sum_of_squared_angles():
 
 
 def test_bad_correctives_are_refused():
-    sk, v, f, idx, val, _ = _arm()
-    key = sk.rest_rotations[1:2]
-    delta = torch.zeros(len(v), 3, dtype=torch.float64)
+    mesh, _ = _arm()
+    V = mesh.num_vertices
+    key = mesh.skeleton.rest_rotations[1:2]
+    delta = torch.zeros(V, 3, dtype=torch.float64)
     with pytest.raises(ValueError, match="coincide"):
-        PSDDeformer(sk, v, f, weight_indices=idx, weight_values=val, correctives=[Corrective(["elbow"], key, delta)])
+        PSDDeformer(mesh, correctives=[Corrective(["elbow"], key, delta)])
     good = R.quat_multiply(key, _q(Z, 40.0)[None])
-    with pytest.raises(ValueError, match=rf"delta must have shape \({len(v)}, 3\)"):
-        PSDDeformer(
-            sk, v, f, weight_indices=idx, weight_values=val, correctives=[Corrective(["elbow"], good, delta[:5])]
-        )
+    with pytest.raises(ValueError, match=rf"delta must have shape \({V}, 3\)"):
+        PSDDeformer(mesh, correctives=[Corrective(["elbow"], good, delta[:5])])
     with pytest.raises(ValueError, match=r"key must have shape \(1, 4\)"):
-        PSDDeformer(
-            sk, v, f, weight_indices=idx, weight_values=val, correctives=[Corrective(["elbow"], good[0], delta)]
-        )
+        PSDDeformer(mesh, correctives=[Corrective(["elbow"], good[0], delta)])
     with pytest.raises(KeyError, match="no joint named 'knee'"):
-        PSDDeformer(sk, v, f, weight_indices=idx, weight_values=val, correctives=[Corrective(["knee"], good, delta)])
+        PSDDeformer(mesh, correctives=[Corrective(["knee"], good, delta)])
     with pytest.raises(ValueError, match="required"):
-        PSDDeformer(sk, v, f, correctives=[])
+        PSDDeformer(mesh.with_weights(None, None), correctives=[])

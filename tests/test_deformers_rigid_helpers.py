@@ -14,6 +14,7 @@ from torchrig.deformers import HelperBone, LBSDeformer, RigidHelperDeformer
 from torchrig.deformers.rigid_helpers import blend_helper_weights, fold_helper_weights
 from torchrig.demo_meshes import closed_mesh_volume, segment_weights, tube
 from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 
 X = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
 
@@ -33,13 +34,17 @@ def _arm(rest_rotations: torch.Tensor | None = None):
     return sk, torch.from_numpy(v), torch.from_numpy(f), torch.from_numpy(idx), torch.from_numpy(val)
 
 
+def _mesh(sk, v, f, idx=None, val=None, **kw) -> SkinnedMesh:
+    return SkinnedMesh(skeleton=sk, bind_vertices=v, faces=f, weight_indices=idx, weight_values=val, **kw)
+
+
 def _rig(kind: str = "twist", joint: str = "wrist", fraction: float = 0.5, slide: float = 0.0, rest=None):
     sk, v, f, idx, val = _arm(rest)
     c = sk.index(joint)
     p = int(sk.parents[c])
     si, sv = blend_helper_weights(idx, val, 4, [(p, c, 3)])
     helper = HelperBone("helper", kind, joint, fraction=fraction, slide=slide)
-    return RigidHelperDeformer(sk, v, f, helpers=[helper], skin_indices=si, skin_values=sv), (sk, v, f, idx, val)
+    return RigidHelperDeformer(_mesh(sk, v, f), helpers=[helper], skin_indices=si, skin_values=sv), (sk, v, f, idx, val)
 
 
 def _twist_pose(sk: Skeleton, joint: int, angle: float) -> torch.Tensor:
@@ -100,7 +105,7 @@ def test_rest_pose_gives_the_rest_mesh(kind, joint, dtype):
     bind = R.trs_to_matrix(torch.tensor([0.3, -0.2, 0.1]).double(), R.axis_angle_to_quat(X, torch.tensor(0.5).double()))
     ibm = torch.linalg.inv(bind @ sk.rest_globals())
     si, sv = d64.skin_indices, d64.skin_values
-    d2 = RigidHelperDeformer(sk, v, f, inverse_bind=ibm, helpers=d64.helpers, skin_indices=si, skin_values=sv)
+    d2 = RigidHelperDeformer(_mesh(sk, v, f, inverse_bind=ibm), helpers=d64.helpers, skin_indices=si, skin_values=sv)
     torch.testing.assert_close(d2.rest_vertices(), R.transform_points(torch.linalg.inv(bind), v), atol=1e-12, rtol=0)
 
 
@@ -122,7 +127,7 @@ def test_public_skeleton_excludes_the_helpers():
 
 def test_twist_helper_reduces_candy_wrapper_volume_loss():
     d, (sk, v, f, idx, val) = _rig("twist", "wrist", 0.5)
-    plain = LBSDeformer(sk, v, f, weight_indices=d.weight_indices, weight_values=d.weight_values)
+    plain = LBSDeformer(d.mesh)  # the folded weights over the real joints
     pose = _twist_pose(sk, sk.index("wrist"), math.radians(120))
     vol0 = float(closed_mesh_volume(v, f))
     loss_lbs = 1 - float(closed_mesh_volume(plain.deform(pose)[0], f)) / vol0
@@ -183,21 +188,16 @@ def test_fold_and_blend_helper_weights():
 
 def test_bad_helpers_are_refused():
     sk, v, f, idx, val = _arm()
+    weighted = _mesh(sk, v, f, idx, val)
     with pytest.raises(ValueError, match="root"):
-        RigidHelperDeformer(
-            sk, v, f, weight_indices=idx, weight_values=val, helpers=[HelperBone("h", "half", "shoulder")]
-        )
+        RigidHelperDeformer(weighted, helpers=[HelperBone("h", "half", "shoulder")])
     with pytest.raises(ValueError, match="kind must be one of"):
-        RigidHelperDeformer(
-            sk, v, f, weight_indices=idx, weight_values=val, helpers=[HelperBone("h", "bulge", "elbow")]
-        )
+        RigidHelperDeformer(weighted, helpers=[HelperBone("h", "bulge", "elbow")])
     with pytest.raises(ValueError, match="unique"):
-        RigidHelperDeformer(
-            sk, v, f, weight_indices=idx, weight_values=val, helpers=[HelperBone("elbow", "half", "elbow")]
-        )
+        RigidHelperDeformer(weighted, helpers=[HelperBone("elbow", "half", "elbow")])
     with pytest.raises(KeyError, match="no joint named 'knee'"):
-        RigidHelperDeformer(sk, v, f, weight_indices=idx, weight_values=val, helpers=[HelperBone("h", "half", "knee")])
+        RigidHelperDeformer(weighted, helpers=[HelperBone("h", "half", "knee")])
     with pytest.raises(ValueError, match=r"\[0, 3\)"):  # skin weights address J + H = 3 bones here
-        RigidHelperDeformer(sk, v, f, skin_indices=idx + 1, skin_values=val)
+        RigidHelperDeformer(_mesh(sk, v, f), skin_indices=idx + 1, skin_values=val)
     with pytest.raises(ValueError, match="required"):
-        RigidHelperDeformer(sk, v, f)
+        RigidHelperDeformer(_mesh(sk, v, f))

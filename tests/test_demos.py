@@ -64,10 +64,7 @@ def _flexed(d: Deformer, name: str) -> torch.Tensor:
 
 
 def _plain_lbs(d: Deformer) -> LBSDeformer:
-    return LBSDeformer(
-        d.skeleton, d.bind_vertices, d.faces, inverse_bind=d.inverse_bind, mesh_transform=d.mesh_transform,
-        weight_indices=d.weight_indices, weight_values=d.weight_values,
-    )  # fmt: skip
+    return LBSDeformer(d.mesh)  # the same skinned mesh, plain LBS
 
 
 @pytest.fixture(scope="module")

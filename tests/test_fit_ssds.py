@@ -27,6 +27,7 @@ from torchrig.fit.quadratic import (
 )
 from torchrig.rotations import axis_angle_to_quat, quat_angle, quat_identity, transform_points
 from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 from torchrig.skinning import lbs, sparse_to_dense, top_k_weights
 from torchrig.weights import laplacian_smoothness, mesh_edges
 
@@ -97,14 +98,14 @@ def _poses(sk, Q, max_angle=1.0, seed=0):
 
 def _lbs_case(Q=30):
     sk, v, f, idx, val, w = _tube()
-    src = LBSDeformer(sk, v, f, weight_indices=idx, weight_values=val)
+    src = LBSDeformer(SkinnedMesh(skeleton=sk, bind_vertices=v, faces=f, weight_indices=idx, weight_values=val))
     P = _poses(sk, Q)
     return src, P, src.deform(P), w
 
 
 def _bulge_case(Q=40, **kw):
     sk, v, f, idx, val, _ = _tube(rings=30, around=12)
-    src = _BulgeTube(sk, v, f, weight_indices=idx, weight_values=val, **kw)
+    src = _BulgeTube(SkinnedMesh(skeleton=sk, bind_vertices=v, faces=f, weight_indices=idx, weight_values=val), **kw)
     P = _poses(sk, Q, max_angle=1.2, seed=1)
     return src, P, src.deform(P)
 

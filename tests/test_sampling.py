@@ -20,6 +20,7 @@ from torchrig.rotations import (
 )
 from torchrig.sampling.selection import _farthest_points, _max_coverage
 from torchrig.skeleton import JointLimits, Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 from torchrig.skinning import sparse_to_dense, top_k_weights
 
 F64 = torch.float64
@@ -69,9 +70,15 @@ def tube(
     faces = [
         [i * seg + a, (i + 1) * seg + a, i * seg + (a + 1) % seg] for i in range(xs.shape[0] - 1) for a in range(seg)
     ]
-    d = LBSDeformer(
-        sk, verts, torch.tensor(faces), mesh_transform=mesh_transform, weight_indices=idx, weight_values=val
+    mesh = SkinnedMesh(
+        skeleton=sk,
+        bind_vertices=verts,
+        faces=torch.tensor(faces),
+        mesh_transform=mesh_transform,
+        weight_indices=idx,
+        weight_values=val,
     )
+    d = LBSDeformer(mesh)
     return d, sparse_to_dense(idx, val, J)
 
 
@@ -347,7 +354,8 @@ def test_random_sampling_and_baked_sources():
     assert r.kind == "random" and r.poses.shape == (20, 3, 4) and r.dependency is None and r.groups == []
     torch.testing.assert_close(r.vertices, d.deform(r.poses))
     assert torch.equal(r.poses, sampling.random_sampling(d, 20, seed=5).poses)
-    baked = BakedDeformer(d.skeleton, d.rest_vertices(), d.faces, r.poses, r.vertices, name="stored")
+    stored = SkinnedMesh(skeleton=d.skeleton, bind_vertices=d.rest_vertices(), faces=d.faces)
+    baked = BakedDeformer(stored, poses=r.poses, vertices=r.vertices, name="stored")
     for fn in (sampling.select_poses, sampling.random_sampling):
         with pytest.raises(NotEvaluableError, match="baked.*20 stored poses.*deformer.poses"):
             fn(baked, 10, seed=0)

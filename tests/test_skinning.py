@@ -12,6 +12,7 @@ from torchrig import rotations as R
 from torchrig.deformers import DQSDeformer, LBSDeformer
 from torchrig.demo_meshes import closed_mesh_volume, segment_weights, tube
 from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 from torchrig.skinning import (
     check_sparse_weights,
     dqs,
@@ -58,7 +59,7 @@ def test_rest_pose_reproduces_the_rest_mesh(dtype):
         assert out.shape == (1, len(v), 3) and out.dtype == dtype
         torch.testing.assert_close(out[0], v, atol=tol, rtol=0)
     for cls in (LBSDeformer, DQSDeformer):
-        d = cls(sk, v, f, weight_indices=idx, weight_values=val)
+        d = cls(SkinnedMesh(skeleton=sk, bind_vertices=v, faces=f, weight_indices=idx, weight_values=val))
         torch.testing.assert_close(d.rest_vertices(), v, atol=tol, rtol=0)
         torch.testing.assert_close(d.deform(sk.rest_pose(3)), v.expand(3, -1, -1), atol=tol, rtol=0)
 
@@ -71,7 +72,8 @@ def test_rest_mesh_with_a_bind_pose_different_from_rest():
         R.axis_angle_to_quat(torch.tensor([1.0, 0, 0]).double(), torch.tensor(0.4).double()),
     )
     ibm = torch.linalg.inv(bind @ sk.rest_globals())
-    out = LBSDeformer(sk, v, f, inverse_bind=ibm, weight_indices=idx, weight_values=val).rest_vertices()
+    mesh = SkinnedMesh(skeleton=sk, bind_vertices=v, faces=f, inverse_bind=ibm, weight_indices=idx, weight_values=val)
+    out = LBSDeformer(mesh).rest_vertices()
     torch.testing.assert_close(out, R.transform_points(torch.linalg.inv(bind), v))
 
 
@@ -98,8 +100,9 @@ def test_lbs_and_dqs_against_a_dense_reference():
 def test_dqs_equals_lbs_where_a_vertex_has_one_influence():
     sk, v, f, idx, val = _two_bone_cylinder()
     pose = torch.cat([_bend(sk, 1.2), R.random_quat(4, 2, generator=torch.Generator().manual_seed(1)).double()])
-    lb = LBSDeformer(sk, v, f, weight_indices=idx, weight_values=val).deform(pose)
-    dq = DQSDeformer(sk, v, f, weight_indices=idx, weight_values=val).deform(pose)
+    mesh = SkinnedMesh(skeleton=sk, bind_vertices=v, faces=f, weight_indices=idx, weight_values=val)
+    lb = LBSDeformer(mesh).deform(pose)
+    dq = DQSDeformer(mesh).deform(pose)
     single = (val > 0).sum(1) == 1
     assert 0 < int(single.sum()) < len(v)
     torch.testing.assert_close(dq[:, single], lb[:, single], atol=1e-10, rtol=0)
@@ -110,8 +113,9 @@ def test_dqs_keeps_volume_at_a_90_degree_bend_where_lbs_collapses():
     sk, v, f, idx, val = _two_bone_cylinder()
     pose = _bend(sk, math.pi / 2)
     vol0 = float(closed_mesh_volume(v, f))
-    lb = LBSDeformer(sk, v, f, weight_indices=idx, weight_values=val).deform(pose)[0]
-    dq = DQSDeformer(sk, v, f, weight_indices=idx, weight_values=val).deform(pose)[0]
+    mesh = SkinnedMesh(skeleton=sk, bind_vertices=v, faces=f, weight_indices=idx, weight_values=val)
+    lb = LBSDeformer(mesh).deform(pose)[0]
+    dq = DQSDeformer(mesh).deform(pose)[0]
     loss_lbs = 1 - float(closed_mesh_volume(lb, f)) / vol0
     loss_dqs = 1 - float(closed_mesh_volume(dq, f)) / vol0
     assert loss_lbs > 0.01  # LBS loses volume at the bend ...
@@ -139,7 +143,7 @@ def test_gradients_flow_to_transforms_weights_and_vertices():
     sk, cv, f, ci, cw = _two_bone_cylinder()
     pose = _bend(sk, 0.7).requires_grad_(True)
     for cls in (LBSDeformer, DQSDeformer):
-        out = cls(sk, cv, f, weight_indices=ci, weight_values=cw).deform(pose)
+        out = cls(SkinnedMesh(skeleton=sk, bind_vertices=cv, faces=f, weight_indices=ci, weight_values=cw)).deform(pose)
         (grad,) = torch.autograd.grad(out[..., 1].sum(), pose)
         assert torch.isfinite(grad).all() and float(grad[0, 1].abs().sum()) > 0
 
@@ -148,7 +152,7 @@ def test_float32_matches_float64():
     sk, v, f, idx, val = _two_bone_cylinder(torch.float64)
     pose = R.random_quat(3, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     for cls in (LBSDeformer, DQSDeformer):
-        d = cls(sk, v, f, weight_indices=idx, weight_values=val)
+        d = cls(SkinnedMesh(skeleton=sk, bind_vertices=v, faces=f, weight_indices=idx, weight_values=val))
         ref = d.deform(pose)
         out = d.float().deform(pose.float())
         assert out.dtype == torch.float32

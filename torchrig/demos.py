@@ -34,6 +34,7 @@ from torchrig.deformers.skinned import LBSDeformer
 from torchrig.demo_meshes import merge, segment_weights, tube, y_tube
 from torchrig.rotations import axis_angle_to_quat
 from torchrig.skeleton import JointLimits, Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 
 __all__ = ["DEMOS", "make_demo"]
 
@@ -57,8 +58,15 @@ def _line(a, b, n: int) -> np.ndarray:
     return np.linspace(np.asarray(a, float), np.asarray(b, float), n)
 
 
-def _tensors(v: np.ndarray, f: np.ndarray, idx: np.ndarray, val: np.ndarray):
-    return torch.from_numpy(v), torch.from_numpy(f), torch.from_numpy(idx), torch.from_numpy(val)
+def _mesh(sk: Skeleton, v: np.ndarray, f: np.ndarray, idx: np.ndarray, val: np.ndarray) -> SkinnedMesh:
+    """The demo's skinned mesh: vertices ``(V, 3)``, faces ``(F, 3)``, weights ``(V, K)``; bind = rest."""
+    return SkinnedMesh(
+        skeleton=sk,
+        bind_vertices=torch.from_numpy(v),
+        faces=torch.from_numpy(f),
+        weight_indices=torch.from_numpy(idx),
+        weight_values=torch.from_numpy(val),
+    )
 
 
 def _finish(deformer: Deformer, name: str, dtype: torch.dtype) -> Deformer:
@@ -88,8 +96,7 @@ def branched(dtype: torch.dtype = torch.float32) -> Deformer:
     }
     sk = _skeleton(names, [-1, 0, 1, 2, 1, 4], pos, limits)
     idx, val = segment_weights(v, pos, seg_end, sigma=0.03)
-    v, f, idx, val = _tensors(v, f, idx, val)
-    return _finish(LBSDeformer(sk, v, f, weight_indices=idx, weight_values=val), "branched", dtype)
+    return _finish(LBSDeformer(_mesh(sk, v, f, idx, val)), "branched", dtype)
 
 
 # --------------------------------------------------------------------------------------------- cylinder
@@ -105,10 +112,10 @@ def cylinder(dtype: torch.dtype = torch.float32) -> Deformer:
         "root": (45, -30, 30), "elbow": (120, -15, 15), "wrist": (60, -60, 60),
     })  # fmt: skip
     idx, val = segment_weights(v, pos, np.array([[1.5, 0, 0], [2.5, 0, 0], [3.0, 0, 0]]), sigma=0.04)
-    v, f, idx, val = _tensors(v, f, idx, val)
-    si, sv = blend_helper_weights(idx, val, 4, [(0, 1, 3)])  # the helper is bone J + 0 = 3
+    si, sv = blend_helper_weights(torch.from_numpy(idx), torch.from_numpy(val), 4, [(0, 1, 3)])  # helper: bone 3
     helper = HelperBone("elbow_helper", "half", "elbow", fraction=0.5, slide=-0.1)
-    d = RigidHelperDeformer(sk, v, f, helpers=[helper], skin_indices=si, skin_values=sv)
+    mesh = SkinnedMesh(skeleton=sk, bind_vertices=torch.from_numpy(v), faces=torch.from_numpy(f))
+    d = RigidHelperDeformer(mesh, helpers=[helper], skin_indices=si, skin_values=sv)
     return _finish(d, "cylinder", dtype)
 
 
@@ -164,8 +171,7 @@ def psd_arm(dtype: torch.dtype = torch.float32) -> Deformer:
         ),
         Corrective(["wrist"], key(xa, 90.0), shape(twist), name="wrist_twist"),
     ]  # fmt: skip
-    v, f, idx, val = _tensors(v, f, idx, val)
-    d = PSDDeformer(sk, v, f, weight_indices=idx, weight_values=val, correctives=correctives)
+    d = PSDDeformer(_mesh(sk, v, f, idx, val), correctives=correctives)
     return _finish(d, "psd_arm", dtype)
 
 
@@ -241,8 +247,7 @@ def muscle_leg(dtype: torch.dtype = torch.float32) -> Deformer:
         )
         for n, a, o, b, i, r, fo in spec
     ]  # fmt: skip
-    v, f, idx, val = _tensors(v, f, idx, val)
-    d = MuscleDeformer(sk, v, f, weight_indices=idx, weight_values=val, muscles=muscles)
+    d = MuscleDeformer(_mesh(sk, v, f, idx, val), muscles=muscles)
     return _finish(d, "muscle_leg", dtype)
 
 
@@ -261,8 +266,7 @@ def big_arm(dtype: torch.dtype = torch.float32) -> Deformer:
     biceps = Muscle(
         "shoulder", [0.06, 0.06, 0.0], "elbow", [0.05, 0.035, 0.0], radius=0.04, falloff=0.15, gain=4.0, name="biceps"
     )
-    v, f, idx, val = _tensors(v, f, idx, val)
-    d = MuscleDeformer(sk, v, f, weight_indices=idx, weight_values=val, muscles=[biceps])
+    d = MuscleDeformer(_mesh(sk, v, f, idx, val), muscles=[biceps])
     return _finish(d, "big_arm", dtype)
 
 

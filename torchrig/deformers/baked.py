@@ -11,7 +11,7 @@ from torch import Tensor
 
 from torchrig.deformers.base import Deformer, NotEvaluableError
 from torchrig.rotations import quat_normalize
-from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh, SkinnedMeshError
 from torchrig.skinning import top_k_weights
 
 __all__ = ["BakedDeformer", "sparse_from_dense"]
@@ -32,49 +32,40 @@ def sparse_from_dense(dense: Tensor, max_influences: int = 8) -> tuple[Tensor, T
 class BakedDeformer(Deformer):
     """Replays stored deformations: ``deform(rotations)`` looks each pose up among ``poses``.
 
-    The bind pose is the rest pose (``inverse_bind`` = inverse of the rest globals), so the
-    rest mesh is ``rest_vertices``.
+    The bind pose is the rest pose: the mesh's skinning at the rest pose must be the identity (the
+    default ``inverse_bind``, the inverse of the rest globals, and mesh transform do that), so the rest
+    mesh is ``mesh.bind_vertices``.
 
     Args:
-        skeleton: the joint hierarchy (J joints).
-        rest_vertices: ``(V, 3)`` rest mesh.
-        faces: ``(F, 3)`` triangles.
+        mesh: the skinned mesh: skeleton (J joints), ``(V, 3)`` rest mesh, ``(F, 3)`` triangles and
+            optional ``(V, K)`` source skin weights to start from.
         poses: ``(Q, J, 4)`` stored local rotations (normalised here).
         vertices: ``(Q, V, 3)`` the source rig's vertices for each stored pose.
-        weight_indices, weight_values: optional ``(V, K)`` source skin weights to start from.
-        name: what this rig is.
         tolerance: a rotation matches a stored one when, for every joint,
             ``min(|q - p|, |q + p|) <= tolerance`` (unit quaternions; ``q`` and ``-q`` are equal).
+        name: what this rig is.
     """
 
     evaluable = False
 
     def __init__(
-        self,
-        skeleton: Skeleton,
-        rest_vertices: Tensor,
-        faces: Tensor,
-        poses: Tensor,
-        vertices: Tensor,
-        weight_indices: Tensor | None = None,
-        weight_values: Tensor | None = None,
-        name: str = "",
-        tolerance: float = 1e-5,
+        self, mesh: SkinnedMesh, *, poses: Tensor, vertices: Tensor, tolerance: float = 1e-5, name: str = ""
     ) -> None:
-        super().__init__(
-            skeleton, rest_vertices, faces, weight_indices=weight_indices, weight_values=weight_values, name=name
-        )
-        dtype = skeleton.dtype
+        super().__init__(mesh, name=name)
+        rest = self.skin_transforms(mesh.skeleton.rest_pose(1))[0]  # (J, 4, 4), identity when bind = rest
+        eye = torch.eye(4, dtype=rest.dtype).expand_as(rest)
+        globals_ = torch.cat([mesh.skeleton.rest_globals(), mesh.mesh_transform[None]])
+        scale = max(1.0, float(globals_[:, :3, 3].abs().max()))  # rounding grows with the distances
+        if not torch.allclose(rest, eye, rtol=0.0, atol=1e-4 * scale):
+            raise SkinnedMeshError(
+                "BakedDeformer: the mesh's bind pose must be its rest pose (skinning at rest must be the "
+                f"identity, it differs by {float((rest - eye).abs().max()):.3g}); leave inverse_bind and "
+                "mesh_transform at their defaults and store the rest mesh as bind_vertices"
+            )
+        dtype = mesh.dtype
         poses = torch.as_tensor(poses, dtype=dtype)
         vertices = torch.as_tensor(vertices, dtype=dtype)
-        J, V = skeleton.num_joints, self.num_vertices
-        if poses.dim() != 3 or tuple(poses.shape[1:]) != (J, 4):
-            raise ValueError(f"poses: expected shape (Q, {J}, 4), got {tuple(poses.shape)}")
-        Q = poses.shape[0]
-        if tuple(vertices.shape) != (Q, V, 3):
-            raise ValueError(f"vertices: expected shape ({Q}, {V}, 3), got {tuple(vertices.shape)}")
-        if not (torch.isfinite(poses).all() and torch.isfinite(vertices).all()):
-            raise ValueError("poses / vertices: contain non-finite values")
+        mesh.check_samples(poses, vertices, "BakedDeformer: ")
         self.tolerance = float(tolerance)
         self.register_buffer("poses", quat_normalize(poses))
         self.register_buffer("vertices", vertices)

@@ -19,8 +19,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer
-from torchrig.skeleton import Skeleton
-from torchrig.skinning import lbs
+from torchrig.skinned_mesh import SkinnedMesh
 
 __all__ = ["DeltaMushDeformer", "mesh_edges", "umbrella_smooth", "vertex_frames"]
 
@@ -88,30 +87,23 @@ class DeltaMushDeformer(Deformer):
     """Delta Mush on top of LBS (Mancewicz et al. 2014).
 
     Args:
-        skeleton, bind_vertices, faces, inverse_bind, mesh_transform, name: as :class:`Deformer`.
-        weight_indices, weight_values: ``(V, K)`` skin weights (required).
+        mesh: the skinned mesh (skin weights required).
         iterations: umbrella smoothing steps (default 10).
         step: smoothing step size in ``(0, 1]`` (default 0.5).
+        name: as :class:`Deformer`.
     """
+
+    requires_weights = True
 
     def __init__(
         self,
-        skeleton: Skeleton,
-        bind_vertices: Tensor,
-        faces: Tensor,
-        inverse_bind: Tensor | None = None,
-        mesh_transform: Tensor | None = None,
-        weight_indices: Tensor | None = None,
-        weight_values: Tensor | None = None,
-        name: str = "",
+        mesh: SkinnedMesh,
+        *,
         iterations: int = 10,
         step: float = 0.5,
+        name: str = "",
     ) -> None:
-        super().__init__(
-            skeleton, bind_vertices, faces, inverse_bind, mesh_transform, weight_indices, weight_values, name
-        )
-        if self.weight_indices is None:
-            raise ValueError("DeltaMushDeformer: skin weights are required")
+        super().__init__(mesh, name=name)
         if int(iterations) != iterations or iterations < 0:
             raise ValueError(f"DeltaMushDeformer: iterations must be an integer >= 0, got {iterations}")
         if not 0.0 < step <= 1.0:
@@ -121,7 +113,7 @@ class DeltaMushDeformer(Deformer):
         self.register_buffer("edge_src", src)
         self.register_buffer("edge_dst", dst)
         # rest mesh R, its smoothing S0 and frames; the tangent neighbour is the most tangential edge
-        rest = self._lbs(self.skeleton.rest_pose(1))[0]
+        rest = self.blend(self.skin_transforms(self.skeleton.rest_pose(1)))[0]
         smooth = umbrella_smooth(rest, src, dst, self.iterations, self.step)
         n = vertex_normals(smooth, self.faces)
         e = smooth[dst] - smooth[src]
@@ -136,15 +128,11 @@ class DeltaMushDeformer(Deformer):
         frames = vertex_frames(smooth, self.faces, neighbour)  # (V, 3, 3)
         self.register_buffer("deltas", (frames.transpose(-1, -2) @ (rest - smooth)[..., None])[..., 0])
 
-    def _lbs(self, rotations: Tensor) -> Tensor:
-        m = self.skin_transforms(rotations)
-        return lbs(self.bind_vertices, m, self.weight_indices, self.weight_values)
-
     def smooth(self, vertices: Tensor) -> Tensor:
         """The rig's smoothing of meshes ``(..., V, 3)``: ``iterations`` umbrella steps of size ``step``."""
         return umbrella_smooth(vertices, self.edge_src, self.edge_dst, self.iterations, self.step)
 
     def _deform(self, rotations: Tensor) -> Tensor:
-        smooth = self.smooth(self._lbs(rotations))
+        smooth = self.smooth(self.blend(self.skin_transforms(rotations)))
         frames = vertex_frames(smooth, self.faces, self.neighbour)  # (Q, V, 3, 3)
         return smooth + (frames @ self.deltas[..., None])[..., 0]

@@ -28,8 +28,8 @@ from torch import Tensor
 
 from torchrig.deformers.base import Deformer
 from torchrig.rotations import transform_points
-from torchrig.skeleton import Skeleton
-from torchrig.skinning import lbs, skinning_transforms
+from torchrig.skinned_mesh import SkinnedMesh
+from torchrig.skinning import skinning_transforms
 
 __all__ = ["Muscle", "MuscleDeformer", "wendland_c2", "axial_profile"]
 
@@ -75,31 +75,24 @@ class MuscleDeformer(Deformer):
     triples, so many small muscles cost few operations and one big mesh stays within memory.
 
     Args:
-        skeleton, bind_vertices, faces, inverse_bind, mesh_transform, name: as :class:`Deformer`.
-        weight_indices, weight_values: ``(V, K)`` skin weights (required).
+        mesh: the skinned mesh (skin weights required).
         muscles: the :class:`Muscle` s (``M``).
+        name: as :class:`Deformer`.
     """
+
+    requires_weights = True
 
     _BUDGET = 4_000_000
 
     def __init__(
         self,
-        skeleton: Skeleton,
-        bind_vertices: Tensor,
-        faces: Tensor,
-        inverse_bind: Tensor | None = None,
-        mesh_transform: Tensor | None = None,
-        weight_indices: Tensor | None = None,
-        weight_values: Tensor | None = None,
-        name: str = "",
+        mesh: SkinnedMesh,
+        *,
         muscles: Sequence[Muscle] = (),
+        name: str = "",
     ) -> None:
-        super().__init__(
-            skeleton, bind_vertices, faces, inverse_bind, mesh_transform, weight_indices, weight_values, name
-        )
-        if self.weight_indices is None:
-            raise ValueError("MuscleDeformer: skin weights are required")
-        dtype = skeleton.dtype
+        super().__init__(mesh, name=name)
+        skeleton, dtype = mesh.skeleton, mesh.dtype
         joints, points, radii, falloffs, gains = [], [], [], [], []
         for k, m in enumerate(muscles):
             label = f"muscle {k} ({m.name!r})"
@@ -147,12 +140,7 @@ class MuscleDeformer(Deformer):
 
     def _deform(self, rotations: Tensor) -> Tensor:
         g = self.skeleton.forward_kinematics(rotations)
-        p = lbs(
-            self.bind_vertices,
-            skinning_transforms(g, self.inverse_bind, self.mesh_inverse),
-            self.weight_indices,
-            self.weight_values,
-        )  # (Q, V, 3)
+        p = self.blend(skinning_transforms(g, self.inverse_bind, self.mesh_inverse))  # (Q, V, 3)
         if not self.muscles:
             return p
         o, ins = self._endpoints(g)

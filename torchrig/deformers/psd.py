@@ -29,8 +29,7 @@ from torch import Tensor
 
 from torchrig.deformers.base import Deformer
 from torchrig.rotations import matrix_to_trs, quat_conjugate, quat_multiply, quat_rotate, quat_to_rotvec
-from torchrig.skeleton import Skeleton
-from torchrig.skinning import lbs
+from torchrig.skinned_mesh import SkinnedMesh
 
 __all__ = ["Corrective", "PSDDeformer", "pose_distance_sq"]
 
@@ -84,32 +83,26 @@ class PSDDeformer(Deformer):
     """LBS plus pose-space corrective blendshapes with RBF interpolation (Lewis et al. 2000).
 
     Args:
-        skeleton, bind_vertices, faces, inverse_bind, mesh_transform, name: as :class:`Deformer`.
-        weight_indices, weight_values: ``(V, K)`` skin weights (required).
+        mesh: the skinned mesh (skin weights required).
         correctives: the :class:`Corrective` s (``N``; correctives with the same drivers form one
             RBF group, whose key poses must differ from each other and from the rest pose).
         sigma: Gaussian width in radians; default, per group, the smallest distance between two of
             its keys (the rest pose included).
+        name: as :class:`Deformer`.
     """
+
+    requires_weights = True
 
     def __init__(
         self,
-        skeleton: Skeleton,
-        bind_vertices: Tensor,
-        faces: Tensor,
-        inverse_bind: Tensor | None = None,
-        mesh_transform: Tensor | None = None,
-        weight_indices: Tensor | None = None,
-        weight_values: Tensor | None = None,
-        name: str = "",
+        mesh: SkinnedMesh,
+        *,
         correctives: Sequence[Corrective] = (),
         sigma: float | None = None,
+        name: str = "",
     ) -> None:
-        super().__init__(
-            skeleton, bind_vertices, faces, inverse_bind, mesh_transform, weight_indices, weight_values, name
-        )
-        if self.weight_indices is None:
-            raise ValueError("PSDDeformer: skin weights are required")
+        super().__init__(mesh, name=name)
+        skeleton = mesh.skeleton
         V, dtype = self.num_vertices, skeleton.dtype
         groups: dict[tuple[int, ...], _Group] = {}
         deltas = []
@@ -181,7 +174,6 @@ class PSDDeformer(Deformer):
     def _deform(self, rotations: Tensor) -> Tensor:
         m = self.skin_transforms(rotations)
         if not self.correctives:
-            return lbs(self.bind_vertices, m, self.weight_indices, self.weight_values)
+            return self.blend(m)
         r = self.corrective_weights(rotations)  # (Q, N)
-        shaped = self.bind_vertices + torch.einsum("qn,nvc->qvc", r, self.deltas)  # (Q, V, 3)
-        return lbs(shaped, m, self.weight_indices, self.weight_values)
+        return self.blend(m, self.bind_vertices + torch.einsum("qn,nvc->qvc", r, self.deltas))  # (Q, V, 3)

@@ -37,6 +37,7 @@ from torchrig.rotations import (
     trs_to_matrix,
 )
 from torchrig.skeleton import Skeleton, forward_kinematics
+from torchrig.skinned_mesh import SkinnedMesh
 from torchrig.skinning import check_sparse_weights, lbs, skinning_transforms, sparse_to_dense, top_k_weights
 
 __all__ = ["HelperBone", "RigidHelperDeformer", "fold_helper_weights", "blend_helper_weights"]
@@ -136,29 +137,26 @@ class RigidHelperDeformer(Deformer):
     """LBS on the skeleton plus procedural rigid helper bones (twist / half-rotation helpers).
 
     Args:
-        skeleton, bind_vertices, faces, inverse_bind, mesh_transform, name: as :class:`Deformer`.
-        weight_indices, weight_values: ``(V, K)`` weights over the ``J`` real joints. Default: the skin
-            weights with every helper's weight given back to its parent and driving joints (plain LBS
-            "with the same weights", see :func:`fold_helper_weights`).
+        mesh: the skinned mesh; its ``(V, K)`` weights are over the ``J`` real joints. Without weights:
+            the skin weights with every helper's weight given back to its parent and driving joints
+            (plain LBS "with the same weights", see :func:`fold_helper_weights`).
         helpers: the :class:`HelperBone` s, ``H`` of them (default none: plain LBS).
         skin_indices, skin_values: ``(V, K)`` skin weights over ``B = J + H`` bones (helper ``h`` is
-            bone ``J + h``); default ``weight_indices``/``weight_values`` (then the helpers move nothing).
+            bone ``J + h``); default the mesh's weights (then the helpers move nothing).
+        name: as :class:`Deformer`.
     """
 
     def __init__(
         self,
-        skeleton: Skeleton,
-        bind_vertices: Tensor,
-        faces: Tensor,
-        inverse_bind: Tensor | None = None,
-        mesh_transform: Tensor | None = None,
-        weight_indices: Tensor | None = None,
-        weight_values: Tensor | None = None,
-        name: str = "",
+        mesh: SkinnedMesh,
+        *,
         helpers: Sequence[HelperBone] = (),
         skin_indices: Tensor | None = None,
         skin_values: Tensor | None = None,
+        name: str = "",
     ) -> None:
+        super().__init__(mesh, name=name)
+        skeleton = mesh.skeleton
         J, dtype = skeleton.num_joints, skeleton.dtype
         helpers = list(helpers)
         names = [h.name for h in helpers]
@@ -176,19 +174,22 @@ class RigidHelperDeformer(Deformer):
         if (skin_indices is None) != (skin_values is None):
             raise ValueError("skin_indices and skin_values must be given together")
         if skin_indices is None:
-            if weight_indices is None:
-                raise ValueError("RigidHelperDeformer: skin weights are required (skin_* or weight_*)")
-            skin_indices, skin_values = weight_indices, weight_values
+            if not mesh.has_weights:
+                raise ValueError("RigidHelperDeformer: skin weights are required (skin_* or the mesh's weight_*)")
+            skin_indices, skin_values = mesh.weight_indices, mesh.weight_values
         skin_indices = torch.as_tensor(skin_indices, dtype=torch.long)
         skin_values = torch.as_tensor(skin_values, dtype=dtype)
-        check_sparse_weights(torch.as_tensor(bind_vertices), skin_indices, skin_values, J + len(helpers))
-        if weight_indices is None:
-            weight_indices, weight_values = fold_helper_weights(
-                skin_indices, skin_values, parents, joints, [h.fraction for h in helpers], J
+        check_sparse_weights(mesh.bind_vertices, skin_indices, skin_values, J + len(helpers))
+        if not mesh.has_weights:  # the plain-LBS equivalent over the J joints
+            folded = fold_helper_weights(
+                skin_indices,
+                skin_values,
+                helper_parents=parents,
+                helper_joints=joints,
+                fractions=[h.fraction for h in helpers],
+                num_joints=J,
             )
-        super().__init__(
-            skeleton, bind_vertices, faces, inverse_bind, mesh_transform, weight_indices, weight_values, name
-        )
+            self.mesh = mesh.with_weights(*folded)
         self.helpers = helpers
         self.register_buffer("skin_indices", skin_indices)
         self.register_buffer("skin_values", skin_values)

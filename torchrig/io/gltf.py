@@ -262,27 +262,21 @@ def make_deformer(rig: GltfSource, deformer: str = "lbs", **deformer_kwargs: Any
         the deformer, with ``animations`` set, ``name = "<file stem>_<kind>"`` and
         ``source_info = {"path": ..., "kind": ...}``.
     """
-    common = dict(
-        skeleton=rig.skeleton,
-        bind_vertices=rig.bind_vertices,
-        faces=rig.faces,
-        inverse_bind=rig.inverse_bind,
-        mesh_transform=rig.mesh_transform,
-        weight_indices=rig.weight_indices,
-        weight_values=rig.weight_values,
-        name=f"{rig.path.stem}_{deformer}",
-    )
+    from torchrig.skinned_mesh import SkinnedMesh
+
+    mesh = SkinnedMesh.from_attributes(rig)
+    name = f"{rig.path.stem}_{deformer}"
     if deformer in ("lbs", "dqs"):
         from torchrig.deformers.skinned import DQSDeformer, LBSDeformer
 
         if deformer_kwargs:
             raise ValueError(f"deformer {deformer!r} takes no options, got {sorted(deformer_kwargs)}")
         cls = LBSDeformer if deformer == "lbs" else DQSDeformer
-        result: Deformer = cls(**common)
+        result: Deformer = cls(mesh, name=name)
     elif deformer == "delta_mush":
         from torchrig.deformers.delta_mush import DeltaMushDeformer
 
-        result = DeltaMushDeformer(**common, **deformer_kwargs)
+        result = DeltaMushDeformer(mesh, name=name, **deformer_kwargs)
     else:
         raise ValueError(f"deformer: expected one of {DEFORMER_KINDS}, got {deformer!r}")
     result.animations = dict(rig.animations)

@@ -38,6 +38,7 @@ from torchrig.deformers.baked import BakedDeformer, sparse_from_dense
 from torchrig.deformers.base import Deformer
 from torchrig.errors import TorchrigError
 from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 from torchrig.skinning import sparse_to_dense
 
 __all__ = ["NpzError", "load_baked", "save_baked", "REQUIRED_KEYS", "OPTIONAL_KEYS"]
@@ -229,16 +230,15 @@ def load_baked(
         rest_scales=t(rest_s),
         root_transform=t(root),
     )
-    deformer = BakedDeformer(
-        skeleton,
-        t(rest_vertices),
-        torch.as_tensor(faces),
-        t(poses),
-        t(vertices),
+    mesh = SkinnedMesh(
+        skeleton=skeleton,
+        bind_vertices=t(rest_vertices),
+        faces=torch.as_tensor(faces),
         weight_indices=wi,
         weight_values=wv,
-        name=name or f"{path.stem}_baked",
-        tolerance=tolerance,
+    )
+    deformer = BakedDeformer(
+        mesh, poses=t(poses), vertices=t(vertices), tolerance=tolerance, name=name or f"{path.stem}_baked"
     )
     deformer.source_info = {"path": str(path), "kind": "baked"}
     return deformer
