@@ -30,13 +30,7 @@ def _cylinder(dtype=torch.float64, sections: int = 24, rings: int = 61):
     starts = np.array([[0.0, 0, 0], [1, 0, 0]])
     idx, val = segment_weights(v, starts, starts + np.array([1.0, 0, 0]), sigma=0.06)
     sk = Skeleton(["a", "b"], [-1, 0], torch.tensor([[0.0, 0, 0], [1, 0, 0]]), R.quat_identity(2)).to(dtype)
-    return SkinnedMesh(
-        skeleton=sk,
-        bind_vertices=torch.from_numpy(v),
-        faces=torch.from_numpy(f),
-        weight_indices=torch.from_numpy(idx),
-        weight_values=torch.from_numpy(val),
-    )
+    return SkinnedMesh(skeleton=sk, bind_vertices=v, faces=f, weight_indices=idx, weight_values=val)
 
 
 def _bend(sk: Skeleton, degrees: float) -> torch.Tensor:

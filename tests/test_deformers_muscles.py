@@ -28,13 +28,7 @@ def _arm(muscles=(BICEPS,), dtype=torch.float64):
     idx, val = segment_weights(v, starts, starts + np.array([1.0, 0, 0]), sigma=0.04)
     sk = Skeleton(["shoulder", "elbow"], [-1, 0], torch.tensor([[0.0, 0, 0], [1, 0, 0]]), R.quat_identity(2))
     sk = sk.to(dtype)
-    mesh = SkinnedMesh(
-        skeleton=sk,
-        bind_vertices=torch.from_numpy(v),
-        faces=torch.from_numpy(f),
-        weight_indices=torch.from_numpy(idx),
-        weight_values=torch.from_numpy(val),
-    )
+    mesh = SkinnedMesh(skeleton=sk, bind_vertices=v, faces=f, weight_indices=idx, weight_values=val)
     return MuscleDeformer(mesh, muscles=muscles), LBSDeformer(mesh)
 
 

@@ -36,13 +36,7 @@ def _arm():
     t[2] = R.quat_rotate(R.quat_conjugate(rest[1]), t[2])
     sk = Skeleton(["shoulder", "elbow", "wrist"], [-1, 0, 1], t, rest)
     # bind = rest: skin the straight tube into the rest pose's frame by construction
-    mesh = SkinnedMesh(
-        skeleton=sk,
-        bind_vertices=torch.from_numpy(v),
-        faces=torch.from_numpy(f),
-        weight_indices=torch.from_numpy(idx),
-        weight_values=torch.from_numpy(val),
-    )
+    mesh = SkinnedMesh(skeleton=sk, bind_vertices=v, faces=f, weight_indices=idx, weight_values=val)
     return mesh, LBSDeformer(mesh)
 
 

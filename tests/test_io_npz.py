@@ -177,7 +177,7 @@ BAD = [
             rest_translations=np.zeros((0, 3)),
             rest_rotations=np.zeros((0, 4)),
             poses=np.zeros((3, 0, 4)),
-        ),  # fmt: skip
+        ),
         r"joint_names: expected at least one joint",
     ),
 ]

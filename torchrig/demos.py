@@ -60,13 +60,7 @@ def _line(a, b, n: int) -> np.ndarray:
 
 def _mesh(sk: Skeleton, v: np.ndarray, f: np.ndarray, idx: np.ndarray, val: np.ndarray) -> SkinnedMesh:
     """The demo's skinned mesh: vertices ``(V, 3)``, faces ``(F, 3)``, weights ``(V, K)``; bind = rest."""
-    return SkinnedMesh(
-        skeleton=sk,
-        bind_vertices=torch.from_numpy(v),
-        faces=torch.from_numpy(f),
-        weight_indices=torch.from_numpy(idx),
-        weight_values=torch.from_numpy(val),
-    )
+    return SkinnedMesh(skeleton=sk, bind_vertices=v, faces=f, weight_indices=idx, weight_values=val)
 
 
 def _finish(deformer: Deformer, name: str, dtype: torch.dtype) -> Deformer:
@@ -108,13 +102,12 @@ def cylinder(dtype: torch.dtype = torch.float32) -> Deformer:
     """
     v, f = tube(_line([0, 0, 0], [3, 0, 0], 58), 0.25, sections=32, caps=3)
     pos = np.array([[0.0, 0, 0], [1.5, 0, 0], [2.5, 0, 0]])
-    sk = _skeleton(["root", "elbow", "wrist"], [-1, 0, 1], pos, {
-        "root": (45, -30, 30), "elbow": (120, -15, 15), "wrist": (60, -60, 60),
-    })  # fmt: skip
+    limits = {"root": (45, -30, 30), "elbow": (120, -15, 15), "wrist": (60, -60, 60)}
+    sk = _skeleton(["root", "elbow", "wrist"], [-1, 0, 1], pos, limits)
     idx, val = segment_weights(v, pos, np.array([[1.5, 0, 0], [2.5, 0, 0], [3.0, 0, 0]]), sigma=0.04)
     si, sv = blend_helper_weights(torch.from_numpy(idx), torch.from_numpy(val), 4, [(0, 1, 3)])  # helper: bone 3
     helper = HelperBone("elbow_helper", "half", "elbow", fraction=0.5, slide=-0.1)
-    mesh = SkinnedMesh(skeleton=sk, bind_vertices=torch.from_numpy(v), faces=torch.from_numpy(f))
+    mesh = SkinnedMesh(skeleton=sk, bind_vertices=v, faces=f)
     d = RigidHelperDeformer(mesh, helpers=[helper], skin_indices=si, skin_values=sv)
     return _finish(d, "cylinder", dtype)
 
@@ -136,9 +129,8 @@ def psd_arm(dtype: torch.dtype = torch.float32) -> Deformer:
     radius = 0.16 - 0.05 * x / 2.0 + 0.02 * _bump(x, 0.5, 0.2)
     v, f = tube(np.stack([x, 0 * x, 0 * x], 1), radius, sections=20, caps=2)
     pos = np.array([[0.0, 0, 0], [1.0, 0, 0], [1.8, 0, 0]])
-    sk = _skeleton(["shoulder", "elbow", "wrist"], [-1, 0, 1], pos, {
-        "shoulder": (100, -60, 60), "elbow": (150, -10, 10), "wrist": (70, -90, 90),
-    })  # fmt: skip
+    limits = {"shoulder": (100, -60, 60), "elbow": (150, -10, 10), "wrist": (70, -90, 90)}
+    sk = _skeleton(["shoulder", "elbow", "wrist"], [-1, 0, 1], pos, limits)
     idx, val = segment_weights(v, pos, np.array([[1.0, 0, 0], [1.8, 0, 0], [2.2, 0, 0]]), sigma=0.03)
     radial = v.copy()
     radial[:, 0] = 0.0
@@ -158,19 +150,14 @@ def psd_arm(dtype: torch.dtype = torch.float32) -> Deformer:
     def key(axis: torch.Tensor, degrees: float) -> torch.Tensor:
         return axis_angle_to_quat(axis, torch.tensor(math.radians(degrees), dtype=F64))[None]
 
+    deltoid = 0.04 * _bump(px, 0.15, 0.12)  # deltoid bunching near the shoulder
     correctives = [
         Corrective(["elbow"], key(z, 90.0), shape(0.04 * elbow * radial + 0.02 * biceps), name="elbow_flex_90"),
         Corrective(["elbow"], key(z, 140.0), shape(0.07 * elbow * radial + 0.04 * biceps), name="elbow_flex_140"),
-        Corrective(
-            ["shoulder"], key(z, 80.0),
-            shape((0.04 * _bump(px, 0.15, 0.12) * up)[:, None] * radial), name="shoulder_raise",
-        ),
-        Corrective(
-            ["shoulder"], key(y, -80.0),
-            shape((0.04 * _bump(px, 0.15, 0.12) * front)[:, None] * radial), name="shoulder_forward",
-        ),
+        Corrective(["shoulder"], key(z, 80.0), shape((deltoid * up)[:, None] * radial), name="shoulder_raise"),
+        Corrective(["shoulder"], key(y, -80.0), shape((deltoid * front)[:, None] * radial), name="shoulder_forward"),
         Corrective(["wrist"], key(xa, 90.0), shape(twist), name="wrist_twist"),
-    ]  # fmt: skip
+    ]
     d = PSDDeformer(_mesh(sk, v, f, idx, val), correctives=correctives)
     return _finish(d, "psd_arm", dtype)
 
@@ -192,9 +179,13 @@ def muscle_leg(dtype: torch.dtype = torch.float32) -> Deformer:
     parents = [-1, 0, 1, 2, 3, 4]
     seg_end = [[0, 0.92, 0], [0, 0.5, 0.01], [0, 0.08, 0], [0, 0.04, 0.08], [0, 0.025, 0.14], [0, 0.02, 0.15]]
     limits: Limits = {
-        "pelvis": (20, -20, 20), "hip": (90, -40, 40), "knee": (130, -10, 10),
-        "ankle": (40, -20, 20), "midfoot": (15, -10, 10), "ball": (30, -5, 5),
-    }  # fmt: skip
+        "pelvis": (20, -20, 20),
+        "hip": (90, -40, 40),
+        "knee": (130, -10, 10),
+        "ankle": (40, -20, 20),
+        "midfoot": (15, -10, 10),
+        "ball": (30, -5, 5),
+    }
     pos = [np.array(p, float) for p in pos]
     seg_end = [np.array(p, float) for p in seg_end]
     toe_bones: list[list[int]] = []
@@ -242,11 +233,17 @@ def muscle_leg(dtype: torch.dtype = torch.float32) -> Deformer:
     ]
     muscles = [
         Muscle(
-            a, list(np.asarray(o, float) - pos_a[sk.index(a)]), b, list(np.asarray(i, float) - pos_a[sk.index(b)]),
-            radius=r, falloff=fo, gain=2.5, name=n,
+            origin_joint=a,
+            origin=list(np.asarray(o, float) - pos_a[sk.index(a)]),
+            insertion_joint=b,
+            insertion=list(np.asarray(i, float) - pos_a[sk.index(b)]),
+            radius=r,
+            falloff=fo,
+            gain=2.5,
+            name=n,
         )
         for n, a, o, b, i, r, fo in spec
-    ]  # fmt: skip
+    ]
     d = MuscleDeformer(_mesh(sk, v, f, idx, val), muscles=muscles)
     return _finish(d, "muscle_leg", dtype)
 
@@ -258,13 +255,19 @@ def big_arm(dtype: torch.dtype = torch.float32) -> Deformer:
     radius = 0.055 + 0.03 * _bump(x, 0.3, 0.08) - 0.012 * _bump(x, 0.45, 0.04) - 0.018 * np.clip((x - 0.5) / 0.25, 0, 1)
     v, f = tube(np.stack([x, 0 * x, 0 * x], 1), radius, sections=64, caps=3)
     pos = np.array([[0.0, 0, 0], [0.15, 0, 0], [0.45, 0, 0], [0.72, 0, 0]])
-    sk = _skeleton(["clavicle", "shoulder", "elbow", "wrist"], [-1, 0, 1, 2], pos, {
-        "clavicle": (20, -10, 10), "shoulder": (100, -60, 60), "elbow": (145, -10, 10), "wrist": (70, -80, 80),
-    })  # fmt: skip
+    limits = {"clavicle": (20, -10, 10), "shoulder": (100, -60, 60), "elbow": (145, -10, 10), "wrist": (70, -80, 80)}
+    sk = _skeleton(["clavicle", "shoulder", "elbow", "wrist"], [-1, 0, 1, 2], pos, limits)
     ends = np.array([[0.15, 0, 0], [0.45, 0, 0], [0.72, 0, 0], [0.85, 0, 0]])
     idx, val = segment_weights(v, pos, ends, sigma=0.008)
     biceps = Muscle(
-        "shoulder", [0.06, 0.06, 0.0], "elbow", [0.05, 0.035, 0.0], radius=0.04, falloff=0.15, gain=4.0, name="biceps"
+        origin_joint="shoulder",
+        origin=[0.06, 0.06, 0.0],
+        insertion_joint="elbow",
+        insertion=[0.05, 0.035, 0.0],
+        radius=0.04,
+        falloff=0.15,
+        gain=4.0,
+        name="biceps",
     )
     d = MuscleDeformer(_mesh(sk, v, f, idx, val), muscles=[biceps])
     return _finish(d, "big_arm", dtype)

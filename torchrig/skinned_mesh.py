@@ -49,7 +49,8 @@ def _check_shape(name: str, value: Tensor, expected: tuple[int | str, ...]) -> N
 class SkinnedMesh:
     """A skeleton-driven mesh: skeleton, bind-pose mesh, bind matrices and (optional) skin weights.
 
-    Floating tensors take the skeleton's dtype, indices are long; validated on construction.
+    Fields may be tensors or array-likes (numpy arrays, nested lists); floating ones take the skeleton's
+    dtype, indices are long; validated on construction.
 
     Attributes:
         skeleton: the joint hierarchy (``J`` joints).
