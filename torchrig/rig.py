@@ -7,7 +7,7 @@ address that order. The rig is a plain dataclass of tensors; :meth:`ConvertedRig
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import torch
 from torch import Tensor
@@ -159,17 +159,7 @@ class ConvertedRig:
             "rest_scales": sk.rest_scales.clone(),
             "root_transform": sk.root_transform.clone(),
             "limits": {k: getattr(sk.limits, k).clone() for k in ("twist_axis", "swing", "twist_min", "twist_max")},
-            "bind_vertices": self.bind_vertices.clone(),
-            "faces": self.faces.clone(),
-            "inverse_bind": self.inverse_bind.clone(),
-            "mesh_transform": self.mesh_transform.clone(),
-            "weight_indices": self.weight_indices.clone(),
-            "weight_values": self.weight_values.clone(),
-            "helper_parents": self.helper_parents.clone(),
-            "helper_rest_translation": self.helper_rest_translation.clone(),
-            "helper_rest_rotation": self.helper_rest_rotation.clone(),
-            "helper_rest_scale": self.helper_rest_scale.clone(),
-            "helper_names": list(self.helper_names),
+            **{k: _copy(getattr(self, k)) for k in _STATE_FIELDS},
         }
 
     @classmethod
@@ -184,12 +174,7 @@ class ConvertedRig:
             limits=JointLimits(**d["limits"]),
             root_transform=d["root_transform"],
         )
-        keys = [
-            "bind_vertices", "faces", "inverse_bind", "mesh_transform", "weight_indices", "weight_values",
-            "helper_parents", "helper_rest_translation", "helper_rest_rotation", "helper_rest_scale",
-            "helper_names",
-        ]  # fmt: skip
-        return cls(skeleton=sk, **{k: d[k] for k in keys})
+        return cls(skeleton=sk, **{k: d[k] for k in _STATE_FIELDS})
 
     def to(self, *args, **kwargs) -> ConvertedRig:
         d = self.state_dict()
@@ -201,3 +186,11 @@ class ConvertedRig:
                 v = {kk: vv.to(*args, **kwargs) for kk, vv in v.items()}
             out[k] = v
         return ConvertedRig.from_state_dict(out)
+
+
+#: the fields :meth:`ConvertedRig.state_dict` stores under their own names (all but the skeleton)
+_STATE_FIELDS = tuple(f.name for f in fields(ConvertedRig) if f.name != "skeleton")
+
+
+def _copy(value: Tensor | list) -> Tensor | list:
+    return list(value) if isinstance(value, list) else value.clone()
