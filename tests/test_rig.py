@@ -7,40 +7,20 @@ import torch
 from torchrig import rotations as R
 from torchrig.demos import make_demo
 from torchrig.rig import ConvertedRig
+from torchrig.skinned_mesh import MESH_FIELDS
 
-KEYS = [
-    "joint_names",
-    "parents",
-    "rest_translations",
-    "rest_rotations",
-    "rest_scales",
-    "root_transform",
-    "limits",
-    "bind_vertices",
-    "faces",
-    "inverse_bind",
-    "mesh_transform",
-    "weight_indices",
-    "weight_values",
-    "helper_parents",
-    "helper_rest_translation",
-    "helper_rest_rotation",
-    "helper_rest_scale",
-    "helper_names",
-]
+#: the checkpoint's keys, in order: the skeleton's, then every other field of the rig under its own name
+KEYS = (
+    "joint_names parents rest_translations rest_rotations rest_scales root_transform limits "
+    "bind_vertices faces inverse_bind mesh_transform weight_indices weight_values "
+    "helper_parents helper_rest_translation helper_rest_rotation helper_rest_scale helper_names"
+).split()
 
 
 def _rig() -> ConvertedRig:
     d = make_demo("branched", torch.float64)
-    m = d.mesh
     return ConvertedRig(
-        skeleton=m.skeleton,
-        bind_vertices=m.bind_vertices,
-        faces=m.faces,
-        inverse_bind=m.inverse_bind,
-        mesh_transform=m.mesh_transform,
-        weight_indices=m.weight_indices,
-        weight_values=m.weight_values,
+        **{k: getattr(d.mesh, k) for k in MESH_FIELDS},
         helper_parents=torch.tensor([1, 3]),
         helper_rest_translation=torch.tensor([[0.1, 0.0, 0.0], [0.0, 0.2, 0.0]], dtype=torch.float64),
     )

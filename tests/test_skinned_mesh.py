@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import pickle
 from pathlib import Path
 
 import pytest
@@ -135,6 +136,8 @@ def test_deformers_take_the_mesh_whole_and_expose_its_fields():
     assert (d.num_vertices, d.num_joints) == (5, 3)
     with pytest.raises(AttributeError):
         d.bind_vertices = torch.zeros(5, 3)
+    again = pickle.loads(pickle.dumps(d))  # a frozen mesh still pickles (and deep-copies) with its deformer
+    assert torch.equal(again.deform(d.skeleton.rest_pose(2)), d.deform(d.skeleton.rest_pose(2)))
     d32 = d.to(torch.float32)  # nn.Module.to moves the mesh (skeleton included)
     assert d32.mesh.dtype == torch.float32 and d32.skeleton.dtype == torch.float32 and d32.faces.dtype == torch.long
     assert d32.deform(d32.skeleton.rest_pose(2)).dtype == torch.float32

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Generic, TypeVar
 
 import torch
 from torch import Tensor, nn
@@ -14,6 +15,8 @@ from torchrig.skinning import lbs, skinning_transforms
 
 __all__ = ["Deformer", "NotEvaluableError", "pose_chunks"]
 
+T = TypeVar("T")
+
 
 class NotEvaluableError(TorchrigError, RuntimeError):
     """Raised by a source rig that can only replay stored poses (baked samples)."""
@@ -23,6 +26,21 @@ def pose_chunks(num_poses: int, num_vertices: int, budget: int = 2_000_000) -> l
     """Slices of the pose axis so that each chunk touches about ``budget`` (pose, vertex) pairs."""
     step = max(1, budget // max(1, num_vertices))
     return [slice(i, min(i + step, num_poses)) for i in range(0, num_poses, step)]
+
+
+class _MeshField(Generic[T]):
+    """A read-only attribute of a deformer that is the field of the same name of its ``mesh``."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj: Deformer | None, objtype: type | None = None) -> T:
+        if obj is None:
+            return self  # type: ignore[return-value]
+        return getattr(obj.mesh, self.name)
+
+    def __set__(self, obj: Deformer, value: object) -> None:
+        raise AttributeError(f"{type(obj).__name__}.{self.name} is the mesh's: build another SkinnedMesh instead")
 
 
 class Deformer(nn.Module):
@@ -68,44 +86,14 @@ class Deformer(nn.Module):
         return self
 
     # --- the mesh's fields, read-only (``d.mesh`` is the value to pass on)
-    @property
-    def skeleton(self) -> Skeleton:
-        return self.mesh.skeleton
-
-    @property
-    def bind_vertices(self) -> Tensor:
-        """``(V, 3)``."""
-        return self.mesh.bind_vertices
-
-    @property
-    def faces(self) -> Tensor:
-        """``(F, 3)``."""
-        return self.mesh.faces
-
-    @property
-    def inverse_bind(self) -> Tensor:
-        """``(J, 4, 4)``."""
-        return self.mesh.inverse_bind
-
-    @property
-    def mesh_transform(self) -> Tensor:
-        """``(4, 4)``."""
-        return self.mesh.mesh_transform
-
-    @property
-    def mesh_inverse(self) -> Tensor:
-        """``(4, 4)``."""
-        return self.mesh.mesh_inverse
-
-    @property
-    def weight_indices(self) -> Tensor | None:
-        """``(V, K)`` or None."""
-        return self.mesh.weight_indices
-
-    @property
-    def weight_values(self) -> Tensor | None:
-        """``(V, K)`` or None."""
-        return self.mesh.weight_values
+    skeleton: _MeshField[Skeleton] = _MeshField()
+    bind_vertices: _MeshField[Tensor] = _MeshField()  # (V, 3)
+    faces: _MeshField[Tensor] = _MeshField()  # (F, 3)
+    inverse_bind: _MeshField[Tensor] = _MeshField()  # (J, 4, 4)
+    mesh_transform: _MeshField[Tensor] = _MeshField()  # (4, 4)
+    mesh_inverse: _MeshField[Tensor] = _MeshField()  # (4, 4)
+    weight_indices: _MeshField[Tensor | None] = _MeshField()  # (V, K) or None
+    weight_values: _MeshField[Tensor | None] = _MeshField()  # (V, K) or None
 
     @property
     def num_vertices(self) -> int:
