@@ -7,8 +7,10 @@ from torchrig.deformers.muscles import Muscle, MuscleDeformer
 from torchrig.deformers.psd import Corrective, PSDDeformer
 from torchrig.deformers.rigid_helpers import HelperBone, RigidHelperDeformer
 from torchrig.deformers.skinned import DQSDeformer, LBSDeformer
+from torchrig.skinned_mesh import SkinnedMesh
 
 __all__ = [
+    "SkinnedMesh",
     "Deformer",
     "NotEvaluableError",
     "LBSDeformer",
