@@ -109,7 +109,9 @@ def refine(
         rig: the fitted rig (weights over J + H bones).
         module: its controller (buffers; copied, not modified).
         poses: ``(Q, J, 4)`` training poses; targets: ``(Q, V, 3)`` source vertices.
-        cfg: :class:`torchrig.config.RefineConfig` (``iterations``, ``lr``).
+        cfg: :class:`torchrig.config.RefineConfig` (``method``, ``iterations``, ``lr``, ...): ``method="masked"``
+            is the algorithm above; ``"joint"`` is :func:`torchrig.fit.joint.joint_refine` (supports
+            re-selected, helper binds trained, L1 proximal controller).
         tb: optional SummaryWriter (``refine/train_rmse_pct``, ``refine/val_rmse_pct``: RMSE over the
             helper-influenced vertices, the only ones refine changes).
         validation_every: every n-th training pose is held out for selecting the best iterate.
@@ -120,6 +122,13 @@ def refine(
     if poses.shape[0] != targets.shape[0]:
         raise ValueError(f"refine: {poses.shape[0]} poses but {targets.shape[0]} target meshes")
     with cpu_threads(getattr(cfg, "num_threads", 1), rig.bind_vertices.device):
+        method = getattr(cfg, "method", "masked")
+        if method == "joint":  # supports re-selected, helper binds and a learned sparsity pattern
+            from torchrig.fit.joint import joint_refine
+
+            return joint_refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every)
+        if method != "masked":
+            raise ValueError(f'refine.method: expected "masked" or "joint", got {method!r}')
         return _refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every)
 
 
