@@ -91,3 +91,110 @@ def test_an_anchored_controller_stays_exact_at_rest_through_refine(fitted):
         err = (new_rig.deform(rest, *new_module(rest)) - src.deform(rest)).norm(dim=-1).max()
     assert float(err) < 1e-5 * src.bbox_diagonal()
     assert torch.equal(new_module.intercept, module.intercept)
+
+
+# ---------------------------------------------------------------- refine.method = "joint" (fit/joint.py, fit/prox.py)
+def test_soft_threshold_gives_exact_zeros():
+    from torchrig.fit.prox import soft_threshold
+
+    x = torch.tensor([2.0, 0.3, -0.05, -1.0], dtype=torch.float64)
+    assert torch.equal(soft_threshold(x, 0.5), torch.tensor([1.5, 0.0, 0.0, -0.5], dtype=torch.float64))
+
+
+def test_adam_proximal_step_solves_a_lasso_with_exact_zeros():
+    from torchrig.fit.prox import adam_prox_l1_
+
+    # min 0.5 |x - a|^2 + l1 |x|_1 has the solution soft_threshold(a, l1): small entries exactly 0
+    a = torch.tensor([2.0, 0.3, -0.05, -1.0], dtype=torch.float64)
+    x = torch.zeros(4, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.Adam([x], lr=1e-2)
+    for i in range(3000):
+        for g in opt.param_groups:
+            g["lr"] = 1e-2 * (1 - i / 3000) + 1e-4
+        opt.zero_grad()
+        (0.5 * ((x - a) ** 2).sum()).backward()
+        opt.step()
+        adam_prox_l1_(x, opt, 0.5)
+    assert x[1] == 0 and x[2] == 0
+    assert torch.allclose(x.detach()[[0, 3]], torch.tensor([1.5, -0.5], dtype=torch.float64), atol=1e-2)
+    with pytest.raises(ValueError, match="l1"):
+        adam_prox_l1_(x, opt, -1.0)
+
+
+def test_candidate_supports_keep_the_support_and_add_neighbour_bones():
+    from torchrig.fit.joint import candidate_supports
+
+    # a strip of triangles over vertices 0..5; bone 1 appears at vertex 2, bone 2 only at vertices 4 and 5
+    faces = torch.tensor([[0, 1, 2], [1, 2, 3], [2, 3, 4], [3, 4, 5]])
+    idx = torch.tensor([[0, 1], [0, 1], [0, 1], [1, 0], [2, 1], [2, 1]])
+    w = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.5, 0.5], [1.0, 0.0], [1.0, 0.0], [1.0, 0.0]])
+    cand, valid = candidate_supports(idx, w, faces, num_bones=3, extra=2, rings=1)
+    assert torch.equal(cand[:, :2], idx) and torch.equal(valid[:, :2], w > 0)
+    assert cand[0, 2] == 1 and bool(valid[0, 2])  # bone 1 is used by vertex 0's neighbour 2
+    assert not bool(valid[0, 3])  # bone 2 is further than one ring
+    cand, valid = candidate_supports(idx, w, faces, num_bones=3, extra=2, rings=3)
+    assert 2 in cand[0][valid[0]].tolist()
+    cand, valid = candidate_supports(idx, w, faces, num_bones=3, extra=0)
+    assert torch.equal(cand, idx)
+
+
+def _val_rmse(rig, module, poses, targets, every=10):
+    val = torch.arange(poses.shape[0]) % every == every - 1
+    with torch.no_grad():
+        p = poses[val]
+        return float(((rig.deform(p, *module(p)) - targets[val]) ** 2).sum(-1).mean()) ** 0.5
+
+
+def test_joint_refine_lowers_held_out_error_where_the_masked_refine_barely_moves(fitted):
+    src, rig, module, poses, targets = fitted
+    test = random_poses(src.skeleton, 100, seed=11)
+    with torch.no_grad():
+        test_y = src.deform(test)
+
+    def test_rmse(r, m):
+        with torch.no_grad():
+            return float(((r.deform(test, *m(test)) - test_y) ** 2).sum(-1).mean()) ** 0.5
+
+    cfg = RefineConfig(iterations=150, lr=1e-2, batch_poses=0)
+    start = test_rmse(rig, module)
+    masked = test_rmse(*refine(rig, module, poses, targets, replace(cfg, method="masked")))
+    j_rig, j_module = refine(rig, module, poses, targets, replace(cfg, method="joint", l1=1e-3, phases=2))
+    joint = test_rmse(j_rig, j_module)
+    assert joint < masked and joint < 0.97 * start
+    # the result is a valid K-sparse rig whose controller zeros are exact and whose mask matches them
+    assert torch.allclose(j_rig.weight_values.sum(1), torch.ones(rig.bind_vertices.shape[0]), atol=1e-5)
+    assert j_rig.weight_indices.shape == rig.weight_indices.shape
+    assert torch.equal(j_module.mask != 0, j_module.coef != 0)
+    with torch.no_grad():  # helper binds in the rig and the controller's decoding rest move together
+        assert torch.allclose(j_rig.helper_rest_translation, j_module.helper_rest_translation.to(rig.bind_vertices))
+
+
+def test_joint_refine_is_never_worse_on_the_held_back_poses(fitted):
+    _, rig, module, poses, targets = fitted
+    before = _val_rmse(rig, module, poses, targets)
+    for lr in (1e-2, 10.0):  # a wild learning rate is caught by the best-iterate selection
+        cfg = RefineConfig(method="joint", iterations=20, lr=lr, batch_poses=0, phases=1)
+        new_rig, new_module = refine(rig, module, poses, targets, cfg)
+        assert _val_rmse(new_rig, new_module, poses, targets) <= before * (1 + 1e-5)
+
+
+def test_joint_refine_keeps_an_anchored_controller_exact_at_rest(fitted):
+    src, _, _, poses, targets = fitted
+    fitter = SSDSFitter(SSDSConfig(max_helpers=1, max_rounds=6, max_rounds_per_helper=3)).fit(src, poses, targets)
+    r = fitter.rig_
+    module = LassoController(alpha=0.05, fit_intercept=False).fit(
+        poses, src.skeleton, fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_,
+        r.helper_rest_translation, r.helper_rest_rotation, r.helper_rest_scale,
+    ).to_module()  # fmt: skip
+    cfg = RefineConfig(method="joint", iterations=40, lr=1e-2, phases=1)
+    new_rig, new_module = refine(r, module, poses, targets, cfg)
+    rest = src.skeleton.rest_pose(1)
+    with torch.no_grad():
+        err = (new_rig.deform(rest, *new_module(rest)) - src.deform(rest)).norm(dim=-1).max()
+    assert float(err) < 1e-5 * src.bbox_diagonal()
+
+
+def test_refine_method_is_checked(fitted):
+    _, rig, module, poses, targets = fitted
+    with pytest.raises(ValueError, match="refine.method"):
+        refine(rig, module, poses, targets, RefineConfig(method="nope", iterations=1))

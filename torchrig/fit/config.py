@@ -38,6 +38,9 @@ class SSDSConfig:
         fraction of the worst vertex's error (default 0.2), so regions follow the error, not the
         mesh resolution.
     region_max_fraction: a region never exceeds this fraction of the mesh (default 0.25).
+    insertion_candidates: candidate regions tried per insertion, picked over the whole body (one per
+        joint region) and scored by a one-step helper fit (:func:`torchrig.fit.insertion.choose_insertion`);
+        1 = the worst vertex's region (default 1).
     helper_reach: vertices within ``helper_reach`` x the region's radius of its centroid may use the
         new helper (default 2.0).
     helper_init_weight: the new helper's initial weight on the region's vertices (default 0.5).
@@ -72,6 +75,7 @@ class SSDSConfig:
     region_vertices: int = 20
     region_error_ratio: float = 0.2
     region_max_fraction: float = 0.25
+    insertion_candidates: int = 1
     helper_reach: float = 2.0
     helper_init_weight: float = 0.5
     smoothness: float = 0.0
@@ -97,6 +101,7 @@ class SSDSConfig:
             ("region_vertices", self.region_vertices >= 1, ">= 1"),
             ("region_error_ratio", 0 <= self.region_error_ratio <= 1, "in [0, 1]"),
             ("region_max_fraction", 0 < self.region_max_fraction <= 1, "in (0, 1]"),
+            ("insertion_candidates", self.insertion_candidates >= 1, ">= 1"),
             ("helper_reach", self.helper_reach > 0, "> 0"),
             ("helper_init_weight", 0 < self.helper_init_weight < 1, "in (0, 1)"),
             ("smoothness", self.smoothness >= 0, ">= 0"),

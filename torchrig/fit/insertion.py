@@ -15,7 +15,7 @@ from torch import Tensor
 from torchrig.fit.umeyama import similarity_transform
 from torchrig.rotations import matrix_to_trs, quat_identity
 
-__all__ = ["grow_region", "region_parent", "helper_initialisation"]
+__all__ = ["grow_region", "region_parent", "helper_initialisation", "blend_gain", "choose_insertion"]
 
 
 def grow_region(
@@ -139,3 +139,104 @@ def helper_initialisation(
         ls = torch.ones_like(ls)
     lq = torch.where(torch.isfinite(lq).all(-1, keepdim=True), lq, quat_identity(Q, dtype=lq.dtype, device=lq.device))
     return c_p.to(dt), lt.to(dt), lq.to(dt), ls.clamp(min=1e-6).to(dt)
+
+
+def _dominant_joint(num_joints: int, num_vertices: int, dependency, weight_indices, weight_values, helper_parents):
+    """Per vertex, the joint it depends on most ``(V,)`` (helpers credited to their parents)."""
+    if dependency is not None:
+        return dependency.argmax(1)
+    idx = weight_indices
+    if helper_parents is not None and helper_parents.numel():
+        hp = helper_parents.to(idx.device)
+        idx = torch.where(idx >= num_joints, hp[(idx - num_joints).clamp(min=0, max=hp.numel() - 1)], idx)
+    dense = torch.zeros(num_vertices, num_joints, dtype=weight_values.dtype, device=weight_values.device)
+    return dense.scatter_add_(1, idx, weight_values).argmax(1)
+
+
+def blend_gain(current: Tensor, helper: Tensor, targets: Tensor) -> Tensor:
+    """Per vertex, the SSE a new bone can remove by a blend weight ``alpha in [0, 1]`` alone: ``(N,)``.
+
+    With ``p_qi`` the current prediction and ``h_qi`` the new bone's, vertex ``i`` becomes
+    ``(1 - a) p_qi + a h_qi``; ``sum_q |y - p - a (h - p)|^2`` is minimised in closed form at
+    ``a* = clamp(<y - p, h - p> / |h - p|^2, 0, 1)`` (sums over the poses), and the gain is
+    ``sum_q |y - p|^2`` minus that minimum. All three arguments are ``(Q, N, 3)``.
+    """
+    r, d = targets - current, helper - current
+    num, den = (r * d).sum((0, 2)), (d * d).sum((0, 2))
+    a = torch.where(den > 0, num / den.clamp(min=1e-300), torch.zeros_like(num)).clamp(0.0, 1.0)
+    return 2 * a * num - a * a * den
+
+
+def choose_insertion(
+    vertex_sse: Tensor,
+    edges: Tensor,
+    bind_vertices: Tensor,
+    targets: Tensor,
+    current: Tensor,
+    num_joints: int,
+    num_candidates: int,
+    min_size: int,
+    error_ratio: float,
+    max_size: int,
+    lock: Tensor | None = None,
+    dependency: Tensor | None = None,
+    weight_indices: Tensor | None = None,
+    weight_values: Tensor | None = None,
+    helper_parents: Tensor | None = None,
+    rigid: bool = False,
+) -> dict:
+    """Where the next helper goes, looking at the whole mesh: the best of several candidate regions.
+
+    Candidates are picked greedily over the whole body: the vertex with the largest error seeds a
+    region (:func:`grow_region`); then every vertex that depends mostly on the same joint as that
+    region (:func:`region_parent`), and the region itself, is excluded, and the next largest error
+    seeds the next candidate, so at most one candidate per joint region and candidates spread over
+    the body. Each candidate is scored by a one-step helper fit: the per-pose similarity of the
+    region (:func:`torchrig.fit.umeyama.similarity_transform`) as the new bone, and the SSE it
+    removes from the region's vertices with the best blend weight per vertex (:func:`blend_gain`).
+    The candidate with the largest gain wins (ties within 1e-9 relative go to the earlier one).
+
+    Args:
+        vertex_sse: ``(V,)`` current per-vertex squared error over the training poses.
+        edges: ``(E, 2)`` mesh edges.
+        bind_vertices: ``(V, 3)``; targets: ``(Q, V, 3)``; current: ``(Q, V, 3)`` current predictions.
+        num_candidates: candidate regions tried (1: the worst vertex's region, the paper's rule).
+        min_size, error_ratio, max_size: as :func:`grow_region`.
+        lock: ``(V,)`` vertices that cannot take a helper (never seeds).
+        dependency, weight_indices, weight_values, helper_parents: as :func:`region_parent`.
+
+    Returns:
+        ``{"seed": int, "region": (N,) long, "parent": int, "gain": float, "candidates": list of
+        (seed, parent, gain)}``.
+    """
+    V = bind_vertices.shape[0]
+    err = vertex_sse.to(torch.float64).clone()
+    if lock is not None:
+        err = err.masked_fill(lock, -1.0)
+    owner = None
+    if num_candidates > 1:
+        owner = _dominant_joint(num_joints, V, dependency, weight_indices, weight_values, helper_parents)
+    tried = []
+    best = None
+    for _ in range(max(1, int(num_candidates))):
+        if float(err.max()) <= 0 and tried:
+            break
+        seed = int(err.argmax())
+        region = grow_region(seed, edges, V, min_size, vertex_sse, error_ratio, max_size)
+        parent = region_parent(region, num_joints, dependency, weight_indices, weight_values, helper_parents)
+        if num_candidates > 1:
+            src = bind_vertices[region].to(torch.float64)
+            dst = targets[:, region].to(torch.float64)
+            scale, R, t = similarity_transform(src[None], dst, with_scale=not rigid)
+            h = (scale[:, None, None] * R) @ src.T + t[..., None]  # (Q, 3, N)
+            gain = float(blend_gain(current[:, region].to(torch.float64), h.transpose(1, 2), dst).sum())
+        else:
+            gain = 0.0
+        tried.append((seed, parent, gain))
+        if best is None or gain > best["gain"] * (1 + 1e-9):
+            best = {"seed": seed, "region": region, "parent": parent, "gain": gain}
+        err[region] = -1.0
+        if owner is not None:
+            err[owner == parent] = -1.0
+    best["candidates"] = tried
+    return best

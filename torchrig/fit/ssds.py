@@ -26,7 +26,7 @@ from torch import Tensor
 from torchrig.deformers.base import Deformer
 from torchrig.fit.config import SSDSConfig
 from torchrig.fit.data import FitData, initial_weights, prepare_data
-from torchrig.fit.insertion import grow_region, helper_initialisation, region_parent
+from torchrig.fit.insertion import choose_insertion, grow_region, helper_initialisation, region_parent
 from torchrig.fit.quadratic import (
     extend_quadratics,
     helper_quadratic,
@@ -47,6 +47,7 @@ from torchrig.fit.steps import (
 from torchrig.helper_bones import HelperBones
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import quat_standardize
+from torchrig.skinning import lbs
 from torchrig.weights import SparseWeights, laplacian_smoothness
 from torchrig.weights import support_logits as _support_logits
 
@@ -317,14 +318,17 @@ class SSDSFitter:
 
     def _insert_helper(self) -> dict:
         cfg, sw, hb = self.config, self._sw, self._helpers
-        err = self._vertex_sse.masked_fill(sw.lock, -1.0)
-        seed = int(err.argmax())
-        region = grow_region(
-            seed, self._d.edges, self._d.V, cfg.region_vertices, self._vertex_sse, cfg.region_error_ratio,
-            max(cfg.region_vertices, int(cfg.region_max_fraction * self._d.V)),
-        )  # fmt: skip
         idx, w = self._current_weights()
-        parent = region_parent(region, self._d.J, self._d.dependency, idx, w, hb.parents)
+        if cfg.insertion_candidates > 1:  # the best of several regions over the whole body (insertion.py)
+            seed, region, parent = self._choose_insertion(idx, w)
+        else:
+            err = self._vertex_sse.masked_fill(sw.lock, -1.0)
+            seed = int(err.argmax())
+            region = grow_region(
+                seed, self._d.edges, self._d.V, cfg.region_vertices, self._vertex_sse, cfg.region_error_ratio,
+                max(cfg.region_vertices, int(cfg.region_max_fraction * self._d.V)),
+            )  # fmt: skip
+            parent = region_parent(region, self._d.J, self._d.dependency, idx, w, hb.parents)
         targets = self._d.Y[region].reshape(region.numel(), self._d.Q, 3).transpose(0, 1)  # (Q, N, 3)
         rest_t, t, q, s = helper_initialisation(
             self._d.v[region], targets, parent, self._d.G, self._d.ibm, self._d.mesh, rigid=hb.rigid
@@ -340,6 +344,19 @@ class SSDSFitter:
         self._allowed[region[~sw.lock[region]], bone] = True
         sw.insert_candidate(region, bone, cfg.helper_init_weight)
         return {"seed_vertex": seed, "parent": parent, "region_size": int(region.numel())}
+
+    def _choose_insertion(self, idx: Tensor, w: Tensor) -> tuple[int, Tensor, int]:
+        cfg, d, hb = self.config, self._d, self._helpers
+        with torch.no_grad():
+            bones = torch.cat([d.M, hb.skin_transforms(d.G, d.ibm, d.mesh_inv)], dim=1)
+            current = lbs(d.v, bones, idx, w)  # (Q, V, 3)
+        pick = choose_insertion(
+            self._vertex_sse, d.edges, d.v, d.Y.reshape(d.V, d.Q, 3).transpose(0, 1), current, d.J,
+            cfg.insertion_candidates, cfg.region_vertices, cfg.region_error_ratio,
+            max(cfg.region_vertices, int(cfg.region_max_fraction * d.V)), self._sw.lock, d.dependency, idx, w,
+            hb.parents, hb.rigid,
+        )  # fmt: skip
+        return pick["seed"], pick["region"], pick["parent"]
 
     # ============================================================================== setup
     def _init_state(self) -> None:
