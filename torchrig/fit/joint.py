@@ -1,4 +1,4 @@
-"""Joint refine (``refine.method: joint``): weights, helper binds and a sparse controller trained through the controller.
+"""Joint refine (``refine.method: joint``): weights, helper binds and a sparse controller, through the controller.
 
 The runtime deforms ``rig.deform(q, *ctrl(q))``; this stage minimises that path's vertex error
 
@@ -142,7 +142,12 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
     J, K, H = full_rig.skeleton.num_joints, full_rig.max_influences, full_rig.num_helpers
     extra = int(getattr(cfg, "candidates_extra", 4))
     cand, valid = candidate_supports(
-        full_rig.weight_indices, full_rig.weight_values, full_rig.faces, J + H, extra, getattr(cfg, "candidate_rings", 2)
+        full_rig.weight_indices,
+        full_rig.weight_values,
+        full_rig.faces,
+        J + H,
+        extra,
+        getattr(cfg, "candidate_rings", 2),
     )
     rows = torch.nonzero(((cand >= J) & valid).any(1))[:, 0]
     if rows.numel() == 0 or H == 0 or cfg.iterations <= 0:
@@ -198,7 +203,12 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
             return float(mse(va_path, va_y, lg))
 
     def snapshot(lg):
-        return lg.detach().clone(), (coef * ~frozen).detach().clone(), intercept.detach().clone(), [x.detach().clone() for x in rest()]
+        return (
+            lg.detach().clone(),
+            (coef * ~frozen).detach().clone(),
+            intercept.detach().clone(),
+            [x.detach().clone() for x in rest()],
+        )
 
     with torch.no_grad():
         loss0 = max(float(mse(tr_path, tr_y, narrow)), 1e-30)
@@ -212,7 +222,9 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
     gen = torch.Generator().manual_seed(0)
     it = 0
     for phase in range(phases):
-        stages = [("wide", per_phase // 2), ("narrow", per_phase - per_phase // 2)] if extra > 0 else [("narrow", per_phase)]
+        stages = (
+            [("wide", per_phase // 2), ("narrow", per_phase - per_phase // 2)] if extra > 0 else [("narrow", per_phase)]
+        )
         for stage, steps in stages:
             if stage == "wide":  # offer the new candidates; the current weights stay as they are (up to ~1e-3)
                 lg = torch.where(valid & torch.isinf(narrow), torch.full_like(narrow, wide_init), narrow)
@@ -229,7 +241,9 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
             for s in range(1, steps + 1):
                 it += 1
                 for g in opt.param_groups:  # cosine schedule, restarted per stage
-                    g["lr"] = cfg.lr * (_MIN_LR_RATIO + (1 - _MIN_LR_RATIO) * 0.5 * (1 + math.cos(math.pi * (s - 1) / steps)))
+                    g["lr"] = cfg.lr * (
+                        _MIN_LR_RATIO + (1 - _MIN_LR_RATIO) * 0.5 * (1 + math.cos(math.pi * (s - 1) / steps))
+                    )
                 opt.zero_grad()
                 batch = torch.randperm(Qt, generator=gen)[:bs].to(tr_y.device) if 0 < bs < Qt else None
                 loss = mse(tr_path, tr_y, lg, batch) / loss0

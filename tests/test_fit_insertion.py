@@ -1,0 +1,71 @@
+"""Helper insertion: whole-body candidate regions scored by a one-step helper fit (fit/insertion.py)."""
+
+import torch
+
+from torchrig.fit.insertion import blend_gain, choose_insertion
+from torchrig.fit.ssds import SSDSConfig, SSDSFitter
+from torchrig.weights import mesh_edges
+
+
+def test_blend_gain_is_the_best_blend_weight_in_closed_form():
+    g = torch.Generator().manual_seed(0)
+    p, h, y = (torch.randn(7, 5, 3, generator=g, dtype=torch.float64) for _ in range(3))
+    y[:, 0] = h[:, 0]  # vertex 0: the new bone is exact (gain = all of its error, a = 1)
+    gain = blend_gain(p, h, y)
+    alphas = torch.linspace(0, 1, 2001, dtype=torch.float64)
+    sse0 = ((y - p) ** 2).sum((0, 2))
+    brute = torch.stack([sse0 - ((y - (1 - a) * p - a * h) ** 2).sum((0, 2)) for a in alphas]).amax(0)
+    assert torch.all(gain >= brute - 1e-9) and torch.allclose(gain, brute, atol=1e-4 * float(sse0.max()))
+    assert torch.isclose(gain[0], sse0[0])
+    assert torch.all(gain >= 0)
+
+
+def _strip(n):
+    """A strip of ``2n`` vertices (two rows), triangulated: ``(2n, 3)`` vertices and faces."""
+    x = torch.arange(n, dtype=torch.float64)
+    v = torch.cat(
+        [torch.stack([x, torch.zeros(n), torch.zeros(n)], 1), torch.stack([x, torch.ones(n), torch.zeros(n)], 1)]
+    )
+    f = [[i, i + 1, n + i] for i in range(n - 1)] + [[i + 1, n + i + 1, n + i] for i in range(n - 1)]
+    return v, torch.tensor(f)
+
+
+def test_choose_insertion_prefers_the_region_a_helper_can_fix_over_the_worst_vertex():
+    n, Q = 40, 30
+    v, faces = _strip(n)
+    edges = mesh_edges(faces, 2 * n)
+    left = v[:, 0] < n / 2  # depends on joint 0; the right half on joint 1
+    dependency = torch.stack([left, ~left], 1).double()
+    g = torch.Generator().manual_seed(1)
+    targets = v.expand(Q, -1, -1).clone()
+    a = left & (v[:, 0] < 5)  # joint 0's region: per-vertex noise, which no bone can follow
+    targets[:, a] += 1.0 * torch.randn(Q, int(a.sum()), 3, generator=g, dtype=torch.float64)
+    b = (~left) & (v[:, 0] > n - 8)  # joint 1's region: a per-pose rigid shift (one bone fixes it), smaller error
+    targets[:, b] += 0.6 * torch.randn(Q, 1, 3, generator=g, dtype=torch.float64)
+    current = v.expand(Q, -1, -1).clone()
+    sse = ((targets - current) ** 2).sum((0, 2))
+    assert int(sse.argmax()) in torch.nonzero(a)[:, 0].tolist()
+    args = (sse, edges, v, targets, current, 2)
+    kw = dict(min_size=6, error_ratio=0.2, max_size=20, dependency=dependency)
+    worst = choose_insertion(*args, num_candidates=1, **kw)
+    assert worst["parent"] == 0 and bool(a[worst["seed"]])
+    best = choose_insertion(*args, num_candidates=4, **kw)
+    assert best["parent"] == 1 and bool(b[best["region"]].float().mean() > 0.5)
+    parents = [c[1] for c in best["candidates"]]
+    assert len(parents) == len(set(parents)) == 2  # one candidate per joint region
+    fixed = best["region"][b[best["region"]]]  # the shifted vertices in the region: most of their error removed
+    assert best["gain"] > 0.9 * float(sse[fixed].sum())
+
+
+def test_ssds_with_candidate_regions_inserts_its_helpers(tmp_path):
+    from torchrig.demos import make_demo
+    from torchrig.sampling import random_poses
+
+    src = make_demo("branched", dtype=torch.float64)
+    poses = random_poses(src.skeleton, 60, seed=2)
+    with torch.no_grad():
+        y = src.deform(poses)
+    cfg = SSDSConfig(max_helpers=2, max_rounds=8, max_rounds_per_helper=2, insertion_candidates=4, dtype="float64")
+    fitter = SSDSFitter(cfg).fit(src, poses, y)
+    assert fitter.rig_.num_helpers == 2
+    assert len(set(fitter.rig_.helper_parents.tolist())) == 2  # two candidate regions of different joints won
