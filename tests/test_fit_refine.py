@@ -37,7 +37,7 @@ def test_refine_lowers_the_error_through_the_controller_and_keeps_sparsity(fitte
     logits0 = torch.where(rig.weight_values > 0, rig.weight_values.log(), float("-inf"))
     with torch.no_grad():
         before = float(_loss(_Skinner(rig, poses), module, logits0, targets))
-    new_rig, new_module = refine(rig, module, poses, targets, RefineConfig(iterations=60, lr=3e-3))
+    new_rig, new_module = refine(rig, module, poses, targets, RefineConfig(method="masked", iterations=60, lr=3e-3))
     logits1 = torch.where(new_rig.weight_values > 0, new_rig.weight_values.log(), float("-inf"))
     with torch.no_grad():
         after = float(_loss(_Skinner(new_rig, poses), new_module, logits1, targets))
@@ -158,7 +158,7 @@ def test_joint_refine_lowers_held_out_error_where_the_masked_refine_barely_moves
     cfg = RefineConfig(iterations=150, lr=1e-2, batch_poses=0)
     start = test_rmse(rig, module)
     masked = test_rmse(*refine(rig, module, poses, targets, replace(cfg, method="masked")))
-    j_rig, j_module = refine(rig, module, poses, targets, replace(cfg, method="joint", l1=1e-3, phases=2))
+    j_rig, j_module = refine(rig, module, poses, targets, replace(cfg, method="joint", learn_pattern=True, l1=1e-3))
     joint = test_rmse(j_rig, j_module)
     assert joint < masked and joint < 0.97 * start
     # the result is a valid K-sparse rig whose controller zeros are exact and whose mask matches them
@@ -198,3 +198,11 @@ def test_refine_method_is_checked(fitted):
     _, rig, module, poses, targets = fitted
     with pytest.raises(ValueError, match="refine.method"):
         refine(rig, module, poses, targets, RefineConfig(method="nope", iterations=1))
+
+
+def test_joint_refine_with_the_lasso_pattern_kept_trains_inside_it(fitted):
+    _, rig, module, poses, targets = fitted
+    cfg = RefineConfig(method="joint", learn_pattern=False, iterations=20, lr=1e-2, phases=1)
+    _, new_module = refine(rig, module, poses, targets, cfg)
+    assert torch.all(new_module.effective_coef()[module.mask == 0] == 0)
+    assert not torch.equal(new_module.effective_coef(), module.effective_coef())

@@ -147,15 +147,17 @@ class RefineConfig:
     num_threads: torch CPU threads while refining (default 1, faster on small shared machines; 0 = torch's).
     method: ``"masked"`` (weights on the fixed supports, coefficients inside the LASSO pattern) or
         ``"joint"`` (:mod:`torchrig.fit.joint`: supports re-selected between phases, helper binds
-        trained, every coefficient trained with an L1 proximal step) (default ``"masked"``).
+        trained, and with ``learn_pattern`` every coefficient trained with an L1 proximal step) (default
+        ``"joint"``: lower held-out RMSE than ``"masked"`` on muscle_leg, psd_arm and cylinder, docs/benchmarks.md).
     l1: joint: L1 weight of the controller coefficients, relative to the starting training loss (default 1e-3).
-    phases: joint: phases, each a wide stage (softmax over the candidates) then a top-K stage (default 3).
+    phases: joint: phases, each a wide stage (softmax over the candidates) then a top-K stage (default 1;
+        3 was worse on cylinder: each phase restarts the learning-rate schedule).
     candidates_extra: joint: candidate bones per vertex beyond its K, from its mesh neighbours' supports
         (default 4; 0 keeps the supports fixed).
     candidate_rings: joint: mesh rings searched for those candidates (default 2).
     train_bind: joint: train the helpers' bind (rest) transforms (default True).
-    learn_pattern: joint: learn the controller's sparsity pattern by the L1 proximal step (default True;
-        False keeps the LASSO pattern and trains the coefficients inside it, without L1).
+    learn_pattern: joint: learn the controller's sparsity pattern by the L1 proximal step (default False:
+        keep the LASSO pattern and train the coefficients inside it; learning it over-fitted muscle_leg).
     debias: joint: the last stage re-fits the learned coefficient pattern without L1 (default True).
     """
 
@@ -164,13 +166,13 @@ class RefineConfig:
     lr: float = 1e-2
     batch_poses: int = 64
     num_threads: int = 1
-    method: str = "masked"
+    method: str = "joint"
     l1: float = 1e-3
-    phases: int = 3
+    phases: int = 1
     candidates_extra: int = 4
     candidate_rings: int = 2
     train_bind: bool = True
-    learn_pattern: bool = True
+    learn_pattern: bool = False
     debias: bool = True
 
 

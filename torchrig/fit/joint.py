@@ -14,14 +14,16 @@ jointly, by autograd, over
 * each helper's bind (rest) transform ``R0_h = T(t0) R(q0) S(s0)`` (``train_bind``): the rig's inverse
   bind ``inv(R0_h) IBM_p`` and the controller's decoding rest ``L_qh = T(t0 + y_t) R(q0 r(y_r))
   S(s0 exp(y_s))`` move together, so an anchored controller stays exact at rest;
-* the controller ``y = (z C^T + b) * target_std`` as a linear layer over *all* ``T x P`` coefficients
-  (the LASSO pattern is only the start): after every Adam step the L1 term of (1) is applied as a
-  proximal soft threshold in Adam's metric (:mod:`torchrig.fit.prox`), so zeros are exact and the
-  sparsity pattern is learned. The last stage re-fits the learned pattern's coefficients without
-  the L1 term (``debias``, as the relaxed lasso), removing the shrinkage.
+* the controller ``y = (z C^T + b) * target_std`` as a linear layer. With ``learn_pattern`` all
+  ``T x P`` coefficients train (the LASSO pattern is only the start): after every Adam step the L1
+  term of (1) is applied as a proximal soft threshold in Adam's metric (:mod:`torchrig.fit.prox`), so
+  zeros are exact and the sparsity pattern is learned; the last stage then re-fits the learned
+  pattern's coefficients without the L1 term (``debias``, as the relaxed lasso). By default
+  (``learn_pattern=False``, which generalised better on muscle_leg, docs/benchmarks.md) the LASSO
+  pattern is kept and the coefficients inside it train without L1.
 
 ``L_0`` is the starting training loss, which makes ``l1`` relative. Adam with a cosine learning-rate
-schedule restarted each phase (down to ``0.05 lr``), minibatches of ``batch_poses`` poses. Every
+schedule restarted each stage (down to ``0.05 lr``), minibatches of ``batch_poses`` poses. Every
 ``validation_every``-th training pose is held back, and the iterate with the lowest held-back error
 among the ``K``-sparse ones (the starting point included) is returned, so the result is never worse
 than the input on those poses. Only the vertices that have (or may gain) a helper in their support
@@ -181,7 +183,7 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
     tgt = torch.arange(coef.shape[0]) % TARGETS_PER_HELPER >= 6
     rigid = bool((coef[tgt] == 0).all() and (intercept[tgt] == 0).all() and (module.helper_rest_scale == 1).all())
     frozen = tgt[:, None].expand_as(coef).clone() if rigid else torch.zeros_like(coef, dtype=torch.bool)
-    learn_pattern = bool(getattr(cfg, "learn_pattern", True))
+    learn_pattern = bool(getattr(cfg, "learn_pattern", False))
     if not learn_pattern:  # the LASSO pattern kept, as the masked refine
         frozen |= module.mask == 0
     train_bind = bool(getattr(cfg, "train_bind", True))
@@ -215,7 +217,7 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
     best_val = start_val = val_mse(narrow)
     best = snapshot(narrow)
     l1 = float(getattr(cfg, "l1", 1e-3))
-    phases = max(1, int(getattr(cfg, "phases", 3)))
+    phases = max(1, int(getattr(cfg, "phases", 1)))
     debias = bool(getattr(cfg, "debias", True))
     per_phase = max(1, cfg.iterations // phases)
     Qt, bs = tr_y.shape[0], getattr(cfg, "batch_poses", 0)
