@@ -158,7 +158,8 @@ def test_joint_refine_lowers_held_out_error_where_the_masked_refine_barely_moves
     cfg = RefineConfig(iterations=150, lr=1e-2, batch_poses=0)
     start = test_rmse(rig, module)
     masked = test_rmse(*refine(rig, module, poses, targets, replace(cfg, method="masked")))
-    j_rig, j_module = refine(rig, module, poses, targets, replace(cfg, method="joint", learn_pattern=True, l1=1e-3))
+    full = replace(cfg, method="joint", learn_pattern=True, l1=1e-3, phases=2, candidates_extra=4)  # every part on
+    j_rig, j_module = refine(rig, module, poses, targets, full)
     joint = test_rmse(j_rig, j_module)
     assert joint < masked and joint < 0.97 * start
     # the result is a valid K-sparse rig whose controller zeros are exact and whose mask matches them

@@ -153,7 +153,8 @@ class RefineConfig:
     phases: joint: phases, each a wide stage (softmax over the candidates) then a top-K stage (default 1;
         3 was worse on cylinder: each phase restarts the learning-rate schedule).
     candidates_extra: joint: candidate bones per vertex beyond its K, from its mesh neighbours' supports
-        (default 4; 0 keeps the supports fixed).
+        (default 0: the supports stay fixed; 4 gained 1-2 % held-out RMSE on cylinder and muscle_leg but
+        lost 11 % on the small RiggedSimple/DQS run, docs/benchmarks.md).
     candidate_rings: joint: mesh rings searched for those candidates (default 2).
     train_bind: joint: train the helpers' bind (rest) transforms (default True).
     learn_pattern: joint: learn the controller's sparsity pattern by the L1 proximal step (default False:
@@ -169,7 +170,7 @@ class RefineConfig:
     method: str = "joint"
     l1: float = 1e-3
     phases: int = 1
-    candidates_extra: int = 4
+    candidates_extra: int = 0
     candidate_rings: int = 2
     train_bind: bool = True
     learn_pattern: bool = False

@@ -142,7 +142,7 @@ class _Path:
 def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every):
     """See the module docstring; arguments and result as :func:`torchrig.fit.refine.refine`."""
     J, K, H = full_rig.skeleton.num_joints, full_rig.max_influences, full_rig.num_helpers
-    extra = int(getattr(cfg, "candidates_extra", 4))
+    extra = int(getattr(cfg, "candidates_extra", 0))
     cand, valid = candidate_supports(
         full_rig.weight_indices,
         full_rig.weight_values,
