@@ -148,7 +148,8 @@ class RefineConfig:
     method: ``"masked"`` (weights on the fixed supports, coefficients inside the LASSO pattern) or
         ``"joint"`` (:mod:`torchrig.fit.joint`: supports re-selected between phases, helper binds
         trained, and with ``learn_pattern`` every coefficient trained with an L1 proximal step) (default
-        ``"joint"``: lower held-out RMSE than ``"masked"`` on muscle_leg, psd_arm and cylinder, docs/benchmarks.md).
+        ``"joint"``: held-out RMSE 0.88-0.99x ``"masked"``'s on cylinder, psd_arm and muscle_leg,
+        1.004x on big_arm, docs/benchmarks.md).
     l1: joint: L1 weight of the controller coefficients, relative to the starting training loss (default 1e-3).
     phases: joint: phases, each a wide stage (softmax over the candidates) then a top-K stage (default 1;
         3 was worse on cylinder: each phase restarts the learning-rate schedule).
