@@ -154,7 +154,7 @@ class RefineConfig:
     phases: joint: phases, each a wide stage (softmax over the candidates) then a top-K stage (default 1;
         3 was worse on cylinder: each phase restarts the learning-rate schedule).
     candidates_extra: joint: candidate bones per vertex beyond its K, from its mesh neighbours' supports
-        (default 0: the supports stay fixed; 4 gained 1-2 % held-out RMSE on cylinder and muscle_leg but
+        (default 0: the supports stay fixed; 4 gained 0.7-2 % held-out RMSE on muscle_leg and cylinder but
         lost 11 % on the small RiggedSimple/DQS run, docs/benchmarks.md).
     candidate_rings: joint: mesh rings searched for those candidates (default 2).
     train_bind: joint: train the helpers' bind (rest) transforms (default True).
