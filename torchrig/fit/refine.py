@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import logging
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -43,6 +44,22 @@ class RefineConfig:
     lr: Adam learning rate (default 1e-2).
     batch_poses: training poses per step, a seeded random minibatch (default 64; 0 = all poses).
     num_threads: torch CPU threads while refining (default 1, faster on small shared machines; 0 = torch's).
+    method: ``"masked"`` (weights on the fixed supports, coefficients inside the LASSO pattern) or
+        ``"joint"`` (:mod:`torchrig.fit.joint`: supports re-selected between phases, helper binds
+        trained, and with ``learn_pattern`` every coefficient trained with an L1 proximal step) (default
+        ``"joint"``: held-out RMSE 0.88-0.99x ``"masked"``'s on cylinder, psd_arm and muscle_leg,
+        1.004x on big_arm, docs/benchmarks.md).
+    l1: joint: L1 weight of the controller coefficients, relative to the starting training loss (default 1e-3).
+    phases: joint: phases, each a wide stage (softmax over the candidates) then a top-K stage (default 1;
+        3 was worse on cylinder: each phase restarts the learning-rate schedule).
+    candidates_extra: joint: candidate bones per vertex beyond its K, from its mesh neighbours' supports
+        (default 0: the supports stay fixed; 4 gained 0.7-2 % held-out RMSE on muscle_leg and cylinder but
+        lost 11 % on the small RiggedSimple/DQS run, docs/benchmarks.md).
+    candidate_rings: joint: mesh rings searched for those candidates (default 2).
+    train_bind: joint: train the helpers' bind (rest) transforms (default True).
+    learn_pattern: joint: learn the controller's sparsity pattern by the L1 proximal step (default False:
+        keep the LASSO pattern and train the coefficients inside it; learning it over-fitted muscle_leg).
+    debias: joint: the last stage re-fits the learned coefficient pattern without L1 (default True).
     """
 
     enabled: bool = True
@@ -50,6 +67,14 @@ class RefineConfig:
     lr: float = 1e-2
     batch_poses: int = 64
     num_threads: int = 1
+    method: Literal["masked", "joint"] = "joint"
+    l1: float = 1e-3
+    phases: int = 1
+    candidates_extra: int = 0
+    candidate_rings: int = 2
+    train_bind: bool = True
+    learn_pattern: bool = False
+    debias: bool = True
 
     def validate(self, key: str = "RefineConfig") -> None:
         """Raise :class:`~torchrig.configtools.ConfigError` naming ``<key>.<field>``, expected and actual value."""
@@ -58,6 +83,11 @@ class RefineConfig:
             ("lr", is_number(self.lr, 0, lo_open=True), "a finite number > 0"),
             ("batch_poses", is_int(self.batch_poses, 0), "an integer >= 0 (0: all poses)"),
             ("num_threads", is_int(self.num_threads, 0, 4096), "an integer in [0, 4096] (0: torch's setting)"),
+            ("method", self.method in ("masked", "joint"), "'masked' or 'joint'"),
+            ("l1", is_number(self.l1, 0), "a finite number >= 0"),
+            ("phases", is_int(self.phases, 1, 100), "an integer in [1, 100]"),
+            ("candidates_extra", is_int(self.candidates_extra, 0, 64), "an integer in [0, 64]"),
+            ("candidate_rings", is_int(self.candidate_rings, 1, 16), "an integer in [1, 16]"),
         ])  # fmt: skip
 
 
@@ -137,7 +167,8 @@ def refine(
         rig: the fitted rig (weights over J + H bones).
         module: its controller (buffers; copied, not modified).
         poses: ``(Q, J, 4)`` training poses; targets: ``(Q, V, 3)`` source vertices.
-        cfg: a :class:`RefineConfig` (``iterations``, ``lr``, ``batch_poses``, ``num_threads``; validated here).
+        cfg: a :class:`RefineConfig` (validated here): ``method="masked"`` is the algorithm above; ``"joint"`` is
+            :func:`torchrig.fit.joint.joint_refine` (supports re-selected, helper binds, L1 proximal controller).
         tb: optional SummaryWriter (``refine/train_rmse_pct``, ``refine/val_rmse_pct``: RMSE over the
             helper-influenced vertices, the only ones refine changes).
         validation_every: every n-th training pose is held out for selecting the best iterate.
@@ -149,6 +180,10 @@ def refine(
         raise ValueError(f"refine: {poses.shape[0]} poses but {targets.shape[0]} target meshes")
     cfg.validate()
     with cpu_threads(cfg.num_threads, rig.bind_vertices.device):
+        if cfg.method == "joint":  # supports re-selected, helper binds and a learned sparsity pattern
+            from torchrig.fit.joint import joint_refine
+
+            return joint_refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every)
         return _refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every)
 
 

@@ -203,8 +203,8 @@ def apply_rom(cfg_sampling, source, work: Path, tb=None) -> dict:
 
     ``cfg_sampling`` is the config's ``sampling`` section (fields ``rom`` and ``limits``).
     """
-    mode = getattr(cfg_sampling, "rom", "skeleton")
-    rom = getattr(cfg_sampling, "limits", None) or RomConfig()
+    mode = cfg_sampling.rom
+    rom = cfg_sampling.limits
     clips = dict(getattr(source, "animations", {}) or {})
     limits = resolve_limits(mode, rom, source.skeleton, clips)
     source.skeleton.limits = limits.map(lambda t: t.to(source.skeleton.rest_rotations))
