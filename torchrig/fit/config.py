@@ -51,6 +51,7 @@ class SSDSConfig:
         tensors are small, and on a shared machine more threads often run several times slower;
         0 leaves torch's setting). Restored when the fit returns.
     seed: seeds torch at the start of :meth:`SSDSFitter.fit` (default 0).
+    weld: fit coincident vertices whose targets agree as one (default True; :mod:`torchrig.fit.weld`).
     """
 
     max_helpers: int = 4
@@ -80,6 +81,7 @@ class SSDSConfig:
     device: str = "cpu"
     num_threads: int = 1
     seed: int = 0
+    weld: bool = True
 
     def validate(self) -> None:
         """Raise ValueError naming the first invalid field."""

@@ -13,6 +13,7 @@ from torch import Tensor
 
 from torchrig.deformers.base import Deformer, NotEvaluableError
 from torchrig.fit.quadratic import bone_gram, homogeneous, target_matrix, vertex_bone_correlation
+from torchrig.fit.weld import WeldMap, weld
 from torchrig.skeleton import Skeleton
 from torchrig.skinning import sparse_to_dense
 from torchrig.weights import bone_segments, mesh_edges, proximity_weights
@@ -22,11 +23,13 @@ __all__ = ["FitData", "prepare_data", "initial_weights"]
 
 @dataclass
 class FitData:
-    """Inputs and per-fit precomputations (``Q`` poses, ``V`` vertices, ``J`` joints).
+    """Inputs and per-fit precomputations (``Q`` poses, ``V`` *welded* vertices, ``J`` joints).
 
     Attributes:
         skeleton, poses ``(Q, J, 4)``, v ``(V, 3)`` bind vertices, faces ``(F, 3)``, ibm ``(J, 4, 4)``,
         mesh ``(4, 4)`` (and mesh_inv): the rig's fixed parts, on the fit's device and dtype.
+        v and faces are the welded mesh the fit runs on (:mod:`torchrig.fit.weld`); weld maps it to
+        the source's vertex list, rig_v ``(V0, 3)`` and rig_faces ``(F0, 3)``, which the fitted rig keeps.
         The rest is None for a fitter restored from a checkpoint without data:
         Y ``(V, 3Q)`` float64 targets (:func:`~torchrig.fit.quadratic.target_matrix`), c ``(V,)``
         ``sum_q |y_qi|^2``, vh ``(V, 4)``, edges ``(E, 2)``, G ``(Q, J, 4, 4)`` joint globals,
@@ -60,6 +63,9 @@ class FitData:
     dependency: Tensor | None = None
     lock: Tensor | None = None
     source_weights: tuple[Tensor, Tensor] | None = None
+    weld: WeldMap | None = None
+    rig_v: Tensor | None = None
+    rig_faces: Tensor | None = None
 
 
 def prepare_data(
@@ -70,6 +76,7 @@ def prepare_data(
     lock: Tensor | None,
     device: torch.device,
     dtype: torch.dtype,
+    welding: bool = True,
 ) -> FitData:
     """Validate the fit's inputs and precompute what every round shares (see :class:`FitData`).
 
@@ -77,6 +84,9 @@ def prepare_data(
     ``source.skin_transforms`` and the error unit from ``source.bbox_diagonal()`` (a baked rig
     answers from its stored rest mesh; a rig that cannot deform at all falls back to the bind
     mesh's diagonal).
+
+    With ``welding`` (default), coincident vertices whose targets agree are fitted as one
+    (:func:`torchrig.fit.weld.weld`); ``dependency`` and ``lock`` are given per source vertex.
     """
     J, V = source.num_joints, source.num_vertices
     if poses.dim() != 3 or tuple(poses.shape[1:]) != (J, 4):
@@ -88,40 +98,55 @@ def prepare_data(
         raise ValueError("SSDSFitter.fit: poses and vertices must be finite")
     skeleton = source.skeleton.to(dtype=dtype, device=device)
     p = poses.to(device, dtype)
-    v = source.bind_vertices.to(device, dtype)
+    v_full = source.bind_vertices.to(device, dtype)
+    faces_full = source.faces.to(device)
     mesh = source.mesh_transform.to(device, dtype)
+    try:
+        diag = float(source.bbox_diagonal())
+    except (NotEvaluableError, NotImplementedError):  # a rig that cannot deform: the bind mesh
+        diag = float(torch.linalg.norm(v_full.max(0).values - v_full.min(0).values))
+    diag = max(diag, 1e-12)
+    if dependency is not None:
+        dependency = torch.as_tensor(dependency).to(device, dtype)
+        if tuple(dependency.shape) != (V, J):
+            raise ValueError(f"SSDSFitter.fit: dependency must be ({V}, {J}), got {tuple(dependency.shape)}")
+    if lock is not None:
+        lock = torch.as_tensor(lock, dtype=torch.bool, device=device)
+        if tuple(lock.shape) != (V,):
+            raise ValueError(f"SSDSFitter.fit: lock must be ({V},), got {tuple(lock.shape)}")
+    if welding:
+        wm = weld(source.bind_vertices, vertices, lock, diag, context=f"SSDSFitter.fit ({source.name or 'source'})")
+        wm = WeldMap(wm.unique.to(device), wm.inverse.to(device), wm.kept_apart)
+    else:
+        wm = WeldMap.identity_map(V, device)
+    U = wm.num_welded
+    v = wm.reduce(v_full)
     d = FitData(
-        Q=Q, V=V, J=J, device=device, dtype=dtype, skeleton=skeleton, poses=p, v=v,
-        faces=source.faces.to(device), ibm=source.inverse_bind.to(device, dtype), mesh=mesh,
-        mesh_inv=torch.linalg.inv(mesh),
+        Q=Q, V=U, J=J, device=device, dtype=dtype, skeleton=skeleton, poses=p, v=v,
+        faces=wm.remap_faces(faces_full), ibm=source.inverse_bind.to(device, dtype), mesh=mesh,
+        mesh_inv=torch.linalg.inv(mesh), weld=wm, rig_v=v_full, rig_faces=faces_full,
     )  # fmt: skip
-    d.Y = target_matrix(vertices.to(device=device, dtype=dtype))  # (V, 3Q) float64, the GEMM layout
+    # (V, 3Q) float64, the GEMM layout, of the representatives only
+    d.Y = target_matrix(wm.reduce(vertices.to(device=device), dim=1).to(dtype))
     d.c = (d.Y**2).sum(1)  # c_i = sum_q |y_qi|^2
     d.vh = homogeneous(v)
-    d.edges = mesh_edges(d.faces, V)
+    d.edges = mesh_edges(d.faces, U)
     d.G = skeleton.forward_kinematics(p)
     with torch.no_grad():  # M_qj from the source itself (its convention), then to the fit's device/dtype
         d.M = source.skin_transforms(poses.to(source.bind_vertices)).to(device, dtype)
     d.S_joints = bone_gram(d.M)
     d.T_joints = vertex_bone_correlation(d.Y, d.M)
-    try:
-        diag = float(source.bbox_diagonal())
-    except (NotEvaluableError, NotImplementedError):  # a rig that cannot deform: the bind mesh
-        diag = float(torch.linalg.norm(v.max(0).values - v.min(0).values))
-    d.diag = max(diag, 1e-12)
-    d.norm = Q * V * d.diag**2
+    d.diag = diag
+    d.norm = Q * U * d.diag**2
     if source.weight_indices is not None:
-        d.source_weights = (source.weight_indices.to(device), source.weight_values.to(device, dtype))
+        d.source_weights = (
+            wm.reduce(source.weight_indices.to(device)),
+            wm.reduce(source.weight_values.to(device, dtype)),
+        )
     if dependency is not None:
-        dependency = torch.as_tensor(dependency).to(device, dtype)
-        if tuple(dependency.shape) != (V, J):
-            raise ValueError(f"SSDSFitter.fit: dependency must be ({V}, {J}), got {tuple(dependency.shape)}")
-        d.dependency = dependency
+        d.dependency = wm.reduce(dependency)
     if lock is not None:
-        lock = torch.as_tensor(lock, dtype=torch.bool, device=device)
-        if tuple(lock.shape) != (V,):
-            raise ValueError(f"SSDSFitter.fit: lock must be ({V},), got {tuple(lock.shape)}")
-        d.lock = lock
+        d.lock = wm.reduce(lock)
     return d
 
 

@@ -44,6 +44,7 @@ from torchrig.fit.steps import (
     solve_weights_qp,
     solve_weights_softmax,
 )
+from torchrig.fit.weld import WeldMap
 from torchrig.helper_bones import HelperBones
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import quat_standardize
@@ -133,7 +134,7 @@ class SSDSFitter:
         torch.manual_seed(cfg.seed)
         t0 = time.perf_counter()
         self._d = prepare_data(
-            source, poses, vertices, dependency, lock, torch.device(cfg.device), getattr(torch, cfg.dtype)
+            source, poses, vertices, dependency, lock, torch.device(cfg.device), getattr(torch, cfg.dtype), cfg.weld
         )
         self._has_data = True
         if resume_state is not None:
@@ -178,9 +179,9 @@ class SSDSFitter:
         return torch.cat(out, 0)
 
     def vertex_rmse(self) -> Tensor:
-        """Per-vertex RMS error over the training poses (last round): ``(V,)``."""
+        """Per-vertex RMS error over the training poses (last round): ``(V,)`` over the source's vertices."""
         self._require_fitted()
-        return torch.sqrt(self._vertex_sse / self._d.poses.shape[0])
+        return self._d.weld.expand(torch.sqrt(self._vertex_sse / self._d.poses.shape[0]))
 
     # ============================================================================== the steps
     def _weights_step(self, r: int) -> None:
@@ -403,15 +404,15 @@ class SSDSFitter:
     def _publish(self) -> None:
         """Expose the current state as ``rig_`` and ``helper_*_``."""
         idx, w = self._current_weights()
-        hb = self._helpers
-        self.rig_ = ConvertedRig(
+        hb, wm = self._helpers, self._d.weld
+        self.rig_ = ConvertedRig(  # on the source's vertex list: welded copies get identical weights
             skeleton=self._d.skeleton,
-            bind_vertices=self._d.v,
-            faces=self._d.faces,
+            bind_vertices=self._d.rig_v,
+            faces=self._d.rig_faces,
             inverse_bind=self._d.ibm,
             mesh_transform=self._d.mesh,
-            weight_indices=idx.clone(),
-            weight_values=w.clone(),
+            weight_indices=wm.expand(idx),
+            weight_values=wm.expand(w),
             helper_parents=hb.parents.clone(),
             helper_rest_translation=hb.rest_translation.clone(),
             helper_rest_rotation=hb.rest_rotation.clone(),
@@ -447,6 +448,7 @@ class SSDSFitter:
             "allowed": self._allowed.cpu(),
             "helpers": cpu(self._helpers.state()),
             "vertex_sse": self._vertex_sse.cpu(),
+            "weld_inverse": self._d.weld.inverse.cpu(),
             "fallback": None if self._fallback is None else [x.cpu() for x in self._fallback],
             "poses": self._d.poses.cpu(),
             "rig": {k: (v.cpu() if isinstance(v, Tensor) else v) for k, v in self.rig_.state_dict().items()},
@@ -461,10 +463,15 @@ class SSDSFitter:
         if not self._has_data:  # no data given: the poses and the rig's fixed parts come from the checkpoint
             rig = ConvertedRig.from_state_dict(d["rig"]).to(dtype=dt, device=dev)
             shape = d["shape"]
+            inv = d.get("weld_inverse")
+            V0 = rig.bind_vertices.shape[0]
+            wm = WeldMap.identity_map(V0, dev) if inv is None else WeldMap.from_inverse(inv.to(dev))
             self._d = FitData(
                 Q=int(shape["poses"]), V=int(shape["vertices"]), J=int(shape["joints"]), device=dev, dtype=dt,
-                skeleton=rig.skeleton, poses=d["poses"].to(dev, dt), v=rig.bind_vertices, faces=rig.faces.to(dev),
-                ibm=rig.inverse_bind, mesh=rig.mesh_transform, mesh_inv=torch.linalg.inv(rig.mesh_transform),
+                skeleton=rig.skeleton, poses=d["poses"].to(dev, dt), v=wm.reduce(rig.bind_vertices),
+                faces=wm.remap_faces(rig.faces.to(dev)), ibm=rig.inverse_bind, mesh=rig.mesh_transform,
+                mesh_inv=torch.linalg.inv(rig.mesh_transform), weld=wm, rig_v=rig.bind_vertices,
+                rig_faces=rig.faces.to(dev),
             )  # fmt: skip
         self._round, self._done = int(d["round"]), bool(d["done"])
         self._stall, self._at_count = int(d["stall"]), int(d["rounds_at_count"])
