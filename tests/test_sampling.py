@@ -277,6 +277,37 @@ def test_greedy_rules_on_a_line():
     assert sorted(_max_coverage(dist, cur, 4, exclude=torch.tensor([0])).tolist()) == [1, 2, 3, 4]
 
 
+def test_greedy_ties_within_a_tolerance_go_to_the_lowest_index():
+    assert sampling.measures.stable_argmax(torch.tensor([1.0, 3.0 - 1e-9, 3.0, 2.0], dtype=F64), 1e-6) == 1
+    assert sampling.measures.stable_argmax(torch.tensor([1.0, 3.0 - 1e-9, 3.0, 2.0], dtype=F64)) == 2
+    assert sampling.measures.stable_argmax(torch.tensor([1.0, 3.0, 3.0])) == 1
+    # a symmetric line: -3 and 3 are equally far from 0 up to rounding; either order of the noise picks -3
+    for eps in (1e-12, -1e-12):
+        x = torch.tensor([[0.0], [-3.0], [3.0 + eps], [1.0]], dtype=F64)
+        dist = torch.cdist(x, x)
+        assert _farthest_points(dist, dist[:, 0].clone(), 1, tol=1e-9).tolist() == [1]
+        # coverage of the demand {-3, 3}: candidates -3 and 3 gain 3 each, up to the noise
+        assert _max_coverage(dist[1:3], dist[1:3, 0].clone(), 1, torch.tensor([0]), tol=1e-9).tolist() == [1]
+
+
+@pytest.mark.parametrize("name", ["cylinder", "branched"])
+def test_selection_is_independent_of_the_source_dtype_and_of_rounding(name):
+    """Float64 measures and tolerance tie-breaks: the same poses from a float32 or float64 source, and from
+    bind vertices perturbed by 1e-7 (relative); before, 54 of 240 cylinder poses differed (float32 vs 64)."""
+    from torchrig import demos
+
+    budget = 240 if name == "cylinder" else 120
+    r64 = sampling.select_poses(demos.make_demo(name, torch.float64), budget, seed=0)
+    r32 = sampling.select_poses(demos.make_demo(name, torch.float32), budget, seed=0)
+    src = demos.make_demo(name, torch.float64)
+    g = torch.Generator().manual_seed(1)
+    src.bind_vertices.mul_(1 + 1e-7 * torch.randn(src.bind_vertices.shape, generator=g, dtype=F64))
+    rp = sampling.select_poses(src, budget, seed=0)
+    for other in (r32, rp):
+        assert float((other.poses.double() - r64.poses).abs().max()) < 1e-6  # the same poses in the same order
+        assert torch.equal(other.origin, r64.origin) and other.groups == r64.groups
+
+
 def test_select_poses_budget_structure_and_seeds():
     d, w = tube()
     budget = 60

@@ -48,6 +48,7 @@ from torchrig.fit.weld import WeldMap
 from torchrig.helper_bones import HelperBones
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import quat_standardize
+from torchrig.sampling.measures import stable_argmax
 from torchrig.weights import SparseWeights, laplacian_smoothness
 from torchrig.weights import support_logits as _support_logits
 
@@ -319,7 +320,8 @@ class SSDSFitter:
     def _insert_helper(self) -> dict:
         cfg, sw, hb = self.config, self._sw, self._helpers
         err = self._vertex_sse.masked_fill(sw.lock, -1.0)
-        seed = int(err.argmax())
+        # the worst vertex; near-ties (a symmetric mesh) to the lowest index, independent of float rounding
+        seed = stable_argmax(err, 1e-6 * float(err.max()))
         region = grow_region(
             seed, self._d.edges, self._d.V, cfg.region_vertices, self._vertex_sse, cfg.region_error_ratio,
             max(cfg.region_vertices, int(cfg.region_max_fraction * self._d.V)),

@@ -30,7 +30,23 @@ from torch import Tensor
 from torchrig.deformers.base import Deformer, pose_chunks
 from torchrig.rotations import transform_points
 
-__all__ = ["displacement_dependency", "joint_interactions"]
+__all__ = ["displacement_dependency", "joint_interactions", "stable_argmax"]
+
+
+def stable_argmax(x: Tensor, tol: float = 0.0) -> int:
+    """Index of the largest entry of ``x (N,)``, ties within ``tol`` (absolute) broken by the lowest index.
+
+    Every greedy choice (farthest point, max coverage, worst vertex) uses it: a plain ``argmax`` picks
+    among near-equal values by float rounding, which differs between CPUs, BLAS builds and the source's
+    dtype; with a tolerance above the rounding noise the choice is the same everywhere (up to values that
+    straddle the tolerance itself).
+    """
+    if x.dim() != 1 or x.numel() == 0:
+        raise ValueError(f"stable_argmax: expected a non-empty (N,) tensor, got shape {tuple(x.shape)}")
+    top = x.max()
+    if tol <= 0 or not bool(torch.isfinite(top)):
+        return int(torch.nonzero(x == top)[0, 0])
+    return int(torch.nonzero(x >= top - tol)[0, 0])
 
 
 def _check_poses(deformer: Deformer, poses: Tensor, joint_ids: Tensor) -> None:
@@ -50,35 +66,43 @@ class _Measures:
         ref = deformer.bind_vertices
         rest_pose = deformer.skeleton.rest_pose(1).to(ref)
         self.rest = deformer.deform(rest_pose)[0]  # (V, 3)
-        self.m0_inv = torch.linalg.inv(deformer.skin_transforms(rest_pose)[0])  # (J, 4, 4)
+        self.m0_inv = torch.linalg.inv(deformer.skin_transforms(rest_pose)[0].double())  # (J, 4, 4) float64
         J, V = deformer.num_joints, self.rest.shape[0]
         z = dict(dtype=torch.float64, device=ref.device)
         self.sq, self.num, self.den = (torch.zeros(J, V, **z) for _ in range(3))
         self.count = torch.zeros(J, **z)
-        self.diag = float(torch.linalg.norm(self.rest.max(0).values - self.rest.min(0).values))
+        r64 = self.rest.double()
+        self.diag = float(torch.linalg.norm(r64.max(0).values - r64.min(0).values))
 
     def add(self, m: Tensor, ids: Tensor, vertices: Tensor) -> None:
         """Add samples: skinning matrices ``m (Qc, J, 4, 4)``, rotated joints ``ids (Qc,)``, ``vertices (Qc, V, 3)``."""
         ids = ids.to(self.rest.device)
+        m = m.double()
         t = m[torch.arange(ids.shape[0], device=ids.device), ids] @ self.m0_inv[ids]  # T_q = M_qj M_0j^-1
-        rigid = (transform_points(t[:, None], self.rest) - self.rest).double()  # (Qc, V, 3)
-        obs = (vertices - self.rest).double()
+        rest = self.rest.double()  # float64 measures whatever the source's dtype (machine-independent sums)
+        rigid = transform_points(t.double()[:, None], rest) - rest  # (Qc, V, 3)
+        obs = vertices.double() - rest
         onehot = torch.nn.functional.one_hot(ids, self.count.shape[0]).T.double()  # (J, Qc): sums per joint
         self.sq += onehot @ (obs * obs).sum(-1)
         self.num += onehot @ (obs * rigid).sum(-1)
         self.den += onehot @ (rigid * rigid).sum(-1)
         self.count += onehot.sum(1)
 
-    def finish(self, parents: Tensor, per_joint: bool = True) -> tuple[Tensor, Tensor]:
+    def finish(
+        self, parents: Tensor, per_joint: bool = True, dtype: torch.dtype | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """``displacement (V, J)`` and ``dependency (V, J)``, computed in float64, returned in ``dtype``
+        (default: the source's)."""
         disp = torch.sqrt(self.sq / self.count.clamp(min=1)[:, None])
-        # |r| below sqrt(eps) of the bbox diagonal (RMS over the samples): i does not move with j
-        tol = (math.sqrt(torch.finfo(self.rest.dtype).eps) * self.diag) ** 2 * self.count[:, None]
+        # |r| below sqrt(float32 eps) of the bbox diagonal (RMS over the samples): i does not move with j;
+        # the same threshold for every source dtype, so a float32 and a float64 source give the same measures
+        tol = (math.sqrt(torch.finfo(torch.float32).eps) * self.diag) ** 2 * self.count[:, None]
         s = torch.where(self.den > tol, self.num / self.den.clamp(min=1e-300), torch.zeros_like(self.num))
         if per_joint:  # dep_j = S_j - sum over children S_c (module docstring)
             parents = parents.to(s.device)
             child = parents >= 0
             s = s - torch.zeros_like(s).index_add_(0, parents[child], s[child])
-        dt = self.rest.dtype
+        dt = self.rest.dtype if dtype is None else dtype
         return disp.T.to(dt), s.clamp(0.0, 1.0).T.to(dt)
 
 

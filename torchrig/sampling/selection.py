@@ -67,7 +67,7 @@ from torchrig.sampling.grid import (
     random_poses,
     stratified_poses,
 )
-from torchrig.sampling.measures import _Measures, joint_interactions
+from torchrig.sampling.measures import _Measures, joint_interactions, stable_argmax
 from torchrig.skeleton import Skeleton
 
 __all__ = ["SamplingResult", "select_poses", "random_sampling"]
@@ -151,55 +151,70 @@ class _Pool:
 
 
 def _local_nonrigid(m: Tensor, v_sub: Tensor, home: Tensor, acc: _Measures, sub: Tensor) -> Tensor:
-    """``u_qi = A_(q,h(i))^-1 v_qi - x_i``, ``A = M_qh M_0h^-1`` (identity where ``h = -1``): ``(Q, S, 3)``.
+    """``u_qi = A_(q,h(i))^-1 v_qi - x_i``, ``A = M_qh M_0h^-1`` (identity where ``h = -1``): ``(Q, S, 3)`` float64.
 
     ``m (Q, J, 4, 4)`` skinning matrices, ``v_sub (Q, S, 3)`` the vertices ``sub`` with home joints ``home (S,)``.
     """
     out = []
     h = home.clamp(min=0)
     m0 = torch.linalg.inv(acc.m0_inv)
+    rest = acc.rest[sub].double()
     for sl in pose_chunks(m.shape[0], 16 * max(1, sub.shape[0])):
-        a_inv = m0 @ torch.linalg.inv(m[sl])  # A^-1 = M_0 M_q^-1  (Qc, J, 4, 4)
-        x = transform_points(a_inv[:, h], v_sub[sl])  # (Qc, S, 3)
-        out.append(torch.where((home < 0)[:, None], v_sub[sl], x) - acc.rest[sub])
-    return torch.cat(out) if out else v_sub.new_zeros(v_sub.shape)
+        a_inv = m0 @ torch.linalg.inv(m[sl].double())  # A^-1 = M_0 M_q^-1  (Qc, J, 4, 4)
+        vs = v_sub[sl].double()
+        x = transform_points(a_inv[:, h], vs)  # (Qc, S, 3)
+        out.append(torch.where((home < 0)[:, None], vs, x) - rest)
+    return torch.cat(out) if out else v_sub.new_zeros(v_sub.shape, dtype=torch.float64)
 
 
-def _farthest_points(dist: Tensor, cur: Tensor, k: int) -> Tensor:
+#: greedy ties: values within this fraction of the largest pairwise distance count as equal (lowest index
+#: wins); far above the rounding of float32 sources (~1e-7 of the distances), far below real differences
+_TIE = 1e-5
+
+
+def _farthest_points(dist: Tensor, cur: Tensor, k: int, tol: float = 0.0) -> Tensor:
     """Greedy farthest-point selection of ``k`` candidates.
 
     ``dist (P, P)`` are the candidates' pairwise distances, ``cur (P,)`` each one's distance to the poses
-    already chosen; each step takes the candidate farthest from every choice so far.
+    already chosen; each step takes the candidate farthest from every choice so far (ties within ``tol``:
+    the lowest index, :func:`~torchrig.sampling.measures.stable_argmax`).
     """
     cur = cur.clone()
     picked = []
     for _ in range(k):
-        i = int(cur.argmax())
+        i = stable_argmax(cur, tol)
         picked.append(i)
         cur = torch.minimum(cur, dist[i])
         cur[i] = -1.0  # never again, even among exact duplicates
     return torch.tensor(picked, dtype=torch.long)
 
 
-def _max_coverage(dist: Tensor, cur: Tensor, k: int, exclude: Tensor) -> Tensor:
+def _max_coverage(dist: Tensor, cur: Tensor, k: int, exclude: Tensor, tol: float = 0.0) -> Tensor:
     """Greedy max-coverage (facility location) of ``k`` candidates, lazily evaluated (Minoux 1978).
 
     ``dist (B, P)`` are distances from ``B`` demand points to the ``P`` candidates, ``cur (B,)`` each
     demand point's distance to its nearest choice so far. Each step takes the candidate that most lowers
     ``sum_b cur_b``: ``gain(c) = sum_b max(0, cur_b - d(b, c))``. Gains only shrink as choices accumulate
-    (submodularity), so stale gains are upper bounds and only the current best needs re-evaluating.
+    (submodularity), so stale gains are upper bounds and only candidates whose bound comes within ``tol``
+    of the best exact gain need re-evaluating; among the exact gains within ``tol`` of the best, the
+    lowest index wins (rounding-independent ties).
     """
     cur = cur.clone()
     bound = (cur[:, None] - dist).clamp(min=0).sum(0)
     bound[exclude] = -math.inf
     picked = []
+    P = bound.shape[0]
     for _ in range(k):
+        fresh = torch.zeros(P, dtype=torch.bool, device=bound.device)
         while True:
-            i = int(bound.argmax())
-            exact = float((cur - dist[:, i]).clamp(min=0).sum())
-            bound[i] = exact
-            if exact >= float(bound.max()):
+            best = float(bound[fresh].max()) if bool(fresh.any()) else -math.inf
+            stale = (~fresh) & (bound >= best - tol) & (bound > -math.inf)
+            if not bool(stale.any()):
                 break
+            i = int(torch.where(stale, bound, torch.full_like(bound, -math.inf)).argmax())
+            bound[i] = float((cur - dist[:, i]).clamp(min=0).sum())
+            fresh[i] = True
+        i = stable_argmax(torch.where(fresh, bound, torch.full_like(bound, -math.inf)), tol)
         picked.append(i)
         bound[i] = -math.inf
         cur = torch.minimum(cur, dist[:, i])
@@ -212,15 +227,18 @@ def _select(cand: Tensor, demand: Tensor, kept: Tensor, n_far: int, n_cov: int) 
     ``demand (B,)`` indexes the candidates whose coverage counts (the stratified all-joint poses); the
     farthest-point choices come from the other candidates; ``kept (C, D)`` are chosen already.
     """
+    cand, kept = cand.double(), kept.double()  # float64 distances whatever the source's dtype
     dist = torch.cdist(cand, cand)
     cur = torch.cdist(cand, kept).min(1).values
+    tol = _TIE * float(dist.max()) if dist.numel() else 0.0
     structured = torch.ones(cand.shape[0], dtype=torch.bool)
     structured[demand] = False
     far_cur = torch.where(structured.to(cur.device), cur, torch.full_like(cur, -1.0))
-    chosen = _farthest_points(dist, far_cur, n_far)
+    chosen = _farthest_points(dist, far_cur, n_far, tol)
     if n_cov > 0:
         cur = torch.minimum(cur, dist[:, chosen].min(1).values) if n_far else cur
-        chosen = torch.cat([chosen, _max_coverage(dist[demand], cur[demand], n_cov, exclude=chosen)])
+        cov = _max_coverage(dist[demand], cur[demand], n_cov, exclude=chosen, tol=tol * demand.numel())
+        chosen = torch.cat([chosen, cov])
     return chosen
 
 
@@ -366,11 +384,13 @@ def select_poses(
         acc = _Measures(deformer)
         pool = _Pool(deformer, sub, cache_bytes)
         pj_sub, pj_m, pj_full = pool.deform(pj_poses, lambda sl, m, v: acc.add(m, pj_ids[sl], v))
-        displacement, dependency = acc.finish(sk.parents)
+        displacement, dependency = acc.finish(sk.parents, dtype=torch.float64)
         peak = displacement.max(0).values
         active = [j for j in range(J) if float(peak[j]) > 1e-5 * acc.diag] or list(range(J))
         dep_sub = dependency[sub]
-        home = torch.where(dep_sub.max(1).values > 0, dep_sub.argmax(1), torch.full_like(sub, -1))
+        top = dep_sub.max(1).values  # home joint: the first within 1e-6 of the largest dependency (stable ties)
+        first = (dep_sub >= top[:, None] - 1e-6).to(torch.uint8).argmax(1)
+        home = torch.where(top > 0, first, torch.full_like(sub, -1))
         pj_u = _local_nonrigid(pj_m, pj_sub, home, acc, sub)
         onehot = torch.nn.functional.one_hot(pj_ids.to(ref.device), J).T.double()
         nonrigid = torch.sqrt(onehot @ (pj_u.double() ** 2).sum(-1) / acc.count.clamp(min=1)[:, None]).T  # (S, J) RMS
@@ -400,7 +420,8 @@ def select_poses(
 
         def features(v_sub: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
             scale = math.sqrt(max(1, sub.shape[0]))
-            return u.reshape(u.shape[0], -1) / scale, (v_sub - acc.rest[sub]).reshape(u.shape[0], -1) / scale
+            g = v_sub.double() - acc.rest[sub].double()
+            return u.reshape(u.shape[0], -1) / scale, g.reshape(u.shape[0], -1) / scale
 
         # step 2: candidates, then greedy selection after the rest pose and the base
         chosen = torch.zeros(0, dtype=torch.long)
@@ -446,4 +467,5 @@ def select_poses(
         poses = torch.cat([sk.rest_pose(1).to(ref), pj_poses[sel_pj[: len(base)]], sel_p])
         vertices = torch.cat([acc.rest[None], v_pj[: len(base)], sel_v])
         origin = torch.cat([torch.tensor([-1] + origin_pj[: len(base)], dtype=torch.long), sel_o])
-    return SamplingResult(poses, vertices, displacement, dependency, groups, "two_step", origin)
+    dt = ref.dtype
+    return SamplingResult(poses, vertices, displacement.to(dt), dependency.to(dt), groups, "two_step", origin)
