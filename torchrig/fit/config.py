@@ -22,8 +22,9 @@ class SSDSConfig:
         closed-form step), ``"lbfgs"`` or ``"adam"`` (autograd on softmax logits).
     weights_iterations: iterations per stage of the LBFGS/Adam weights step (default 100).
     weights_lr: learning rate of that optimiser (default None: 1.0 for LBFGS, 0.05 for Adam).
-    helper_optimizer: ``"lbfgs"`` (default) or ``"adam"`` for the per-pose helper transforms.
-    helper_iterations: iterations of the helper step (default 30).
+    helper_optimizer: ``"lm"`` (default: per-pose Levenberg-Marquardt with analytic Jacobians),
+        ``"lbfgs"`` or ``"adam"`` (autograd) for the per-pose helper transforms.
+    helper_iterations: iterations of the helper step (default 30; ``"lm"`` usually stops after 3-8).
     helper_lr: its learning rate (default None: 1.0 for LBFGS, 0.005 for Adam).
     tol: relative loss improvement per round below which a round counts as stalled (default 5e-3).
     patience: stalled rounds in a row that mean "converged" at the current helper count (default 2).
@@ -61,7 +62,7 @@ class SSDSConfig:
     weights_optimizer: Literal["qp", "lbfgs", "adam"] = "qp"
     weights_iterations: int = 100
     weights_lr: float | None = None
-    helper_optimizer: Literal["lbfgs", "adam"] = "lbfgs"
+    helper_optimizer: Literal["lm", "lbfgs", "adam"] = "lm"
     helper_iterations: int = 30
     helper_lr: float | None = None
     tol: float = 5e-3
@@ -119,7 +120,7 @@ class SSDSConfig:
 
         ``None`` means 1.0 for LBFGS (its step is line-searched), 0.05 (weights) / 0.005 (helpers) for Adam.
         """
-        out = {"helper_lr": self.helper_lr or (1.0 if self.helper_optimizer == "lbfgs" else 0.005)}
+        out = {"helper_lr": self.helper_lr or (0.005 if self.helper_optimizer == "adam" else 1.0)}
         if self.weights_optimizer != "qp":
             out["weights_lr"] = self.weights_lr or (1.0 if self.weights_optimizer == "lbfgs" else 0.05)
         return out

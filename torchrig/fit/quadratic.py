@@ -50,6 +50,7 @@ __all__ = [
     "quadratic_loss",
     "slot_error",
     "bone_gradients",
+    "pool_gradients",
     "vertex_sse",
     "vertex_error",
     "helper_quadratic",
@@ -195,6 +196,29 @@ def bone_gradients(vh: Tensor, S: Tensor, T: Tensor, candidates: Tensor, w: Tens
         Sc = Sf[:, candidates[sl]]  # (N, Vc, C, 16)
         g[sl] = torch.einsum("nvck,vk,vc->vn", Sc, vv[sl], w[sl])
     lin = torch.einsum("vnk,vk->vn", T[:, bones], vh)
+    return 2.0 * (g - lin)
+
+
+def pool_gradients(vh: Tensor, S: Tensor, T: Tensor, indices: Tensor, values: Tensor, bones: Tensor) -> Tensor:
+    """:func:`bone_gradients` for a per-vertex list of bones ``bones (V, P)``: ``(V, P)``.
+
+    ``g_ip = 2 (sum_k w_ik v~_i^T S_{b_ip, idx_ik} v~_i - v~_i . T_{i b_ip})`` over the non-zero
+    weights only (a gather of ``(V, P, K')`` blocks, ``K'`` the largest support), not all ``B`` bones.
+    """
+    V = indices.shape[0]
+    B = S.shape[0]
+    w = values.to(_F64)
+    kmax = max(1, int((w > 0).sum(1).max()))
+    wk, pos = torch.topk(w, kmax, dim=1)  # the support (zeros where a row has fewer)
+    ik = indices.gather(1, pos)
+    Sf = S.reshape(B, B, 16)
+    vv = (vh[:, :, None] * vh[:, None, :]).reshape(V, 16)
+    P = bones.shape[1]
+    g = torch.empty(V, P, dtype=_F64, device=vh.device)
+    for sl in vertex_chunks(V, P * kmax * 16):
+        Sc = Sf[bones[sl][:, :, None], ik[sl][:, None, :]]  # (Vc, P, K', 16)
+        g[sl] = ((Sc @ vv[sl][:, None, :, None])[..., 0] * wk[sl][:, None, :]).sum(-1)
+    lin = (T.gather(1, bones[:, :, None].expand(V, P, 4)) * vh[:, None, :]).sum(-1)
     return 2.0 * (g - lin)
 
 

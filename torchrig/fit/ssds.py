@@ -39,6 +39,7 @@ from torchrig.fit.steps import (
     FitDivergedError,
     cpu_threads,
     helper_step,
+    helper_step_lm,
     reselect_candidates,
     safeguard_weights,
     solve_weights_qp,
@@ -241,10 +242,15 @@ class SSDSFitter:
         right = hb.inverse_bind(self._d.ibm)
         lr = cfg.learning_rates()["helper_lr"]
         energy = max(float(energy), 1e-20 * self._d.norm)
-        t, q, ls, loss = helper_step(
-            hb.translation, hb.rotation, hb.log_scale, left, right, SH, R, energy, self._d.diag,
-            hb.rigid, cfg.helper_optimizer, cfg.helper_iterations, lr,
-        )  # fmt: skip
+        if cfg.helper_optimizer == "lm":  # per-pose Gauss-Newton, analytic Jacobians (no autograd)
+            t, q, ls, loss = helper_step_lm(
+                hb.translation, hb.rotation, hb.log_scale, left, right, SH, R, energy, hb.rigid, cfg.helper_iterations
+            )
+        else:
+            t, q, ls, loss = helper_step(
+                hb.translation, hb.rotation, hb.log_scale, left, right, SH, R, energy, self._d.diag,
+                hb.rigid, cfg.helper_optimizer, cfg.helper_iterations, lr,
+            )  # fmt: skip
         self._check_finite(torch.tensor(loss), "helper", r)
         with torch.no_grad():
             hb.translation.copy_(t)
