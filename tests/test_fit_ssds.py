@@ -25,7 +25,16 @@ from torchrig.fit.quadratic import (
     vertex_quadratic,
     vertex_sse,
 )
-from torchrig.rotations import axis_angle_to_quat, quat_angle, quat_identity, transform_points
+from torchrig.fit.steps import _coupled_groups, helper_step, helper_step_lm
+from torchrig.rotations import (
+    axis_angle_to_quat,
+    quat_angle,
+    quat_identity,
+    quat_normalize,
+    random_quat,
+    transform_points,
+    trs_to_matrix,
+)
 from torchrig.skeleton import Skeleton
 from torchrig.skinning import lbs, sparse_to_dense, top_k_weights
 from torchrig.weights import laplacian_smoothness, mesh_edges
@@ -179,6 +188,19 @@ def test_one_helper_fits_a_bulge_and_every_helper_lowers_the_error():
     assert bool(((rig.weight_values > 0).sum(1) <= 4).all())
 
 
+def test_the_round_budget_follows_the_helper_budget_and_a_short_one_is_reported(caplog):
+    src, P, Y = _bulge_case(Q=20)
+    cfg = _cfg(max_helpers=3, max_rounds_per_helper=3, tol=0.0)  # never converges: every count runs 3 rounds
+    assert cfg.round_budget() == 12
+    full = SSDSFitter(cfg).fit(src, P, Y)
+    assert full.rig_.num_helpers == 3 and len(full.history_) == 12 and full.stop_reason_ == "helper_budget"
+    with caplog.at_level("WARNING", logger="torchrig.fit.ssds"):
+        short = SSDSFitter(replace(cfg, max_rounds=7)).fit(src, P, Y)
+    assert short.rig_.num_helpers == 2 and short.history_[-1]["stop"] == "max_rounds"
+    assert "fit.max_rounds=7 ended the fit with 2 of fit.max_helpers=3 helpers" in caplog.text
+    assert all("stop" not in h for h in short.history_[:-1])
+
+
 def test_rigid_helpers_keep_unit_scale_and_scaled_helpers_fit_a_bulge_better():
     src, P, Y = _bulge_case()
     cfg = _cfg(max_helpers=1, max_rounds=12)
@@ -233,6 +255,64 @@ def _random_rig(V=30, J=3, H=2, Q=7, K=3, seed=0):
     w = torch.rand(V, K, generator=g, dtype=D)
     Y = torch.randn(Q, V, 3, generator=g, dtype=D)
     return v, X, idx, w / w.sum(1, keepdim=True), Y
+
+
+def _helper_problem(Q=6, H=3, V=60, rigid=False, blocks=None, seed=0):
+    """A helper-step problem whose optimum is a known TRS (``blocks``: helper groups sharing no vertex)."""
+    g = torch.Generator().manual_seed(seed)
+
+    def aff(*sh):
+        s = torch.exp(0.2 * torch.randn(*sh, 3, generator=g, dtype=D))
+        return trs_to_matrix(torch.randn(*sh, 3, generator=g, dtype=D), random_quat(*sh, generator=g, dtype=D), s)
+
+    left, right = aff(Q, H), aff(H)
+    vh = homogeneous(torch.randn(V, 3, generator=g, dtype=D))
+    W = torch.rand(V, H, generator=g, dtype=D)
+    if blocks is not None:  # vertex i only touches the helpers of block i % len(blocks)
+        m = torch.zeros(V, H, dtype=torch.bool)
+        for i in range(V):
+            m[i, blocks[i % len(blocks)]] = True
+        W = W * m
+    wv = (W[:, :, None] * vh[:, None, :]).reshape(V, 4 * H)
+    SH = (wv.T @ wv).reshape(H, 4, H, 4).permute(0, 2, 1, 3)
+    t = torch.randn(Q, H, 3, generator=g, dtype=D)
+    q = random_quat(Q, H, generator=g, dtype=D)
+    ls = torch.zeros(Q, H, 3, dtype=D) if rigid else 0.3 * torch.randn(Q, H, 3, generator=g, dtype=D)
+    X = (left @ trs_to_matrix(t, q, torch.exp(ls)) @ right)[..., :3, :]
+    R = torch.einsum("qgcb,hgab->qhca", X, SH)  # dl/dX = 2 (S X - R) = 0 at X
+    energy = float(-helper_loss(X, SH, R)) + 1.0  # the loss with zero helper weights
+    noise = [torch.randn(Q, H, n, generator=g, dtype=D) for n in (3, 4, 3)]
+    start = (t + 0.3 * noise[0], quat_normalize(q + 0.2 * noise[1]), ls + (0 if rigid else 0.2) * noise[2])
+    return (t, q, ls), start, left, right, SH, R, energy
+
+
+@pytest.mark.parametrize("rigid", [False, True])
+def test_levenberg_marquardt_helper_step_finds_the_optimum(rigid):
+    (t, q, ls), start, left, right, SH, R, energy = _helper_problem(rigid=rigid)
+    t1, q1, ls1, loss = helper_step_lm(*start, left, right, SH, R, energy, rigid, 30)
+    torch.testing.assert_close(t1, t, atol=1e-7, rtol=0)
+    assert float(quat_angle(q1, q).max()) < 1e-7
+    torch.testing.assert_close(ls1, ls, atol=1e-7, rtol=0)
+    assert loss == pytest.approx(1.0 / energy, rel=1e-9)  # (helper_loss + energy) / energy at the optimum
+    _, _, _, loss_lbfgs = helper_step(*start, left, right, SH, R, energy, 1.0, rigid, "lbfgs", 30, None)
+    assert loss <= loss_lbfgs
+
+
+def test_independent_helper_groups_are_solved_apart_with_the_same_result():
+    truth, start, left, right, SH, R, energy = _helper_problem(H=4, blocks=[[0, 2], [1], [3]])
+    assert _coupled_groups(SH) == [[0, 2], [1], [3]]
+    split = helper_step_lm(*start, left, right, SH, R, energy, False, 30)
+    SH2 = SH.clone()
+    for a, b in ((0, 1), (1, 0), (1, 3), (3, 1)):
+        SH2[a, b] += 1e-300  # a negligible coupling: one group of all helpers
+    assert _coupled_groups(SH2) == [[0, 1, 2, 3]]
+    whole = helper_step_lm(*start, left, right, SH2, R, energy, False, 30)
+    for a, b, c in zip(split[:3], whole[:3], truth, strict=True):  # both reach the optimum (q up to sign)
+        if a.shape[-1] == 4:
+            a, b, c = (x * torch.sign(x[..., 3:]) for x in (a, b, c))
+        torch.testing.assert_close(a, c, atol=1e-6, rtol=0)
+        torch.testing.assert_close(b, c, atol=1e-6, rtol=0)
+    assert split[3] == pytest.approx(whole[3], rel=1e-9)
 
 
 def test_quadratic_forms_equal_direct_skinning():

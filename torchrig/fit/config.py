@@ -28,7 +28,9 @@ class SSDSConfig:
     helper_lr: its learning rate (default None: 1.0 for LBFGS, 0.005 for Adam).
     tol: relative loss improvement per round below which a round counts as stalled (default 5e-3).
     patience: stalled rounds in a row that mean "converged" at the current helper count (default 2).
-    max_rounds: total rounds (block-coordinate iterations), a hard stop (default 60).
+    max_rounds: total rounds (block-coordinate iterations), a hard stop (default 0: ``(max_helpers + 1) x
+        max_rounds_per_helper``, enough for every helper of the budget; a smaller value that ends the fit
+        before the budget is reached is warned about and recorded as ``stop: "max_rounds"``).
     max_rounds_per_helper: rounds at one helper count before inserting the next regardless (default 10).
     target_rmse: stop once the training RMSE falls to this fraction of the bbox diagonal
         (default 0.0: never stop early).
@@ -67,7 +69,7 @@ class SSDSConfig:
     helper_lr: float | None = None
     tol: float = 5e-3
     patience: int = 2
-    max_rounds: int = 60
+    max_rounds: int = 0
     max_rounds_per_helper: int = 10
     target_rmse: float = 0.0
     rigid_helpers: bool = False
@@ -94,7 +96,7 @@ class SSDSConfig:
             ("helper_iterations", self.helper_iterations >= 1, ">= 1"),
             ("tol", self.tol >= 0, ">= 0"),
             ("patience", self.patience >= 1, ">= 1"),
-            ("max_rounds", self.max_rounds >= 1, ">= 1"),
+            ("max_rounds", self.max_rounds >= 0, ">= 0 (0: automatic)"),
             ("max_rounds_per_helper", self.max_rounds_per_helper >= 1, ">= 1"),
             ("target_rmse", self.target_rmse >= 0, ">= 0"),
             ("region_vertices", self.region_vertices >= 1, ">= 1"),
@@ -114,6 +116,10 @@ class SSDSConfig:
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise ValueError(f"SSDSConfig.{name} must be > 0 or None, got {v!r}")
+
+    def round_budget(self) -> int:
+        """The effective ``max_rounds``: as given, or ``(max_helpers + 1) x max_rounds_per_helper`` when 0."""
+        return self.max_rounds or (self.max_helpers + 1) * self.max_rounds_per_helper
 
     def learning_rates(self) -> dict[str, float]:
         """Effective learning rates of the autograd blocks (no ``weights_lr`` for the exact ``qp`` step).

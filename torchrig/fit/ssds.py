@@ -15,6 +15,7 @@ iteration of the helper step. No round skins all ``Q x V`` (pose, vertex) pairs.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -56,6 +57,7 @@ from torchrig.weights import support_logits as _support_logits
 __all__ = ["SSDSConfig", "SSDSFitter", "FitDivergedError"]
 
 _STATE_FORMAT = "torchrig.ssds/1"
+log = logging.getLogger(__name__)
 
 
 class SSDSFitter:
@@ -78,7 +80,9 @@ class SSDSFitter:
     2. helper step (weights frozen): LBFGS/Adam on the per-pose helper TRS;
     3. when the loss stalls (``tol``, ``patience``) and the budget allows, insert a helper at the
        worst vertex's region, initialised by a per-pose Umeyama similarity;
-    4. stop at the helper budget once converged, at ``target_rmse``, or after ``max_rounds``.
+    4. stop at the helper budget once converged, at ``target_rmse``, or after ``max_rounds`` (default:
+       ``(max_helpers + 1) x max_rounds_per_helper``, which always reaches the helper budget; the last
+       history entry's ``stop`` says which, and a round limit that cut the budget short is warned about).
 
     Learned attributes (after :meth:`fit` or :meth:`load_state_dict`): ``rig_`` (a
     :class:`torchrig.rig.ConvertedRig`), ``helper_translation_ (Q, H, 3)``,
@@ -145,7 +149,8 @@ class SSDSFitter:
         else:
             self._init_state()
         self._tick("prepare", t0)
-        for r in range(self._round + 1, cfg.max_rounds):
+        budget = cfg.round_budget()
+        for r in range(self._round + 1, budget):
             if self._done:
                 break
             t_round = time.perf_counter()
@@ -153,15 +158,37 @@ class SSDSFitter:
             self._step(self._helper_step, "helper", r)
             info = self._evaluate(r)
             inserted = self._decide(r, info)
+            final = self._done or r == budget - 1
+            if final:
+                info["stop"] = self._stop_reason(info, budget)
             info["seconds"] = time.perf_counter() - t_round
             self.history_.append(dict(info))
             self._round = r
             self._publish()
-            final = self._done or r == cfg.max_rounds - 1
             for cb in self.callbacks:
                 cb(self, dict(info, final=final, inserted=inserted))
         self._publish()
         return self
+
+    @property
+    def stop_reason_(self) -> str:
+        """Why the fit ended: ``"helper_budget"``, ``"target_rmse"`` or ``"max_rounds"`` ("" while running)."""
+        return str(self.history_[-1].get("stop", "")) if self.history_ else ""
+
+    def _stop_reason(self, info: dict, budget: int) -> str:
+        cfg = self.config
+        if info["rmse"] <= cfg.target_rmse * self._d.diag:
+            return "target_rmse"
+        if self._done:
+            return "helper_budget"
+        if self._helpers.num_helpers < cfg.max_helpers:
+            log.warning(
+                "SSDS fit: fit.max_rounds=%d ended the fit with %d of fit.max_helpers=%d helpers; raise "
+                "fit.max_rounds or leave it 0 (automatic: (max_helpers + 1) x max_rounds_per_helper = %d)",
+                budget, self._helpers.num_helpers, cfg.max_helpers,
+                (cfg.max_helpers + 1) * cfg.max_rounds_per_helper,
+            )  # fmt: skip
+        return "max_rounds"
 
     def reconstruct(self) -> Tensor:
         """The fitted rig's deformation of the training poses with their fitted helper transforms: ``(Q, V, 3)``."""
