@@ -12,6 +12,7 @@ from torchrig import demos
 from torchrig.deformers.base import Deformer
 from torchrig.deformers.skinned import LBSDeformer
 from torchrig.fit import FitDivergedError, SSDSConfig, SSDSFitter
+from torchrig.fit.helper_lm import _coupled_groups, helper_step_lm
 from torchrig.fit.qp import simplex_qp
 from torchrig.fit.quadratic import (
     bone_gradients,
@@ -25,7 +26,7 @@ from torchrig.fit.quadratic import (
     vertex_quadratic,
     vertex_sse,
 )
-from torchrig.fit.steps import _coupled_groups, helper_step, helper_step_lm
+from torchrig.fit.steps import helper_step
 from torchrig.rotations import (
     axis_angle_to_quat,
     quat_angle,

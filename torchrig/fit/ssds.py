@@ -9,8 +9,10 @@ Cost model (``Q`` poses, ``V`` vertices, ``B = J + H`` bones, ``C`` candidates):
 held once as a float64 ``(V, 3Q)`` matrix; the joints' Gram ``(J, J, 4, 4)`` and correlations
 ``(V, J, 4)`` are computed once; a round costs one GEMM ``(V, 3Q) @ (3Q, 4H)`` for the helpers'
 correlations, one ``(V_h, 3Q) @ (3Q, 4H)`` for the helper step (``V_h`` the vertices a helper
-influences), ``O(V C^2)`` per active-set iteration of the weights QP and ``O(Q H^2)`` per LBFGS
-iteration of the helper step. No round skins all ``Q x V`` (pose, vertex) pairs.
+influences), ``O(V C^2)`` per active-set iteration of the weights QP and, per Levenberg-Marquardt iteration of the
+helper step (:mod:`torchrig.fit.helper_lm`), ``O(Q (9 m)^3)`` for each group of ``m`` helpers that share
+vertices. No round skins all ``Q x V`` (pose, vertex) pairs. Coincident vertices whose targets agree
+are fitted once (:mod:`torchrig.fit.weld`).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from torch import Tensor
 from torchrig.deformers.base import Deformer
 from torchrig.fit.config import SSDSConfig
 from torchrig.fit.data import FitData, initial_weights, prepare_data
+from torchrig.fit.helper_lm import helper_step_lm
 from torchrig.fit.insertion import grow_region, helper_initialisation, region_parent
 from torchrig.fit.quadratic import (
     extend_quadratics,
@@ -40,7 +43,6 @@ from torchrig.fit.steps import (
     FitDivergedError,
     cpu_threads,
     helper_step,
-    helper_step_lm,
     reselect_candidates,
     safeguard_weights,
     solve_weights_qp,
