@@ -290,7 +290,9 @@ def _helper_problem(Q=6, H=3, V=60, rigid=False, blocks=None, seed=0):
 @pytest.mark.parametrize("rigid", [False, True])
 def test_levenberg_marquardt_helper_step_finds_the_optimum(rigid):
     (t, q, ls), start, left, right, SH, R, energy = _helper_problem(rigid=rigid)
-    t1, q1, ls1, loss = helper_step_lm(*start, left, right, SH, R, energy, rigid, 30)
+    t1, q1, ls1, loss = helper_step_lm(*start, left, right, SH, R, energy, rigid, 30, tolerance=1e-15)
+    *_, loss_default = helper_step_lm(*start, left, right, SH, R, energy, rigid, 30)  # tolerance 1e-7
+    assert loss_default == pytest.approx(loss, rel=1e-6)
     torch.testing.assert_close(t1, t, atol=1e-7, rtol=0)
     assert float(quat_angle(q1, q).max()) < 1e-7
     torch.testing.assert_close(ls1, ls, atol=1e-7, rtol=0)
@@ -302,12 +304,12 @@ def test_levenberg_marquardt_helper_step_finds_the_optimum(rigid):
 def test_independent_helper_groups_are_solved_apart_with_the_same_result():
     truth, start, left, right, SH, R, energy = _helper_problem(H=4, blocks=[[0, 2], [1], [3]])
     assert _coupled_groups(SH) == [[0, 2], [1], [3]]
-    split = helper_step_lm(*start, left, right, SH, R, energy, False, 30)
+    split = helper_step_lm(*start, left, right, SH, R, energy, False, 30, tolerance=1e-15)
     SH2 = SH.clone()
     for a, b in ((0, 1), (1, 0), (1, 3), (3, 1)):
         SH2[a, b] += 1e-300  # a negligible coupling: one group of all helpers
     assert _coupled_groups(SH2) == [[0, 1, 2, 3]]
-    whole = helper_step_lm(*start, left, right, SH2, R, energy, False, 30)
+    whole = helper_step_lm(*start, left, right, SH2, R, energy, False, 30, tolerance=1e-15)
     for a, b, c in zip(split[:3], whole[:3], truth, strict=True):  # both reach the optimum (q up to sign)
         if a.shape[-1] == 4:
             a, b, c = (x * torch.sign(x[..., 3:]) for x in (a, b, c))

@@ -13,8 +13,9 @@ import math
 import torch
 from torch import Tensor
 
+from torchrig.fit.quadratic import helper_loss
 from torchrig.fit.steps import FitDivergedError, cpu_threads
-from torchrig.rotations import quat_multiply, quat_normalize, quat_to_matrix, rotvec_to_quat
+from torchrig.rotations import quat_multiply, quat_normalize, quat_to_matrix, rotvec_to_quat, trs_to_matrix
 
 __all__ = ["helper_step_lm"]
 
@@ -29,6 +30,22 @@ def _skew_columns(D: Tensor) -> Tensor:
     e1 = torch.stack([w, z, -x], -2)
     e2 = torch.stack([-y, x, z], -2)
     return torch.stack([e0, e1, e2], -1)
+
+
+_NEWTON = True  # add the TRS map's curvature to the Gauss-Newton matrix where it stays positive definite
+
+
+def _skew(i: int) -> Tensor:
+    e = torch.zeros(3, dtype=_F64)
+    e[i] = 1.0
+    return torch.linalg.cross(e.expand(3, 3), torch.eye(3, dtype=_F64)).T  # [e_i]_x (columns e_i x e_j)
+
+
+_SK = torch.stack([_skew(i) for i in range(3)])  # (3, 3, 3): [e_i]_x
+#: K_ij = ([e_i]_x [e_j]_x + [e_j]_x [e_i]_x) / 2, the second derivative of exp([omega]_x) at 0
+_KIJ = 0.5 * (torch.einsum("iab,jbc->ijac", _SK, _SK) + torch.einsum("jab,ibc->ijac", _SK, _SK))
+#: e_i x e_k as (i, a, k)
+_CROSS = torch.einsum("iak->iak", torch.stack([_SK[i] for i in range(3)]))
 
 
 def _coupled_groups(SH: Tensor) -> list[list[int]]:
@@ -63,7 +80,8 @@ def helper_step_lm(
     energy: float,
     rigid: bool,
     iterations: int,
-    tolerance: float = 1e-10,
+    tolerance: float = 1e-7,
+    reference: float | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, float]:
     """The helper step by a per-pose Levenberg-Marquardt (Gauss-Newton) solve with analytic Jacobians.
 
@@ -78,19 +96,28 @@ def helper_step_lm(
     Helpers that share no vertex (``S^H_hg = 0``) are independent problems: each connected group of
     helpers is solved on its own, so the cost is ``O(Q sum_groups (9 m)^3)``, not ``O(Q (9H)^3)``.
 
+    Args (besides :func:`helper_step`'s):
+        tolerance: a pose stops once its damped model predicts a decrease below ``tolerance`` x
+            ``reference``; the step stops once all poses together do (or after ``iterations``).
+        reference: the loss scale of ``tolerance`` (default: the starting loss plus ``energy``).
+
     Returns:
         ``translation (Q, H, 3)``, unit ``rotation (Q, H, 4)``, ``log_scale (Q, H, 3)``, final relative loss.
     """
     Q, H = translation.shape[:2]
     groups = _coupled_groups(SH)
     if len(groups) > 1:
+        if reference is None:  # the starting total loss, shared by the groups' tolerances
+            X0 = (left.to(_F64) @ trs_to_matrix(translation.to(_F64), rotation.to(_F64), log_scale.to(_F64).exp())
+                  @ right.to(_F64))  # fmt: skip
+            reference = float(helper_loss(X0, SH.to(_F64), R.to(_F64))) + float(energy)
         out_t, out_q, out_ls = translation.to(_F64).clone(), rotation.to(_F64).clone(), log_scale.to(_F64).clone()
         total = 0.0
         for g in groups:
             gi = torch.tensor(g, device=translation.device)
             tg, qg, lg, lossg = helper_step_lm(
                 translation[:, gi], rotation[:, gi], log_scale[:, gi], left[:, gi], right[gi],
-                SH[gi][:, gi], R[:, gi], 0.0, rigid, iterations, tolerance * max(float(energy), 1e-300),
+                SH[gi][:, gi], R[:, gi], 0.0, rigid, iterations, tolerance, reference,
             )  # fmt: skip
             out_t[:, gi], out_q[:, gi], out_ls[:, gi] = tg, qg, lg
             total += lossg  # with energy 0 the returned value is the group's absolute loss
@@ -104,72 +131,103 @@ def helper_step_lm(
     Lm, lt = left[..., :3, :3], left[..., :3, 3]  # (Q, H, 3, 3), (Q, H, 3)
     r3, r4 = right[:, :3, :], right[:, 3, :]  # (H, 3, 4), (H, 4)
     scale = max(float(energy), 1e-300)
-    if energy <= 0:  # a group of a split problem: absolute losses, absolute tolerance
+    if energy <= 0:  # a group of a split problem: absolute losses
         scale = 1.0
     P = 6 if rigid else 9
 
-    def rows(t_, q_, ls_):
-        B = Lm @ quat_to_matrix(q_)  # left's linear part times the rotation
+    def rows(a, t_, q_, ls_):  # skinning rows X (n, H, 3, 4) of the poses a (n,)
+        B = Lm[a] @ quat_to_matrix(q_)  # left's linear part times the rotation
         s = torch.exp(ls_)
-        X = (B * s[..., None, :]) @ r3 + (Lm @ t_[..., None] + lt[..., None]) * r4[:, None, :]  # (Q, H, 3, 4)
+        X = (B * s[..., None, :]) @ r3 + (Lm[a] @ t_[..., None] + lt[a][..., None]) * r4[:, None, :]
         return X, B, s
 
     Sbig = SH.permute(0, 2, 1, 3).reshape(4 * H, 4 * H)  # [S^H_hg] (4H, 4H), symmetric
     S3 = Sbig.reshape(4 * H, H, 4).permute(1, 0, 2)  # (H_g, 4H, 4): the columns of helper g
 
-    def pose_loss(X):  # l_q (Q,) and S X as (Q, H, 3, 4)
-        Pm = X.permute(0, 2, 1, 3).reshape(Q, 3, 4 * H)  # rows p_qc = (X_q1[c], ..., X_qH[c])
-        SX = (Pm @ Sbig).reshape(Q, 3, H, 4).permute(0, 2, 1, 3)
-        return (X * SX).sum((1, 2, 3)) - 2.0 * (X * R).sum((1, 2, 3)), SX
+    def pose_loss(a, X):  # l_q (n,) and S X as (n, H, 3, 4)
+        n = X.shape[0]
+        Pm = X.permute(0, 2, 1, 3).reshape(n, 3, 4 * H)  # rows p_qc = (X_q1[c], ..., X_qH[c])
+        SX = (Pm @ Sbig).reshape(n, 3, H, 4).permute(0, 2, 1, 3)
+        return (X * SX).sum((1, 2, 3)) - 2.0 * (X * R[a]).sum((1, 2, 3)), SX
 
-    X, B, s = rows(t, q, ls)
-    lq, SX = pose_loss(X)
+    every = torch.arange(Q, device=t.device)
+    X, B, s = rows(every, t, q, ls)
+    lq, SX = pose_loss(every, X)
     start = float(lq.sum())
     lam = torch.full((Q,), 1e-4, dtype=_F64, device=t.device)
+    # a pose stops once its model predicts a decrease below `tolerance` x the current total loss (the
+    # helper step's loss plus the skeleton-residual energy, i.e. the affected vertices' remaining error)
+    ref = start + energy if reference is None else reference
+    tol_q = tolerance * max(abs(ref), 1e-300)
+    act = every  # poses still iterating; each iteration works on these only
     with torch.no_grad(), cpu_threads(1, t.device):
         for _ in range(int(iterations)):
-            # Jacobian (Q, H, 3, 4, P): translation, rotation increment, log-scale
-            Jt = Lm[..., :, None, :] * r4[None, :, None, :, None]  # d/dt_k = (Lm e_k) r4^T
-            D = s[..., :, None] * r3  # diag(s) right[:3]  (Q, H, 3, 4)
-            Jw = (B[:, :, None] @ _skew_columns(D).permute(0, 1, 4, 2, 3)).permute(0, 1, 3, 4, 2)  # B [e_k]x D
+            if act.numel() == 0:
+                break
+            n = act.numel()
+            Xa, Ba, sa, SXa, ta, qa, lsa = X[act], B[act], s[act], SX[act], t[act], q[act], ls[act]
+            # Jacobian (n, H, 3, 4, P): translation, rotation increment, log-scale
+            Jt = Lm[act][..., :, None, :] * r4[None, :, None, :, None]  # d/dt_k = (Lm e_k) r4^T
+            D = sa[..., :, None] * r3  # diag(s) right[:3]  (n, H, 3, 4)
+            Jw = (Ba[:, :, None] @ _skew_columns(D).permute(0, 1, 4, 2, 3)).permute(0, 1, 3, 4, 2)  # B [e_k]x D
             parts = [Jt, Jw]
             if not rigid:  # d/dls_k = s_k B[:, k] right[k, :]
-                parts.append((B * s[..., None, :])[..., :, None, :] * r3.transpose(1, 2)[None, :, None, :, :])
+                parts.append((Ba * sa[..., None, :])[..., :, None, :] * r3.transpose(1, 2)[None, :, None, :, :])
             Jm = torch.cat(parts, -1)
-            # the helpers' Jacobians are block-diagonal: K_(ha),(gr) = sum_b S^H_hg[a, b] J_g[b, r] per row c
-            # (H GEMMs (4H, 4) @ (4, 3QP)), then per pose and helper A_(hp),(gr) = sum_(c,a) J_h[ca, p] K_(hca),(gr)
-            Jg = Jm.permute(1, 3, 0, 2, 4).reshape(H, 4, Q * 3 * P)  # (g, b, (q, c, r))
-            K = (S3 @ Jg).reshape(H, H, 4, Q, 3, P)  # (g, h, a, q, c, r)
-            K = K.permute(3, 1, 4, 2, 0, 5).reshape(Q, H, 12, H * P)  # (q, h, (c, a), (g, r))
-            Jh = Jm.reshape(Q, H, 12, P)  # (q, h, (c, a), p)
-            A = 2.0 * (Jh.transpose(-1, -2) @ K).reshape(Q, H * P, H * P)  # Gauss-Newton (Q, HP, HP)
-            G = 2.0 * (SX - R)  # dl/dX  (Q, H, 3, 4)
-            g = (Jm * G[..., None]).sum((2, 3)).reshape(Q, H * P)
-            dA = torch.diagonal(A, dim1=1, dim2=2)
-            floor = 1e-12 * dA.amax(1, keepdim=True).clamp(min=1e-300)
-            M = A + torch.diag_embed(lam[:, None] * dA + floor)
+            G = 2.0 * (SXa - R[act])  # dl/dX  (n, H, 3, 4)
+            g = (Jm * G[..., None]).sum((2, 3)).reshape(n, H * P)
+            # block-diagonal Jacobians: K_(ha),(gr) = sum_b S^H_hg[a, b] J_g[b, r] per row c (H GEMMs
+            # (4H, 4) @ (4, 3nP)), then per pose and helper A_(hp),(gr) = sum_(c,a) J_h[ca, p] K_(hca),(gr)
+            Jg = Jm.permute(1, 3, 0, 2, 4).reshape(H, 4, n * 3 * P)  # (g, b, (q, c, r))
+            K = (S3 @ Jg).reshape(H, H, 4, n, 3, P)  # (g, h, a, q, c, r)
+            K = K.permute(3, 1, 4, 2, 0, 5).reshape(n, H, 12, H * P)  # (q, h, (c, a), (g, r))
+            A = 2.0 * (Jm.reshape(n, H, 12, P).transpose(-1, -2) @ K).reshape(n, H * P, H * P)
+            A_gn = A
+            # Newton: add the curvature of the TRS map, l-part f = <Gam, E(omega) diag(s)> per helper with
+            # Gam = B^T (dl/dX) right[:3]^T (3, 3): d2f/domega_i domega_j = <Gam, K_ij diag(s)>,
+            # d2f/domega_i dls_k = s_k Gam[:, k] . (e_i x e_k), d2f/dls_k^2 = s_k Gam[k, k]
+            Gam = Ba.transpose(-1, -2) @ G @ r3.transpose(1, 2)  # (n, H, 3, 3)
+            C = torch.zeros(n, H, P, P, dtype=_F64, device=t.device)
+            C[..., 3:6, 3:6] = torch.einsum("nhab,ijab,nhb->nhij", Gam, _KIJ.to(t.device), sa)
+            if not rigid:
+                C[..., 3:6, 6:9] = torch.einsum("nhak,iak,nhk->nhik", Gam, _CROSS.to(t.device), sa)
+                C[..., 6:9, 3:6] = C[..., 3:6, 6:9].transpose(-1, -2)
+                C[..., 6:9, 6:9] = torch.diag_embed(sa * torch.diagonal(Gam, dim1=-2, dim2=-1))
+            A = A.clone()
+            for h in range(H if _NEWTON else 0):
+                A[:, h * P : (h + 1) * P, h * P : (h + 1) * P] += C[:, h]
+            dA = torch.diagonal(A_gn, dim1=1, dim2=2)
+            # Marquardt damping lam diag(A), plus lam 1e-3 mean(diag A) so that directions without curvature
+            # (a helper's scale along the normal of a flat region) are damped too, not left to the floor
+            mean = dA.mean(1, keepdim=True).clamp(min=1e-300)
+            M = A + torch.diag_embed(lam[act][:, None] * (dA + 1e-3 * mean) + 1e-12 * mean)
             L, info = torch.linalg.cholesky_ex(M)
+            bad = info != 0  # Newton matrix indefinite here: the Gauss-Newton one (positive semi-definite)
+            if bool(bad.any()):
+                M_gn = A_gn + (M - A)
+                L2, info2 = torch.linalg.cholesky_ex(M_gn[bad])
+                L[bad], info[bad] = L2, info2
             step = -torch.cholesky_solve(g[..., None], L)[..., 0]
-            step = torch.where((info == 0)[:, None], step, torch.zeros_like(step)).reshape(Q, H, P)
-            t_n = t + step[..., 0:3]
-            q_n = quat_normalize(quat_multiply(q, rotvec_to_quat(step[..., 3:6])))
-            ls_n = ls if rigid else ls + step[..., 6:9]
-            X_n, B_n, s_n = rows(t_n, q_n, ls_n)
-            lq_n, SX_n = pose_loss(X_n)
-            ok = torch.isfinite(lq_n) & (lq_n < lq)
-            gain = float(torch.where(ok, lq - lq_n, torch.zeros_like(lq)).sum())
+            step = torch.where((info == 0)[:, None], step, torch.zeros_like(step))
+            predicted = -0.5 * (g * step).sum(1)  # the damped model's decrease (>= 0)
+            step = step.reshape(n, H, P)
+            t_n = ta + step[..., 0:3]
+            q_n = quat_normalize(quat_multiply(qa, rotvec_to_quat(step[..., 3:6])))
+            ls_n = lsa if rigid else lsa + step[..., 6:9]
+            X_n, B_n, s_n = rows(act, t_n, q_n, ls_n)
+            lq_n, SX_n = pose_loss(act, X_n)
+            ok = torch.isfinite(lq_n) & (lq_n < lq[act])
             k3, k4 = ok[:, None, None], ok[:, None, None, None]
-            t, q, ls, s = (
-                torch.where(k3, t_n, t),
-                torch.where(k3, q_n, q),
-                torch.where(k3, ls_n, ls),
-                torch.where(k3, s_n, s),
-            )
-            X, B, SX = torch.where(k4, X_n, X), torch.where(k4, B_n, B), torch.where(k4, SX_n, SX)
-            lq = torch.where(ok, lq_n, lq)
-            lam = torch.where(ok, (lam / 3.0).clamp(min=1e-9), (lam * 4.0).clamp(max=1e12))
-            if gain < tolerance * scale:
+            t[act], q[act], s[act] = torch.where(k3, t_n, ta), torch.where(k3, q_n, qa), torch.where(k3, s_n, sa)
+            ls[act] = torch.where(k3, ls_n, lsa)
+            X[act], B[act], SX[act] = torch.where(k4, X_n, Xa), torch.where(k4, B_n, Ba), torch.where(k4, SX_n, SXa)
+            lq[act] = torch.where(ok, lq_n, lq[act])
+            la = lam[act]
+            lam[act] = torch.where(ok, (la / 3.0).clamp(min=1e-9), (la * 4.0).clamp(max=1e12))
+            done = (predicted < tol_q) | (lam[act] >= 1e12)
+            if float(predicted.sum()) < tol_q:  # nothing left to gain anywhere
                 break
+            act = act[~done]
     final = float(lq.sum())
     if not math.isfinite(final):
         raise FitDivergedError(f"the Levenberg-Marquardt helper step took the loss from {start:.6g} to {final:.6g}")
