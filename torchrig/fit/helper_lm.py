@@ -108,9 +108,10 @@ def helper_step_lm(
     groups = _coupled_groups(SH)
     if len(groups) > 1:
         if reference is None:  # the starting total loss, shared by the groups' tolerances
-            X0 = (left.to(_F64) @ trs_to_matrix(translation.to(_F64), rotation.to(_F64), log_scale.to(_F64).exp())
-                  @ right.to(_F64))  # fmt: skip
-            reference = float(helper_loss(X0, SH.to(_F64), R.to(_F64))) + float(energy)
+            with torch.no_grad():
+                t0, q0, s0 = (x.detach().to(_F64) for x in (translation, rotation, log_scale.exp()))
+                X0 = left.to(_F64) @ trs_to_matrix(t0, q0, s0) @ right.to(_F64)
+                reference = float(helper_loss(X0, SH.to(_F64), R.to(_F64))) + float(energy)
         out_t, out_q, out_ls = translation.to(_F64).clone(), rotation.to(_F64).clone(), log_scale.to(_F64).clone()
         total = 0.0
         for g in groups:
