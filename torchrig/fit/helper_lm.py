@@ -14,10 +14,13 @@ import torch
 from torch import Tensor
 
 from torchrig.fit.quadratic import helper_loss
-from torchrig.fit.steps import FitDivergedError, cpu_threads
+from torchrig.fit.steps import FitDivergedError, cpu_threads, helper_step
 from torchrig.rotations import quat_multiply, quat_normalize, quat_to_matrix, rotvec_to_quat, trs_to_matrix
 
-__all__ = ["helper_step_lm"]
+__all__ = ["helper_step_lm", "LM_MAX_GROUP"]
+
+#: the largest group of coupled helpers solved by Levenberg-Marquardt (larger ones: LBFGS)
+LM_MAX_GROUP = 4
 
 _F64 = torch.float64
 
@@ -82,6 +85,7 @@ def helper_step_lm(
     iterations: int,
     tolerance: float = 1e-7,
     reference: float | None = None,
+    unit: float = 1.0,
 ) -> tuple[Tensor, Tensor, Tensor, float]:
     """The helper step by a per-pose Levenberg-Marquardt (Gauss-Newton) solve with analytic Jacobians.
 
@@ -100,13 +104,18 @@ def helper_step_lm(
         tolerance: a pose stops once its damped model predicts a decrease below ``tolerance`` x
             ``reference``; the step stops once all poses together do (or after ``iterations``).
         reference: the loss scale of ``tolerance`` (default: the starting loss plus ``energy``).
+        unit: length unit of the translations for the LBFGS fallback (the bbox diagonal).
+
+    A coupled group of more than :data:`LM_MAX_GROUP` helpers is handed to :func:`helper_step`'s LBFGS:
+    its ``(9m, 9m)`` systems per pose cost more than LBFGS' ``O(m^2)`` iterations (measured on the
+    muscle_leg demo: 4 coupled helpers 1.3x faster by LM, 8 coupled helpers 2x slower).
 
     Returns:
         ``translation (Q, H, 3)``, unit ``rotation (Q, H, 4)``, ``log_scale (Q, H, 3)``, final relative loss.
     """
     Q, H = translation.shape[:2]
     groups = _coupled_groups(SH)
-    if len(groups) > 1:
+    if len(groups) > 1 or len(groups[0]) > LM_MAX_GROUP:
         if reference is None:  # the starting total loss, shared by the groups' tolerances
             with torch.no_grad():
                 t0, q0, s0 = (x.detach().to(_F64) for x in (translation, rotation, log_scale.exp()))
@@ -116,9 +125,17 @@ def helper_step_lm(
         total = 0.0
         for g in groups:
             gi = torch.tensor(g, device=translation.device)
+            if len(g) > LM_MAX_GROUP:  # a large coupled group: (9m)^3 per pose costs more than LBFGS' O(m^2)
+                tg, qg, lg, rel = helper_step(
+                    translation[:, gi], rotation[:, gi], log_scale[:, gi], left[:, gi], right[gi],
+                    SH[gi][:, gi], R[:, gi], reference, unit, rigid, "lbfgs", iterations, None,
+                )  # fmt: skip
+                out_t[:, gi], out_q[:, gi], out_ls[:, gi] = tg.to(_F64), qg.to(_F64), lg.to(_F64)
+                total += (rel - 1.0) * reference  # helper_step's loss is (l + reference) / reference
+                continue
             tg, qg, lg, lossg = helper_step_lm(
                 translation[:, gi], rotation[:, gi], log_scale[:, gi], left[:, gi], right[gi],
-                SH[gi][:, gi], R[:, gi], 0.0, rigid, iterations, tolerance, reference,
+                SH[gi][:, gi], R[:, gi], 0.0, rigid, iterations, tolerance, reference, unit,
             )  # fmt: skip
             out_t[:, gi], out_q[:, gi], out_ls[:, gi] = tg, qg, lg
             total += lossg  # with energy 0 the returned value is the group's absolute loss

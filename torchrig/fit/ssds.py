@@ -273,7 +273,17 @@ class SSDSFitter:
         energy = max(float(energy), 1e-20 * self._d.norm)
         if cfg.helper_optimizer == "lm":  # per-pose Gauss-Newton, analytic Jacobians (no autograd)
             t, q, ls, loss = helper_step_lm(
-                hb.translation, hb.rotation, hb.log_scale, left, right, SH, R, energy, hb.rigid, cfg.helper_iterations
+                hb.translation,
+                hb.rotation,
+                hb.log_scale,
+                left,
+                right,
+                SH,
+                R,
+                energy,
+                hb.rigid,
+                cfg.helper_iterations,
+                unit=self._d.diag,
             )
         else:
             t, q, ls, loss = helper_step(
