@@ -12,7 +12,7 @@ from torchrig import demos
 from torchrig.deformers.base import Deformer
 from torchrig.deformers.skinned import LBSDeformer
 from torchrig.fit import FitDivergedError, SSDSConfig, SSDSFitter
-from torchrig.fit.helper_lm import _coupled_groups, helper_step_lm
+from torchrig.fit.helper_lm import LM_MAX_GROUP, _coupled_groups, helper_step_lm
 from torchrig.fit.qp import simplex_qp
 from torchrig.fit.quadratic import (
     bone_gradients,
@@ -316,6 +316,15 @@ def test_independent_helper_groups_are_solved_apart_with_the_same_result():
         torch.testing.assert_close(a, c, atol=1e-6, rtol=0)
         torch.testing.assert_close(b, c, atol=1e-6, rtol=0)
     assert split[3] == pytest.approx(whole[3], rel=1e-9)
+
+
+def test_a_large_coupled_group_goes_to_lbfgs():
+    truth, start, left, right, SH, R, energy = _helper_problem(Q=4, H=LM_MAX_GROUP + 1)
+    assert len(_coupled_groups(SH)) == 1
+    *_, loss = helper_step_lm(*start, left, right, SH, R, energy, False, 30)
+    *_, loss_lbfgs = helper_step(*start, left, right, SH, R, energy, 1.0, False, "lbfgs", 30, None)
+    assert loss == pytest.approx(loss_lbfgs, rel=1e-6)
+    assert 1.0 / energy <= loss < helper_step(*start, left, right, SH, R, energy, 1.0, False, "lbfgs", 1, None)[3]
 
 
 def test_quadratic_forms_equal_direct_skinning():
