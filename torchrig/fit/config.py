@@ -24,7 +24,7 @@ class SSDSConfig:
     weights_lr: learning rate of that optimiser (default None: 1.0 for LBFGS, 0.05 for Adam).
     helper_optimizer: ``"lm"`` (default: per-pose Levenberg-Marquardt with analytic Jacobians),
         ``"lbfgs"`` or ``"adam"`` (autograd) for the per-pose helper transforms.
-    helper_iterations: iterations of the helper step (default 30; ``"lm"`` usually stops after 3-8).
+    helper_iterations: iterations of the helper step (default 30; ``"lm"`` stops a pose once it has converged).
     helper_lr: its learning rate (default None: 1.0 for LBFGS, 0.005 for Adam).
     tol: relative loss improvement per round below which a round counts as stalled (default 5e-3).
     patience: stalled rounds in a row that mean "converged" at the current helper count (default 2).
