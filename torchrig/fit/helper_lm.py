@@ -35,8 +35,9 @@ def _skew_columns(D: Tensor) -> Tensor:
     return torch.stack([e0, e1, e2], -1)
 
 
-_MAX_STEP = 0.5  # radians / log-scale units per iteration
-_MAX_LOG_SCALE = 6.0  # helper scales stay within exp(+-6) of the rest scale (float32-safe)
+#: log-scales stay within +-6 (scales 0.0025 to 400): a direction without curvature (a degenerate helper)
+#: cannot send a scale to 0 or infinity in float32 storage
+_MAX_LOG_SCALE = 6.0
 _NEWTON = True  # add the TRS map's curvature to the Gauss-Newton matrix where it stays positive definite
 
 
@@ -231,10 +232,6 @@ def helper_step_lm(
             step = torch.where((info == 0)[:, None], step, torch.zeros_like(step))
             predicted = -0.5 * (g * step).sum(1)  # the damped model's decrease (>= 0)
             step = step.reshape(n, H, P)
-            # a trust bound: rotation and log-scale move at most _MAX_STEP per iteration, so a direction without
-            # curvature (a degenerate helper) cannot send a scale to 0 or infinity
-            big = step[..., 3:].abs().amax((1, 2)).clamp(min=1e-300)
-            step = step * (_MAX_STEP / big).clamp(max=1.0)[:, None, None]
             t_n = ta + step[..., 0:3]
             q_n = quat_normalize(quat_multiply(qa, rotvec_to_quat(step[..., 3:6])))
             ls_n = lsa if rigid else (lsa + step[..., 6:9]).clamp(-_MAX_LOG_SCALE, _MAX_LOG_SCALE)
