@@ -65,7 +65,14 @@ def test_ssds_with_candidate_regions_inserts_its_helpers(tmp_path):
     poses = random_poses(src.skeleton, 60, seed=2)
     with torch.no_grad():
         y = src.deform(poses)
-    cfg = SSDSConfig(max_helpers=2, max_rounds=8, max_rounds_per_helper=2, insertion_candidates=4, dtype="float64")
+    cfg = SSDSConfig(
+        max_helpers=2,
+        max_rounds=8,
+        max_rounds_per_helper=2,
+        insertion_candidates=4,
+        dtype="float64",
+        helper_optimizer="lbfgs",
+    )  # the helper step the candidate scoring was measured with
     fitter = SSDSFitter(cfg).fit(src, poses, y)
     assert fitter.rig_.num_helpers == 2
     assert len(set(fitter.rig_.helper_parents.tolist())) == 2  # two candidate regions of different joints won

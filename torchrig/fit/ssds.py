@@ -9,12 +9,15 @@ Cost model (``Q`` poses, ``V`` vertices, ``B = J + H`` bones, ``C`` candidates):
 held once as a float64 ``(V, 3Q)`` matrix; the joints' Gram ``(J, J, 4, 4)`` and correlations
 ``(V, J, 4)`` are computed once; a round costs one GEMM ``(V, 3Q) @ (3Q, 4H)`` for the helpers'
 correlations, one ``(V_h, 3Q) @ (3Q, 4H)`` for the helper step (``V_h`` the vertices a helper
-influences), ``O(V C^2)`` per active-set iteration of the weights QP and ``O(Q H^2)`` per LBFGS
-iteration of the helper step. No round skins all ``Q x V`` (pose, vertex) pairs.
+influences), ``O(V C^2)`` per active-set iteration of the weights QP and, per Levenberg-Marquardt iteration of the
+helper step (:mod:`torchrig.fit.helper_lm`), ``O(Q (9 m)^3)`` for each group of ``m`` helpers that share
+vertices. No round skins all ``Q x V`` (pose, vertex) pairs. Coincident vertices whose targets agree
+are fitted once (:mod:`torchrig.fit.weld`).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -25,6 +28,7 @@ from torch import Tensor
 
 from torchrig.deformers.base import Deformer
 from torchrig.fit.data import FitData, initial_weights, prepare_data
+from torchrig.fit.helper_lm import helper_step_lm
 from torchrig.fit.insertion import choose_insertion, grow_region, helper_initialisation, region_parent
 from torchrig.fit.quadratic import (
     extend_quadratics,
@@ -44,9 +48,11 @@ from torchrig.fit.steps import (
     solve_weights_qp,
     solve_weights_softmax,
 )
+from torchrig.fit.weld import WeldMap
 from torchrig.helper_bones import HelperBones
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import quat_standardize
+from torchrig.sampling.measures import stable_argmax
 from torchrig.skinning import lbs
 from torchrig.weights import SparseWeights, laplacian_smoothness
 from torchrig.weights import support_logits as _support_logits
@@ -54,6 +60,7 @@ from torchrig.weights import support_logits as _support_logits
 __all__ = ["SSDSConfig", "SSDSFitter", "FitDivergedError"]
 
 _STATE_FORMAT = "torchrig.ssds/1"
+log = logging.getLogger(__name__)
 
 
 class SSDSFitter:
@@ -76,7 +83,9 @@ class SSDSFitter:
     2. helper step (weights frozen): LBFGS/Adam on the per-pose helper TRS;
     3. when the loss stalls (``tol``, ``patience``) and the budget allows, insert a helper at the
        worst vertex's region, initialised by a per-pose Umeyama similarity;
-    4. stop at the helper budget once converged, at ``target_rmse``, or after ``max_rounds``.
+    4. stop at the helper budget once converged, at ``target_rmse``, or after ``max_rounds`` (default:
+       ``(max_helpers + 1) x max_rounds_per_helper``, which always reaches the helper budget; the last
+       history entry's ``stop`` says which, and a round limit that cut the budget short is warned about).
 
     Learned attributes (after :meth:`fit` or :meth:`load_state_dict`): ``rig_`` (a
     :class:`torchrig.rig.ConvertedRig`), ``helper_translation_ (Q, H, 3)``,
@@ -134,7 +143,7 @@ class SSDSFitter:
         torch.manual_seed(cfg.seed)
         t0 = time.perf_counter()
         self._d = prepare_data(
-            source, poses, vertices, dependency, lock, torch.device(cfg.device), getattr(torch, cfg.dtype)
+            source, poses, vertices, dependency, lock, torch.device(cfg.device), getattr(torch, cfg.dtype), cfg.weld
         )
         self._has_data = True
         if resume_state is not None:
@@ -143,7 +152,8 @@ class SSDSFitter:
         else:
             self._init_state()
         self._tick("prepare", t0)
-        for r in range(self._round + 1, cfg.max_rounds):
+        budget = cfg.round_budget()
+        for r in range(self._round + 1, budget):
             if self._done:
                 break
             t_round = time.perf_counter()
@@ -151,15 +161,37 @@ class SSDSFitter:
             self._step(self._helper_step, "helper", r)
             info = self._evaluate(r)
             inserted = self._decide(r, info)
+            final = self._done or r == budget - 1
+            if final:
+                info["stop"] = self._stop_reason(info, budget)
             info["seconds"] = time.perf_counter() - t_round
             self.history_.append(dict(info))
             self._round = r
             self._publish()
-            final = self._done or r == cfg.max_rounds - 1
             for cb in self.callbacks:
                 cb(self, dict(info, final=final, inserted=inserted))
         self._publish()
         return self
+
+    @property
+    def stop_reason_(self) -> str:
+        """Why the fit ended: ``"helper_budget"``, ``"target_rmse"`` or ``"max_rounds"`` ("" while running)."""
+        return str(self.history_[-1].get("stop", "")) if self.history_ else ""
+
+    def _stop_reason(self, info: dict, budget: int) -> str:
+        cfg = self.config
+        if info["rmse"] <= cfg.target_rmse * self._d.diag:
+            return "target_rmse"
+        if self._done:
+            return "helper_budget"
+        if self._helpers.num_helpers < cfg.max_helpers:
+            log.warning(
+                "SSDS fit: fit.max_rounds=%d ended the fit with %d of fit.max_helpers=%d helpers; raise "
+                "fit.max_rounds or leave it 0 (automatic: (max_helpers + 1) x max_rounds_per_helper = %d)",
+                budget, self._helpers.num_helpers, cfg.max_helpers,
+                (cfg.max_helpers + 1) * cfg.max_rounds_per_helper,
+            )  # fmt: skip
+        return "max_rounds"
 
     def reconstruct(self) -> Tensor:
         """The fitted rig's deformation of the training poses with their fitted helper transforms: ``(Q, V, 3)``."""
@@ -179,9 +211,9 @@ class SSDSFitter:
         return torch.cat(out, 0)
 
     def vertex_rmse(self) -> Tensor:
-        """Per-vertex RMS error over the training poses (last round): ``(V,)``."""
+        """Per-vertex RMS error over the training poses (last round): ``(V,)`` over the source's vertices."""
         self._require_fitted()
-        return torch.sqrt(self._vertex_sse / self._d.poses.shape[0])
+        return self._d.weld.expand(torch.sqrt(self._vertex_sse / self._d.poses.shape[0]))
 
     # ============================================================================== the steps
     def _weights_step(self, r: int) -> None:
@@ -240,10 +272,25 @@ class SSDSFitter:
         right = hb.inverse_bind(self._d.ibm)
         lr = cfg.learning_rates()["helper_lr"]
         energy = max(float(energy), 1e-20 * self._d.norm)
-        t, q, ls, loss = helper_step(
-            hb.translation, hb.rotation, hb.log_scale, left, right, SH, R, energy, self._d.diag,
-            hb.rigid, cfg.helper_optimizer, cfg.helper_iterations, lr,
-        )  # fmt: skip
+        if cfg.helper_optimizer == "lm":  # per-pose Gauss-Newton, analytic Jacobians (no autograd)
+            t, q, ls, loss = helper_step_lm(
+                hb.translation,
+                hb.rotation,
+                hb.log_scale,
+                left,
+                right,
+                SH,
+                R,
+                energy,
+                hb.rigid,
+                cfg.helper_iterations,
+                unit=self._d.diag,
+            )
+        else:
+            t, q, ls, loss = helper_step(
+                hb.translation, hb.rotation, hb.log_scale, left, right, SH, R, energy, self._d.diag,
+                hb.rigid, cfg.helper_optimizer, cfg.helper_iterations, lr,
+            )  # fmt: skip
         self._check_finite(torch.tensor(loss), "helper", r)
         with torch.no_grad():
             hb.translation.copy_(t)
@@ -319,7 +366,8 @@ class SSDSFitter:
     def _insert_helper(self) -> dict:
         cfg, sw, hb = self.config, self._sw, self._helpers
         err = self._vertex_sse.masked_fill(sw.lock, -1.0)
-        seed = int(err.argmax())
+        # the worst vertex; near-ties (a symmetric mesh) to the lowest index, independent of float rounding
+        seed = stable_argmax(err, 1e-6 * float(err.max()))
         region = grow_region(
             seed, self._d.edges, self._d.V, cfg.region_vertices, self._vertex_sse, cfg.region_error_ratio,
             max(cfg.region_vertices, int(cfg.region_max_fraction * self._d.V)),
@@ -419,15 +467,15 @@ class SSDSFitter:
     def _publish(self) -> None:
         """Expose the current state as ``rig_`` and ``helper_*_``."""
         idx, w = self._current_weights()
-        hb = self._helpers
-        self.rig_ = ConvertedRig(
+        hb, wm = self._helpers, self._d.weld
+        self.rig_ = ConvertedRig(  # on the source's vertex list: welded copies get identical weights
             skeleton=self._d.skeleton,
-            bind_vertices=self._d.v,
-            faces=self._d.faces,
+            bind_vertices=self._d.rig_v,
+            faces=self._d.rig_faces,
             inverse_bind=self._d.ibm,
             mesh_transform=self._d.mesh,
-            weight_indices=idx.clone(),
-            weight_values=w.clone(),
+            weight_indices=wm.expand(idx),
+            weight_values=wm.expand(w),
             helper_parents=hb.parents.clone(),
             helper_rest_translation=hb.rest_translation.clone(),
             helper_rest_rotation=hb.rest_rotation.clone(),
@@ -463,6 +511,7 @@ class SSDSFitter:
             "allowed": self._allowed.cpu(),
             "helpers": cpu(self._helpers.state()),
             "vertex_sse": self._vertex_sse.cpu(),
+            "weld_inverse": self._d.weld.inverse.cpu(),
             "fallback": None if self._fallback is None else [x.cpu() for x in self._fallback],
             "poses": self._d.poses.cpu(),
             "rig": {k: (v.cpu() if isinstance(v, Tensor) else v) for k, v in self.rig_.state_dict().items()},
@@ -477,10 +526,15 @@ class SSDSFitter:
         if not self._has_data:  # no data given: the poses and the rig's fixed parts come from the checkpoint
             rig = ConvertedRig.from_state_dict(d["rig"]).to(dtype=dt, device=dev)
             shape = d["shape"]
+            inv = d.get("weld_inverse")
+            V0 = rig.bind_vertices.shape[0]
+            wm = WeldMap.identity_map(V0, dev) if inv is None else WeldMap.from_inverse(inv.to(dev))
             self._d = FitData(
                 Q=int(shape["poses"]), V=int(shape["vertices"]), J=int(shape["joints"]), device=dev, dtype=dt,
-                skeleton=rig.skeleton, poses=d["poses"].to(dev, dt), v=rig.bind_vertices, faces=rig.faces.to(dev),
-                ibm=rig.inverse_bind, mesh=rig.mesh_transform, mesh_inv=torch.linalg.inv(rig.mesh_transform),
+                skeleton=rig.skeleton, poses=d["poses"].to(dev, dt), v=wm.reduce(rig.bind_vertices),
+                faces=wm.remap_faces(rig.faces.to(dev)), ibm=rig.inverse_bind, mesh=rig.mesh_transform,
+                mesh_inv=torch.linalg.inv(rig.mesh_transform), weld=wm, rig_v=rig.bind_vertices,
+                rig_faces=rig.faces.to(dev),
             )  # fmt: skip
         self._round, self._done = int(d["round"]), bool(d["done"])
         self._stall, self._at_count = int(d["stall"]), int(d["rounds_at_count"])

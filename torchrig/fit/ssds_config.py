@@ -27,12 +27,15 @@ class SSDSConfig:
         closed-form step), ``"lbfgs"`` or ``"adam"`` (autograd on softmax logits).
     weights_iterations: iterations per stage of the LBFGS/Adam weights step (default 100).
     weights_lr: learning rate of that optimiser (default None: 1.0 for LBFGS, 0.05 for Adam).
-    helper_optimizer: ``"lbfgs"`` (default) or ``"adam"`` for the per-pose helper transforms.
-    helper_iterations: iterations of the helper step (default 30).
+    helper_optimizer: ``"lm"`` (default: per-pose Levenberg-Marquardt with analytic Jacobians),
+        ``"lbfgs"`` or ``"adam"`` (autograd) for the per-pose helper transforms.
+    helper_iterations: iterations of the helper step (default 30; ``"lm"`` stops a pose once it has converged).
     helper_lr: its learning rate (default None: 1.0 for LBFGS, 0.005 for Adam).
     tol: relative loss improvement per round below which a round counts as stalled (default 5e-3).
     patience: stalled rounds in a row that mean "converged" at the current helper count (default 2).
-    max_rounds: total rounds (block-coordinate iterations), a hard stop (default 60).
+    max_rounds: total rounds (block-coordinate iterations), a hard stop (default 0: ``(max_helpers + 1) x
+        max_rounds_per_helper``, enough for every helper of the budget; a smaller value that ends the fit
+        before the budget is reached is warned about and recorded as ``stop: "max_rounds"``).
     max_rounds_per_helper: rounds at one helper count before inserting the next regardless (default 10).
     target_rmse: stop once the training RMSE falls to this fraction of the bbox diagonal
         (default 0.0: never stop early).
@@ -61,6 +64,7 @@ class SSDSConfig:
         tensors are small, and on a shared machine more threads often run several times slower;
         0 leaves torch's setting). Restored when the fit returns.
     seed: seeds torch at the start of :meth:`SSDSFitter.fit` (default 0).
+    weld: fit coincident vertices whose targets agree as one (default True; :mod:`torchrig.fit.weld`).
     """
 
     max_helpers: int = 4
@@ -70,12 +74,12 @@ class SSDSConfig:
     weights_optimizer: Literal["qp", "lbfgs", "adam"] = "qp"
     weights_iterations: int = 100
     weights_lr: float | None = None
-    helper_optimizer: Literal["lbfgs", "adam"] = "lbfgs"
+    helper_optimizer: Literal["lm", "lbfgs", "adam"] = "lm"
     helper_iterations: int = 30
     helper_lr: float | None = None
     tol: float = 5e-3
     patience: int = 2
-    max_rounds: int = 60
+    max_rounds: int = 0
     max_rounds_per_helper: int = 10
     target_rmse: float = 0.0
     rigid_helpers: bool = False
@@ -91,6 +95,7 @@ class SSDSConfig:
     device: str = "cpu"
     num_threads: int = 1
     seed: int = 0
+    weld: bool = True
 
     def validate(self, key: str = "SSDSConfig") -> None:
         """Raise :class:`~torchrig.configtools.ConfigError` naming ``<key>.<field>``, expected and actual value."""
@@ -104,7 +109,7 @@ class SSDSConfig:
             ("helper_iterations", i(self.helper_iterations, 1, 1_000_000), "an integer in [1, 1e6]"),
             ("tol", n(self.tol, 0), "a finite number >= 0"),
             ("patience", i(self.patience, 1), "an integer >= 1"),
-            ("max_rounds", i(self.max_rounds, 1, 100_000), "an integer in [1, 1e5]"),
+            ("max_rounds", i(self.max_rounds, 0, 100_000), "an integer in [0, 1e5] (0: automatic)"),
             ("max_rounds_per_helper", i(self.max_rounds_per_helper, 1), "an integer >= 1"),
             ("target_rmse", n(self.target_rmse, 0), "a finite number >= 0"),
             ("region_vertices", i(self.region_vertices, 1), "an integer >= 1"),
@@ -124,12 +129,16 @@ class SSDSConfig:
         ])  # fmt: skip
         check_device(f"{key}.device", self.device)
 
+    def round_budget(self) -> int:
+        """The effective ``max_rounds``: as given, or ``(max_helpers + 1) x max_rounds_per_helper`` when 0."""
+        return self.max_rounds or (self.max_helpers + 1) * self.max_rounds_per_helper
+
     def learning_rates(self) -> dict[str, float]:
         """Effective learning rates of the autograd blocks (no ``weights_lr`` for the exact ``qp`` step).
 
         ``None`` means 1.0 for LBFGS (its step is line-searched), 0.05 (weights) / 0.005 (helpers) for Adam.
         """
-        out = {"helper_lr": self.helper_lr or (1.0 if self.helper_optimizer == "lbfgs" else 0.005)}
+        out = {"helper_lr": self.helper_lr or (0.005 if self.helper_optimizer == "adam" else 1.0)}
         if self.weights_optimizer != "qp":
             out["weights_lr"] = self.weights_lr or (1.0 if self.weights_optimizer == "lbfgs" else 0.05)
         return out

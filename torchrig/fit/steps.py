@@ -22,7 +22,7 @@ from torch import Tensor
 
 from torchrig.errors import TorchrigError
 from torchrig.fit.qp import simplex_qp
-from torchrig.fit.quadratic import bone_gradients, helper_loss, quadratic_loss, slot_error, vertex_error
+from torchrig.fit.quadratic import helper_loss, pool_gradients, quadratic_loss, slot_error, vertex_error
 from torchrig.helper_bones import helper_local_transforms
 from torchrig.rotations import quat_normalize
 from torchrig.weights import laplacian_smoothness, sparse_softmax, support_logits
@@ -164,17 +164,24 @@ def reselect_candidates(
     dense = torch.zeros(V, B, dtype=_F64, device=vh.device).scatter_add(1, indices, values.to(_F64))
     keep = dense > 0
     pool = allowed | keep
-    score = torch.zeros(V, B, dtype=_F64, device=vh.device)
-    if bool((pool.sum(1) > C).any()):  # choice needed: rank by the loss derivative (Frank-Wolfe)
-        g = bone_gradients(vh, S, T, indices, values, torch.arange(B, device=vh.device))
-        gbar = (dense * g).sum(1, keepdim=True)
+    # each vertex's pool as a short list (its admissible bones, <= C + H of the B), the current support first
+    n_pool = int(pool.sum(1).max())
+    rank = torch.where(keep, 2.0, torch.where(pool, 1.0, 0.0)) - torch.arange(B, device=vh.device) / (2.0 * B)
+    pidx = torch.topk(rank, n_pool, dim=1).indices  # (V, P): support, then the other pool bones, by index
+    pvalid = pool.gather(1, pidx)
+    pkeep = keep.gather(1, pidx)
+    score = torch.zeros(V, n_pool, dtype=_F64, device=vh.device)
+    if n_pool > C:  # choice needed: rank by the loss derivative (Frank-Wolfe), for the pool bones only
+        g = pool_gradients(vh, S, T, indices, values, pidx)  # (V, P)
+        gbar = (dense.gather(1, pidx) * g).sum(1, keepdim=True)
         score = g - gbar
-    score = torch.where(pool, score, torch.full_like(score, float("inf")))
-    score = torch.where(keep, torch.full_like(score, -float("inf")), score)
-    top, cand = torch.topk(-score, min(C, B), dim=1)
+    score = torch.where(pvalid, score, torch.full_like(score, float("inf")))
+    score = torch.where(pkeep, torch.full_like(score, -float("inf")), score)
+    top, pos = torch.topk(-score, min(C, n_pool), dim=1)
+    cand = pidx.gather(1, pos)
     valid = top > -float("inf")  # score +inf: not admissible
-    if C > B:  # more slots than bones: padding
-        pad = C - B
+    if C > n_pool:  # more slots than admissible bones: padding
+        pad = C - n_pool
         cand = torch.cat([cand, torch.zeros(V, pad, dtype=cand.dtype, device=cand.device)], 1)
         valid = torch.cat([valid, torch.zeros(V, pad, dtype=torch.bool, device=cand.device)], 1)
     cand = torch.where(valid, cand, torch.zeros_like(cand))
