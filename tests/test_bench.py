@@ -67,6 +67,9 @@ def test_orderings_that_must_hold(summary):
     # Dem Bones' seeded re-solve: its training RMSE history is non-increasing in the helper count
     hist = rows["dembones"]["detail"]["rmse_history"]
     assert len(hist) == 2 and hist[1] <= hist[0] * (1 + 1e-9)
+    # the NNLS re-solve against the predicted helpers never raises the training error through the controller
+    train = rows["dembones_resolved"]["errors"]["train"]["rmse"]
+    assert train <= rows["dembones"]["errors"]["train"]["rmse"] * (1 + 1e-6)
     # refined rigid helpers stay rigid (the anchored controller's scale coefficients are masked to zero)
     assert rows["rigid_refined"]["detail"]["max_scale_deviation"] < 1e-5
     # refine is a later stage of the same fit: its time includes the fit, the refined row adds refine time
@@ -91,7 +94,7 @@ def test_runtime_parity_and_cost(summary):
 
 def test_sweep_and_report(summary, tmp_path):
     sweep = sweep_table(summary)["simpleskin_dqs"]
-    assert set(sweep) == {"nonrigid", "nonrigid_refined", "rigid", "rigid_refined", "dembones"}
+    assert set(sweep) == {"nonrigid", "nonrigid_refined", "rigid", "rigid_refined", "dembones", "dembones_resolved"}
     assert all(set(pts) == {0, 1} for pts in sweep.values())
     # H = 0 is the same LBS fit for torchrig's methods
     assert sweep["nonrigid"][0] == sweep["rigid"][0] == sweep["nonrigid_refined"][0] == sweep["rigid_refined"][0]

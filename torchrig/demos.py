@@ -9,7 +9,14 @@ name              rig                                                    vertice
 ``psd_arm``       an arm with five pose-space correctives (PSD)               602       3
 ``muscle_leg``    a leg, foot and five toes with 11 virtual muscles           508      20
 ``big_arm``       an exaggerated arm with one big muscle (the biceps)       16002       4
+``biped_dqs``     a T-posed biped with a short tail, DQS                     7398      24
+``biped_deltamush``  the same biped, Delta Mush (10 steps of 0.5)            7398      24
+``quadruped_dqs``    a dog-like quadruped with a tail, DQS                   6356      26
+``quadruped_deltamush``  the same quadruped, Delta Mush                      6356      26
 ================  =====================================================  ========  ======
+
+The four character rigs (:mod:`torchrig.demo_characters`) are one closed, welded, genus-0 surface
+each (marching tetrahedra on a smooth union of capsules and ellipsoids) with two animation clips.
 
 Every mesh is closed and watertight (the leg is a union of closed capsules: leg, foot, toes);
 weights are smooth (distance-to-bone softmax), at most 4 per vertex, summing to one; every joint
@@ -266,6 +273,27 @@ def big_arm(dtype: torch.dtype = torch.float32) -> Deformer:
     return _finish(d, "big_arm", dtype)
 
 
+def _character(body_fn: Callable, deformer: str, name: str) -> Callable[..., Deformer]:
+    def build(dtype: torch.dtype = torch.float32) -> Deformer:
+        from torchrig.demo_characters import character
+
+        return character(body_fn(), deformer, name, dtype)
+
+    build.__name__ = name
+    build.__doc__ = f"The {name.split('_')[0]} character (torchrig.demo_characters) as a {deformer} source rig."
+    return build
+
+
+def _characters() -> dict[str, Callable[..., Deformer]]:
+    from torchrig.demo_characters import biped_body, quadruped_body
+
+    return {
+        f"{kind}_{suffix}": _character(fn, deformer, f"{kind}_{suffix}")
+        for kind, fn in (("biped", biped_body), ("quadruped", quadruped_body))
+        for suffix, deformer in (("dqs", "dqs"), ("deltamush", "delta_mush"))
+    }
+
+
 #: demo name -> builder ``(dtype=torch.float32) -> Deformer``
 DEMOS: dict[str, Callable[..., Deformer]] = {
     "branched": branched,
@@ -273,6 +301,7 @@ DEMOS: dict[str, Callable[..., Deformer]] = {
     "psd_arm": psd_arm,
     "muscle_leg": muscle_leg,
     "big_arm": big_arm,
+    **_characters(),
 }
 
 

@@ -1,9 +1,10 @@
 """Benchmark cases and their pose sets.
 
 A case is a source rig plus the conversion settings of its config in ``configs/`` (sampling budget,
-helper budget, controller, refine): the five demo rigs and the two shared assets, each as a DQS and
-as a Delta Mush source. Every method of a case is trained and evaluated on the *same* pose sets,
-computed once by :func:`prepare_sets` and stored in the benchmark's work directory:
+helper budget, controller, refine): the five demo rigs, and the two shared assets and the two built-in
+characters (biped, quadruped), each as a DQS and as a Delta Mush source. Every method of a case is
+trained and evaluated on the *same* pose sets, computed once by :func:`prepare_sets` and stored in the
+benchmark's work directory:
 
 - ``two_step``: the pipeline's training poses (:func:`torchrig.sampling.select_poses`);
 - ``random``: uniformly random in-limit poses of the same budget (:func:`torchrig.sampling.random_sampling`),
@@ -65,6 +66,10 @@ CASES: dict[str, Case] = {
         ),
         Case("riggedsimple_dqs", "riggedsimple_dqs.yaml", description="RiggedSimple.glb (160 vertices, 2 joints), DQS"),
         Case("riggedsimple_deltamush", "riggedsimple_deltamush.yaml", description="RiggedSimple.glb, Delta Mush"),
+        Case("biped_dqs", "biped_dqs.yaml", description="built-in biped character (7.4k vertices, 24 joints), DQS"),
+        Case("biped_deltamush", "biped_deltamush.yaml", description="the biped, Delta Mush"),
+        Case("quadruped_dqs", "quadruped_dqs.yaml", description="built-in quadruped (6.4k vertices, 26 joints), DQS"),
+        Case("quadruped_deltamush", "quadruped_deltamush.yaml", description="the quadruped, Delta Mush"),
     ]  # fmt: skip
 }
 

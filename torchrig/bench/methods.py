@@ -14,6 +14,9 @@ row                    what it is
 ``nonrigid_refined``   the same after the end-to-end refine stage (torchrig's final method)
 ``dembones``           Dem Bones (py-dem-bones) solving rigid helpers with the skeleton locked, on the
                        same training poses, + the same LASSO controller fitted to its helper transforms
+``dembones_resolved``  the same + one top-K NNLS re-solve of all weights against the skeleton and the
+                       controller's *predicted* helper transforms on the training poses
+                       (:func:`torchrig.baselines.resolve.resolve_weights`): the strongest peer
 =====================  ===========================================================================
 
 A *method* (``lbs``, ``rigid``, ``nonrigid``, ``dembones``) is one fit; ``rigid`` and ``nonrigid`` yield
@@ -45,7 +48,7 @@ METHODS: dict[str, tuple[str, ...]] = {
     "lbs": ("lbs",),
     "rigid": ("rigid", "rigid_refined"),
     "nonrigid": ("nonrigid", "nonrigid_refined"),
-    "dembones": ("dembones",),
+    "dembones": ("dembones", "dembones_resolved"),
 }
 
 ROW_LABELS = {
@@ -55,6 +58,7 @@ ROW_LABELS = {
     "nonrigid": "non-rigid helpers",
     "nonrigid_refined": "non-rigid helpers + refine",
     "dembones": "Dem Bones + LASSO",
+    "dembones_resolved": "Dem Bones + LASSO + NNLS re-solve",
 }
 
 
@@ -198,7 +202,27 @@ def _dembones(source, train: dict, cfg, helpers: int, probe) -> list[Result]:
     if rig.num_helpers:
         module, seconds["controller"] = fit_controller(cfg, poses, source.skeleton, t, q, s, rig)
         probe("controller")
-    return [Result("dembones", rig, module, seconds, detail)]
+    rows = [Result("dembones", rig, module, seconds, detail)]
+    rows.append(_resolved(rig, module, poses, targets, cfg, seconds, detail, float(source.bbox_diagonal())))
+    probe("resolve")
+    return rows
+
+
+def _resolved(rig, module, poses: Tensor, targets: Tensor, cfg, seconds: dict, detail: dict, diag: float) -> Result:
+    """``dembones_resolved``: the weights re-solved by top-K NNLS against the controller's predicted helpers."""
+    from torchrig.baselines.resolve import resolve_weights
+
+    t0 = time.perf_counter()
+    p = poses.to(rig.bind_vertices)
+    with torch.no_grad():  # without helpers (H = 0) the skeleton's transforms alone
+        m = rig.bone_transforms(p) if module is None else rig.bone_transforms(p, *(x.to(p) for x in module(p)))
+    res = resolve_weights(rig.bind_vertices, rig.faces, m, targets, rig.weight_indices, rig.weight_values,
+                          max_influences=cfg.fit.max_influences)  # fmt: skip
+    new = replace(rig, weight_indices=res.weight_indices, weight_values=res.weight_values.to(rig.weight_values))
+    r_detail = dict(detail, resolve_changed=res.changed, resolve_seconds=res.seconds,
+                    resolve_train_rmse_pct_before=100.0 * res.rmse_before / diag,
+                    resolve_train_rmse_pct_after=100.0 * res.rmse_after / diag)  # fmt: skip
+    return Result("dembones_resolved", new, module, dict(seconds, resolve=time.perf_counter() - t0), r_detail)
 
 
 def run_method(method: str, source, train: dict, cfg, helpers: int, probe=None) -> list[Result]:

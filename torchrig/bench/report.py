@@ -51,10 +51,11 @@ MAIN_ROWS = (
     "nonrigid",
     "nonrigid_refined",
     "dembones",
+    "dembones_resolved",
     "nonrigid@random",
     "nonrigid_refined@random",
 )
-SWEEP_ROWS = ("nonrigid", "nonrigid_refined", "rigid", "rigid_refined", "dembones")
+SWEEP_ROWS = ("nonrigid", "nonrigid_refined", "rigid", "rigid_refined", "dembones", "dembones_resolved")
 
 
 def _label(row: str) -> str:
@@ -231,7 +232,7 @@ def sweep_table(summary: dict) -> dict[str, dict[str, dict[int, float]]]:
     """``{case: {row: {H: held-out RMSE %}}}`` for the sweep cases and helper counts of the options."""
     opts, results = summary["options"], summary["results"]
     method_of = {"nonrigid": "nonrigid", "nonrigid_refined": "nonrigid", "rigid": "rigid", "rigid_refined": "rigid",
-                 "dembones": "dembones"}  # fmt: skip
+                 "dembones": "dembones", "dembones_resolved": "dembones"}  # fmt: skip
     out: dict[str, dict[str, dict[int, float]]] = {}
     for case in opts.get("sweep_cases", []):
         table: dict[str, dict[int, float]] = {}
@@ -263,7 +264,8 @@ def plot_error_vs_helpers(summary: dict, path: str | Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     styles = {"nonrigid": ("C0", "o", "--"), "nonrigid_refined": ("C0", "o", "-"), "rigid": ("C1", "s", "--"),
-              "rigid_refined": ("C1", "s", "-"), "dembones": ("C2", "^", "-")}  # fmt: skip
+              "rigid_refined": ("C1", "s", "-"), "dembones": ("C2", "^", "--"),
+              "dembones_resolved": ("C2", "^", "-")}  # fmt: skip
     fig, axes = plt.subplots(1, len(table), figsize=(5.2 * len(table), 4.2), dpi=110, squeeze=False)
     for ax, (case, rows) in zip(axes[0], table.items(), strict=True):
         for row, pts in rows.items():

@@ -1,0 +1,11 @@
+# The built-in quadruped character (torchrig/demo_characters.py) as a DQS source: ~700 training poses, H = 8, K = 4.
+run:
+  name: quadruped_dqs
+source:
+  kind: demo
+  demo: quadruped_dqs
+sampling:
+  budget: 700
+fit:
+  max_helpers: 8
+  max_influences: 4
