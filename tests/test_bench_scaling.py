@@ -1,0 +1,57 @@
+"""Scaling curves of the fit (torchrig.bench.scaling, scripts/bench_scaling.py)."""
+
+import math
+
+import pytest
+import torch
+
+from torchrig.bench import scaling
+
+
+def test_synthetic_case_has_the_asked_size():
+    src = scaling.synthetic_case(V=1500, J=7)
+    assert src.num_joints == 7
+    assert abs(src.num_vertices - 1500) < 0.1 * 1500
+    assert int(src.weight_indices.shape[1]) <= 4
+    poses = torch.zeros(2, 7, 4)
+    poses[..., 3] = 1
+    torch.testing.assert_close(src.deform(poses)[0], src.bind_vertices, atol=1e-5, rtol=0)
+
+
+def test_slopes_are_least_squares_log_log():
+    pts = {"Q": [{"Q": q, "seconds": 3.0 * q**1.5, "vertices": 10} for q in (10, 20, 40)],
+           "V": [{"vertices": v, "seconds": 0.1 * v, "V": 2 * v} for v in (100, 1000)]}  # fmt: skip
+    s = scaling.slopes(pts)
+    assert s["Q"] == pytest.approx(1.5) and s["V"] == pytest.approx(1.0)  # V uses the real vertex count
+
+
+def test_a_small_run_reports_tables_slopes_and_a_plot(tmp_path):
+    res = scaling.run_scaling({"H": [1, 2], "J": [3]}, {"V": 300, "Q": 20, "J": 3, "H": 1}, log=lambda s: None)
+    h = res["points"]["H"]
+    assert [p["rounds"] for p in h] == [2, 3]  # H + 1 rounds: one insertion per round
+    assert [p["helpers"] for p in h] == [1, 2]
+    assert res["points"]["J"][0] is h[0]  # the shared mid point is timed once
+    assert math.isfinite(res["slopes"]["H"]) and "J" not in res["slopes"]
+    md = scaling.render_markdown(res, "python scripts/bench_scaling.py --x")
+    assert md.startswith(scaling.BEGIN) and md.endswith(scaling.END)
+    assert "`python scripts/bench_scaling.py --x`" in md and "| H | 2 |" not in md
+    assert md.count("\n| H |") == 3  # the slope row and two points
+    png = scaling.plot_scaling(res, tmp_path / "s.png")
+    assert png.stat().st_size > 1000
+    doc = "# Benchmarks\n\nbefore\n" + scaling.BEGIN + "\nold\n" + scaling.END + "\nafter\n"
+    new = scaling.splice(doc, md)
+    assert "old" not in new and new.startswith("# Benchmarks\n\nbefore\n") and new.endswith("\nafter\n")
+    assert scaling.splice("x\n", md).endswith(scaling.END + "\n")
+
+
+def test_cuda_is_refused_without_a_gpu():
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is present")
+    with pytest.raises(RuntimeError, match="CUDA"):
+        scaling.run_scaling({"H": [1]}, {"V": 300, "Q": 20, "J": 3, "H": 1}, device="cuda", log=lambda s: None)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_point_runs():
+    p = scaling.time_fit(V=500, Q=30, J=4, H=1, device="cuda")
+    assert p["rounds"] == 2 and p["seconds"] > 0

@@ -1,0 +1,244 @@
+"""Scaling curves of the SSDS fit: wall time against V, Q, J and H, one axis at a time, with log-log slopes.
+
+What one point measures: :meth:`torchrig.fit.ssds.SSDSFitter.fit` (the ``fit`` stage of the pipeline,
+data preparation included, sampling and evaluation excluded) on a synthetic case, with the pipeline's
+default fit settings except ``max_rounds_per_helper = 1``: one helper is inserted after every round,
+so every fit runs exactly ``H + 1`` rounds (``H`` insertions, then one round at the full budget) and
+the work per point does not depend on when the loss happens to stall. Reported per point: the whole
+fit's seconds, the data preparation's, and the mean seconds per round (``(fit - prepare) / rounds``).
+
+The synthetic case (:func:`synthetic_case`): a closed tube of ``V`` vertices along a chain of ``J``
+joints (swing cone 45 degrees, twist +-30), skinned by DQS with distance-to-bone weights (<= 4
+influences), deformed in ``Q`` random in-limit poses. The axes vary one at a time around the mid
+point (``V = 4000, Q = 400, J = 20, H = 4`` by default); the slope of an axis is the least-squares
+slope of ``log(seconds)`` on ``log(value)``.
+
+Run: ``python scripts/bench_scaling.py [--device cuda] [--threads 1] [--quick]`` (writes a JSON file,
+a PNG plot and, with ``--out``, a Markdown section between ``<!-- scaling:begin -->`` and
+``<!-- scaling:end -->`` markers).
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["AXES", "MID", "synthetic_case", "time_fit", "run_scaling", "slopes", "render_markdown", "plot_scaling"]
+
+#: the mid point every axis varies around
+MID = {"V": 4000, "Q": 400, "J": 20, "H": 4}
+#: default values of each axis
+AXES = {
+    "V": [1000, 2000, 4000, 8000, 16000, 32000, 64000],
+    "Q": [100, 200, 400, 1000, 2000],
+    "J": [5, 10, 20, 40, 60],
+    "H": [1, 2, 4, 8, 16],
+}
+BEGIN, END = "<!-- scaling:begin -->", "<!-- scaling:end -->"
+
+
+def synthetic_case(V: int, J: int, seed: int = 0):
+    """A DQS tube of about ``V`` vertices on a chain of ``J`` joints (see the module docstring)."""
+    from torchrig.deformers import DQSDeformer
+    from torchrig.demo_meshes import segment_weights, tube
+    from torchrig.skeleton import JointLimits, Skeleton
+
+    sections = max(8, int(round(math.sqrt(V / 4.0))))
+    caps = 2
+    rings = max(2, int(round((V - 2 - 2 * caps * sections) / sections)))
+    length = 2.0
+    x = np.linspace(0.0, length, rings)
+    v, f = tube(np.stack([x, 0 * x, 0 * x], 1), 0.12, sections=sections, caps=caps)
+    bone = length / J
+    pos = np.stack([np.arange(J) * bone, np.zeros(J), np.zeros(J)], 1)
+    idx, val = segment_weights(v, pos, pos + np.array([bone, 0.0, 0.0]), sigma=0.15 * bone)
+    t = torch.as_tensor(pos, dtype=torch.float64)
+    t[1:] = t[1:] - t[:-1]
+    names = [f"j{i}" for i in range(J)]
+    sk = Skeleton(names, list(range(-1, J - 1)), t, torch.tensor([[0.0, 0, 0, 1]] * J, dtype=torch.float64))
+    rad = math.pi / 180
+    sk.limits = JointLimits(
+        sk.limits.twist_axis,
+        torch.full((J,), 45 * rad, dtype=torch.float64),
+        torch.full((J,), -30 * rad, dtype=torch.float64),
+        torch.full((J,), 30 * rad, dtype=torch.float64),
+    )
+    src = DQSDeformer(sk, torch.from_numpy(v), torch.from_numpy(f), weight_indices=torch.from_numpy(idx),
+                      weight_values=torch.from_numpy(val))  # fmt: skip
+    src.name = f"scaling_V{V}_J{J}"
+    return src.to(torch.float32)
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def time_fit(V: int, Q: int, J: int, H: int, device: str = "cpu", threads: int = 1, seed: int = 0) -> dict:
+    """Time one SSDS fit of the synthetic case; ``{"V", "Q", "J", "H", "vertices", "seconds", ...}``."""
+    from torchrig.fit.config import SSDSConfig
+    from torchrig.fit.ssds import SSDSFitter
+    from torchrig.sampling import random_poses
+
+    src = synthetic_case(V, J, seed)
+    poses = random_poses(src.skeleton, Q, seed=seed + 1).to(torch.float32)
+    with torch.no_grad():
+        targets = src.deform(poses)
+    cfg = SSDSConfig(max_helpers=H, max_rounds_per_helper=1, max_rounds=H + 3, device=device, num_threads=threads)
+    gc.collect()
+    _sync(device)
+    t0 = time.perf_counter()
+    fitter = SSDSFitter(cfg, callbacks=[]).fit(src, poses, targets)
+    _sync(device)
+    seconds = time.perf_counter() - t0
+    prepare = float(fitter.stage_seconds_.get("prepare", 0.0))
+    rounds = len(fitter.history_)
+    out = {
+        "V": V, "Q": Q, "J": J, "H": H, "vertices": src.num_vertices, "rounds": rounds,
+        "helpers": int(fitter.rig_.num_helpers), "seconds": seconds, "prepare_seconds": prepare,
+        "seconds_per_round": (seconds - prepare) / max(rounds, 1),
+        "train_rmse_pct": float(fitter.history_[-1]["rmse_pct_bbox"]) if rounds else float("nan"),
+    }  # fmt: skip
+    del fitter, targets, src
+    gc.collect()
+    return out
+
+
+def slopes(points: dict[str, list[dict]], key: str = "seconds") -> dict[str, float]:
+    """Least-squares slope of ``log(key)`` against ``log(axis value)`` per axis (``vertices`` for V)."""
+    out = {}
+    for axis, pts in points.items():
+        if len(pts) < 2:
+            continue
+        x = np.log([p["vertices"] if axis == "V" else p[axis] for p in pts])
+        y = np.log([max(p[key], 1e-12) for p in pts])
+        out[axis] = float(np.polyfit(x, y, 1)[0])
+    return out
+
+
+def run_scaling(
+    axes: dict[str, list[int]] | None = None,
+    mid: dict[str, int] | None = None,
+    device: str = "cpu",
+    threads: int = 1,
+    log=print,
+) -> dict:
+    """Time every point of ``axes`` (default :data:`AXES`) around ``mid`` (default :data:`MID`).
+
+    Returns ``{"points": {axis: [point, ...]}, "slopes", "slopes_per_round", "mid", "device", "threads",
+    "wall_seconds", "machine"}``.
+    """
+    from torchrig.bench.report import machine_info
+
+    axes = dict(AXES if axes is None else axes)
+    mid = dict(MID if mid is None else mid)
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError("run_scaling: --device cuda asked for, but torch sees no CUDA device")
+    if threads:
+        torch.set_num_threads(threads)
+    machine = machine_info(threads)
+    t_all = time.perf_counter()
+    small = {k: max(2, v // 8) if k in ("V", "Q") else min(v, 3) for k, v in mid.items()}
+    time_fit(**{**small, "V": 200, "H": 1}, device=device, threads=threads)  # warm-up (kernels, allocator)
+    cache: dict[tuple, dict] = {}
+    points: dict[str, list[dict]] = {}
+    for axis, values in axes.items():
+        if axis not in mid:
+            raise ValueError(f"run_scaling: unknown axis {axis!r}; valid: {', '.join(mid)}")
+        points[axis] = []
+        for value in values:
+            args = dict(mid, **{axis: int(value)})
+            key = tuple(sorted(args.items()))
+            if key not in cache:
+                cache[key] = time_fit(**args, device=device, threads=threads)
+                p = cache[key]
+                log(f"{axis}={value}: V={p['vertices']} Q={p['Q']} J={p['J']} H={p['H']}: fit {p['seconds']:.2f} s "
+                    f"({p['rounds']} rounds, {p['seconds_per_round']:.3f} s/round)")  # fmt: skip
+            points[axis].append(cache[key])
+    return {
+        "points": points,
+        "slopes": slopes(points, "seconds"),
+        "slopes_per_round": slopes(points, "seconds_per_round"),
+        "mid": mid,
+        "device": device,
+        "threads": threads,
+        "wall_seconds": time.perf_counter() - t_all,
+        "machine": dict(machine, gpu=torch.cuda.get_device_name() if device.startswith("cuda") else None),
+        "load_after": list(os.getloadavg()),
+    }
+
+
+def render_markdown(result: dict, command: str) -> str:
+    """The Markdown section (tables per axis, slopes, the command, the machine)."""
+    m = result["machine"]
+    mid = ", ".join(f"{k} = {v}" for k, v in result["mid"].items())
+    lines = [
+        BEGIN,
+        "",
+        f"Command: `{command}` ({result['wall_seconds']:.0f} s in all). Device: {result['device']}, "
+        f"{result['threads']} thread(s); GPU: {m.get('gpu') or 'none'}; "
+        f"CPU: {m.get('cpu', '?')} ({m.get('cores', '?')} cores); load average "
+        f"before / after: {', '.join(f'{x:.2f}' for x in m.get('load_before', []))} / "
+        f"{', '.join(f'{x:.2f}' for x in result.get('load_after', []))}; commit {m.get('commit', '?')}.",
+        "",
+        f"One axis at a time around {mid}. Each point: one `SSDSFitter.fit` (data preparation included) with "
+        "`max_rounds_per_helper = 1`, so exactly H + 1 rounds; seconds per round = (fit - prepare) / rounds.",
+        "",
+        "| axis | slope of the fit (log-log) | slope per round |",
+        "|---|---|---|",
+    ]
+    for axis in result["points"]:
+        s, r = result["slopes"].get(axis), result["slopes_per_round"].get(axis)
+        lines.append(f"| {axis} | {s:.2f} | {r:.2f} |" if s is not None else f"| {axis} | - | - |")
+    lines += ["", "| axis | V (vertices) | Q | J | H | rounds | fit s | prepare s | s / round |",
+              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for axis, pts in result["points"].items():
+        for p in pts:
+            lines.append(
+                f"| {axis} | {p['vertices']} | {p['Q']} | {p['J']} | {p['H']} | {p['rounds']} | {p['seconds']:.2f} "
+                f"| {p['prepare_seconds']:.2f} | {p['seconds_per_round']:.3f} |"
+            )
+    lines += ["", "![fit time against V, Q, J, H](bench_scaling.png)", "", END]
+    return "\n".join(lines)
+
+
+def plot_scaling(result: dict, path: str | Path) -> Path:
+    """PNG: log-log fit seconds (and seconds per round) against each axis, one panel per axis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = result["points"]
+    fig, axes = plt.subplots(1, len(pts), figsize=(4.2 * len(pts), 3.8), dpi=110, squeeze=False)
+    for ax, (axis, ps) in zip(axes[0], pts.items(), strict=True):
+        x = [p["vertices"] if axis == "V" else p[axis] for p in ps]
+        ax.loglog(x, [p["seconds"] for p in ps], "o-", color="C0",
+                  label=f"fit (slope {result['slopes'].get(axis, float('nan')):.2f})")  # fmt: skip
+        ax.loglog(x, [p["seconds_per_round"] for p in ps], "s--", color="C1",
+                  label=f"per round (slope {result['slopes_per_round'].get(axis, float('nan')):.2f})")  # fmt: skip
+        ax.set_xlabel(axis)
+        ax.set_ylabel("seconds")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"SSDS fit time, {result['device']}, {result['threads']} thread(s)", fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def splice(existing: str, section: str) -> str:
+    """``existing`` with the text between the scaling markers replaced by ``section`` (appended if absent)."""
+    a, b = existing.find(BEGIN), existing.find(END)
+    if a < 0 or b < a:
+        return existing.rstrip("\n") + "\n\n" + section + "\n"
+    return existing[:a] + section + existing[b + len(END) :]
