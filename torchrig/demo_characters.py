@@ -92,6 +92,7 @@ class _Builder:
         self.ends: list[np.ndarray | None] = []
         self.limits: dict[str, tuple[float, float, float]] = {}
         self.prims: list[tuple] = []
+        self.weight_starts: dict[str, np.ndarray] = {}
 
     def joint(self, name: str, parent: str | None, pos, limits: tuple[float, float, float]) -> None:
         p = -1 if parent is None else self.names.index(parent)
@@ -105,6 +106,10 @@ class _Builder:
 
     def tip(self, name: str, end) -> None:
         self.ends[self.names.index(name)] = np.asarray(end, float)
+
+    def weight_start(self, name: str, start) -> None:
+        """Start the bone's skinning segment at ``start`` instead of the joint (e.g. the pelvis down to the crotch)."""
+        self.weight_starts[name] = np.asarray(start, float)
 
     def capsule(self, a, b, ra: float, rb: float) -> None:
         self.prims.append(("capsule", np.asarray(a, float), np.asarray(b, float), ra, rb))
@@ -126,7 +131,8 @@ class _Builder:
         v, f = marching_tetrahedra(values, grid[0, 0, 0], h)
         pos = np.stack(self.pos)
         ends = np.stack([e if e is not None else p for e, p in zip(self.ends, self.pos, strict=True)])
-        idx, val = segment_weights(v, pos, ends, sigma=sigma, cutoff=5e-3)
+        starts = np.stack([self.weight_starts.get(n, p) for n, p in zip(self.names, self.pos, strict=True)])
+        idx, val = segment_weights(v, starts, ends, sigma=sigma, cutoff=5e-3)
         return Body(list(self.names), list(self.parents), pos, ends, dict(self.limits), v, f, idx, val)
 
 
@@ -148,6 +154,7 @@ def biped_body() -> Body:
     b.joint("tail_01", "pelvis", [0, 0.92, -0.12], (30, -10, 10))
     b.joint("tail_02", "tail_01", [0, 0.82, -0.3], (40, -10, 10))
     b.tip("tail_02", [0, 0.74, -0.46])
+    b.weight_start("pelvis", [0, 0.83, 0])  # the crotch follows the pelvis, not both thighs
     for s in ("l", "r"):
         x = partial(_mirror, side=s)
         b.joint(f"clavicle_{s}", "spine_03", [x(0.03), 1.44, 0.0], (15, -5, 5))
@@ -196,6 +203,8 @@ def quadruped_body() -> Body:
     b.joint("tail_02", "tail_01", [0, 0.6, -0.56], (45, -15, 15))
     b.joint("tail_03", "tail_02", [0, 0.54, -0.69], (50, -15, 15))
     b.tip("tail_03", [0, 0.47, -0.8])
+    b.weight_start("pelvis", [0, 0.53, -0.3])  # between the hind legs: the pelvis
+    b.weight_start("chest", [0, 0.52, 0.15])  # between the front legs: the chest
     for s in ("l", "r"):
         x = partial(_mirror, side=s)
         b.joint(f"upperarm_{s}", "chest", [x(0.1), 0.56, 0.2], (70, -30, 30))
