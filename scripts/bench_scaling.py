@@ -2,7 +2,7 @@
 """Scaling curves of the SSDS fit in V, Q, J and H (see torchrig/bench/scaling.py for what a point measures).
 
     python scripts/bench_scaling.py [--device cpu|cuda] [--threads 1] [--quick] [--axes V Q J H]
-                                    [--json runs/bench_scaling.json] [--plot docs/bench_scaling.png]
+                                    [--repeats 1] [--json runs/bench_scaling.json] [--plot docs/bench_scaling.png]
                                     [--out docs/benchmarks.md]
 
 ``--out`` replaces the text between ``<!-- scaling:begin -->`` and ``<!-- scaling:end -->`` in that
@@ -29,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--quick", action="store_true", help="small axes (a smoke test)")
+    p.add_argument("--repeats", type=int, default=1, help="fits per point, the fastest is kept (default 1)")
     p.add_argument("--axes", nargs="+", choices=list(scaling.AXES), help="axes to run (default all)")
     p.add_argument("--json", default="runs/bench_scaling.json", help="raw results (default runs/bench_scaling.json)")
     p.add_argument("--plot", default="runs/bench_scaling.png", help="PNG plot (default runs/bench_scaling.png)")
@@ -38,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.axes:
         axes = {k: v for k, v in axes.items() if k in args.axes}
     mid = QUICK_MID if args.quick else scaling.MID
-    result = scaling.run_scaling(axes, mid, device=args.device, threads=args.threads)
+    result = scaling.run_scaling(axes, mid, device=args.device, threads=args.threads, repeats=args.repeats)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(result, indent=1))
     scaling.plot_scaling(result, args.plot)

@@ -26,11 +26,13 @@ def test_slopes_are_least_squares_log_log():
 
 
 def test_a_small_run_reports_tables_slopes_and_a_plot(tmp_path):
-    res = scaling.run_scaling({"H": [1, 2], "J": [3]}, {"V": 300, "Q": 20, "J": 3, "H": 1}, log=lambda s: None)
+    res = scaling.run_scaling({"H": [1, 2], "J": [3]}, {"V": 300, "Q": 20, "J": 3, "H": 1}, repeats=2,
+                              log=lambda s: None)  # fmt: skip
     h = res["points"]["H"]
     assert [p["rounds"] for p in h] == [2, 3]  # H + 1 rounds: one insertion per round
     assert [p["helpers"] for p in h] == [1, 2]
-    assert res["points"]["J"][0] is h[0]  # the shared mid point is timed once
+    assert len(h[0]["repeats"]) == 2 and h[0]["seconds"] == min(h[0]["repeats"])  # the fastest of the repeats
+    assert res["points"]["J"][0] is not h[0]  # each axis times its own mid point
     assert math.isfinite(res["slopes"]["H"]) and "J" not in res["slopes"]
     md = scaling.render_markdown(res, "python scripts/bench_scaling.py --x")
     assert md.startswith(scaling.BEGIN) and md.endswith(scaling.END)

@@ -127,9 +127,13 @@ def run_scaling(
     mid: dict[str, int] | None = None,
     device: str = "cpu",
     threads: int = 1,
+    repeats: int = 1,
     log=print,
 ) -> dict:
     """Time every point of ``axes`` (default :data:`AXES`) around ``mid`` (default :data:`MID`).
+
+    Each axis is swept on its own, its mid point included (timed again per axis, so a change of the
+    machine's load between axes does not bend a curve); each point is the fastest of ``repeats`` fits.
 
     Returns ``{"points": {axis: [point, ...]}, "slopes", "slopes_per_round", "mid", "device", "threads",
     "wall_seconds", "machine"}``.
@@ -146,21 +150,21 @@ def run_scaling(
     t_all = time.perf_counter()
     small = {k: max(2, v // 8) if k in ("V", "Q") else min(v, 3) for k, v in mid.items()}
     time_fit(**{**small, "V": 200, "H": 1}, device=device, threads=threads)  # warm-up (kernels, allocator)
-    cache: dict[tuple, dict] = {}
-    points: dict[str, list[dict]] = {}
-    for axis, values in axes.items():
+    if int(repeats) != repeats or repeats < 1:
+        raise ValueError(f"run_scaling: repeats must be an integer >= 1, got {repeats!r}")
+    for axis in axes:
         if axis not in mid:
             raise ValueError(f"run_scaling: unknown axis {axis!r}; valid: {', '.join(mid)}")
+    points: dict[str, list[dict]] = {}
+    for axis, values in axes.items():
         points[axis] = []
         for value in values:
             args = dict(mid, **{axis: int(value)})
-            key = tuple(sorted(args.items()))
-            if key not in cache:
-                cache[key] = time_fit(**args, device=device, threads=threads)
-                p = cache[key]
-                log(f"{axis}={value}: V={p['vertices']} Q={p['Q']} J={p['J']} H={p['H']}: fit {p['seconds']:.2f} s "
-                    f"({p['rounds']} rounds, {p['seconds_per_round']:.3f} s/round)")  # fmt: skip
-            points[axis].append(cache[key])
+            runs = [time_fit(**args, device=device, threads=threads) for _ in range(int(repeats))]
+            p = dict(min(runs, key=lambda r: r["seconds"]), repeats=[r["seconds"] for r in runs])
+            log(f"{axis}={value}: V={p['vertices']} Q={p['Q']} J={p['J']} H={p['H']}: fit {p['seconds']:.2f} s "
+                f"({p['rounds']} rounds, {p['seconds_per_round']:.3f} s/round)")  # fmt: skip
+            points[axis].append(p)
     return {
         "points": points,
         "slopes": slopes(points, "seconds"),
@@ -168,6 +172,7 @@ def run_scaling(
         "mid": mid,
         "device": device,
         "threads": threads,
+        "repeats": int(repeats),
         "wall_seconds": time.perf_counter() - t_all,
         "machine": dict(machine, gpu=torch.cuda.get_device_name() if device.startswith("cuda") else None),
         "load_after": list(os.getloadavg()),
@@ -187,7 +192,8 @@ def render_markdown(result: dict, command: str) -> str:
         f"before / after: {', '.join(f'{x:.2f}' for x in m.get('load_before', []))} / "
         f"{', '.join(f'{x:.2f}' for x in result.get('load_after', []))}; commit {m.get('commit', '?')}.",
         "",
-        f"One axis at a time around {mid}. Each point: one `SSDSFitter.fit` (data preparation included) with "
+        f"One axis at a time around {mid} (each axis swept on its own, its mid point timed again). Each point: "
+        f"the fastest of {result.get('repeats', 1)} `SSDSFitter.fit` calls (data preparation included) with "
         "`max_rounds_per_helper = 1`, so exactly H + 1 rounds; seconds per round = (fit - prepare) / rounds.",
         "",
         "| axis | slope of the fit (log-log) | slope per round |",
@@ -223,7 +229,9 @@ def plot_scaling(result: dict, path: str | Path) -> Path:
                   label=f"fit (slope {result['slopes'].get(axis, float('nan')):.2f})")  # fmt: skip
         ax.loglog(x, [p["seconds_per_round"] for p in ps], "s--", color="C1",
                   label=f"per round (slope {result['slopes_per_round'].get(axis, float('nan')):.2f})")  # fmt: skip
-        ax.set_xlabel(axis)
+        ax.set_xticks(x, [str(v) for v in x], fontsize=7)
+        ax.minorticks_off()
+        ax.set_xlabel("V (vertices)" if axis == "V" else axis)
         ax.set_ylabel("seconds")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
