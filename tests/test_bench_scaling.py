@@ -38,6 +38,7 @@ def test_a_small_run_reports_tables_slopes_and_a_plot(tmp_path):
     assert md.startswith(scaling.BEGIN) and md.endswith(scaling.END)
     assert "`python scripts/bench_scaling.py --x`" in md and "| H | 2 |" not in md
     assert md.count("\n| H |") == 3  # the slope row and two points
+    assert res["measure"] == "cpu_seconds" and all(p["cpu_seconds"] > 0 for p in h)
     png = scaling.plot_scaling(res, tmp_path / "s.png")
     assert png.stat().st_size > 1000
     doc = "# Benchmarks\n\nbefore\n" + scaling.BEGIN + "\nold\n" + scaling.END + "\nafter\n"

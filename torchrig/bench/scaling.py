@@ -93,15 +93,15 @@ def time_fit(V: int, Q: int, J: int, H: int, device: str = "cpu", threads: int =
     cfg = SSDSConfig(max_helpers=H, max_rounds_per_helper=1, max_rounds=H + 3, device=device, num_threads=threads)
     gc.collect()
     _sync(device)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     fitter = SSDSFitter(cfg, callbacks=[]).fit(src, poses, targets)
     _sync(device)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     prepare = float(fitter.stage_seconds_.get("prepare", 0.0))
     rounds = len(fitter.history_)
     out = {
         "V": V, "Q": Q, "J": J, "H": H, "vertices": src.num_vertices, "rounds": rounds,
-        "helpers": int(fitter.rig_.num_helpers), "seconds": seconds, "prepare_seconds": prepare,
+        "helpers": int(fitter.rig_.num_helpers), "seconds": seconds, "cpu_seconds": cpu, "prepare_seconds": prepare,
         "seconds_per_round": (seconds - prepare) / max(rounds, 1),
         "train_rmse_pct": float(fitter.history_[-1]["rmse_pct_bbox"]) if rounds else float("nan"),
     }  # fmt: skip
@@ -155,20 +155,25 @@ def run_scaling(
     for axis in axes:
         if axis not in mid:
             raise ValueError(f"run_scaling: unknown axis {axis!r}; valid: {', '.join(mid)}")
+    # one CPU thread: the process's CPU time is the fit's work, whatever else shares the cores; a GPU: wall time
+    measure = "cpu_seconds" if not device.startswith("cuda") and threads == 1 else "seconds"
     points: dict[str, list[dict]] = {}
     for axis, values in axes.items():
         points[axis] = []
         for value in values:
             args = dict(mid, **{axis: int(value)})
             runs = [time_fit(**args, device=device, threads=threads) for _ in range(int(repeats))]
-            p = dict(min(runs, key=lambda r: r["seconds"]), repeats=[r["seconds"] for r in runs])
-            log(f"{axis}={value}: V={p['vertices']} Q={p['Q']} J={p['J']} H={p['H']}: fit {p['seconds']:.2f} s "
-                f"({p['rounds']} rounds, {p['seconds_per_round']:.3f} s/round)")  # fmt: skip
+            p = dict(min(runs, key=lambda r: r[measure]), repeats=[r[measure] for r in runs])
+            p["measure_seconds"] = p[measure]
+            p["measure_per_round"] = p[measure] * p["seconds_per_round"] / max(p["seconds"], 1e-12)
+            log(f"{axis}={value}: V={p['vertices']} Q={p['Q']} J={p['J']} H={p['H']}: fit {p['seconds']:.2f} s wall, "
+                f"{p['cpu_seconds']:.2f} s CPU ({p['rounds']} rounds)")  # fmt: skip
             points[axis].append(p)
     return {
         "points": points,
-        "slopes": slopes(points, "seconds"),
-        "slopes_per_round": slopes(points, "seconds_per_round"),
+        "measure": measure,
+        "slopes": slopes(points, "measure_seconds"),
+        "slopes_per_round": slopes(points, "measure_per_round"),
         "mid": mid,
         "device": device,
         "threads": threads,
@@ -194,7 +199,13 @@ def render_markdown(result: dict, command: str) -> str:
         "",
         f"One axis at a time around {mid} (each axis swept on its own, its mid point timed again). Each point: "
         f"the fastest of {result.get('repeats', 1)} `SSDSFitter.fit` calls (data preparation included) with "
-        "`max_rounds_per_helper = 1`, so exactly H + 1 rounds; seconds per round = (fit - prepare) / rounds.",
+        "`max_rounds_per_helper = 1`, so exactly H + 1 rounds. Slopes are of "
+        + (
+            "the process's **CPU seconds** (one thread: the fit's own work, whatever else shares the cores)"
+            if result.get("measure") == "cpu_seconds"
+            else "wall seconds"
+        )
+        + "; per round = that measure x (wall of the rounds / wall of the fit) / rounds.",
         "",
         "| axis | slope of the fit (log-log) | slope per round |",
         "|---|---|---|",
@@ -202,13 +213,14 @@ def render_markdown(result: dict, command: str) -> str:
     for axis in result["points"]:
         s, r = result["slopes"].get(axis), result["slopes_per_round"].get(axis)
         lines.append(f"| {axis} | {s:.2f} | {r:.2f} |" if s is not None else f"| {axis} | - | - |")
-    lines += ["", "| axis | V (vertices) | Q | J | H | rounds | fit s | prepare s | s / round |",
-              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines += ["", "| axis | V (vertices) | Q | J | H | rounds | fit CPU s | fit wall s | prepare wall s | "
+              "measure / round |", "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for axis, pts in result["points"].items():
         for p in pts:
             lines.append(
-                f"| {axis} | {p['vertices']} | {p['Q']} | {p['J']} | {p['H']} | {p['rounds']} | {p['seconds']:.2f} "
-                f"| {p['prepare_seconds']:.2f} | {p['seconds_per_round']:.3f} |"
+                f"| {axis} | {p['vertices']} | {p['Q']} | {p['J']} | {p['H']} | {p['rounds']} "
+                f"| {p.get('cpu_seconds', float('nan')):.2f} | {p['seconds']:.2f} | {p['prepare_seconds']:.2f} "
+                f"| {p.get('measure_per_round', p['seconds_per_round']):.3f} |"
             )
     lines += ["", "![fit time against V, Q, J, H](bench_scaling.png)", "", END]
     return "\n".join(lines)
@@ -225,14 +237,14 @@ def plot_scaling(result: dict, path: str | Path) -> Path:
     fig, axes = plt.subplots(1, len(pts), figsize=(4.2 * len(pts), 3.8), dpi=110, squeeze=False)
     for ax, (axis, ps) in zip(axes[0], pts.items(), strict=True):
         x = [p["vertices"] if axis == "V" else p[axis] for p in ps]
-        ax.loglog(x, [p["seconds"] for p in ps], "o-", color="C0",
+        ax.loglog(x, [p.get("measure_seconds", p["seconds"]) for p in ps], "o-", color="C0",
                   label=f"fit (slope {result['slopes'].get(axis, float('nan')):.2f})")  # fmt: skip
-        ax.loglog(x, [p["seconds_per_round"] for p in ps], "s--", color="C1",
+        ax.loglog(x, [p.get("measure_per_round", p["seconds_per_round"]) for p in ps], "s--", color="C1",
                   label=f"per round (slope {result['slopes_per_round'].get(axis, float('nan')):.2f})")  # fmt: skip
         ax.set_xticks(x, [str(v) for v in x], fontsize=7)
         ax.minorticks_off()
         ax.set_xlabel("V (vertices)" if axis == "V" else axis)
-        ax.set_ylabel("seconds")
+        ax.set_ylabel("CPU seconds" if result.get("measure") == "cpu_seconds" else "seconds")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(f"SSDS fit time, {result['device']}, {result['threads']} thread(s)", fontsize=10)
