@@ -3,9 +3,9 @@
 =================  ======================================================  ========  ======
 builder            body                                                    vertices  joints
 =================  ======================================================  ========  ======
-``biped``          pelvis, 3-bone spine, neck, head, 2-bone tail, clavicle  ~4.9k      24
+``biped``          pelvis, 3-bone spine, neck, head, 2-bone tail, clavicle   7398      24
                    / upper arm / forearm / hand, thigh / calf / foot / ball
-``quadruped``      pelvis, 3-bone spine, 2-bone neck, head, 3-bone tail,    ~5.4k      26
+``quadruped``      pelvis, 3-bone spine, 2-bone neck, head, 3-bone tail,     6356      26
                    4 legs of 4 bones (upper, lower, wrist/hock, toes)
 =================  ======================================================  ========  ======
 

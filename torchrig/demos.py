@@ -1,19 +1,19 @@
-"""The built-in demo rigs: the five source rigs of Mukai (2018), generated in code (no files).
+"""The built-in demo rigs: the five source rigs of Mukai (2018) and two characters, generated in code (no files).
 
-================  =====================================================  ========  ======
-name              rig                                                    vertices  joints
-================  =====================================================  ========  ======
-``branched``      a Y-shaped tube on a branched skeleton, plain LBS           614       6
-``cylinder``      a cylinder with one sliding half-rotation helper at the    2050       3
-                  elbow (:class:`RigidHelperDeformer`): the elbow bulges
-``psd_arm``       an arm with five pose-space correctives (PSD)               602       3
-``muscle_leg``    a leg, foot and five toes with 11 virtual muscles           508      20
-``big_arm``       an exaggerated arm with one big muscle (the biceps)       16002       4
-``biped_dqs``     a T-posed biped with a short tail, DQS                     7398      24
-``biped_deltamush``  the same biped, Delta Mush (10 steps of 0.5)            7398      24
-``quadruped_dqs``    a dog-like quadruped with a tail, DQS                   6356      26
-``quadruped_deltamush``  the same quadruped, Delta Mush                      6356      26
-================  =====================================================  ========  ======
+=========================  =====================================================  ========  ======
+name                       rig                                                    vertices  joints
+=========================  =====================================================  ========  ======
+``branched``               a Y-shaped tube on a branched skeleton, plain LBS           614       6
+``cylinder``               a cylinder with one sliding half-rotation helper at the    2050       3
+                           elbow (:class:`RigidHelperDeformer`): the elbow bulges
+``psd_arm``                an arm with five pose-space correctives (PSD)               602       3
+``muscle_leg``             a leg, foot and five toes with 11 virtual muscles           508      20
+``big_arm``                an exaggerated arm with one big muscle (the biceps)       16002       4
+``biped_dqs``              a T-posed biped with a short tail, DQS                     7398      24
+``biped_deltamush``        the same biped, Delta Mush (10 steps of 0.5)               7398      24
+``quadruped_dqs``          a dog-like quadruped with a tail, DQS                      6356      26
+``quadruped_deltamush``    the same quadruped, Delta Mush                             6356      26
+=========================  =====================================================  ========  ======
 
 The four character rigs (:mod:`torchrig.demo_characters`) are one closed, welded, genus-0 surface
 each (marching tetrahedra on a smooth union of capsules and ellipsoids) with two animation clips.
