@@ -31,7 +31,7 @@ def test_a_small_run_reports_tables_slopes_and_a_plot(tmp_path):
     h = res["points"]["H"]
     assert [p["rounds"] for p in h] == [2, 3]  # H + 1 rounds: one insertion per round
     assert [p["helpers"] for p in h] == [1, 2]
-    assert len(h[0]["repeats"]) == 2 and h[0]["seconds"] == min(h[0]["repeats"])  # the fastest of the repeats
+    assert len(h[0]["repeats"]) == 2 and h[0]["measure_seconds"] == min(h[0]["repeats"])  # the fastest of the repeats
     assert res["points"]["J"][0] is not h[0]  # each axis times its own mid point
     assert math.isfinite(res["slopes"]["H"]) and "J" not in res["slopes"]
     md = scaling.render_markdown(res, "python scripts/bench_scaling.py --x")
