@@ -11,6 +11,8 @@ import trimesh
 from torchrig import rotations as R
 from torchrig.deformers import (
     Deformer,
+    DeltaMushDeformer,
+    DQSDeformer,
     LBSDeformer,
     MuscleDeformer,
     PSDDeformer,
@@ -20,13 +22,17 @@ from torchrig.demos import DEMOS, make_demo
 from torchrig.skeleton import Skeleton
 from torchrig.skinning import check_sparse_weights
 
-#: name -> (vertices, joints, deformer class) of the paper's five cases (counts "about")
+#: name -> (vertices, joints, deformer class) of the paper's five cases and the characters (counts "about")
 SPEC = {
     "branched": (600, 6, LBSDeformer),
     "cylinder": (2000, 3, RigidHelperDeformer),
     "psd_arm": (600, 3, PSDDeformer),
     "muscle_leg": (500, 20, MuscleDeformer),
     "big_arm": (16000, 4, MuscleDeformer),
+    "biped_dqs": (7400, 24, DQSDeformer),
+    "biped_deltamush": (7400, 24, DeltaMushDeformer),
+    "quadruped_dqs": (6400, 26, DQSDeformer),
+    "quadruped_deltamush": (6400, 26, DeltaMushDeformer),
 }
 
 #: a flexed, in-limit pose per demo: (joint, axis in the joint's frame, degrees)
