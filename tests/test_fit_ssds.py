@@ -456,9 +456,9 @@ def test_bad_config_and_inputs_are_refused():
     with pytest.raises(ValueError, match="SSDSConfig.helper_init_weight"):
         SSDSFitter(SSDSConfig(helper_init_weight=1.5))
     src, P, Y, _ = _lbs_case(Q=5)
-    with pytest.raises(ValueError, match=r"poses must be \(Q, 4, 4\)"):
+    with pytest.raises(ValueError, match=r"SSDSFitter.fit: poses: expected shape \(Q, 4, 4\)"):
         SSDSFitter(_cfg()).fit(src, P[:, :3], Y)
-    with pytest.raises(ValueError, match=r"vertices must be \(5, 240, 3\)"):
+    with pytest.raises(ValueError, match=r"SSDSFitter.fit: vertices: expected shape \(5, 240, 3\)"):
         SSDSFitter(_cfg()).fit(src, P, Y[:, :10])
     with pytest.raises(ValueError, match="no dependency matrix"):
         SSDSFitter(_cfg(init_weights="dependency")).fit(src, P, Y)

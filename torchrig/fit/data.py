@@ -6,7 +6,7 @@ so a resumed fit rebuilds it instead of checkpointing it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -14,11 +14,13 @@ from torch import Tensor
 from torchrig.deformers.base import Deformer, NotEvaluableError
 from torchrig.fit.quadratic import bone_gram, homogeneous, target_matrix, vertex_bone_correlation
 from torchrig.fit.weld import WeldMap, weld
+from torchrig.rig import ConvertedRig
 from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 from torchrig.skinning import sparse_to_dense
 from torchrig.weights import bone_segments, mesh_edges, proximity_weights
 
-__all__ = ["FitData", "prepare_data", "initial_weights"]
+__all__ = ["FitData", "fit_meshes", "prepare_data", "initial_weights"]
 
 
 @dataclass
@@ -26,10 +28,13 @@ class FitData:
     """Inputs and per-fit precomputations (``Q`` poses, ``V`` *welded* vertices, ``J`` joints).
 
     Attributes:
-        skeleton, poses ``(Q, J, 4)``, v ``(V, 3)`` bind vertices, faces ``(F, 3)``, ibm ``(J, 4, 4)``,
-        mesh ``(4, 4)`` (and mesh_inv): the rig's fixed parts, on the fit's device and dtype.
-        v and faces are the welded mesh the fit runs on (:mod:`torchrig.fit.weld`); weld maps it to
-        the source's vertex list, rig_v ``(V0, 3)`` and rig_faces ``(F0, 3)``, which the fitted rig keeps.
+        mesh: the welded :class:`~torchrig.skinned_mesh.SkinnedMesh` the fit runs on (``V`` unique bind
+            vertices, faces remapped, no weights; :func:`weld_mesh`), on the fit's device and dtype; read-only
+            shortcuts: skeleton, v ``(V, 3)``, faces ``(F, 3)``, ibm ``(J, 4, 4)``, mesh_transform ``(4, 4)``
+            and mesh_inv.
+        rig_mesh: the same on the source's vertex list (``V0`` vertices, no weights), which the fitted
+            rig keeps (shortcuts rig_v ``(V0, 3)``, rig_faces ``(F0, 3)``); weld maps one to the other.
+        poses ``(Q, J, 4)``.
         The rest is None for a fitter restored from a checkpoint without data:
         Y ``(V, 3Q)`` float64 targets (:func:`~torchrig.fit.quadratic.target_matrix`), c ``(V,)``
         ``sum_q |y_qi|^2``, vh ``(V, 4)``, edges ``(E, 2)``, G ``(Q, J, 4, 4)`` joint globals,
@@ -43,13 +48,10 @@ class FitData:
     J: int
     device: torch.device
     dtype: torch.dtype
-    skeleton: Skeleton
+    mesh: SkinnedMesh
+    rig_mesh: SkinnedMesh
     poses: Tensor
-    v: Tensor
-    faces: Tensor
-    ibm: Tensor
-    mesh: Tensor
-    mesh_inv: Tensor
+    weld: WeldMap
     Y: Tensor | None = None
     c: Tensor | None = None
     vh: Tensor | None = None
@@ -63,9 +65,58 @@ class FitData:
     dependency: Tensor | None = None
     lock: Tensor | None = None
     source_weights: tuple[Tensor, Tensor] | None = None
-    weld: WeldMap | None = None
-    rig_v: Tensor | None = None
-    rig_faces: Tensor | None = None
+
+    # --- the welded mesh's fields, read-only
+    @property
+    def skeleton(self) -> Skeleton:
+        return self.mesh.skeleton
+
+    @property
+    def v(self) -> Tensor:
+        return self.mesh.bind_vertices
+
+    @property
+    def faces(self) -> Tensor:
+        return self.mesh.faces
+
+    @property
+    def ibm(self) -> Tensor:
+        return self.mesh.inverse_bind
+
+    @property
+    def mesh_transform(self) -> Tensor:
+        return self.mesh.mesh_transform
+
+    @property
+    def mesh_inv(self) -> Tensor:
+        return self.mesh.mesh_inverse
+
+    @property
+    def rig_v(self) -> Tensor:
+        return self.rig_mesh.bind_vertices
+
+    @property
+    def rig_faces(self) -> Tensor:
+        return self.rig_mesh.faces
+
+
+def fit_meshes(
+    source: SkinnedMesh | Deformer | ConvertedRig, wm: WeldMap, device: torch.device, dtype: torch.dtype
+) -> tuple[SkinnedMesh, SkinnedMesh]:
+    """The fit's two meshes of ``source``'s mesh: welded by ``wm``, and on the source's vertex list.
+
+    Neither has weights. Both are rebuilt on ``device`` in ``dtype`` from ``source``'s skeleton, bind
+    vertices, faces, inverse binds and mesh transform (so ``mesh_inverse`` is inverted in ``dtype``, not cast).
+    """
+    rig_mesh = SkinnedMesh(
+        skeleton=source.skeleton.to(dtype=dtype, device=device),
+        bind_vertices=source.bind_vertices.to(device, dtype),
+        faces=source.faces.to(device),
+        inverse_bind=source.inverse_bind.to(device, dtype),
+        mesh_transform=source.mesh_transform.to(device, dtype),
+    )
+    welded = replace(rig_mesh, bind_vertices=wm.reduce(rig_mesh.bind_vertices), faces=wm.remap_faces(rig_mesh.faces))
+    return welded, rig_mesh
 
 
 def prepare_data(
@@ -89,18 +140,10 @@ def prepare_data(
     (:func:`torchrig.fit.weld.weld`); ``dependency`` and ``lock`` are given per source vertex.
     """
     J, V = source.num_joints, source.num_vertices
-    if poses.dim() != 3 or tuple(poses.shape[1:]) != (J, 4):
-        raise ValueError(f"SSDSFitter.fit: poses must be (Q, {J}, 4), got {tuple(poses.shape)}")
+    source.mesh.check_samples(poses, vertices, where="SSDSFitter.fit: ")
     Q = poses.shape[0]
-    if tuple(vertices.shape) != (Q, V, 3):
-        raise ValueError(f"SSDSFitter.fit: vertices must be ({Q}, {V}, 3), got {tuple(vertices.shape)}")
-    if not bool(torch.isfinite(vertices).all()) or not bool(torch.isfinite(poses).all()):
-        raise ValueError("SSDSFitter.fit: poses and vertices must be finite")
-    skeleton = source.skeleton.to(dtype=dtype, device=device)
     p = poses.to(device, dtype)
     v_full = source.bind_vertices.to(device, dtype)
-    faces_full = source.faces.to(device)
-    mesh = source.mesh_transform.to(device, dtype)
     try:
         diag = float(source.bbox_diagonal())
     except (NotEvaluableError, NotImplementedError):  # a rig that cannot deform: the bind mesh
@@ -120,18 +163,14 @@ def prepare_data(
     else:
         wm = WeldMap.identity_map(V, device)
     U = wm.num_welded
-    v = wm.reduce(v_full)
-    d = FitData(
-        Q=Q, V=U, J=J, device=device, dtype=dtype, skeleton=skeleton, poses=p, v=v,
-        faces=wm.remap_faces(faces_full), ibm=source.inverse_bind.to(device, dtype), mesh=mesh,
-        mesh_inv=torch.linalg.inv(mesh), weld=wm, rig_v=v_full, rig_faces=faces_full,
-    )  # fmt: skip
+    mesh, rig_mesh = fit_meshes(source.mesh, wm, device, dtype)
+    d = FitData(Q=Q, V=U, J=J, device=device, dtype=dtype, mesh=mesh, rig_mesh=rig_mesh, poses=p, weld=wm)
     # (V, 3Q) float64, the GEMM layout, of the representatives only
     d.Y = target_matrix(wm.reduce(vertices.to(device=device), dim=1).to(dtype))
     d.c = (d.Y**2).sum(1)  # c_i = sum_q |y_qi|^2
-    d.vh = homogeneous(v)
+    d.vh = homogeneous(d.v)
     d.edges = mesh_edges(d.faces, U)
-    d.G = skeleton.forward_kinematics(p)
+    d.G = d.skeleton.forward_kinematics(p)
     with torch.no_grad():  # M_qj from the source itself (its convention), then to the fit's device/dtype
         d.M = source.skin_transforms(poses.to(source.bind_vertices)).to(device, dtype)
     d.S_joints = bone_gram(d.M)

@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer
-from torchrig.fit.data import FitData, initial_weights, prepare_data
+from torchrig.fit.data import FitData, fit_meshes, initial_weights, prepare_data
 from torchrig.fit.helper_lm import helper_step_lm
 from torchrig.fit.insertion import choose_insertion, grow_region, helper_initialisation, region_parent
 from torchrig.fit.quadratic import (
@@ -378,7 +378,7 @@ class SSDSFitter:
             seed, region, parent = self._choose_insertion(idx, w)
         targets = self._d.Y[region].reshape(region.numel(), self._d.Q, 3).transpose(0, 1)  # (Q, N, 3)
         rest_t, t, q, s = helper_initialisation(
-            self._d.v[region], targets, parent, self._d.G, self._d.ibm, self._d.mesh, rigid=hb.rigid
+            self._d.v[region], targets, parent, self._d.G, self._d.ibm, self._d.mesh_transform, rigid=hb.rigid
         )
         self._fallback = self._current_weights()
         hb.add(parent, rest_t, t, q, s)
@@ -473,7 +473,7 @@ class SSDSFitter:
             bind_vertices=self._d.rig_v,
             faces=self._d.rig_faces,
             inverse_bind=self._d.ibm,
-            mesh_transform=self._d.mesh,
+            mesh_transform=self._d.mesh_transform,
             weight_indices=wm.expand(idx),
             weight_values=wm.expand(w),
             helper_parents=hb.parents.clone(),
@@ -529,12 +529,10 @@ class SSDSFitter:
             inv = d.get("weld_inverse")
             V0 = rig.bind_vertices.shape[0]
             wm = WeldMap.identity_map(V0, dev) if inv is None else WeldMap.from_inverse(inv.to(dev))
+            mesh, rig_mesh = fit_meshes(rig, wm, dev, dt)
             self._d = FitData(
                 Q=int(shape["poses"]), V=int(shape["vertices"]), J=int(shape["joints"]), device=dev, dtype=dt,
-                skeleton=rig.skeleton, poses=d["poses"].to(dev, dt), v=wm.reduce(rig.bind_vertices),
-                faces=wm.remap_faces(rig.faces.to(dev)), ibm=rig.inverse_bind, mesh=rig.mesh_transform,
-                mesh_inv=torch.linalg.inv(rig.mesh_transform), weld=wm, rig_v=rig.bind_vertices,
-                rig_faces=rig.faces.to(dev),
+                mesh=mesh, rig_mesh=rig_mesh, poses=d["poses"].to(dev, dt), weld=wm,
             )  # fmt: skip
         self._round, self._done = int(d["round"]), bool(d["done"])
         self._stall, self._at_count = int(d["stall"]), int(d["rounds_at_count"])

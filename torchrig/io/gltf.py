@@ -77,6 +77,7 @@ from torchrig.io._gltf_skins import (
 )
 from torchrig.rotations import quat_normalize
 from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh, SkinnedMeshError
 
 __all__ = ["GltfError", "GltfSource", "read_gltf", "load_gltf", "make_deformer", "DEFORMER_KINDS"]
 
@@ -92,6 +93,8 @@ class GltfSource:
 
     Attributes:
         path: the file.
+        mesh: the :class:`~torchrig.skinned_mesh.SkinnedMesh` read (skeleton, bind mesh, binding, weights), what
+            :func:`make_deformer` hands the deformer whole; its fields are also readable here, read-only:
         skeleton: the skin joints (see the module docstring for names, parents, order).
         bind_vertices: ``(V, 3)`` vertex positions as stored (bind pose, mesh-node space).
         faces: ``(F, 3)`` long triangle indices.
@@ -110,19 +113,42 @@ class GltfSource:
     """
 
     path: Path
-    skeleton: Skeleton
-    bind_vertices: Tensor
-    faces: Tensor
-    inverse_bind: Tensor
-    mesh_transform: Tensor
-    weight_indices: Tensor
-    weight_values: Tensor
+    mesh: SkinnedMesh
     animations: dict[str, Tensor]
     clip_times: dict[str, Tensor]
     mesh_node_name: str
     joint_node_indices: list[int]
     skin_joint_order: list[int]
     meshes: list[MeshPart] = field(default_factory=list)
+
+    # --- the skinned mesh's fields, read-only
+    @property
+    def skeleton(self) -> Skeleton:
+        return self.mesh.skeleton
+
+    @property
+    def bind_vertices(self) -> Tensor:
+        return self.mesh.bind_vertices
+
+    @property
+    def faces(self) -> Tensor:
+        return self.mesh.faces
+
+    @property
+    def inverse_bind(self) -> Tensor:
+        return self.mesh.inverse_bind
+
+    @property
+    def mesh_transform(self) -> Tensor:
+        return self.mesh.mesh_transform
+
+    @property
+    def weight_indices(self) -> Tensor:
+        return self.mesh.weight_indices
+
+    @property
+    def weight_values(self) -> Tensor:
+        return self.mesh.weight_values
 
     def to_deformer(self, deformer: str = "lbs", **deformer_kwargs: Any) -> Deformer:
         """The source rig of this asset; see :func:`make_deformer`."""
@@ -234,15 +260,21 @@ def read_gltf(
         rest_scales=tens(rest_s),
         root_transform=tens(root_globals[0]),
     )
+    try:
+        skinned = SkinnedMesh(
+            skeleton=skeleton,
+            bind_vertices=tens(np.concatenate(pos)),
+            faces=torch.as_tensor(np.concatenate(fcs), dtype=torch.long),
+            inverse_bind=tens(ibm),
+            mesh_transform=tens(mesh_global),
+            weight_indices=torch.as_tensor(wj, dtype=torch.long),
+            weight_values=tens(wv),
+        )
+    except SkinnedMeshError as e:
+        raise f.error(str(e)) from None
     return GltfSource(
         path=Path(path),
-        skeleton=skeleton,
-        bind_vertices=tens(np.concatenate(pos)),
-        faces=torch.as_tensor(np.concatenate(fcs), dtype=torch.long),
-        inverse_bind=tens(ibm),
-        mesh_transform=tens(mesh_global),
-        weight_indices=torch.as_tensor(wj, dtype=torch.long),
-        weight_values=tens(wv),
+        mesh=skinned,
         animations={k: quat_normalize(tens(v)) for k, v in poses.items()},
         clip_times={k: tens(v) for k, v in times.items()},
         mesh_node_name=parts[0].name,
@@ -266,9 +298,7 @@ def make_deformer(rig: GltfSource, deformer: str = "lbs", **deformer_kwargs: Any
         the deformer, with ``animations`` set, ``name = "<file stem>_<kind>"`` and
         ``source_info = {"path": ..., "kind": ...}``.
     """
-    from torchrig.skinned_mesh import SkinnedMesh
-
-    mesh = SkinnedMesh.from_attributes(rig)
+    mesh = rig.mesh
     name = f"{rig.path.stem}_{deformer}"
     if deformer in ("lbs", "dqs"):
         from torchrig.deformers.skinned import DQSDeformer, LBSDeformer
