@@ -151,12 +151,20 @@ def test_weights_convex_sparse_and_complete(fits):
     assert helper_mass > 1.0
 
 
+def _skinned(scene) -> SkinnedMesh:
+    """The scene's skinned mesh (no weights: the converter does not read them)."""
+    return SkinnedMesh(
+        skeleton=scene["skeleton"],
+        bind_vertices=scene["bind"],
+        faces=scene["faces"],
+        inverse_bind=scene["inverse_bind"],
+        mesh_transform=scene["mesh"],
+    )
+
+
 def test_converter_reproduces_dembones_reconstruction(scene, fits):
     for result in fits.values():
-        rig, t, q, s = to_converted_rig(
-            result, scene["skeleton"], scene["inverse_bind"], scene["mesh"], scene["bind"], scene["faces"],
-            scene["poses"],
-        )  # fmt: skip
+        rig, t, q, s = to_converted_rig(result, _skinned(scene), scene["poses"])
         H = result.num_helpers
         assert t.shape == (30, H, 3) and q.shape == (30, H, 4) and s.shape == (30, H, 3)
         assert torch.equal(s, torch.ones_like(s))
@@ -172,9 +180,12 @@ def test_converter_any_parent_and_rest_frame(scene, fits):
     """Overriding the parents still reproduces the fit; at its rest TRS a helper skins like its parent."""
     result = fits[2]
     rig, t, q, s = to_converted_rig(
-        result, scene["skeleton"], scene["inverse_bind"], scene["mesh"], scene["bind"], scene["faces"],
-        scene["poses"], helper_parents=torch.tensor([2, 0]), helper_names=["bulge_a", "bulge_b"],
-    )  # fmt: skip
+        result,
+        _skinned(scene),
+        scene["poses"],
+        helper_parents=torch.tensor([2, 0]),
+        helper_names=["bulge_a", "bulge_b"],
+    )
     assert rig.helper_parents.tolist() == [2, 0] and rig.helper_names == ["bulge_a", "bulge_b"]
     err = float((rig.deform(scene["poses"], t, q, s) - result.reconstruction()).norm(dim=-1).max())
     assert err <= 1e-4 * scene["bbox"], err
@@ -189,9 +200,7 @@ def test_converter_any_parent_and_rest_frame(scene, fits):
 def test_converter_rejects_mismatched_poses(scene, fits):
     wrong = scene["poses"].flip(0)
     with pytest.raises(ValueError, match="joint transforms"):
-        to_converted_rig(
-            fits[2], scene["skeleton"], scene["inverse_bind"], scene["mesh"], scene["bind"], scene["faces"], wrong
-        )
+        to_converted_rig(fits[2], _skinned(scene), wrong)
 
 
 def test_float32_inputs_give_float32_outputs(scene):

@@ -58,7 +58,7 @@ from torchrig.deformers.base import pose_chunks
 from torchrig.helper_bones import helper_inverse_bind
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import matrix_to_trs, quat_identity, transform_points, trs_to_matrix, umeyama
-from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 from torchrig.skinning import lbs, skinning_transforms, top_k_weights
 
 __all__ = ["DemBonesResult", "fit_dembones", "to_converted_rig", "import_dem_bones"]
@@ -384,11 +384,7 @@ def _choose_parents(result: DemBonesResult, moments: Tensor) -> Tensor:
 
 def to_converted_rig(
     result: DemBonesResult,
-    source_skeleton: Skeleton,
-    inverse_bind: Tensor,
-    mesh_transform: Tensor,
-    bind_vertices: Tensor,
-    faces: Tensor,
+    source: SkinnedMesh,
     poses: Tensor,
     helper_parents: Tensor | None = None,
     helper_names: list[str] | None = None,
@@ -405,8 +401,8 @@ def to_converted_rig(
 
     Args:
         result: a :func:`fit_dembones` result whose ``joint_transforms`` are this skeleton's in ``poses``.
-        source_skeleton: the ``J``-joint skeleton.
-        inverse_bind: ``(J, 4, 4)``; mesh_transform: ``(4, 4)``; bind_vertices: ``(V, 3)``; faces: ``(F, 3)``.
+        source: the source's skinned mesh: its ``J``-joint skeleton, inverse_bind ``(J, 4, 4)``, mesh_transform
+            ``(4, 4)``, bind_vertices ``(V, 3)`` and faces ``(F, 3)`` (its weights are not read).
         poses: ``(Q, J, 4)`` the training poses (local joint rotations).
         helper_parents: optional ``(H,)`` parent joints to use instead of the automatic choice.
         helper_names: optional ``H`` names.
@@ -417,9 +413,9 @@ def to_converted_rig(
     """
     dtype = result.helper_transforms.dtype
     J, H, Q = result.num_joints, result.num_helpers, result.num_poses
-    sk = source_skeleton.to(torch.float64)
-    ibm = torch.as_tensor(inverse_bind).to(torch.float64)
-    mesh = torch.as_tensor(mesh_transform).to(torch.float64)
+    sk = source.skeleton.to(torch.float64)
+    ibm = source.inverse_bind.to(torch.float64)
+    mesh = source.mesh_transform.to(torch.float64)
     poses64 = torch.as_tensor(poses).to(torch.float64)
     if sk.num_joints != J:
         raise ValueError(f"to_converted_rig: the skeleton has {sk.num_joints} joints, the result {J}")
@@ -430,7 +426,7 @@ def to_converted_rig(
         )
     if poses64.shape != (Q, J, 4):
         raise ValueError(f"to_converted_rig: poses must have shape ({Q}, {J}, 4), got {tuple(poses64.shape)}")
-    bind = torch.as_tensor(bind_vertices)
+    bind = source.bind_vertices
     if bind.shape != result.bind_vertices.shape or not torch.allclose(
         bind.double(), result.bind_vertices.double(), atol=1e-6
     ):
@@ -468,9 +464,9 @@ def to_converted_rig(
                 stacklevel=2,
             )
     rig = ConvertedRig(
-        skeleton=source_skeleton.to(dtype),
+        skeleton=source.skeleton.to(dtype),
         bind_vertices=bind.to(dtype),
-        faces=torch.as_tensor(faces, dtype=torch.long),
+        faces=source.faces,
         inverse_bind=ibm.to(dtype),
         mesh_transform=mesh.to(dtype),
         weight_indices=result.weight_indices.clone(),

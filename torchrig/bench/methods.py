@@ -166,9 +166,7 @@ def _dembones(source, train: dict, cfg, helpers: int, probe) -> list[Result]:
     fit_s = time.perf_counter() - t0
     probe("fit")
     t0 = time.perf_counter()
-    rig, t, q, s = to_converted_rig(
-        res, source.skeleton, source.inverse_bind, source.mesh_transform, source.bind_vertices, source.faces, poses
-    )
+    rig, t, q, s = to_converted_rig(res, source.mesh, poses)
     convert_s = time.perf_counter() - t0
     detail = {
         "solver_seconds": res.solver_seconds,
