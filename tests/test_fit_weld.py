@@ -118,6 +118,13 @@ def test_welded_fit_of_a_split_mesh_is_the_fit_of_the_unsplit_mesh(name):
     ref = SSDSFitter(_cfg()).fit(base, P, Y0)
     got = SSDSFitter(_cfg()).fit(split, P, Y1)
     assert got._d.V == V and got.rig_.bind_vertices.shape[0] == split.num_vertices
+    # the fit runs on the welded SkinnedMesh (the seam closed again), the rig keeps the split one
+    d = got._d
+    assert isinstance(d.mesh, SkinnedMesh) and d.mesh.num_vertices == V and not d.mesh.has_weights
+    assert torch.equal(d.v, d.rig_v[d.weld.unique]) and torch.equal(d.faces, d.weld.remap_faces(split.faces))
+    assert mesh_edges(d.faces).shape == mesh_edges(base.faces).shape
+    assert torch.equal(d.rig_mesh.bind_vertices, split.bind_vertices) and torch.equal(d.rig_faces, split.faces)
+    assert d.skeleton is d.mesh.skeleton and torch.equal(d.mesh_inv, torch.linalg.inv(split.mesh_transform))
     assert ref.rig_.num_helpers == got.rig_.num_helpers >= 1
     # the fitted rig on the split vertex list: every vertex as its base vertex, copies identical
     for a, b in ((ref.rig_.weight_indices, got.rig_.weight_indices), (ref.rig_.weight_values, got.rig_.weight_values)):

@@ -17,6 +17,7 @@ import torch
 from torchrig.deformers import DeltaMushDeformer, DQSDeformer, LBSDeformer
 from torchrig.gltf.reader import GltfFile
 from torchrig.io import GltfError, load_gltf, read_gltf
+from torchrig.skinned_mesh import SkinnedMesh
 
 ASSETS = Path(__file__).parent / "assets"
 SIMPLE = ASSETS / "SimpleSkin.gltf"
@@ -79,6 +80,16 @@ def test_simple_skin_decoded_values():
     got = np.zeros((10, 2))
     np.add.at(got, (np.arange(10)[:, None].repeat(4, 1), rig.weight_indices.numpy()), rig.weight_values.numpy())
     np.testing.assert_allclose(got, dense / dense.sum(1, keepdims=True))
+
+
+def test_source_holds_one_skinned_mesh_passed_whole():
+    src = read_gltf(SIMPLE, dtype=torch.float64)
+    assert isinstance(src.mesh, SkinnedMesh) and src.mesh.has_weights and src.mesh.dtype == torch.float64
+    assert src.skeleton is src.mesh.skeleton and src.bind_vertices is src.mesh.bind_vertices
+    with pytest.raises(AttributeError):
+        src.faces = src.faces[:1]  # the mesh's fields are read-only views of src.mesh
+    for kind in ("lbs", "dqs", "delta_mush"):
+        assert src.to_deformer(kind).mesh is src.mesh
 
 
 def test_simple_skin_clip_deforms_to_known_positions():
