@@ -38,6 +38,7 @@ from torchrig.demo_meshes import segment_weights
 from torchrig.demo_sdf import marching_tetrahedra, sdf_capsule, sdf_ellipsoid, smooth_union
 from torchrig.rotations import axis_angle_to_quat, quat_multiply
 from torchrig.skeleton import JointLimits, Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 
 __all__ = ["Body", "biped_body", "quadruped_body", "character", "CHARACTER_DEFORMERS"]
 
@@ -303,10 +304,14 @@ def character(body: Body, deformer: str, name: str, dtype: torch.dtype = torch.f
     """``body`` as a source rig of ``deformer`` kind (``dqs`` or ``delta_mush``), with its clips, in ``dtype``."""
     if deformer not in CHARACTER_DEFORMERS:
         raise ValueError(f"character: unknown deformer {deformer!r}; valid: {sorted(CHARACTER_DEFORMERS)}")
-    d = CHARACTER_DEFORMERS[deformer](
-        body.skeleton(), torch.from_numpy(body.vertices), torch.from_numpy(body.faces),
-        weight_indices=torch.from_numpy(body.weight_indices), weight_values=torch.from_numpy(body.weight_values),
-    )  # fmt: skip
+    mesh = SkinnedMesh(
+        skeleton=body.skeleton(),
+        bind_vertices=torch.from_numpy(body.vertices),
+        faces=torch.from_numpy(body.faces),
+        weight_indices=torch.from_numpy(body.weight_indices),
+        weight_values=torch.from_numpy(body.weight_values),
+    )
+    d = CHARACTER_DEFORMERS[deformer](mesh, name=name)
     d.animations = {k: v.clone() for k, v in body.clips.items()}
     d.name = name
     d.source_info = {"kind": "demo", "name": name}

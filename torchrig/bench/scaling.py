@@ -48,6 +48,7 @@ def synthetic_case(V: int, J: int, seed: int = 0):
     from torchrig.deformers import DQSDeformer
     from torchrig.demo_meshes import segment_weights, tube
     from torchrig.skeleton import JointLimits, Skeleton
+    from torchrig.skinned_mesh import SkinnedMesh
 
     sections = max(8, int(round(math.sqrt(V / 4.0))))
     caps = 2
@@ -69,8 +70,9 @@ def synthetic_case(V: int, J: int, seed: int = 0):
         torch.full((J,), -30 * rad, dtype=torch.float64),
         torch.full((J,), 30 * rad, dtype=torch.float64),
     )
-    src = DQSDeformer(sk, torch.from_numpy(v), torch.from_numpy(f), weight_indices=torch.from_numpy(idx),
-                      weight_values=torch.from_numpy(val))  # fmt: skip
+    mesh = SkinnedMesh(skeleton=sk, bind_vertices=torch.from_numpy(v), faces=torch.from_numpy(f),
+                       weight_indices=torch.from_numpy(idx), weight_values=torch.from_numpy(val))  # fmt: skip
+    src = DQSDeformer(mesh)
     src.name = f"scaling_V{V}_J{J}"
     return src.to(torch.float32)
 
@@ -82,8 +84,8 @@ def _sync(device: str) -> None:
 
 def time_fit(V: int, Q: int, J: int, H: int, device: str = "cpu", threads: int = 1, seed: int = 0) -> dict:
     """Time one SSDS fit of the synthetic case; ``{"V", "Q", "J", "H", "vertices", "seconds", ...}``."""
-    from torchrig.fit.config import SSDSConfig
     from torchrig.fit.ssds import SSDSFitter
+    from torchrig.fit.ssds_config import SSDSConfig
     from torchrig.sampling import random_poses
 
     src = synthetic_case(V, J, seed)
