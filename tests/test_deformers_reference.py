@@ -268,35 +268,40 @@ def np_frames(x: np.ndarray, faces: np.ndarray, neighbour: np.ndarray) -> np.nda
     return np.stack([t, np.cross(n, t), n], -1)
 
 
+def np_weld(bind: np.ndarray) -> np.ndarray:
+    """``(V,)`` ids of equal bind positions, numbered by first occurrence (split copies share one id)."""
+    ids, seen = np.empty(len(bind), dtype=np.int64), {}
+    for i, p in enumerate(map(tuple, bind.tolist())):
+        ids[i] = seen.setdefault(p, len(seen))
+    return ids
+
+
 def np_delta_mush(deformer, rotations: np.ndarray, iterations: int, step: float, rule: str) -> np.ndarray:
-    """Mancewicz et al. 2014 as documented: ``v_i = S_i + F_i(S) F_i(S0)^T (R_i - S0_i)``, ``(Q, V, 3)``."""
+    """Mancewicz et al. 2014 as documented: ``v_i = S_i + F_i(S) F_i(S0)^T (R_i - S0_i)``, ``(Q, V, 3)``, on the
+    mesh graph with split copies (equal bind positions) as one vertex, their positions averaged."""
     idx = deformer.weight_indices.numpy()
     w = deformer.weight_values.double().numpy()
     bind = deformer.bind_vertices.double().numpy()
-    faces = deformer.faces.numpy()
-    nb = np_neighbours(faces, len(bind))
+    ids = np_weld(bind)
+    U = int(ids.max()) + 1
+    faces = ids[deformer.faces.numpy()]
+    nb = np_neighbours(faces, U)
+
+    def weld(x: np.ndarray) -> np.ndarray:  # (V, 3) -> (U, 3): the mean of each vertex's copies
+        out = np.zeros((U, 3))
+        np.add.at(out, ids, x)
+        return out / np.bincount(ids, minlength=U)[:, None]
+
     rest = np_lbs(bind, np_skin_matrices(deformer, deformer.skeleton.rest_pose(1).double().numpy()), idx, w)[0]
-    s0 = np_smooth(rest, nb, iterations, step)
+    s0 = np_smooth(weld(rest), nb, iterations, step)
     neighbour = np_tangent_neighbour(s0, np_normals(s0, faces), nb, rule)
-    deltas = np.einsum("vab,va->vb", np_frames(s0, faces, neighbour), rest - s0)  # F(S0)^T (R - S0)
+    deltas = np.einsum("vab,va->vb", np_frames(s0, faces, neighbour)[ids], rest - s0[ids])  # F(S0)^T (R - S0)
     posed = np_lbs(bind, np_skin_matrices(deformer, rotations), idx, w)
     out = np.zeros_like(posed)
     for q in range(len(posed)):
-        s = np_smooth(posed[q], nb, iterations, step)
-        out[q] = s + np.einsum("vab,vb->va", np_frames(s, faces, neighbour), deltas)
+        s = np_smooth(weld(posed[q]), nb, iterations, step)
+        out[q] = s[ids] + np.einsum("vab,vb->va", np_frames(s, faces, neighbour)[ids], deltas)
     return out
-
-
-DOC_RULE = pytest.param(
-    "angle",
-    marks=pytest.mark.xfail(
-        strict=True,
-        reason="delta_mush.py's docstring picks the tangent edge 'most orthogonal to n_i' but its score is the "
-        "length of the edge's tangential projection (|e| sin): 82 of RiggedSimple's 160 vertices pick another "
-        "neighbour and the output differs by up to 1.14 (10 steps of 0.5) / 0.47 (3 of 1.0), bbox diagonal 9.6; "
-        "docstring or code must change",
-    ),
-)
 
 
 def _delta_mush_poses(d, rng: np.random.Generator) -> np.ndarray:
@@ -308,7 +313,7 @@ def _delta_mush_poses(d, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([_pose_batch(d, rng, 0), np_qmul(rest_q[None], rel_q)])
 
 
-@pytest.mark.parametrize("rule", ["projection", DOC_RULE])
+@pytest.mark.parametrize("rule", ["projection"])
 @pytest.mark.parametrize(("iterations", "step"), [(10, 0.5), (3, 1.0)])
 def test_delta_mush_gltf_matches_numpy_reference(iterations: int, step: float, rule: str) -> None:
     path = ASSETS / "RiggedSimple.glb"
@@ -323,13 +328,6 @@ def test_delta_mush_gltf_matches_numpy_reference(iterations: int, step: float, r
     assert np.abs(np_smooth(ref, np_neighbours(d.faces.numpy(), d.num_vertices), iterations, step) - ref).max() > 1e-3
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="Delta Mush smooths the glTF's split vertices (RiggedSimple: 64 pairs of coincident vertices at the "
-    "cap rims; its face graph has 3 components: side and two caps) as separate graph nodes, so posed seams "
-    "open (gap 0.66 on the clip's frames, 4.7 on these random bends; bbox diagonal 9.6) where LBS keeps them "
-    "closed; the smoothing graph should weld coincident vertices",
-)
 def test_delta_mush_gltf_keeps_split_vertices_together() -> None:
     d = load_gltf(ASSETS / "RiggedSimple.glb", deformer="delta_mush", dtype=torch.float64)
     bind = d.bind_vertices.numpy()

@@ -8,9 +8,14 @@
    ``S0 = smooth(R)``.
 
 The frame ``F_i = [t_i, b_i, n_i]`` has the area-weighted vertex normal ``n_i`` of the smoothed mesh,
-the tangent ``t_i`` (the edge to a fixed neighbour, chosen at rest as the one most orthogonal to
-``n_i``, projected onto the tangent plane) and ``b_i = n_i x t_i``. At the rest pose ``P = R`` and the
-output is the rest mesh (up to rounding). All steps are batched over poses and differentiable.
+the tangent ``t_i`` (the edge to a fixed neighbour, chosen at rest as the edge with the longest projection
+onto the tangent plane, ``|e - (e.n_i) n_i|``, the lowest neighbour index on ties, then projected onto the
+tangent plane) and ``b_i = n_i x t_i``. At the rest pose ``P = R`` and the output is the rest mesh (up to
+rounding). All steps are batched over poses and differentiable.
+
+Split vertices (glTF duplicates a vertex at UV seams and hard edges: same bind position, other index) are
+one vertex of the smoothing graph, as in the DCC tool whose mesh has no such split: their LBS positions are
+averaged, smoothed, given one normal and frame, and each copy keeps its own delta, so a seam never opens.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from torch import Tensor
 from torchrig.deformers.base import Deformer
 from torchrig.skinned_mesh import SkinnedMesh
 
-__all__ = ["DeltaMushDeformer", "mesh_edges", "umbrella_smooth", "vertex_frames"]
+__all__ = ["DeltaMushDeformer", "mesh_edges", "umbrella_smooth", "vertex_frames", "welded_ids"]
 
 _EPS = 1e-24
 
@@ -109,30 +114,53 @@ class DeltaMushDeformer(Deformer):
         if not 0.0 < step <= 1.0:
             raise ValueError(f"DeltaMushDeformer: step must lie in (0, 1], got {step}")
         self.iterations, self.step = int(iterations), float(step)
-        src, dst = mesh_edges(self.faces, self.num_vertices)
+        weld, count = welded_ids(self.bind_vertices)  # (V,) smoothing-graph vertex of each vertex, (U,) copies
+        wfaces = weld[self.faces]
+        src, dst = mesh_edges(wfaces, count.shape[0])
+        keep = src != dst  # a face squeezed by the weld gives no self edge
+        src, dst = src[keep], dst[keep]
+        self.register_buffer("weld", weld)
+        self.register_buffer("weld_count", count)
+        self.register_buffer("welded_faces", wfaces)
         self.register_buffer("edge_src", src)
         self.register_buffer("edge_dst", dst)
         # rest mesh R, its smoothing S0 and frames; the tangent neighbour is the most tangential edge
         rest = self.blend(self.skin_transforms(self.skeleton.rest_pose(1)))[0]
-        smooth = umbrella_smooth(rest, src, dst, self.iterations, self.step)
-        n = vertex_normals(smooth, self.faces)
+        smooth = self.smooth(rest)  # (U, 3)
+        n = vertex_normals(smooth, wfaces)
         e = smooth[dst] - smooth[src]
         score = torch.linalg.norm(e - (e * n[src]).sum(-1, keepdim=True) * n[src], dim=-1)
-        V = self.num_vertices
+        V = count.shape[0]
         best = torch.full((V,), -1.0, dtype=score.dtype).scatter_reduce(0, src, score, "amax")
         edge_id = torch.arange(len(src))
         chosen = torch.where(score >= best[src], edge_id, len(src))
         first = torch.full((V,), len(src), dtype=torch.long).scatter_reduce(0, src, chosen, "amin")
         neighbour = torch.where(first < len(src), dst[first.clamp(max=max(len(src) - 1, 0))], torch.arange(V))
         self.register_buffer("neighbour", neighbour)
-        frames = vertex_frames(smooth, self.faces, neighbour)  # (V, 3, 3)
-        self.register_buffer("deltas", (frames.transpose(-1, -2) @ (rest - smooth)[..., None])[..., 0])
+        frames = vertex_frames(smooth, wfaces, neighbour)[weld]  # (V, 3, 3): each copy takes its vertex's frame
+        self.register_buffer("deltas", (frames.transpose(-1, -2) @ (rest - smooth[weld])[..., None])[..., 0])
 
     def smooth(self, vertices: Tensor) -> Tensor:
-        """The rig's smoothing of meshes ``(..., V, 3)``: ``iterations`` umbrella steps of size ``step``."""
-        return umbrella_smooth(vertices, self.edge_src, self.edge_dst, self.iterations, self.step)
+        """The rig's smoothing of meshes ``(..., V, 3)``: split copies averaged into one vertex of the graph,
+        then ``iterations`` umbrella steps of size ``step``; returns ``(..., U, 3)`` (``U`` welded vertices)."""
+        total = torch.zeros(*vertices.shape[:-2], self.weld_count.shape[0], 3, dtype=vertices.dtype,
+                            device=vertices.device).index_add(-2, self.weld, vertices)  # fmt: skip
+        welded = total / self.weld_count.to(vertices.dtype)[:, None]
+        return umbrella_smooth(welded, self.edge_src, self.edge_dst, self.iterations, self.step)
 
     def _deform(self, rotations: Tensor) -> Tensor:
-        smooth = self.smooth(self.blend(self.skin_transforms(rotations)))
-        frames = vertex_frames(smooth, self.faces, self.neighbour)  # (Q, V, 3, 3)
-        return smooth + (frames @ self.deltas[..., None])[..., 0]
+        smooth = self.smooth(self.blend(self.skin_transforms(rotations)))  # (Q, U, 3)
+        frames = vertex_frames(smooth, self.welded_faces, self.neighbour)  # (Q, U, 3, 3)
+        return smooth[..., self.weld, :] + (frames[..., self.weld, :, :] @ self.deltas[..., None])[..., 0]
+
+
+def welded_ids(vertices: Tensor) -> tuple[Tensor, Tensor]:
+    """Group vertices ``(V, 3)`` of equal position: ``(ids (V,), counts (U,))``, ids numbered by first occurrence
+    (so a mesh without duplicates gets ``ids = arange(V)``)."""
+    _, inv = torch.unique(vertices, dim=0, return_inverse=True)
+    U, V = int(inv.max()) + 1 if inv.numel() else 0, vertices.shape[0]
+    first = torch.full((U,), V, dtype=torch.long).scatter_reduce(0, inv, torch.arange(V), "amin")
+    rank = torch.empty(U, dtype=torch.long)
+    rank[torch.argsort(first)] = torch.arange(U)
+    ids = rank[inv]
+    return ids, torch.bincount(ids, minlength=U)
