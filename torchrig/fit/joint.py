@@ -43,6 +43,7 @@ from torch import Tensor
 from torchrig.controller import ControllerModule
 from torchrig.features import TARGETS_PER_HELPER, decode_targets
 from torchrig.fit.prox import adam_prox_l1_
+from torchrig.fit.refine import rig_rows, validation_split
 from torchrig.helper_bones import helper_globals, helper_local_transforms
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import quat_multiply, quat_normalize, rotvec_to_quat, transform_points, trs_to_matrix
@@ -156,18 +157,9 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
         return full_rig, copy.deepcopy(module).to(torch.float32)
     dt = full_rig.bind_vertices.dtype
     module = copy.deepcopy(module).to(dt)
-    rig = replace(
-        full_rig,
-        bind_vertices=full_rig.bind_vertices[rows],
-        faces=full_rig.faces[:0],
-        weight_indices=full_rig.weight_indices[rows],
-        weight_values=full_rig.weight_values[rows],
-    )
+    rig = rig_rows(full_rig, rows)
     cand, valid, targets = cand[rows], valid[rows], targets[:, rows].to(dt)
-    val = torch.arange(poses.shape[0], device=poses.device) % validation_every == validation_every - 1
-    if int(val.sum()) == 0 or int((~val).sum()) == 0:
-        val = torch.ones_like(val)
-    train = ~val if bool((~val).any()) else val
+    train, val = validation_split(poses.shape[0], validation_every, poses.device)
     tr_path, va_path = _Path(rig, module, poses[train], cand), _Path(rig, module, poses[val], cand)
     tr_y, va_y = targets[train], targets[val]
 

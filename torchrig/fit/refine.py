@@ -187,6 +187,26 @@ def refine(
         return _refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every)
 
 
+def rig_rows(rig: ConvertedRig, rows: Tensor) -> ConvertedRig:
+    """``rig`` restricted to the vertices ``rows (R,)`` (no faces): what refine trains on."""
+    return replace(
+        rig,
+        bind_vertices=rig.bind_vertices[rows],
+        faces=rig.faces[:0],
+        weight_indices=rig.weight_indices[rows],
+        weight_values=rig.weight_values[rows],
+    )
+
+
+def validation_split(Q: int, every: int, device: torch.device | str | None = None) -> tuple[Tensor, Tensor]:
+    """Boolean masks ``(train (Q,), val (Q,))``: every ``every``-th pose held back to select the best iterate;
+    with too few poses to split, both are all poses (selection on the training poses themselves)."""
+    val = torch.arange(Q, device=device) % every == every - 1
+    if int(val.sum()) == 0 or int((~val).sum()) == 0:
+        val = torch.ones_like(val)
+    return (~val if bool((~val).any()) else val), val
+
+
 def _refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every):
     # Only vertices with a helper slot see the controller: the others' weights are already the exact
     # optimum of the weights step for the same poses, so refine works on the helper-influenced rows alone.
@@ -194,20 +214,11 @@ def _refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, validation
     rows = torch.nonzero((full_rig.weight_indices >= J).any(1))[:, 0]
     if rows.numel() == 0:
         return full_rig, copy.deepcopy(module).to(torch.float32)
-    rig = replace(
-        full_rig,
-        bind_vertices=full_rig.bind_vertices[rows],
-        faces=full_rig.faces[:0],
-        weight_indices=full_rig.weight_indices[rows],
-        weight_values=full_rig.weight_values[rows],
-    )
+    rig = rig_rows(full_rig, rows)
     targets = targets[:, rows]
     dt = rig.bind_vertices.dtype
     module = copy.deepcopy(module).to(dt).set_trainable(True)
-    val = torch.arange(poses.shape[0], device=poses.device) % validation_every == validation_every - 1
-    if int(val.sum()) == 0 or int((~val).sum()) == 0:
-        val = torch.ones_like(val)  # too few poses to split: select on the training poses themselves
-    train = ~val if bool((~val).any()) else val
+    train, val = validation_split(poses.shape[0], validation_every, poses.device)
     train_skin, val_skin = _Skinner(rig, poses[train]), _Skinner(rig, poses[val])
     train_y, val_y = targets[train], targets[val]
     logits = torch.where(rig.weight_values > 0, rig.weight_values.clamp(min=1e-12).log(), float("-inf"))
