@@ -216,7 +216,7 @@ class RigFile:
     def animations(self) -> dict[str, dict[str, np.ndarray]]:
         """Clips whose channels share one time grid and are LINEAR: ``{name: {"times", "rotations", ...}}``."""
         J, H, f = self.num_joints, self.num_helpers, self.file
-        where = {int(n): k for k, n in enumerate(self.skin_nodes)}
+        skin_nodes = {int(n) for n in self.skin_nodes}
         out = {}
         for a, anim in enumerate(f.items("animations")):
             name = str(get(anim, "name") or f"animation_{a}")
@@ -256,7 +256,7 @@ class RigFile:
                     v = tracks.get((int(self.skin_nodes[b]), path))
                     cols.append(np.broadcast_to(rest[path][b], (T, rest[path].shape[1])) if v is None else v)
                 clip[key] = np.stack(cols, 1) if cols else np.zeros((T, 0, 4 if path == "rotation" else 3))
-            unused = [k for k in tracks if k[0] not in where]
+            unused = [k for k in tracks if k[0] not in skin_nodes]
             if unused:
                 log.warning("%s: animation %r targets nodes outside the skin: %s (ignored)", self.path, name, unused)
             out[name] = clip

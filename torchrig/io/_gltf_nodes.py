@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import heapq
+from collections import Counter
 
 import numpy as np
 import torch
@@ -67,12 +68,15 @@ def node_name(f: GltfFile, i: int) -> str:
 
 def joint_names(f: GltfFile, joints: list[int]) -> list[str]:
     raw = [get(f.doc.nodes[n], "name") or "" for n in joints]
-    names = []
+    counts = Counter(raw)
+    names: list[str] = []
+    taken: set[str] = set()
     for i, name in enumerate(raw):
-        name = f"joint_{i}" if not name else (f"{name}_{i}" if raw.count(name) > 1 else name)
-        while name in names:
+        name = f"joint_{i}" if not name else (f"{name}_{i}" if counts[name] > 1 else name)
+        while name in taken:
             name = f"{name}_"
         names.append(name)
+        taken.add(name)
     return names
 
 

@@ -195,7 +195,8 @@ def read_gltf(
     to_skel[order] = np.arange(J)
     parents = [-1 if skin_parents[k] < 0 else int(to_skel[skin_parents[k]]) for k in order]
     joint_nodes = [skin_joints_[k] for k in order]
-    names = [joint_names(f, skin_joints_)[k] for k in order]
+    skin_names = joint_names(f, skin_joints_)
+    names = [skin_names[k] for k in order]
 
     roots = sorted({above[k] for k in order if skin_parents[k] < 0})
     root_globals = [h.globl(r) for r in roots]
