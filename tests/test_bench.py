@@ -194,3 +194,15 @@ def test_verdicts_on_a_synthetic_summary():
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q"]))
+
+
+def test_controller_features_script_runs(tmp_path, capsys):
+    """``python -m torchrig.bench.controller_features`` on the smallest case: one table row per feature set."""
+    from torchrig.bench import controller_features
+
+    assert controller_features.main(["--cases", "simpleskin_dqs", "--work", str(tmp_path)]) == 0
+    table = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| simpleskin_dqs |")]
+    assert [line.split(" | ")[1] for line in table] == list(controller_features.FEATURE_SETS)
+    for line in table:
+        held, train = (float(x) for x in line.split(" | ")[4:6])
+        assert math.isfinite(held) and math.isfinite(train) and held > 0

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchrig.baselines.dembones import _adjacency
 from torchrig.deformers.base import pose_chunks
 from torchrig.skinning import check_sparse_weights
 
@@ -77,20 +78,21 @@ def weight_normal_equations(bind_vertices: Tensor, transforms: Tensor, targets: 
 
 def _candidates(indices: Tensor, values: Tensor, faces: Tensor, num_bones: int, rings: int) -> np.ndarray:
     """``(V, B)`` bool: the bones used by a vertex or by any vertex within ``rings`` edges of it."""
-    from scipy.sparse import coo_matrix
-
     V = indices.shape[0]
     used = np.zeros((V, num_bones))
     rows = np.repeat(np.arange(V), indices.shape[1])
     on = values.reshape(-1).numpy() > 0
     used[rows[on], indices.reshape(-1).numpy()[on]] = 1.0
-    f = faces.numpy()
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = np.concatenate([e, e[:, ::-1]])
-    adj = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(V, V)).tocsr()
-    for _ in range(rings):
-        used = used + adj @ used
+    if rings:
+        adj = _adjacency(faces, V)  # self loops included: each product grows the set by one ring
+        for _ in range(rings):
+            used = adj @ used
     return used > 0
+
+
+def _sse(W: Tensor, G: Tensor, g: Tensor, yy: Tensor) -> Tensor:
+    """``(V,)`` training squared error ``w_i^T G_i w_i - 2 g_i^T w_i + yy_i`` of dense weights ``W (V, B)``."""
+    return torch.einsum("vb,vbc,vc->v", W, G, W) - 2 * (g * W).sum(1) + yy
 
 
 def _nnls_sum_one(G: np.ndarray, g: np.ndarray, lam: float) -> np.ndarray:
@@ -148,7 +150,7 @@ def resolve_weights(
     check_sparse_weights(bind_vertices, weight_indices, weight_values, B)
     G, g, yy = weight_normal_equations(bind_vertices.cpu(), transforms.cpu(), targets.cpu())
     old = torch.zeros(V, B, dtype=torch.float64).scatter_add_(1, weight_indices.cpu(), weight_values.cpu().double())
-    err_old = torch.einsum("vb,vbc,vc->v", old, G, old) - 2 * (g * old).sum(1) + yy
+    err_old = _sse(old, G, g, yy)
     cand = _candidates(weight_indices.cpu(), weight_values.cpu(), faces.cpu(), B, rings)
     Gn, gn = G.numpy(), g.numpy()
     K = int(max_influences)
@@ -168,7 +170,7 @@ def resolve_weights(
         row[c] = w / s
         new[i] = row
     new_t = torch.from_numpy(new)
-    err_new = torch.einsum("vb,vbc,vc->v", new_t, G, new_t) - 2 * (g * new_t).sum(1) + yy
+    err_new = _sse(new_t, G, g, yy)
     better = err_new < err_old
     final = torch.where(better[:, None], new_t, old)
     err = torch.where(better, err_new, err_old)

@@ -38,11 +38,11 @@ FEATURE_SETS = {
 
 def main(argv: list[str] | None = None) -> int:
     from torchrig.bench.cases import case_config, get_case, load_sets, prepare_sets, set_path
-    from torchrig.bench.methods import controller_kwargs, predict
     from torchrig.controller import LassoController
     from torchrig.evaluate import error_metrics
     from torchrig.fit.ssds import SSDSFitter
     from torchrig.pipeline import load_source
+    from torchrig.stages import predict
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--cases", nargs="+", default=["muscle_leg", "psd_arm", "cylinder"])
@@ -60,15 +60,14 @@ def main(argv: list[str] | None = None) -> int:
         train, ev = load_sets(args.work, name, "two_step"), load_sets(args.work, name, "eval")
         tp, ty = ev["sets"]["test"]
         t0 = time.perf_counter()
-        fit = SSDSFitter(cfg.fit).fit(src, train["poses"], train["vertices"], dependency=train["dependency"])
+        fit = SSDSFitter(cfg.fit_config()).fit(src, train["poses"], train["vertices"], dependency=train["dependency"])
         fit_s = time.perf_counter() - t0
         rig = fit.rig_
         trs = (fit.helper_translation_, fit.helper_rotation_, fit.helper_scale_)
         print(f"{name}: J={src.skeleton.num_joints} H={rig.num_helpers} Q={train['poses'].shape[0]} fit {fit_s:.1f} s")
         for label, opts in FEATURE_SETS.items():
-            kw = {**controller_kwargs(cfg.controller), **opts}
             t0 = time.perf_counter()
-            c = LassoController(**kw).fit(
+            c = LassoController(cfg.controller, **opts).fit(
                 train["poses"], src.skeleton, *trs, rig.helper_rest_translation, rig.helper_rest_rotation,
                 rig.helper_rest_scale, helper_names=rig.helper_names,
             )  # fmt: skip
