@@ -196,6 +196,7 @@ if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q"]))
 
 
+@pytest.mark.filterwarnings("ignore:LassoController.fit. .* training poses for .* features:UserWarning")  # parent d3
 def test_controller_features_script_runs(tmp_path, capsys):
     """``python -m torchrig.bench.controller_features`` on the smallest case: one table row per feature set."""
     from torchrig.bench import controller_features
