@@ -34,7 +34,7 @@ def _source(case: str, cfg):
     from torchrig.deformers.delta_mush import DeltaMushDeformer
     from torchrig.demos import make_demo
 
-    b = make_demo("branched", dtype=getattr(torch, cfg.fit.dtype))
+    b = make_demo("branched", dtype=getattr(torch, cfg.run.dtype))
     src = DeltaMushDeformer(
         b.skeleton, b.bind_vertices, b.faces, b.inverse_bind, b.mesh_transform, b.weight_indices, b.weight_values,
         name="branched_dm", iterations=10, step=0.5,
@@ -44,10 +44,10 @@ def _source(case: str, cfg):
 
 def run_case(case: str, helpers: int, candidates: int, overrides: list[str]) -> dict:
     from torchrig.config import load_config
-    from torchrig.controller import LassoController
     from torchrig.fit.refine import refine
     from torchrig.fit.ssds import SSDSFitter
     from torchrig.pipeline import build_pose_sets
+    from torchrig.stages import FitResult, fit_controller
 
     config = ROOT / "configs" / ("branched.yaml" if case == "branched_dm" else f"{case}.yaml")
     cfg = load_config(config, overrides)
@@ -58,16 +58,10 @@ def run_case(case: str, helpers: int, candidates: int, overrides: list[str]) -> 
     sets = build_pose_sets(cfg, src)
     poses, y = sets["train_poses"], sets["train_vertices"]
     t0 = time.perf_counter()
-    fitter = SSDSFitter(cfg.fit, callbacks=[]).fit(src, poses, y, dependency=sets["dependency"])
-    rig, c = fitter.rig_, cfg.controller
-    ctrl = LassoController(
-        alpha=c.alpha, degree=c.degree, interactions=c.interactions, fit_intercept=c.fit_intercept,
-        max_iter=c.max_iter, tol=c.tol,
-    ).fit(
-        poses, src.skeleton, fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_,
-        rig.helper_rest_translation, rig.helper_rest_rotation, rig.helper_rest_scale,
-    )  # fmt: skip
-    module = ctrl.to_module()
+    fitter = SSDSFitter(cfg.fit_config(), callbacks=[]).fit(src, poses, y, dependency=sets["dependency"])
+    fitted = FitResult.of(fitter)
+    rig = fitted.rig
+    module = fit_controller(poses, src.skeleton, rig, fitted.motion, cfg.controller)
     if cfg.refine.enabled and rig.num_helpers:
         rig, module = refine(rig, module, poses, y, cfg.refine, bbox_diagonal=diag)
 

@@ -26,30 +26,22 @@ def _fields(text: str) -> dict:
 
 def main(argv: list[str]) -> int:
     from torchrig.config import load_config
-    from torchrig.controller import LassoController
     from torchrig.fit.refine import refine
-    from torchrig.fit.ssds import SSDSFitter
     from torchrig.pipeline import load_source
+    from torchrig.rundir import load_checkpoint
+    from torchrig.stages import fit_controller, restore_fit
 
     torch.set_num_threads(1)
     run, variants = argv[0], [_fields(a) for a in argv[1:]]
     cfg = load_config(f"{run}/config.yaml")
     src = load_source(cfg)
     diag = src.bbox_diagonal()
-    state = torch.load(f"{run}/checkpoints/state.pt", weights_only=False)
+    state = load_checkpoint(f"{run}/checkpoints/state.pt")  # weights_only=True: plain data, never code
     sets = state["sets"]
     poses, targets = sets["train_poses"], sets["train_vertices"]
-    fitter = SSDSFitter(cfg.fit, callbacks=[])
-    fitter.load_state_dict(state["fit"])
-    rig, c = fitter.rig_, cfg.controller
-    ctrl = LassoController(
-        alpha=c.alpha, degree=c.degree, interactions=c.interactions, fit_intercept=c.fit_intercept,
-        max_iter=c.max_iter, tol=c.tol,
-    ).fit(
-        poses, src.skeleton, fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_,
-        rig.helper_rest_translation, rig.helper_rest_rotation, rig.helper_rest_scale, helper_names=rig.helper_names,
-    )  # fmt: skip
-    module = ctrl.to_module()
+    fitted = restore_fit(cfg.fit_config(), state["fit"])
+    rig = fitted.rig
+    module = fit_controller(poses, src.skeleton, rig, fitted.motion, cfg.controller)
 
     def rmse(r, m, p, y):
         with torch.no_grad():

@@ -159,6 +159,28 @@ def test_evaluate_run_reproduces_metrics(finished_run: Path, tmp_path):
     assert r.returncode == 2 and "not a finished run directory" in r.stderr
 
 
+def test_report_from_run_and_evaluate_run_share_the_loading(finished_run: Path, tmp_path):
+    import shutil
+
+    from torchrig.pipeline import evaluate_run
+    from torchrig.report import report_from_run
+    from torchrig.rundir import load_checkpoint
+
+    run = tmp_path / "copy"
+    shutil.copytree(finished_run, run)
+    metrics, index = report_from_run(run)
+    assert index.is_file() and metrics == evaluate_run(run)
+    state = load_checkpoint(run / "checkpoints" / "state.pt")
+    del state["sets"]
+    torch.save(state, run / "checkpoints" / "state.pt")
+    for f in (evaluate_run, report_from_run):  # a clear RunError from both (report_from_run raised KeyError)
+        with pytest.raises(RunError, match="no 'sets'"):
+            f(run)
+    (run / "metrics.json").unlink()
+    with pytest.raises(RunError, match="metrics.json is missing"):
+        report_from_run(run)
+
+
 def test_tensorboard_has_losses_histograms_and_the_error_mesh(finished_run: Path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     from tensorboard.util.tensor_util import make_ndarray

@@ -15,7 +15,9 @@ import logging
 import time
 from collections.abc import Callable
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -36,6 +38,8 @@ __all__ = [
     "evaluation_sets",
     "runtime_metrics",
     "evaluate_run",
+    "FinishedRun",
+    "load_finished_run",
 ]
 
 log = logging.getLogger("torchrig")
@@ -56,15 +60,33 @@ def evaluation_sets(source: Deformer, sets: dict) -> dict[str, tuple[torch.Tenso
     return stages.evaluation_sets(source, PoseSets.from_state(sets))
 
 
-def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
-    """Re-evaluate a finished run from its files: the source rig named by ``config.yaml``, the pose sets
-    saved in ``checkpoints/state.pt``, and the exported ``rig.glb`` + ``controller.onnx``."""
+@dataclass
+class FinishedRun:
+    """A finished run's files, loaded: its ``cfg``, the ``source`` rig, the checkpoint's pose ``sets`` (dict),
+    the evaluation ``pose_sets`` ``{name: (poses (Q, J, 4), vertices (Q, V, 3))}`` (those of the checkpoint plus
+    ``evaluate.poses``) and the exported ``runtime`` rig (``export/rig.glb`` + ``export/controller.onnx``)."""
+
+    cfg: TrainConfig
+    source: Deformer
+    sets: dict
+    pose_sets: dict[str, tuple[torch.Tensor, torch.Tensor]]
+    runtime: Any
+
+
+def load_finished_run(run_dir: str | Path, also_required: tuple[str, ...] = ()) -> FinishedRun:
+    """Load a finished run from its files: the source rig named by ``config.yaml``, the pose sets saved in
+    ``checkpoints/state.pt``, and the exported ``rig.glb`` + ``controller.onnx``.
+
+    Raises:
+        RunError: a required file (those above, then ``also_required``) is missing, or the checkpoint has no sets.
+    """
     from torchrig.config import load_config
     from torchrig.report.posesets import load_pose_sets
     from torchrig.runtime import RuntimeRig
 
     run_dir = Path(run_dir)
-    for f in ("config.yaml", "checkpoints/state.pt", "export/rig.glb", "export/controller.onnx"):
+    required = ("config.yaml", *also_required, "checkpoints/state.pt", "export/rig.glb", "export/controller.onnx")
+    for f in required:
         if not (run_dir / f).is_file():
             raise RunError(f"{run_dir} is not a finished run directory: {f} is missing")
     cfg = load_config(run_dir / "config.yaml")
@@ -74,7 +96,13 @@ def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
         raise RunError(f"{run_dir / 'checkpoints' / 'state.pt'}: no 'sets' (pose sets) in this checkpoint")
     pose_sets = evaluation_sets(source, state["sets"])
     pose_sets.update(load_pose_sets(cfg.evaluate.poses, source))
-    return runtime_metrics(RuntimeRig(run_dir / "export"), pose_sets, source.bbox_diagonal())
+    return FinishedRun(cfg, source, state["sets"], pose_sets, RuntimeRig(run_dir / "export"))
+
+
+def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
+    """Re-evaluate a finished run from its files (:func:`load_finished_run`): metrics per pose set."""
+    run = load_finished_run(run_dir)
+    return runtime_metrics(run.runtime, run.pose_sets, run.source.bbox_diagonal())
 
 
 @contextmanager

@@ -103,22 +103,11 @@ def report_from_run(run_dir: str | Path) -> tuple[dict, Path]:
     sets those of ``checkpoints/state.pt`` plus ``evaluate.poses``, the rig ``export/rig.glb`` +
     ``export/controller.onnx``. ``metrics.json`` is left as the conversion wrote it.
     """
-    from torchrig.config import load_config
-    from torchrig.pipeline import RunError, evaluation_sets, load_source, runtime_metrics
-    from torchrig.report.posesets import load_pose_sets
-    from torchrig.rundir import load_checkpoint
-    from torchrig.runtime import RuntimeRig
+    from torchrig.pipeline import load_finished_run, runtime_metrics
 
-    run_dir = Path(run_dir)
-    for f in ("config.yaml", "metrics.json", "checkpoints/state.pt", "export/rig.glb", "export/controller.onnx"):
-        if not (run_dir / f).is_file():
-            raise RunError(f"{run_dir} is not a finished run directory: {f} is missing")
-    cfg = load_config(run_dir / "config.yaml")
-    source = load_source(cfg)
-    sets = load_checkpoint(run_dir / "checkpoints" / "state.pt")["sets"]  # weights_only: plain data, never code
-    pose_sets = evaluation_sets(source, sets)
-    pose_sets.update(load_pose_sets(cfg.evaluate.poses, source))
-    runtime = RuntimeRig(run_dir / "export")
-    metrics = runtime_metrics(runtime, pose_sets, source.bbox_diagonal())
-    index = write_report(run_dir, runtime, pose_sets, source, None, sets["train_poses"], cfg.export.fps)
+    run = load_finished_run(run_dir, also_required=("metrics.json",))
+    metrics = runtime_metrics(run.runtime, run.pose_sets, run.source.bbox_diagonal())
+    index = write_report(
+        Path(run_dir), run.runtime, run.pose_sets, run.source, None, run.sets["train_poses"], run.cfg.export.fps
+    )
     return metrics, index
