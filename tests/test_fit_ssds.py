@@ -15,11 +15,11 @@ from torchrig.fit import FitDivergedError, SSDSConfig, SSDSFitter
 from torchrig.fit.helper_lm import LM_MAX_GROUP, _coupled_groups, helper_step_lm
 from torchrig.fit.qp import simplex_qp
 from torchrig.fit.quadratic import (
-    bone_gradients,
     bone_gram,
     helper_loss,
     helper_quadratic,
     homogeneous,
+    pool_gradients,
     target_matrix,
     vertex_bone_correlation,
     vertex_error,
@@ -346,7 +346,7 @@ def test_quadratic_forms_equal_direct_skinning():
     all_idx = torch.arange(5).expand(30, 5)
     loss = ((Y - lbs(v, X, all_idx, Wd)) ** 2).sum()
     loss.backward()
-    torch.testing.assert_close(bone_gradients(vh, S, T, idx, w, torch.arange(5)), Wd.grad, atol=1e-9, rtol=1e-9)
+    torch.testing.assert_close(pool_gradients(vh, S, T, idx, w, all_idx), Wd.grad, atol=1e-9, rtol=1e-9)
     # helper step: loss + skeleton-residual energy = the direct error of the affected vertices
     J = 3
     Wj, Wh = sparse_to_dense(idx, w, 5)[:, :J], sparse_to_dense(idx, w, 5)[:, J:]

@@ -49,7 +49,6 @@ __all__ = [
     "vertex_quadratic",
     "quadratic_loss",
     "slot_error",
-    "bone_gradients",
     "pool_gradients",
     "vertex_sse",
     "vertex_error",
@@ -178,32 +177,14 @@ def slot_error(w: Tensor, A: Tensor, b: Tensor, c: Tensor) -> Tensor:
     return (torch.einsum("vc,vcd,vd->v", w, A, w) - 2.0 * (b * w).sum(1) + c).clamp(min=0.0)
 
 
-def bone_gradients(vh: Tensor, S: Tensor, T: Tensor, candidates: Tensor, w: Tensor, bones: Tensor) -> Tensor:
-    """Derivative of vertex ``i``'s loss w.r.t. the weight of each bone in ``bones (N,)``: ``(V, N)``.
-
-    ``g_ib = 2 (sum_c w_ic v~_i^T S_{b, c} v~_i - v~_i . T_ib)`` for the current slot weights
-    ``w (V, C)`` on ``candidates (V, C)``: used to pick new candidates (Frank-Wolfe style: bones
-    with ``g_ib`` below the weighted mean gradient would lower the loss if given weight).
-    """
-    V, C = candidates.shape
-    B = S.shape[0]
-    N = bones.shape[0]
-    Sf = S.reshape(B, B, 16)[bones]  # (N, B, 16)
-    vv = (vh[:, :, None] * vh[:, None, :]).reshape(V, 16)
-    w = w.to(_F64)
-    g = torch.empty(V, N, dtype=_F64, device=vh.device)
-    for sl in vertex_chunks(V, N * C * 16):
-        Sc = Sf[:, candidates[sl]]  # (N, Vc, C, 16)
-        g[sl] = torch.einsum("nvck,vk,vc->vn", Sc, vv[sl], w[sl])
-    lin = torch.einsum("vnk,vk->vn", T[:, bones], vh)
-    return 2.0 * (g - lin)
-
-
 def pool_gradients(vh: Tensor, S: Tensor, T: Tensor, indices: Tensor, values: Tensor, bones: Tensor) -> Tensor:
-    """:func:`bone_gradients` for a per-vertex list of bones ``bones (V, P)``: ``(V, P)``.
+    """Derivative of vertex ``i``'s loss w.r.t. the weight of each bone in its list ``bones (V, P)``: ``(V, P)``.
 
-    ``g_ip = 2 (sum_k w_ik v~_i^T S_{b_ip, idx_ik} v~_i - v~_i . T_{i b_ip})`` over the non-zero
-    weights only (a gather of ``(V, P, K')`` blocks, ``K'`` the largest support), not all ``B`` bones.
+    ``g_ip = 2 (sum_k w_ik v~_i^T S_{b_ip, idx_ik} v~_i - v~_i . T_{i b_ip})`` for the current sparse
+    weights ``values (V, K)`` on ``indices (V, K)``, over the non-zero weights only (a gather of
+    ``(V, P, K')`` blocks, ``K'`` the largest support), not all ``B`` bones. Used to pick new candidates
+    (Frank-Wolfe style: bones with ``g_ip`` below the weighted mean gradient would lower the loss if
+    given weight).
     """
     V = indices.shape[0]
     B = S.shape[0]

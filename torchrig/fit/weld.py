@@ -79,10 +79,7 @@ class WeldMap:
         """Rebuild a map from its ``inverse (V,)`` (a checkpoint stores only that)."""
         inverse = inverse.long()
         U = int(inverse.max()) + 1 if inverse.numel() else 0
-        V = inverse.shape[0]
-        first = torch.full((U,), V, dtype=torch.long, device=inverse.device)
-        first.scatter_reduce_(0, inverse, torch.arange(V, device=inverse.device), reduce="amin")
-        return cls(first, inverse, kept_apart)
+        return cls(_first_index(inverse, U), inverse, kept_apart)
 
     @classmethod
     def identity_map(cls, num_vertices: int, device: torch.device | str = "cpu") -> WeldMap:
@@ -91,13 +88,17 @@ class WeldMap:
         return cls(ar, ar.clone(), 0)
 
 
+def _first_index(g: Tensor, n: int) -> Tensor:
+    """The lowest index ``i`` with ``g[i] == u`` for each group ``u < n``: ``(n,)`` long, from ids ``g (V,)``."""
+    V = g.shape[0]
+    first = torch.full((n,), V, dtype=torch.long, device=g.device)
+    return first.scatter_reduce_(0, g, torch.arange(V, device=g.device), reduce="amin")
+
+
 def _groups(key: Tensor) -> tuple[Tensor, Tensor]:
     """Group ids ``(V,)`` of equal rows of ``key (V, k)`` and each vertex's representative (lowest index)."""
     _, g = torch.unique(key, dim=0, return_inverse=True)
-    V = key.shape[0]
-    rep = torch.full((int(g.max()) + 1,), V, dtype=torch.long, device=key.device)
-    rep.scatter_reduce_(0, g, torch.arange(V, device=key.device), reduce="amin")
-    return g, rep[g]
+    return g, _first_index(g, int(g.max()) + 1)[g]
 
 
 def weld(
@@ -142,10 +143,8 @@ def weld(
         key = torch.round(r / (rest_tolerance * d)).to(torch.int64)
     else:
         key = r + 0.0  # -0.0 -> 0.0
-    cols = [key.to(torch.float64) if key.dtype == torch.float64 else key]
     if lock is not None:
-        cols.append(lock.to(device=rest.device, dtype=cols[0].dtype)[:, None])
-    key = torch.cat(cols, 1)
+        key = torch.cat([key, lock.to(device=rest.device, dtype=key.dtype)[:, None]], 1)
     g, rep = _groups(key)
     kept_apart, worst = 0, 0.0
     ar = torch.arange(V, device=rep.device)
