@@ -63,6 +63,14 @@ def grow_region(
     return torch.nonzero(inside)[:, 0]
 
 
+def _credit_helpers(idx: Tensor, num_joints: int, helper_parents: Tensor | None) -> Tensor:
+    """Bone indices ``idx`` over ``J + H`` bones with each helper ``J + h`` replaced by its parent joint."""
+    if helper_parents is None or not helper_parents.numel():
+        return idx
+    hp = helper_parents.to(idx.device)
+    return torch.where(idx >= num_joints, hp[(idx - num_joints).clamp(min=0, max=hp.numel() - 1)], idx)
+
+
 def region_parent(
     region: Tensor,
     num_joints: int,
@@ -82,10 +90,7 @@ def region_parent(
         return int(dependency[region].sum(0).argmax())
     if weight_indices is None or weight_values is None:
         raise ValueError("region_parent: give a dependency matrix or the current weights")
-    idx, w = weight_indices[region], weight_values[region]
-    if helper_parents is not None and helper_parents.numel():
-        hp = helper_parents.to(idx.device)
-        idx = torch.where(idx >= num_joints, hp[(idx - num_joints).clamp(min=0, max=hp.numel() - 1)], idx)
+    idx, w = _credit_helpers(weight_indices[region], num_joints, helper_parents), weight_values[region]
     score = torch.zeros(num_joints, dtype=w.dtype, device=w.device).index_add_(0, idx.reshape(-1), w.reshape(-1))
     return int(score.argmax())
 
@@ -145,10 +150,7 @@ def _dominant_joint(num_joints: int, num_vertices: int, dependency, weight_indic
     """Per vertex, the joint it depends on most ``(V,)`` (helpers credited to their parents)."""
     if dependency is not None:
         return dependency.argmax(1)
-    idx = weight_indices
-    if helper_parents is not None and helper_parents.numel():
-        hp = helper_parents.to(idx.device)
-        idx = torch.where(idx >= num_joints, hp[(idx - num_joints).clamp(min=0, max=hp.numel() - 1)], idx)
+    idx = _credit_helpers(weight_indices, num_joints, helper_parents)
     dense = torch.zeros(num_vertices, num_joints, dtype=weight_values.dtype, device=weight_values.device)
     return dense.scatter_add_(1, idx, weight_values).argmax(1)
 
