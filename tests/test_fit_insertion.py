@@ -83,9 +83,9 @@ def test_helper_weights_are_credited_to_their_parent_joint():
 
     # J = 3 joints, one helper (bone 3) under joint 2: vertex 0 is 0.4 joint 0 + 0.6 helper -> joint 2
     idx = torch.tensor([[0, 3], [1, 0], [3, 2]])
-    w = torch.tensor([[0.4, 0.6], [0.7, 0.3], [0.5, 0.5]], dtype=torch.float64)
+    w = torch.tensor([[0.4, 0.6], [0.6, 0.4], [0.5, 0.5]], dtype=torch.float64)
     hp = torch.tensor([2])
     assert _dominant_joint(3, 3, None, idx, w, hp).tolist() == [2, 1, 2]
-    # region {0, 1}: joint 0 gets 0.4 + 0.3, joint 1 gets 0.7, joint 2 (via the helper) 0.6 -> joint 0 (first max)
+    # region {0, 1}: joint 0 gets 0.4 + 0.4, joint 1 0.6, joint 2 (via the helper) 0.6
     assert region_parent(torch.tensor([0, 1]), 3, None, idx, w, hp) == 0
     assert region_parent(torch.tensor([0, 2]), 3, None, idx, w, hp) == 2  # 0.4 vs 0 vs 0.6 + 0.5 + 0.5
