@@ -204,7 +204,7 @@ def validation_split(Q: int, every: int, device: torch.device | str | None = Non
     val = torch.arange(Q, device=device) % every == every - 1
     if int(val.sum()) == 0 or int((~val).sum()) == 0:
         val = torch.ones_like(val)
-    return (~val if bool((~val).any()) else val), val
+    return (val if bool(val.all()) else ~val), val
 
 
 def _refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every):

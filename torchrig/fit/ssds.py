@@ -365,17 +365,18 @@ class SSDSFitter:
 
     def _insert_helper(self) -> dict:
         cfg, sw, hb = self.config, self._sw, self._helpers
-        err = self._vertex_sse.masked_fill(sw.lock, -1.0)
-        # the worst vertex; near-ties (a symmetric mesh) to the lowest index, independent of float rounding
-        seed = stable_argmax(err, 1e-6 * float(err.max()))
-        region = grow_region(
-            seed, self._d.edges, self._d.V, cfg.region_vertices, self._vertex_sse, cfg.region_error_ratio,
-            max(cfg.region_vertices, int(cfg.region_max_fraction * self._d.V)),
-        )  # fmt: skip
         idx, w = self._current_weights()
-        parent = region_parent(region, self._d.J, self._d.dependency, idx, w, hb.parents)
         if cfg.insertion_candidates > 1:  # the best of several regions over the whole body (insertion.py)
             seed, region, parent = self._choose_insertion(idx, w)
+        else:
+            err = self._vertex_sse.masked_fill(sw.lock, -1.0)
+            # the worst vertex; near-ties (a symmetric mesh) to the lowest index, independent of float rounding
+            seed = stable_argmax(err, 1e-6 * float(err.max()))
+            region = grow_region(
+                seed, self._d.edges, self._d.V, cfg.region_vertices, self._vertex_sse, cfg.region_error_ratio,
+                max(cfg.region_vertices, int(cfg.region_max_fraction * self._d.V)),
+            )  # fmt: skip
+            parent = region_parent(region, self._d.J, self._d.dependency, idx, w, hb.parents)
         targets = self._d.Y[region].reshape(region.numel(), self._d.Q, 3).transpose(0, 1)  # (Q, N, 3)
         rest_t, t, q, s = helper_initialisation(
             self._d.v[region], targets, parent, self._d.G, self._d.ibm, self._d.mesh_transform, rigid=hb.rigid
