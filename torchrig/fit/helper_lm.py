@@ -38,7 +38,6 @@ def _skew_columns(D: Tensor) -> Tensor:
 #: log-scales stay within +-6 (scales 0.0025 to 400): a direction without curvature (a degenerate helper)
 #: cannot send a scale to 0 or infinity in float32 storage
 _MAX_LOG_SCALE = 6.0
-_NEWTON = True  # add the TRS map's curvature to the Gauss-Newton matrix where it stays positive definite
 
 
 def _skew(i: int) -> Tensor:
@@ -47,11 +46,9 @@ def _skew(i: int) -> Tensor:
     return torch.linalg.cross(e.expand(3, 3), torch.eye(3, dtype=_F64)).T  # [e_i]_x (columns e_i x e_j)
 
 
-_SK = torch.stack([_skew(i) for i in range(3)])  # (3, 3, 3): [e_i]_x
+_SK = torch.stack([_skew(i) for i in range(3)])  # (3, 3, 3): [e_i]_x, also e_i x e_k as (i, a, k)
 #: K_ij = ([e_i]_x [e_j]_x + [e_j]_x [e_i]_x) / 2, the second derivative of exp([omega]_x) at 0
 _KIJ = 0.5 * (torch.einsum("iab,jbc->ijac", _SK, _SK) + torch.einsum("jab,ibc->ijac", _SK, _SK))
-#: e_i x e_k as (i, a, k)
-_CROSS = torch.einsum("iak->iak", torch.stack([_SK[i] for i in range(3)]))
 
 
 def _coupled_groups(SH: Tensor) -> list[list[int]]:
@@ -211,11 +208,11 @@ def helper_step_lm(
             C = torch.zeros(n, H, P, P, dtype=_F64, device=t.device)
             C[..., 3:6, 3:6] = torch.einsum("nhab,ijab,nhb->nhij", Gam, _KIJ.to(t.device), sa)
             if not rigid:
-                C[..., 3:6, 6:9] = torch.einsum("nhak,iak,nhk->nhik", Gam, _CROSS.to(t.device), sa)
+                C[..., 3:6, 6:9] = torch.einsum("nhak,iak,nhk->nhik", Gam, _SK.to(t.device), sa)
                 C[..., 6:9, 3:6] = C[..., 3:6, 6:9].transpose(-1, -2)
                 C[..., 6:9, 6:9] = torch.diag_embed(sa * torch.diagonal(Gam, dim1=-2, dim2=-1))
             A = A.clone()
-            for h in range(H if _NEWTON else 0):
+            for h in range(H):  # Newton: the TRS curvature, where the matrix stays positive definite
                 A[:, h * P : (h + 1) * P, h * P : (h + 1) * P] += C[:, h]
             dA = torch.diagonal(A_gn, dim1=1, dim2=2)
             # Marquardt damping lam diag(A), plus lam 1e-3 mean(diag A) so that directions without curvature
