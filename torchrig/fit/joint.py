@@ -43,10 +43,10 @@ from torch import Tensor
 from torchrig.controller import ControllerModule
 from torchrig.features import TARGETS_PER_HELPER, decode_targets
 from torchrig.fit.prox import adam_prox_l1_
-from torchrig.fit.refine import rig_rows, validation_split
+from torchrig.fit.refine import fixed_joint_points, rig_rows, validation_split
 from torchrig.helper_bones import helper_globals, helper_local_transforms
 from torchrig.rig import ConvertedRig
-from torchrig.rotations import quat_multiply, quat_normalize, rotvec_to_quat, transform_points, trs_to_matrix
+from torchrig.rotations import quat_multiply, quat_normalize, rotvec_to_quat, trs_to_matrix
 from torchrig.skinning import skinning_transforms
 from torchrig.weights import mesh_edges
 
@@ -109,13 +109,9 @@ class _Path:
         self.rig, self.module, self.idx = rig, module, idx
         self.helper_slot = idx >= J  # (R, C)
         v = rig.bind_vertices
+        self.globals, self.mesh_inverse, self.fixed = fixed_joint_points(rig, poses, idx)  # fixed: (C, Q, R, 3)
         with torch.no_grad():
-            self.globals = rig.skeleton.forward_kinematics(poses)  # (Q, J, 4, 4)
-            self.mesh_inverse = torch.linalg.inv(rig.mesh_transform)
-            m = skinning_transforms(self.globals, rig.inverse_bind, self.mesh_inverse)
-            jidx = torch.where(self.helper_slot, torch.zeros_like(idx), idx)
-            self.fixed = torch.stack([transform_points(m.index_select(1, jidx[:, c]), v) for c in range(idx.shape[1])])
-            # (C, Q, R, 3); standardised, clamped controller features, fixed as well (module.forward's first half)
+            # standardised, clamped controller features, fixed as well (module.forward's first half)
             f = torch.clamp(module.features(poses.to(v.dtype)), module.feature_min, module.feature_max)
             self.z = (f - module.feature_mean) / module.feature_std  # (Q, P)
         self.pair_r, self.pair_c = torch.nonzero(self.helper_slot, as_tuple=True)

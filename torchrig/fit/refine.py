@@ -91,6 +91,21 @@ class RefineConfig:
         ])  # fmt: skip
 
 
+@torch.no_grad()
+def fixed_joint_points(rig: ConvertedRig, poses: Tensor, idx: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """What stays fixed while refining: joint globals ``(Q, J, 4, 4)``, ``inv(mesh)`` ``(4, 4)`` and each
+    joint slot's transformed vertex ``M_{q,idx_ik} v_i`` as ``(K, Q, V, 3)`` (one contiguous ``(Q, V, 3)``
+    block per slot, so the blend needs no copy) for slots ``idx (V, K)`` over ``J + H`` bones (helper slots
+    hold joint 0's, to be masked out)."""
+    globals_ = rig.skeleton.forward_kinematics(poses)
+    mesh_inverse = torch.linalg.inv(rig.mesh_transform)
+    m = skinning_transforms(globals_, rig.inverse_bind, mesh_inverse)  # joints' skin matrices
+    joint_idx = torch.where(idx >= rig.skeleton.num_joints, torch.zeros_like(idx), idx)
+    v = rig.bind_vertices
+    fixed = torch.stack([transform_points(m.index_select(1, joint_idx[:, k]), v) for k in range(idx.shape[1])])
+    return globals_, mesh_inverse, fixed
+
+
 class _Skinner:
     """Vertex predictions of ``rig`` for fixed poses, with the skeleton part precomputed.
 
@@ -102,16 +117,9 @@ class _Skinner:
     def __init__(self, rig: ConvertedRig, poses: Tensor) -> None:
         J = rig.skeleton.num_joints
         self.rig, self.poses, self.J = rig, poses, J
-        idx, v = rig.weight_indices, rig.bind_vertices
+        idx = rig.weight_indices
         self.helper_slot = idx >= J  # (V, K)
-        with torch.no_grad():
-            self.globals = rig.skeleton.forward_kinematics(poses)  # (Q, J, 4, 4), fixed during refine
-            self.mesh_inverse = torch.linalg.inv(rig.mesh_transform)
-            m = skinning_transforms(self.globals, rig.inverse_bind, self.mesh_inverse)  # joints' skin matrices
-            joint_idx = torch.where(self.helper_slot, torch.zeros_like(idx), idx)
-            self.fixed = torch.stack(
-                [transform_points(m.index_select(1, joint_idx[:, k]), v) for k in range(idx.shape[1])]
-            )  # (K, Q, V, 3): one contiguous (Q, V, 3) block per slot, so the blend below needs no copy
+        self.globals, self.mesh_inverse, self.fixed = fixed_joint_points(rig, poses, idx)
         self.pair_v, self.pair_k = torch.nonzero(self.helper_slot, as_tuple=True)  # helper (vertex, slot) pairs
         pair_h = idx[self.pair_v, self.pair_k] - J
         order = torch.argsort(pair_h, stable=True)  # pairs grouped by helper
