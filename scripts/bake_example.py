@@ -29,6 +29,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import torch
+
+from torchrig.io.npz import load_baked
+from torchrig.report.posesets import load_pose_sets, save_pose_sets
+from torchrig.sampling import stratified_poses
+from torchrig.skeleton import JointLimits, Skeleton
 
 # --- 1. the rig's skeleton and rest mesh -------------------------------------------------------------
 JOINT_NAMES = ["shoulder", "elbow", "wrist"]
@@ -106,14 +112,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--poses", type=int, default=400, help="number of baked training poses (400)")
     parser.add_argument("--frames", type=int, default=48, help="frames of the baked clip (48)")
     args = parser.parse_args(argv)
-
-    import torch
-
-    from torchrig.io.npz import load_baked
-    from torchrig.report.posesets import load_pose_sets, save_pose_sets
-    from torchrig.sampling import stratified_poses
-    from torchrig.skeleton import JointLimits, Skeleton
-
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rest_vertices, faces = arm_mesh()

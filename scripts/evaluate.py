@@ -12,17 +12,16 @@ import argparse
 import json
 import sys
 
+from torchrig.errors import TorchrigError
+from torchrig.evaluate import format_table
+from torchrig.pipeline import evaluate_run
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_dir", help="a run directory written by scripts/train.py")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON instead of a table")
     args = parser.parse_args(argv)
-
-    from torchrig.errors import TorchrigError
-    from torchrig.evaluate import format_table
-    from torchrig.pipeline import evaluate_run
-
     try:
         metrics = evaluate_run(args.run_dir)
     except TorchrigError as e:  # the package's own, expected failures; anything else is a bug: its traceback shows

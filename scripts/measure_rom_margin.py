@@ -20,6 +20,12 @@ from pathlib import Path
 
 import torch
 
+from torchrig.config import load_config
+from torchrig.io.gltf import load_gltf
+from torchrig.pipeline import convert
+from torchrig.report.posesets import save_pose_sets
+from torchrig.rotations import quat_multiply
+
 ROOT = Path(__file__).resolve().parent.parent
 ASSETS = ["RiggedSimple.glb", "SimpleSkin.gltf"]
 SMALL = ["sampling.budget=120", "sampling.per_joint=12", "sampling.test_poses=50", "fit.max_helpers=2",
@@ -28,8 +34,6 @@ SMALL = ["sampling.budget=120", "sampling.per_joint=12", "sampling.test_poses=50
 
 def jittered(source, degrees: float, seed: int = 7) -> torch.Tensor:
     """Every clip frame ``(T, J, 4)`` with each joint turned by a random axis and an angle in [0, degrees]."""
-    from torchrig.rotations import quat_multiply
-
     g = torch.Generator().manual_seed(seed)
     frames = torch.cat([c.double() for c in source.animations.values()])
     axis = torch.nn.functional.normalize(torch.randn(*frames.shape[:2], 3, generator=g, dtype=torch.float64), dim=-1)
@@ -43,11 +47,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--margins", type=float, nargs="+", default=[0, 5, 10, 20, 30])
     p.add_argument("--jitter", type=float, default=10.0, help="max extra rotation of the nearby poses (degrees)")
     args = p.parse_args(argv)
-    from torchrig.config import load_config
-    from torchrig.io.gltf import load_gltf
-    from torchrig.pipeline import convert
-    from torchrig.report.posesets import save_pose_sets
-
     tmp = Path(tempfile.mkdtemp(prefix="rom_margin_"))
     print(f"{'asset':<18}{'margin':>7}{'clip RMSE %':>13}{'clip max %':>12}{'nearby RMSE %':>15}{'nearby max %':>14}")
     for asset in ASSETS:

@@ -20,13 +20,17 @@ import time
 import numpy as np
 import torch
 
+from torchrig import demos
+from torchrig.baselines.dembones import fit_dembones
+from torchrig.deformers.delta_mush import DeltaMushDeformer
+from torchrig.demo_meshes import segment_weights, tube
+from torchrig.demos import _line, _skeleton
+from torchrig.fit import SSDSConfig, SSDSFitter
+from torchrig.sampling import random_poses
+
 
 def snake24(dtype: torch.dtype = torch.float64):
     """A 24-joint chain along x (length 6), a closed tube of radius 0.2 (~2k vertices), Delta Mush on LBS."""
-    from torchrig.deformers.delta_mush import DeltaMushDeformer
-    from torchrig.demo_meshes import segment_weights, tube
-    from torchrig.demos import _line, _skeleton
-
     J, length = 24, 6.0
     v, f = tube(_line([0, 0, 0], [length, 0, 0], 80), 0.2, sections=24, caps=3)
     pos = np.stack([np.linspace(0, length, J + 1)[:-1], np.zeros(J), np.zeros(J)], 1)
@@ -42,9 +46,6 @@ def snake24(dtype: torch.dtype = torch.float64):
 
 
 def make_case(name: str, poses: int, seed: int = 0):
-    from torchrig import demos
-    from torchrig.sampling import random_poses
-
     src = snake24() if name == "snake24" else demos.make_demo(name, dtype=torch.float64)
     P = random_poses(src.skeleton, poses, seed).to(src.bind_vertices)
     with torch.no_grad():
@@ -53,8 +54,6 @@ def make_case(name: str, poses: int, seed: int = 0):
 
 
 def run_ssds(src, P, Y, helpers: int, profile: bool, max_rounds: int | None, **fit) -> dict:
-    from torchrig.fit import SSDSConfig, SSDSFitter
-
     kw = {"max_helpers": helpers, **fit}
     if max_rounds:
         kw["max_rounds"] = max_rounds
@@ -86,8 +85,6 @@ def run_ssds(src, P, Y, helpers: int, profile: bool, max_rounds: int | None, **f
 
 
 def run_dembones(src, P, Y, helpers: int) -> dict:
-    from torchrig.baselines.dembones import fit_dembones
-
     with torch.no_grad():
         m = src.skin_transforms(P)
     t0 = time.perf_counter()

@@ -18,6 +18,12 @@ from dataclasses import replace
 
 import torch
 
+from torchrig.config import load_config
+from torchrig.fit.refine import refine
+from torchrig.pipeline import load_source
+from torchrig.rundir import load_checkpoint
+from torchrig.stages import fit_controller, restore_fit
+
 
 def _fields(text: str) -> dict:
     call = ast.parse(f"dict({text})", mode="eval").body
@@ -25,12 +31,6 @@ def _fields(text: str) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    from torchrig.config import load_config
-    from torchrig.fit.refine import refine
-    from torchrig.pipeline import load_source
-    from torchrig.rundir import load_checkpoint
-    from torchrig.stages import fit_controller, restore_fit
-
     torch.set_num_threads(1)
     run, variants = argv[0], [_fields(a) for a in argv[1:]]
     cfg = load_config(f"{run}/config.yaml")

@@ -13,6 +13,10 @@ import argparse
 import logging
 import sys
 
+from torchrig.config import load_config
+from torchrig.errors import TorchrigError
+from torchrig.pipeline import convert
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -21,11 +25,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("torchrig").setLevel(logging.INFO)
-
-    from torchrig.config import load_config
-    from torchrig.errors import TorchrigError
-    from torchrig.pipeline import convert
-
     try:
         cfg = load_config(args.config, args.overrides)
         run_dir = convert(cfg)

@@ -162,8 +162,7 @@ def test_evaluate_run_reproduces_metrics(finished_run: Path, tmp_path):
 def test_report_from_run_and_evaluate_run_share_the_loading(finished_run: Path, tmp_path):
     import shutil
 
-    from torchrig.pipeline import evaluate_run
-    from torchrig.report import report_from_run
+    from torchrig.pipeline import evaluate_run, report_from_run
     from torchrig.rundir import load_checkpoint
 
     run = tmp_path / "copy"

@@ -12,13 +12,16 @@ cannot start) print ``error: ...`` and exit with status 2; anything else is a bu
 from __future__ import annotations
 
 import argparse
+import functools
+import http.server
 import json
 import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from torchrig.errors import TorchrigError
+from torchrig.configtools import ConfigError, load_yaml
+from torchrig.errors import RunError, TorchrigError
 
 __all__ = ["main", "convert_config"]
 
@@ -32,7 +35,7 @@ def convert_config(asset: str | None, config: str | None, overrides: Sequence[st
     ``source.path`` the asset (relative to the working directory), ``run.name`` its stem (unless the config
     file or an override names the run). Precedence: the config file (if any) < the asset < the overrides.
     """
-    from torchrig.config import ConfigError, load_config
+    from torchrig.config import load_config  # lazy: `torchrig --help` must not import torch (config does)
 
     pre: list[str] = []
     if asset is not None:
@@ -55,8 +58,6 @@ def convert_config(asset: str | None, config: str | None, overrides: Sequence[st
 
 def _explicit_keys(config: str) -> set[str]:
     """Dotted keys a config file sets (``{"run": {"name": x}}`` -> ``{"run", "run.name"}``)."""
-    from torchrig.configtools import load_yaml
-
     out: set[str] = set()
 
     def walk(d: dict, prefix: str) -> None:
@@ -70,7 +71,7 @@ def _explicit_keys(config: str) -> set[str]:
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:
-    from torchrig.pipeline import convert
+    from torchrig.pipeline import convert  # lazy: `torchrig --help` must not import torch
 
     items = list(args.items)
     asset = None
@@ -78,8 +79,6 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         asset = items.pop(0)
     bad = [o for o in items if "=" not in o]
     if bad:
-        from torchrig.config import ConfigError
-
         raise ConfigError(f"torchrig convert: expected key=value overrides after ASSET, got {bad}")
     cfg = convert_config(asset, args.config, items)
     run_dir = convert(cfg)
@@ -91,8 +90,9 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    # lazy: `torchrig --help` must not import torch
     from torchrig.evaluate import format_table
-    from torchrig.report import report_from_run
+    from torchrig.pipeline import report_from_run
 
     metrics, index = report_from_run(args.run_dir)
     if args.json:
@@ -104,7 +104,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
-    from torchrig.report.inspect import format_inspection, inspect_asset
+    from torchrig.report.inspect import format_inspection, inspect_asset  # lazy: `torchrig --help` needs no torch
 
     info = inspect_asset(args.asset, fps=args.fps)
     print(json.dumps(info, indent=2) if args.json else format_inspection(info))
@@ -112,11 +112,6 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
-    import functools
-    import http.server
-
-    from torchrig.pipeline import RunError
-
     run_dir = Path(args.run_dir)
     if not (run_dir / "report" / "viewer.html").is_file():
         raise RunError(f"{run_dir}: no report/viewer.html (a run with animation clips has one; rebuild it with "

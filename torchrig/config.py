@@ -44,6 +44,7 @@ from torchrig.configtools import (
     to_dict,
 )
 from torchrig.controller import ControllerConfig
+from torchrig.demos import DEMOS
 from torchrig.fit.refine import RefineConfig
 from torchrig.fit.ssds_config import SSDSConfig
 from torchrig.sampling.rom import RomConfig, RomMode
@@ -142,8 +143,6 @@ class SourceConfig:
         if self.kind in ("gltf", "npz") and not self.path:
             raise ConfigError(f"{key}.path is required for {key}.kind={self.kind!r}, got {self.path!r}")
         if self.kind == "demo":
-            from torchrig.demos import DEMOS
-
             check_fields(key, self, [("demo", self.demo in DEMOS, f"one of {sorted(DEMOS)}")])
         check_fields(key, self, [
             ("delta_mush_iterations", is_int(self.delta_mush_iterations, 0, 1000), "an integer in [0, 1000]"),

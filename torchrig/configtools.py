@@ -65,7 +65,7 @@ def check_fields(key: str, obj: Any, checks: Iterable[tuple[str, bool, str]]) ->
 
 def check_device(key: str, value: Any) -> None:
     """``value`` names a usable torch device: ``"cpu"``, or ``"cuda"`` / ``"cuda:<index>"`` with that GPU present."""
-    import torch  # here, not at module top: reading a config must not need torch
+    import torch  # lazy: reading a config (and `torchrig --help`, which imports this module) needs no torch
 
     want = "'cpu', 'cuda' or 'cuda:<index>'"
     try:

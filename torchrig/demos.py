@@ -38,6 +38,7 @@ from torchrig.deformers.muscles import Muscle, MuscleDeformer
 from torchrig.deformers.psd import Corrective, PSDDeformer
 from torchrig.deformers.rigid_helpers import HelperBone, RigidHelperDeformer, blend_helper_weights
 from torchrig.deformers.skinned import LBSDeformer
+from torchrig.demo_characters import biped_body, character, quadruped_body
 from torchrig.demo_meshes import merge, segment_weights, tube, y_tube
 from torchrig.rotations import axis_angle_to_quat
 from torchrig.skeleton import JointLimits, Skeleton
@@ -282,8 +283,6 @@ def big_arm(dtype: torch.dtype = torch.float32) -> Deformer:
 
 def _character(body_fn: Callable, deformer: str, name: str) -> Callable[..., Deformer]:
     def build(dtype: torch.dtype = torch.float32) -> Deformer:
-        from torchrig.demo_characters import character
-
         return character(body_fn(), deformer, name, dtype)
 
     build.__name__ = name
@@ -292,8 +291,6 @@ def _character(body_fn: Callable, deformer: str, name: str) -> Callable[..., Def
 
 
 def _characters() -> dict[str, Callable[..., Deformer]]:
-    from torchrig.demo_characters import biped_body, quadruped_body
-
     return {
         f"{kind}_{suffix}": _character(fn, deformer, f"{kind}_{suffix}")
         for kind, fn in (("biped", biped_body), ("quadruped", quadruped_body))

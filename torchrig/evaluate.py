@@ -58,7 +58,7 @@ def _numpy(x):
 
 
 def _draw(ax, verts2d: np.ndarray, depth: np.ndarray, faces: np.ndarray, rgb: np.ndarray, shade: np.ndarray):
-    from matplotlib.collections import PolyCollection
+    from matplotlib.collections import PolyCollection  # lazy: matplotlib (~1 s) only for the PNG
 
     order = np.argsort(depth[faces].mean(1))  # painter's algorithm: far faces first
     colors = np.clip(rgb[order] * shade[order, None], 0, 1)
@@ -87,7 +87,7 @@ def render_error_png(
         unit_scale: divide errors by this for the colour bar (e.g. the bbox diagonal / 100 for %).
         unit_label: the colour bar's label.
     """
-    import matplotlib
+    import matplotlib  # lazy: matplotlib (~1 s) only for this PNG; metrics need numpy alone
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -6,13 +6,14 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 __all__ = ["TrainMonitor", "error_colors"]
 
 
 def error_colors(errors: np.ndarray) -> np.ndarray:
     """``(V, 3)`` uint8 RGB of per-vertex errors ``(V,)`` (black = 0 through red/yellow = max)."""
-    from matplotlib import cm
+    from matplotlib import cm  # lazy: matplotlib (~1 s) only for the TensorBoard error mesh
 
     e = np.asarray(errors, dtype=np.float64)
     e = e / max(float(e.max()), 1e-30)
@@ -48,8 +49,6 @@ class TrainMonitor:
         self.on_round_extra = on_round
         self.bar = None
         if progress:
-            from tqdm.auto import tqdm
-
             self.bar = tqdm(desc="fit", unit="round", leave=True)
         self._helpers = 0
 

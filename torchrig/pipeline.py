@@ -22,11 +22,17 @@ from typing import Any
 import torch
 
 from torchrig import stages
-from torchrig.config import TrainConfig
+from torchrig.config import TrainConfig, load_config
 from torchrig.deformers.base import Deformer
 from torchrig.errors import RunError
+from torchrig.evaluate import format_table
+from torchrig.monitor import TrainMonitor
+from torchrig.report import write_report
+from torchrig.report.posesets import load_pose_sets
 from torchrig.rundir import Checkpoints as _Checkpoints
 from torchrig.rundir import load_checkpoint, open_run, resolve_run_dir
+from torchrig.runtime import RuntimeRig
+from torchrig.sampling.rom import apply_rom
 from torchrig.stages import Converted, PoseSets, runtime_metrics
 
 __all__ = [
@@ -38,6 +44,7 @@ __all__ = [
     "evaluation_sets",
     "runtime_metrics",
     "evaluate_run",
+    "report_from_run",
     "FinishedRun",
     "load_finished_run",
 ]
@@ -80,10 +87,6 @@ def load_finished_run(run_dir: str | Path, also_required: tuple[str, ...] = ()) 
     Raises:
         RunError: a required file (those above, then ``also_required``) is missing, or the checkpoint has no sets.
     """
-    from torchrig.config import load_config
-    from torchrig.report.posesets import load_pose_sets
-    from torchrig.runtime import RuntimeRig
-
     run_dir = Path(run_dir)
     required = ("config.yaml", *also_required, "checkpoints/state.pt", "export/rig.glb", "export/controller.onnx")
     for f in required:
@@ -103,6 +106,21 @@ def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
     """Re-evaluate a finished run from its files (:func:`load_finished_run`): metrics per pose set."""
     run = load_finished_run(run_dir)
     return runtime_metrics(run.runtime, run.pose_sets, run.source.bbox_diagonal())
+
+
+def report_from_run(run_dir: str | Path) -> tuple[dict, Path]:
+    """Re-evaluate a finished run from its files and rebuild its report: ``(metrics per set, index.html)``.
+
+    The source rig is the one ``config.yaml`` names (its copy in ``source/``, checked by SHA-256), the pose
+    sets those of ``checkpoints/state.pt`` plus ``evaluate.poses``, the rig ``export/rig.glb`` +
+    ``export/controller.onnx``. ``metrics.json`` is left as the conversion wrote it.
+    """
+    run = load_finished_run(run_dir, also_required=("metrics.json",))
+    metrics = runtime_metrics(run.runtime, run.pose_sets, run.source.bbox_diagonal())
+    index = write_report(
+        Path(run_dir), run.runtime, run.pose_sets, run.source, None, run.sets["train_poses"], run.cfg.export.fps
+    )
+    return metrics, index
 
 
 @contextmanager
@@ -137,11 +155,7 @@ def convert(cfg: TrainConfig, on_round: Callable[[dict], None] | None = None) ->
 
 
 def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) -> None:
-    from torch.utils.tensorboard import SummaryWriter
-
-    from torchrig.monitor import TrainMonitor
-    from torchrig.report import write_report
-    from torchrig.sampling.rom import apply_rom
+    from torch.utils.tensorboard import SummaryWriter  # lazy: tensorboard (~0.4 s) only while converting
 
     torch.manual_seed(cfg.run.seed)
     ckpt = _Checkpoints(work / "checkpoints")
@@ -216,8 +230,6 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
 
 
 def _print_report(name: str, report: dict) -> None:
-    from torchrig.evaluate import format_table
-
     title = f"{name}: {report['helpers']} helpers, K={report['influences']} (runtime path: rig.glb + controller.onnx)"
     print(format_table(report["sets"], title=title))
     if "baseline_lbs" in report:

@@ -23,6 +23,7 @@ import json
 import shutil
 from pathlib import Path
 
+from torchrig.config import dump_config
 from torchrig.errors import TorchrigError
 
 __all__ = ["SourceMismatchError", "file_sha256", "portable_source_info", "check_sha256", "portable_config"]
@@ -100,8 +101,6 @@ def portable_config(cfg, run_dir: str | Path) -> str:
     ``cfg`` (a :class:`~torchrig.config.TrainConfig`) is not modified; ``load_config`` of the written file
     finds the copies (relative paths resolve against the config file's folder).
     """
-    from torchrig.config import dump_config
-
     run_dir = Path(run_dir)
     out = copy.deepcopy(cfg)
     out.run.dir = None  # where the run was written is a path of this machine; run.name stays

@@ -26,9 +26,13 @@ import shutil
 import tempfile
 from pathlib import Path
 
+import torch
 import yaml
 
+import torchrig
+from torchrig.config import dump_config
 from torchrig.errors import RunError
+from torchrig.portable import portable_config
 
 try:  # POSIX; elsewhere runs are not locked
     import fcntl
@@ -109,8 +113,6 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 def _result_config(cfg) -> dict:
     """The resolved config as flat ``{"section.key": value}``, bookkeeping keys left out."""
-    from torchrig.config import dump_config
-
     flat = _flat(yaml.safe_load(dump_config(cfg)))
     return {k: v for k, v in flat.items() if k not in BOOKKEEPING_KEYS | LOCATION_KEYS}
 
@@ -139,8 +141,6 @@ def _source_sha256(cfg) -> str | None:
 
 
 def _marker_data(cfg) -> dict:
-    import torchrig
-
     config = json.dumps(_result_config(cfg), sort_keys=True)
     return {
         "torchrig": torchrig.__version__,
@@ -274,8 +274,6 @@ class RunDirectory:
             log.warning("discarding the interrupted run in %s (resume=true would have continued it)", self.work)
         for p in stale:
             _remove(p)
-        from torchrig.portable import portable_config
-
         (self.work / MARKER).write_text(json.dumps(_marker_data(self.cfg), indent=2) + "\n")
         # file names and SHA-256 only, the source copied into source/ (torchrig.portable)
         (self.work / "config.yaml").write_text(portable_config(self.cfg, self.work))
@@ -372,8 +370,6 @@ def load_checkpoint(path: str | Path) -> dict:
     Raises:
         RunError: the file is not a plain-data checkpoint (a crafted pickle, a truncated or corrupt file).
     """
-    import torch
-
     path = Path(path)
     try:
         state = torch.load(path, weights_only=True)
@@ -397,8 +393,6 @@ class Checkpoints:
         self.state: dict = load_checkpoint(self.path) if self.path.exists() else {}
 
     def save(self, **items) -> None:
-        import torch
-
         self.state.update(items)
         tmp = self.path.with_suffix(".tmp")
         torch.save(self.state, tmp)

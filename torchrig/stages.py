@@ -25,16 +25,26 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchrig import sampling
 from torchrig.config import EvaluateConfig, ExportConfig, SamplingConfig, SourceConfig
 from torchrig.configtools import ConfigError
 from torchrig.controller import ControllerConfig, ControllerModule, LassoController
 from torchrig.deformers.base import Deformer
+from torchrig.demos import make_demo
 from torchrig.errors import RunError
+from torchrig.evaluate import error_metrics, render_error_png
+from torchrig.export.bundle import write_export
+from torchrig.features import num_features
 from torchrig.fit.refine import RefineConfig
+from torchrig.fit.refine import refine as refine_rig
 from torchrig.fit.ssds import SSDSConfig, SSDSFitter
+from torchrig.io.gltf import load_gltf
+from torchrig.io.npz import load_baked
 from torchrig.portable import check_sha256, portable_source_info
 from torchrig.report.posesets import load_pose_sets
 from torchrig.rig import ConvertedRig
+from torchrig.runtime import RuntimeRig
+from torchrig.sampling import random_poses
 from torchrig.skeleton import Skeleton
 
 __all__ = [
@@ -156,8 +166,6 @@ def load_source(cfg: SourceConfig, device: str = "cpu", dtype: str = "float32") 
     """
     dt = getattr(torch, dtype)
     if cfg.kind == "demo":
-        from torchrig.demos import make_demo
-
         src = make_demo(cfg.demo, dtype=dt)
     else:
         path = Path(cfg.path)
@@ -165,15 +173,11 @@ def load_source(cfg: SourceConfig, device: str = "cpu", dtype: str = "float32") 
             raise RunError(f"source.path: file not found: {path}")
         check_sha256(path, cfg.sha256)  # a run's config.yaml records the file's SHA-256
         if cfg.kind == "gltf":
-            from torchrig.io.gltf import load_gltf
-
             kwargs = {"mesh": cfg.mesh}
             if cfg.deformer == "delta_mush":
                 kwargs.update(iterations=cfg.delta_mush_iterations, step=cfg.delta_mush_step)
             src = load_gltf(path, deformer=cfg.deformer, **kwargs).to(dt)
         else:
-            from torchrig.io.npz import load_baked
-
             src = load_baked(path).to(dt)
     return src.to(device)
 
@@ -181,8 +185,6 @@ def load_source(cfg: SourceConfig, device: str = "cpu", dtype: str = "float32") 
 def sample_training(source: Deformer, cfg: SamplingConfig, seed: int, method: str | None = None) -> TrainingPoses:
     """``cfg.budget`` training poses of an evaluable source by ``method`` (default ``cfg.method``): two-step
     selection (:func:`torchrig.sampling.select_poses`) or random (:func:`torchrig.sampling.random_sampling`)."""
-    from torchrig import sampling
-
     if (method or cfg.method) == "two_step":
         res = sampling.select_poses(source, cfg.budget, seed=seed, n_per_joint=cfg.per_joint)
     else:
@@ -192,8 +194,6 @@ def sample_training(source: Deformer, cfg: SamplingConfig, seed: int, method: st
 
 def sample_test(source: Deformer, cfg: SamplingConfig, n: int | None = None) -> PoseSet:
     """``n`` (default ``cfg.test_poses``) held-out random in-limit poses (seed ``cfg.test_seed``) and their meshes."""
-    from torchrig.sampling import random_poses
-
     poses = random_poses(source.skeleton, cfg.test_poses if n is None else int(n), seed=cfg.test_seed)
     poses = poses.to(source.bind_vertices)
     with torch.no_grad():
@@ -233,8 +233,6 @@ def evaluation_sets(source: Deformer, sets: PoseSets) -> dict[str, PoseSet]:
 
 def check_enough_poses(train: TrainingPoses, source: Deformer, cfg: ControllerConfig, max_helpers: int) -> None:
     """RunError unless there are at least 2 training poses and, with helpers, more than the controller's features."""
-    from torchrig.features import num_features
-
     if train.poses.shape[0] < 2:
         raise RunError(f"{train.poses.shape[0]} training pose: the fit and the controller need at least 2")
     P = num_features(source.num_joints, cfg.degree, cfg.interactions, source.skeleton.parents)
@@ -299,8 +297,6 @@ def refine(
     A rig without helpers (or without a controller) is returned as it is. ``cfg.enabled`` is the caller's
     decision (the pipeline skips the stage when it is False).
     """
-    from torchrig.fit.refine import refine as refine_rig
-
     if converted.module is None or converted.rig.num_helpers == 0:
         return converted
     rig, module = refine_rig(
@@ -333,8 +329,6 @@ def error_table(
     """``{set: error_metrics}`` of the converted rig (in memory, through its controller) on each pose set;
     with several ``meshes`` (``{"name", "vertex_offset", "vertex_count"}``, e.g. ``RuntimeRig.meshes``) also
     ``meshes: {name: metrics}`` per set, as :func:`runtime_metrics`."""
-    from torchrig.evaluate import error_metrics
-
     rig, module = converted.rig, converted.module
     out = {}
     for name, (p, y) in sets.items():
@@ -347,7 +341,6 @@ def error_table(
 
 def _per_mesh(predicted, target, meshes: Sequence[dict], diag: float) -> dict[str, dict]:
     """``{mesh name: {"vertices", **error_metrics}}`` of ``(Q, V, 3)`` predictions on each mesh's rows."""
-    from torchrig.evaluate import error_metrics
 
     def rows(x, m):
         return x[:, m["vertex_offset"] : m["vertex_offset"] + m["vertex_count"]]
@@ -361,8 +354,6 @@ def export(folder: Path, source: Deformer, converted: Converted, cfg: ExportConf
 
     Returns the ``source`` info written to rig.json (what was converted).
     """
-    from torchrig.export.bundle import write_export
-
     rig, module = converted.rig, converted.module
     animations = {}
     if cfg.bake_animations:
@@ -386,8 +377,6 @@ def runtime_metrics(runtime, pose_sets: dict[str, PoseSet], bbox_diagonal: float
     ``{name: metrics + "vertices"}`` per mesh (the same bbox diagonal for the % values): the overall
     RMSE² is the vertex-weighted mean of the per-mesh RMSE², the overall max the largest per-mesh max.
     """
-    from torchrig.evaluate import error_metrics
-
     influences = int((runtime.weight_values > 0).sum(1).max())  # most non-zero weights on one vertex
     parts = list(getattr(runtime, "meshes", []))
     out = {}
@@ -417,9 +406,6 @@ def evaluate(
     (per-mesh metrics, :func:`runtime_metrics`). Returns the evaluation part of the metrics.json report with
     what the HTML report uses.
     """
-    from torchrig.evaluate import render_error_png
-    from torchrig.runtime import RuntimeRig
-
     diag = source.bbox_diagonal()
     runtime = RuntimeRig(Path(folder) / "export")
     pose_sets = evaluation_sets(source, sets)

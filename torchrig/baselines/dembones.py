@@ -52,6 +52,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from scipy.sparse import coo_matrix
 from torch import Tensor
 
 from torchrig.deformers.base import pose_chunks
@@ -69,7 +70,7 @@ _EXTRA = "pip install torchrig[bench]  (or `pip install .[bench]` in a torchrig 
 def import_dem_bones():
     """The native ``py_dem_bones.DemBonesExt`` class; a clear ImportError naming the extra when missing."""
     try:
-        import py_dem_bones
+        import py_dem_bones  # lazy: an optional extra (torchrig[bench]); its absence is this clear error
     except ImportError as exc:
         raise ImportError(
             "torchrig.baselines.dembones needs the optional package 'py-dem-bones' (the Dem Bones "
@@ -193,8 +194,6 @@ def _best_joint_labels(u: Tensor, joints: Tensor, targets: Tensor) -> Tensor:
 
 def _adjacency(faces: Tensor, V: int):
     """Symmetric vertex adjacency ``(V, V)`` of a triangle mesh (scipy CSR, self loops included)."""
-    from scipy.sparse import coo_matrix
-
     f = faces.numpy()
     a = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]], np.repeat(np.arange(V)[:, None], 2, 1)])
     a = np.concatenate([a, a[:, ::-1]])

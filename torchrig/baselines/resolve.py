@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.optimize import nnls
 from torch import Tensor
 
 from torchrig.baselines.dembones import _adjacency
@@ -97,8 +98,6 @@ def _sse(W: Tensor, G: Tensor, g: Tensor, yy: Tensor) -> Tensor:
 
 def _nnls_sum_one(G: np.ndarray, g: np.ndarray, lam: float) -> np.ndarray:
     """``argmin_{w >= 0} w^T G w - 2 g^T w + lam (1^T w - 1)^2`` through scipy's NNLS on a Cholesky factor."""
-    from scipy.optimize import nnls
-
     n = len(g)
     H = G + lam * np.ones((n, n)) + 1e-12 * max(np.trace(G) / n, 1e-300) * np.eye(n)
     rhs = g + lam

@@ -127,7 +127,7 @@ def write_export(
         ``{"glb": .../rig.glb, "onnx": .../controller.onnx, "json": .../rig.json}`` (final paths).
     """
     if export_onnx is None:
-        from torchrig.export.onnx import export_controller as export_onnx  # lazy: the ONNX exporter is heavy
+        from torchrig.export.onnx import export_controller as export_onnx  # lazy: imports onnx (~1.6 s)
     export_dir = Path(export_dir)
     export_dir.parent.mkdir(parents=True, exist_ok=True)
     J, H = rig.skeleton.num_joints, rig.num_helpers

@@ -33,8 +33,11 @@ import os
 from pathlib import Path
 
 import numpy as np
+import onnx
 import torch
+from onnx import TensorProto, helper, numpy_helper
 
+import torchrig
 from torchrig.contract import (
     BATCH_DIM,
     ONNX_INPUT,
@@ -59,8 +62,6 @@ _TARGETS = 9  # per helper: translation (3), rotation vector (3), log-scale (3)
 
 
 def _version() -> str:
-    import torchrig
-
     return str(getattr(torchrig, "__version__", "unknown"))
 
 
@@ -80,16 +81,12 @@ class _Graph:
         self._n = 0
 
     def const(self, name: str, value: np.ndarray | float | list[int]) -> str:
-        from onnx import numpy_helper
-
         arr = np.asarray(value)
         arr = arr.astype(np.int64) if arr.dtype.kind in "iu" else arr.astype(np.float32)
         self.inits.append(numpy_helper.from_array(arr, name))
         return name
 
     def op(self, op_type: str, *inputs: str, out: str | None = None, **attrs) -> str:
-        from onnx import helper
-
         self._n += 1
         out = out or f"{op_type.lower()}_{self._n}"
         self.nodes.append(helper.make_node(op_type, list(inputs), [out], name=f"{op_type}_{self._n}", **attrs))
@@ -113,8 +110,6 @@ class _Graph:
 
 def controller_graph(module: ControllerModule):
     """The ``onnx.ModelProto`` of ``module`` (float32, opset :data:`OPSET`, dynamic batch; see module docstring)."""
-    from onnx import TensorProto, helper
-
     m = module
     J, H, P = m.num_joints, m.num_helpers, m.num_features
 
@@ -200,8 +195,6 @@ def export_controller(module: ControllerModule, path: str | os.PathLike, opset: 
         path: destination ``.onnx`` file; written atomically (temp file in the same folder, then rename).
         opset: ONNX opset; only :data:`OPSET` is written (the graph uses opset-18 operator signatures).
     """
-    import onnx
-
     if not isinstance(module, ControllerModule):
         raise TypeError(f"export_controller: expected a ControllerModule, got {type(module).__name__}")
     if int(opset) != OPSET:

@@ -26,14 +26,14 @@ def read_onnx_io(path: str | os.PathLike) -> dict[str, list[dict]]:
 
     ``shape`` lists ints for fixed dimensions and strings for symbolic ones (e.g. ``"N"``).
     """
-    import onnx  # lazy: only the exporter needs it
+    import onnx  # lazy: onnx (~1.6 s) only where a model is read; the runtime uses onnxruntime
 
     return describe_onnx_io(onnx.load(str(path), load_external_data=False))
 
 
 def describe_onnx_io(model) -> dict[str, list[dict]]:
     """:func:`read_onnx_io` of an in-memory ``onnx.ModelProto``."""
-    import onnx
+    import onnx  # lazy: as in read_onnx_io
 
     inits = {i.name for i in model.graph.initializer}
 

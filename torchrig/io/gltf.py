@@ -55,6 +55,8 @@ from torch import Tensor
 
 from torchrig.contract import MeshPart
 from torchrig.deformers.base import Deformer
+from torchrig.deformers.delta_mush import DeltaMushDeformer
+from torchrig.deformers.skinned import DQSDeformer, LBSDeformer
 from torchrig.gltf.reader import GltfError, GltfFile, get
 from torchrig.io._gltf_animation import read_clips
 from torchrig.io._gltf_mesh import QUANTIZATION, check_weights, read_primitives
@@ -302,15 +304,11 @@ def make_deformer(rig: GltfSource, deformer: str = "lbs", **deformer_kwargs: Any
     mesh = rig.mesh
     name = f"{rig.path.stem}_{deformer}"
     if deformer in ("lbs", "dqs"):
-        from torchrig.deformers.skinned import DQSDeformer, LBSDeformer
-
         if deformer_kwargs:
             raise ValueError(f"deformer {deformer!r} takes no options, got {sorted(deformer_kwargs)}")
         cls = LBSDeformer if deformer == "lbs" else DQSDeformer
         result: Deformer = cls(mesh, name=name)
     elif deformer == "delta_mush":
-        from torchrig.deformers.delta_mush import DeltaMushDeformer
-
         result = DeltaMushDeformer(mesh, name=name, **deformer_kwargs)
     else:
         raise ValueError(f"deformer: expected one of {DEFORMER_KINDS}, got {deformer!r}")

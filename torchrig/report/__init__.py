@@ -2,9 +2,10 @@
 
 :mod:`~torchrig.report.plots` (error over time, range of motion), :mod:`~torchrig.report.html` (the
 self-contained page), :mod:`~torchrig.report.viewer` (the three.js viewer and its baked data),
-:mod:`~torchrig.report.posesets` (``evaluate.poses`` sets), :mod:`~torchrig.report.build` (all of it for a run).
+:mod:`~torchrig.report.posesets` (``evaluate.poses`` sets), :mod:`~torchrig.report.build` (all of it for a run;
+:func:`torchrig.pipeline.report_from_run` rebuilds it from a finished run's files).
 """
 
-from torchrig.report.build import report_from_run, write_report
+from torchrig.report.build import write_report
 
-__all__ = ["write_report", "report_from_run"]
+__all__ = ["write_report"]

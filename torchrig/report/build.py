@@ -1,7 +1,7 @@
 """Build a run's ``report/``: per-clip error plots, the range-of-motion plot, the viewer, the HTML page.
 
 Called once at the end of the pipeline's evaluate stage (:func:`write_report`) and by ``torchrig evaluate
-RUN_DIR`` (:func:`report_from_run`). Files (in ``<run dir>/report/``):
+RUN_DIR`` (:func:`torchrig.pipeline.report_from_run`). Files (in ``<run dir>/report/``):
 
 - ``clip_<name>.png``: RMSE and max vertex error per frame of each clip (and each ``poses:<name>`` set of
   ``evaluate.poses``), converted rig and LBS-only refit against the source, % of the bbox diagonal;
@@ -26,8 +26,9 @@ from torchrig.evaluate import vertex_errors
 from torchrig.report.html import write_html
 from torchrig.report.plots import frame_errors, plot_clip_errors, plot_rom, safe_name
 from torchrig.report.viewer import write_viewer
+from torchrig.sampling.rom import clip_ranges
 
-__all__ = ["write_report", "report_from_run", "is_sequence_set"]
+__all__ = ["write_report", "is_sequence_set"]
 
 
 def is_sequence_set(name: str) -> bool:
@@ -59,8 +60,6 @@ def write_report(
         train_poses: ``(Q, J, 4)`` training poses, for the range-of-motion plot.
         fps: frames per second of the clips (``export.fps``).
     """
-    from torchrig.sampling.rom import clip_ranges
-
     run_dir = Path(run_dir)
     report = run_dir / "report"
     report.mkdir(parents=True, exist_ok=True)
@@ -94,20 +93,3 @@ def write_report(
             rest = _np(source.rest_vertices())
         write_viewer(report, clips, _np(source.faces), rest, diag, fps)
     return write_html(run_dir)
-
-
-def report_from_run(run_dir: str | Path) -> tuple[dict, Path]:
-    """Re-evaluate a finished run from its files and rebuild its report: ``(metrics per set, index.html)``.
-
-    The source rig is the one ``config.yaml`` names (its copy in ``source/``, checked by SHA-256), the pose
-    sets those of ``checkpoints/state.pt`` plus ``evaluate.poses``, the rig ``export/rig.glb`` +
-    ``export/controller.onnx``. ``metrics.json`` is left as the conversion wrote it.
-    """
-    from torchrig.pipeline import load_finished_run, runtime_metrics
-
-    run = load_finished_run(run_dir, also_required=("metrics.json",))
-    metrics = runtime_metrics(run.runtime, run.pose_sets, run.source.bbox_diagonal())
-    index = write_report(
-        Path(run_dir), run.runtime, run.pose_sets, run.source, None, run.sets["train_poses"], run.cfg.export.fps
-    )
-    return metrics, index

@@ -15,9 +15,14 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pygltflib
 import torch
 
+from torchrig.configtools import ConfigError
 from torchrig.errors import TorchrigError
+from torchrig.io.gltf import read_gltf
+from torchrig.io.npz import load_baked
+from torchrig.sampling.rom import clip_ranges
 
 __all__ = ["inspect_asset", "format_inspection"]
 
@@ -31,8 +36,6 @@ def _distinct(positions: np.ndarray, diag: float) -> int:
 
 
 def _skeleton_info(skeleton, clips: dict[str, torch.Tensor]) -> list[dict]:
-    from torchrig.sampling.rom import clip_ranges
-
     r = clip_ranges(skeleton, clips) if clips else None
     out = []
     for j, name in enumerate(skeleton.names):
@@ -67,10 +70,6 @@ def _deformer_info(src, clips: dict, durations: dict) -> dict:
 
 
 def _inspect_gltf(path: Path, fps: float) -> dict:
-    import pygltflib
-
-    from torchrig.io.gltf import read_gltf
-
     doc = pygltflib.GLTF2().load(str(path))
     nodes, meshes, skins = doc.nodes or [], doc.meshes or [], doc.skins or []
     accessors = doc.accessors or []
@@ -118,8 +117,6 @@ def _inspect_gltf(path: Path, fps: float) -> dict:
 
 
 def _inspect_npz(path: Path) -> dict:
-    from torchrig.io.npz import load_baked
-
     src = load_baked(path).to(torch.float64)
     entry = _deformer_info(src, {"baked poses": src.poses}, {})
     entry["node"] = "(baked samples)"
@@ -138,8 +135,6 @@ def inspect_asset(path: str | Path, fps: float = 30.0) -> dict:
     Raises:
         GltfError / NpzError / ConfigError: a missing, malformed or unsupported file.
     """
-    from torchrig.configtools import ConfigError
-
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"ASSET {str(path)!r}: file not found")

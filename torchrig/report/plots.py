@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from torchrig.evaluate import vertex_errors
+
 __all__ = ["frame_errors", "plot_clip_errors", "plot_rom", "safe_name"]
 
 
@@ -22,8 +24,6 @@ def safe_name(name: str) -> str:
 
 def frame_errors(predicted, target, bbox_diagonal: float) -> dict[str, list[float]]:
     """``{"rmse_pct": [T], "max_pct": [T]}`` of ``(T, V, 3)`` arrays (numpy or torch)."""
-    from torchrig.evaluate import vertex_errors
-
     e = vertex_errors(predicted, target) * (100.0 / bbox_diagonal)
     return {"rmse_pct": np.sqrt((e**2).mean(1)).tolist(), "max_pct": e.max(1).tolist()}
 
@@ -31,7 +31,7 @@ def frame_errors(predicted, target, bbox_diagonal: float) -> dict[str, list[floa
 def plot_clip_errors(path: str | Path, name: str, fps: float, curves: dict[str, dict[str, list[float]]]) -> None:
     """A PNG of RMSE (solid) and max (dashed) error per frame, one colour per rig (``{"converted": ...,
     "LBS-only": ...}`` of :func:`frame_errors`), in % of the bbox diagonal against time in seconds."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib (~1 s) only where a plot is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -62,7 +62,7 @@ def plot_rom(path: str | Path, limits: dict, sampled: dict[str, np.ndarray]) -> 
         sampled: ``{"swing": (J,), "twist_min": (J,), "twist_max": (J,)}`` radians of the training poses
             (:func:`torchrig.sampling.rom.clip_ranges` of them).
     """
-    import matplotlib
+    import matplotlib  # lazy: matplotlib (~1 s) only where a plot is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
