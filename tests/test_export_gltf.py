@@ -27,6 +27,7 @@ from torchrig.export.rig_json import RIG_JSON_KEYS, read_onnx_io, write_rig_json
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import quat_multiply, quat_normalize, random_quat, trs_to_matrix
 from torchrig.skeleton import Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
 from torchrig.skinning import sparse_to_dense
 
 OUTPUTS = ["helper_translation", "helper_rotation", "helper_scale"]
@@ -84,7 +85,7 @@ def make_rig(
         "helper_rest_rotation": quat_normalize(torch.tensor([[0.2, 0, 0, 1], [0, 0.1, 0.3, 1]], dtype=dtype))[:H],
         "helper_rest_scale": torch.tensor([[1.0, 0.9, 1.1], [1.2, 1.0, 0.8]], dtype=dtype)[:H],
     }
-    return ConvertedRig(sk, verts, torch.tensor(faces), ibm, mesh, idx, w, **helper)
+    return ConvertedRig(SkinnedMesh(sk, verts, torch.tensor(faces), ibm, mesh), idx, w, **helper)
 
 
 def bind_rotations(rig: ConvertedRig) -> torch.Tensor:
@@ -338,7 +339,7 @@ def test_many_bones_use_unsigned_short_joints(tmp_path):
     H = 260
     base = make_rig(K=4, H=0)
     rig = ConvertedRig(
-        base.skeleton, base.bind_vertices, base.faces, base.inverse_bind, base.mesh_transform,
+        base.mesh,
         torch.randint(0, 4 + H, (32, 4), generator=torch.Generator().manual_seed(3)), torch.full((32, 4), 0.25),
         helper_parents=torch.arange(H) % 4,
     )  # fmt: skip

@@ -1,10 +1,10 @@
 """Imports sit at module top; the few kept in a function say why (``# lazy: ...``) and keep their promise.
 
-The rule (docs/design.md section 5, "Imports"): a package module imports what it uses at module top. An import
-stays inside the function that needs it only where a lighter import is promised: ``torchrig --help`` (the CLI
-and the config reader import no torch), and the third-party packages that cost about a second to import and
-serve one step (onnx: writing/reading ONNX models; matplotlib: plots and images; tensorboard: the
-conversion's event log; scipy, py_dem_bones: the benchmark's baselines). Such an import carries a
+The rule (docs/design.md section 2, the bullet on imports): a package module imports what it uses at module
+top. An import stays inside the function that needs it only where a lighter import is promised: ``torchrig
+--help`` (the CLI and the config reader import no torch), and the third-party packages that cost about a
+second to import and serve one step (onnx: writing/reading ONNX models; matplotlib: plots and images;
+tensorboard: the conversion's event log; py_dem_bones: an optional extra). Such an import carries a
 ``# lazy: <why>`` comment in its function (one per function is enough).
 """
 

@@ -286,8 +286,7 @@ def test_two_primitive_asset_exports_one_mesh_with_two_primitives(tmp_path):
     from torchrig.rig import ConvertedRig
 
     src = read_gltf(two_primitives(tmp_path / "prims.glb"), dtype=torch.float64)
-    rig = ConvertedRig(src.skeleton, src.bind_vertices, src.faces, src.inverse_bind, src.mesh_transform,
-                       src.weight_indices, src.weight_values)  # fmt: skip
+    rig = ConvertedRig(src.mesh)  # the source's own skin: an LBS rig without helpers
     write_rig_glb(tmp_path / "rig.glb", rig, meshes=src.meshes)
     g = pygltflib.GLTF2().load(str(tmp_path / "rig.glb"))
     assert len(g.meshes) == 1 and len(g.meshes[0].primitives) == 2

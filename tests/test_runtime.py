@@ -183,8 +183,7 @@ def test_runtime_reproduces_real_assets(tmp_path, asset):
     from torchrig.rig import ConvertedRig
 
     src = read_gltf(ROOT / "tests" / "assets" / asset, dtype=torch.float64)
-    rig = ConvertedRig(src.skeleton, src.bind_vertices, src.faces, src.inverse_bind, src.mesh_transform,
-                       src.weight_indices, src.weight_values)  # fmt: skip
+    rig = ConvertedRig(src.mesh)  # the source's own skin: an LBS rig without helpers
     (name,) = src.animations
     clip = {"times": src.clip_times[name], "rotations": src.animations[name]}
     paths = write_export(tmp_path / "export", rig, TinyController(rig), {"asset": asset}, "m", {name: clip},

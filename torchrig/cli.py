@@ -17,7 +17,7 @@ import http.server
 import json
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from torchrig.configtools import ConfigError, load_yaml
@@ -126,54 +126,67 @@ def _cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+_RUN_DIR = (("run_dir",), {"metavar": "RUN_DIR"})
+
+#: each subcommand: ``(function, one-line help, description, arguments)``, an argument ``(names, add_argument kwargs)``
+_COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str, str, list[tuple[tuple[str, ...], dict]]]] = {
+    "convert": (
+        _cmd_convert,
+        "convert an asset into LBS + helper bones + an ONNX controller",
+        "Convert ASSET (.glb/.gltf: source.kind=gltf; .npz baked samples: source.kind=npz) into "
+        "runs/<asset stem>/ (run.name=..., run.dir=... to choose). Overrides are section.key=value as in the "
+        "config files, e.g. sampling.rom=clips fit.max_helpers=4 source.deformer=lbs; every key is documented "
+        "in torchrig/config.py. --config FILE starts from a config file instead of the defaults.",
+        [
+            (("items",), {"nargs": "*", "metavar": "ASSET [key=value ...]", "help": "the asset, then overrides"}),
+            (("--config",), {"help": "YAML config file (optional; ASSET and overrides take precedence)"}),
+        ],
+    ),
+    "evaluate": (
+        _cmd_evaluate,
+        "re-evaluate a finished run from its files and rebuild its report",
+        "Evaluate RUN_DIR through its exported files (rig.glb + controller.onnx) against the source "
+        "recorded in its config.yaml (the copy in RUN_DIR/source/, checked by SHA-256) on the held-out poses, "
+        "every clip and evaluate.poses; print the table and rebuild RUN_DIR/report/ (plots, index.html, viewer).",
+        [_RUN_DIR, (("--json",), {"action": "store_true", "help": "print the metrics as JSON"})],
+    ),
+    "inspect": (
+        _cmd_inspect,
+        "show what an asset holds",
+        "Show ASSET's skinned meshes, skins, the joint tree, animation clips with durations, vertex "
+        "and distinct-position counts, whether the bind pose equals the rest pose, and how far each joint moves "
+        "in the clips (max swing, twist range, degrees, about the joint's twist axis).",
+        [
+            (("asset",), {"metavar": "ASSET"}),
+            (("--json",), {"action": "store_true", "help": "print JSON"}),
+            (("--fps",), {"type": float, "default": 30.0, "help": "clip sampling rate for the range of motion (30)"}),
+        ],
+    ),
+    "view": (
+        _cmd_view,
+        "serve a run directory for its viewer",
+        "Serve RUN_DIR over http (browsers block the viewer's file loads from file://) and print "
+        "the address of report/viewer.html.",
+        [
+            _RUN_DIR,
+            (("--port",), {"type": int, "default": 8000, "help": "port (8000; 0 = any free port)"}),
+            (("--host",), {"default": "127.0.0.1", "help": "address to bind (127.0.0.1)"}),
+        ],
+    ),
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``torchrig`` (one subcommand each, each with ``--help``)."""
     p = argparse.ArgumentParser(
         prog="torchrig", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    sub = p.add_subparsers(dest="command", required=True, metavar="{convert,evaluate,inspect,view}")
-    c = sub.add_parser(
-        "convert",
-        help="convert an asset into LBS + helper bones + an ONNX controller",
-        description="Convert ASSET (.glb/.gltf: source.kind=gltf; .npz baked samples: source.kind=npz) into "
-        "runs/<asset stem>/ (run.name=..., run.dir=... to choose). Overrides are section.key=value as in the "
-        "config files, e.g. sampling.rom=clips fit.max_helpers=4 source.deformer=lbs; every key is documented "
-        "in torchrig/config.py. --config FILE starts from a config file instead of the defaults.",
-    )
-    c.add_argument("items", nargs="*", metavar="ASSET [key=value ...]", help="the asset, then overrides")
-    c.add_argument("--config", help="YAML config file (optional; ASSET and overrides take precedence)")
-    c.set_defaults(fn=_cmd_convert)
-    e = sub.add_parser(
-        "evaluate",
-        help="re-evaluate a finished run from its files and rebuild its report",
-        description="Evaluate RUN_DIR through its exported files (rig.glb + controller.onnx) against the source "
-        "recorded in its config.yaml (the copy in RUN_DIR/source/, checked by SHA-256) on the held-out poses, "
-        "every clip and evaluate.poses; print the table and rebuild RUN_DIR/report/ (plots, index.html, viewer).",
-    )
-    e.add_argument("run_dir", metavar="RUN_DIR")
-    e.add_argument("--json", action="store_true", help="print the metrics as JSON")
-    e.set_defaults(fn=_cmd_evaluate)
-    i = sub.add_parser(
-        "inspect",
-        help="show what an asset holds",
-        description="Show ASSET's skinned meshes, skins, the joint tree, animation clips with durations, vertex "
-        "and distinct-position counts, whether the bind pose equals the rest pose, and how far each joint moves "
-        "in the clips (max swing, twist range, degrees, about the joint's twist axis).",
-    )
-    i.add_argument("asset", metavar="ASSET")
-    i.add_argument("--json", action="store_true", help="print JSON")
-    i.add_argument("--fps", type=float, default=30.0, help="clip sampling rate for the range of motion (30)")
-    i.set_defaults(fn=_cmd_inspect)
-    v = sub.add_parser(
-        "view",
-        help="serve a run directory for its viewer",
-        description="Serve RUN_DIR over http (browsers block the viewer's file loads from file://) and print "
-        "the address of report/viewer.html.",
-    )
-    v.add_argument("run_dir", metavar="RUN_DIR")
-    v.add_argument("--port", type=int, default=8000, help="port (8000; 0 = any free port)")
-    v.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1)")
-    v.set_defaults(fn=_cmd_view)
+    sub = p.add_subparsers(dest="command", required=True, metavar="{" + ",".join(_COMMANDS) + "}")
+    for name, (fn, help_, description, arguments) in _COMMANDS.items():
+        c = sub.add_parser(name, help=help_, description=description)
+        for names, kwargs in arguments:
+            c.add_argument(*names, **kwargs)
+        c.set_defaults(fn=fn)
     return p
 
 

@@ -108,6 +108,15 @@ class _Builder:
     def tip(self, name: str, end) -> None:
         self.ends[self.names.index(name)] = np.asarray(end, float)
 
+    def chain(self, parent: str | None, joints: list[tuple[str, list, tuple[float, float, float]]], tip=None) -> None:
+        """``joints`` ``(name, position, limits)`` each the child of the one before (the first of ``parent``),
+        the last bone ending at ``tip``."""
+        for name, pos, limits in joints:
+            self.joint(name, parent, pos, limits)
+            parent = name
+        if tip is not None:
+            self.tip(parent, tip)
+
     def weight_start(self, name: str, start) -> None:
         """Start the bone's skinning segment at ``start`` instead of the joint (e.g. the pelvis down to the crotch)."""
         self.weight_starts[name] = np.asarray(start, float)
@@ -145,29 +154,49 @@ def _mirror(x: float, side: str) -> float:
 def biped_body() -> Body:
     """The biped's rest data: 24 joints, a ~1.8 m tall T-posed body with a short tail (see the module table)."""
     b = _Builder()
-    b.joint("pelvis", None, [0, 0.95, 0], (20, -20, 20))
-    b.joint("spine_01", "pelvis", [0, 1.07, 0], (15, -10, 10))
-    b.joint("spine_02", "spine_01", [0, 1.19, 0], (15, -10, 10))
-    b.joint("spine_03", "spine_02", [0, 1.31, 0], (15, -10, 10))
-    b.joint("neck", "spine_03", [0, 1.5, 0], (30, -30, 30))
-    b.joint("head", "neck", [0, 1.6, 0.01], (40, -50, 50))
-    b.tip("head", [0, 1.8, 0.02])
-    b.joint("tail_01", "pelvis", [0, 0.92, -0.12], (30, -10, 10))
-    b.joint("tail_02", "tail_01", [0, 0.82, -0.3], (40, -10, 10))
-    b.tip("tail_02", [0, 0.74, -0.46])
+    b.chain(
+        None,
+        [
+            ("pelvis", [0, 0.95, 0], (20, -20, 20)),
+            ("spine_01", [0, 1.07, 0], (15, -10, 10)),
+            ("spine_02", [0, 1.19, 0], (15, -10, 10)),
+            ("spine_03", [0, 1.31, 0], (15, -10, 10)),
+            ("neck", [0, 1.5, 0], (30, -30, 30)),
+            ("head", [0, 1.6, 0.01], (40, -50, 50)),
+        ],
+        tip=[0, 1.8, 0.02],
+    )
+    b.chain(
+        "pelvis",
+        [
+            ("tail_01", [0, 0.92, -0.12], (30, -10, 10)),
+            ("tail_02", [0, 0.82, -0.3], (40, -10, 10)),
+        ],
+        tip=[0, 0.74, -0.46],
+    )
     b.weight_start("pelvis", [0, 0.83, 0])  # the crotch follows the pelvis, not both thighs
     for s in ("l", "r"):
         x = partial(_mirror, side=s)
-        b.joint(f"clavicle_{s}", "spine_03", [x(0.03), 1.44, 0.0], (15, -5, 5))
-        b.joint(f"upperarm_{s}", f"clavicle_{s}", [x(0.18), 1.44, -0.01], (90, -60, 60))
-        b.joint(f"lowerarm_{s}", f"upperarm_{s}", [x(0.46), 1.44, -0.02], (140, -30, 30))
-        b.joint(f"hand_{s}", f"lowerarm_{s}", [x(0.72), 1.44, 0.0], (70, -40, 40))
-        b.tip(f"hand_{s}", [x(0.88), 1.44, 0.0])
-        b.joint(f"thigh_{s}", "pelvis", [x(0.1), 0.92, 0.0], (100, -40, 40))
-        b.joint(f"calf_{s}", f"thigh_{s}", [x(0.1), 0.5, 0.02], (130, -10, 10))
-        b.joint(f"foot_{s}", f"calf_{s}", [x(0.1), 0.09, -0.01], (40, -15, 15))
-        b.joint(f"ball_{s}", f"foot_{s}", [x(0.1), 0.03, 0.13], (35, -5, 5))
-        b.tip(f"ball_{s}", [x(0.1), 0.03, 0.21])
+        b.chain(
+            "spine_03",
+            [
+                (f"clavicle_{s}", [x(0.03), 1.44, 0.0], (15, -5, 5)),
+                (f"upperarm_{s}", [x(0.18), 1.44, -0.01], (90, -60, 60)),
+                (f"lowerarm_{s}", [x(0.46), 1.44, -0.02], (140, -30, 30)),
+                (f"hand_{s}", [x(0.72), 1.44, 0.0], (70, -40, 40)),
+            ],
+            tip=[x(0.88), 1.44, 0.0],
+        )
+        b.chain(
+            "pelvis",
+            [
+                (f"thigh_{s}", [x(0.1), 0.92, 0.0], (100, -40, 40)),
+                (f"calf_{s}", [x(0.1), 0.5, 0.02], (130, -10, 10)),
+                (f"foot_{s}", [x(0.1), 0.09, -0.01], (40, -15, 15)),
+                (f"ball_{s}", [x(0.1), 0.03, 0.13], (35, -5, 5)),
+            ],
+            tip=[x(0.1), 0.03, 0.21],
+        )
         # limbs: shoulder, upper arm, forearm, hand; thigh, calf, foot, toes
         b.capsule([x(0.05), 1.43, 0], [x(0.2), 1.44, -0.01], 0.06, 0.055)
         b.capsule([x(0.18), 1.44, -0.01], [x(0.46), 1.44, -0.02], 0.05, 0.04)
@@ -192,32 +221,52 @@ def biped_body() -> Body:
 def quadruped_body() -> Body:
     """The quadruped's rest data: 26 joints, a dog-sized body (~0.6 m at the shoulder, 1.4 m nose to tail)."""
     b = _Builder()
-    b.joint("pelvis", None, [0, 0.62, -0.3], (20, -15, 15))
-    b.joint("spine_01", "pelvis", [0, 0.63, -0.15], (15, -10, 10))
-    b.joint("spine_02", "spine_01", [0, 0.64, 0.0], (15, -10, 10))
-    b.joint("chest", "spine_02", [0, 0.64, 0.15], (15, -10, 10))
-    b.joint("neck_01", "chest", [0, 0.68, 0.3], (35, -20, 20))
-    b.joint("neck_02", "neck_01", [0, 0.78, 0.38], (35, -20, 20))
-    b.joint("head", "neck_02", [0, 0.86, 0.44], (45, -35, 35))
-    b.tip("head", [0, 0.8, 0.68])
-    b.joint("tail_01", "pelvis", [0, 0.64, -0.42], (40, -15, 15))
-    b.joint("tail_02", "tail_01", [0, 0.6, -0.56], (45, -15, 15))
-    b.joint("tail_03", "tail_02", [0, 0.54, -0.69], (50, -15, 15))
-    b.tip("tail_03", [0, 0.47, -0.8])
+    b.chain(
+        None,
+        [
+            ("pelvis", [0, 0.62, -0.3], (20, -15, 15)),
+            ("spine_01", [0, 0.63, -0.15], (15, -10, 10)),
+            ("spine_02", [0, 0.64, 0.0], (15, -10, 10)),
+            ("chest", [0, 0.64, 0.15], (15, -10, 10)),
+            ("neck_01", [0, 0.68, 0.3], (35, -20, 20)),
+            ("neck_02", [0, 0.78, 0.38], (35, -20, 20)),
+            ("head", [0, 0.86, 0.44], (45, -35, 35)),
+        ],
+        tip=[0, 0.8, 0.68],
+    )
+    b.chain(
+        "pelvis",
+        [
+            ("tail_01", [0, 0.64, -0.42], (40, -15, 15)),
+            ("tail_02", [0, 0.6, -0.56], (45, -15, 15)),
+            ("tail_03", [0, 0.54, -0.69], (50, -15, 15)),
+        ],
+        tip=[0, 0.47, -0.8],
+    )
     b.weight_start("pelvis", [0, 0.53, -0.3])  # between the hind legs: the pelvis
     b.weight_start("chest", [0, 0.52, 0.15])  # between the front legs: the chest
     for s in ("l", "r"):
         x = partial(_mirror, side=s)
-        b.joint(f"upperarm_{s}", "chest", [x(0.1), 0.56, 0.2], (70, -30, 30))
-        b.joint(f"forearm_{s}", f"upperarm_{s}", [x(0.1), 0.34, 0.16], (120, -10, 10))
-        b.joint(f"wrist_{s}", f"forearm_{s}", [x(0.1), 0.08, 0.19], (70, -15, 15))
-        b.joint(f"paw_{s}", f"wrist_{s}", [x(0.1), 0.03, 0.24], (40, -5, 5))
-        b.tip(f"paw_{s}", [x(0.1), 0.03, 0.3])
-        b.joint(f"thigh_{s}", "pelvis", [x(0.1), 0.58, -0.33], (75, -30, 30))
-        b.joint(f"shin_{s}", f"thigh_{s}", [x(0.1), 0.35, -0.25], (120, -10, 10))
-        b.joint(f"hock_{s}", f"shin_{s}", [x(0.1), 0.15, -0.36], (70, -10, 10))
-        b.joint(f"toes_{s}", f"hock_{s}", [x(0.1), 0.03, -0.32], (40, -5, 5))
-        b.tip(f"toes_{s}", [x(0.1), 0.03, -0.25])
+        b.chain(
+            "chest",
+            [
+                (f"upperarm_{s}", [x(0.1), 0.56, 0.2], (70, -30, 30)),
+                (f"forearm_{s}", [x(0.1), 0.34, 0.16], (120, -10, 10)),
+                (f"wrist_{s}", [x(0.1), 0.08, 0.19], (70, -15, 15)),
+                (f"paw_{s}", [x(0.1), 0.03, 0.24], (40, -5, 5)),
+            ],
+            tip=[x(0.1), 0.03, 0.3],
+        )
+        b.chain(
+            "pelvis",
+            [
+                (f"thigh_{s}", [x(0.1), 0.58, -0.33], (75, -30, 30)),
+                (f"shin_{s}", [x(0.1), 0.35, -0.25], (120, -10, 10)),
+                (f"hock_{s}", [x(0.1), 0.15, -0.36], (70, -10, 10)),
+                (f"toes_{s}", [x(0.1), 0.03, -0.32], (40, -5, 5)),
+            ],
+            tip=[x(0.1), 0.03, -0.25],
+        )
         b.capsule([x(0.08), 0.6, 0.18], [x(0.1), 0.34, 0.16], 0.07, 0.04)
         b.capsule([x(0.1), 0.34, 0.16], [x(0.1), 0.08, 0.19], 0.04, 0.028)
         b.capsule([x(0.1), 0.08, 0.19], [x(0.1), 0.035, 0.25], 0.028, 0.03)

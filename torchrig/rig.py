@@ -1,13 +1,15 @@
 """The converted rig: LBS over skeleton joints and helper bones, with sparse weights.
 
 Bones are the ``J`` skeleton joints followed by the ``H`` helpers (``B = J + H``); weight indices
-address that order. The rig is a plain dataclass of tensors; :meth:`ConvertedRig.state_dict`
-/ :meth:`ConvertedRig.from_state_dict` give a checkpointable plain dict.
+address that order. The rig holds the source's :class:`~torchrig.skinned_mesh.SkinnedMesh` (skeleton,
+bind mesh, faces, inverse binds, mesh transform; docs/design.md section 3) whole, and its own weights over
+the ``J + H`` bones beside it. :meth:`ConvertedRig.state_dict` / :meth:`ConvertedRig.from_state_dict` give a
+checkpointable plain dict.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -15,55 +17,88 @@ from torch import Tensor
 from torchrig.helper_bones import helper_globals, helper_inverse_bind, helper_local_transforms
 from torchrig.rotations import quat_identity, trs_to_matrix
 from torchrig.skeleton import JointLimits, Skeleton
+from torchrig.skinned_mesh import MeshFields, SkinnedMesh
 from torchrig.skinning import check_sparse_weights, lbs, skinning_transforms
 
 __all__ = ["ConvertedRig"]
 
+#: the checkpoint keys of the mesh's own fields (after the skeleton's), then those of the rig's, in order
+_MESH_KEYS = ("bind_vertices", "faces", "inverse_bind", "mesh_transform")
+_RIG_KEYS = ("weight_indices", "weight_values", "helper_parents", "helper_rest_translation",
+             "helper_rest_rotation", "helper_rest_scale", "helper_names")  # fmt: skip
 
-@dataclass
-class ConvertedRig:
-    """A skeleton + helper-bone LBS rig.
+
+@dataclass(init=False)
+class ConvertedRig(MeshFields):
+    """A skeleton + helper-bone LBS rig: the source's skinned mesh, weights over ``J + H`` bones, helpers.
+
+    Build it from a mesh, ``ConvertedRig(mesh, weight_indices, weight_values, helper_parents=...)``, or from
+    the mesh's fields given apart by keyword (``skeleton=, bind_vertices=, faces=, inverse_bind=,
+    mesh_transform=``, as :class:`~torchrig.skinned_mesh.SkinnedMesh` takes them), which builds the mesh;
+    fields given with a mesh replace the mesh's (so ``dataclasses.replace(rig, bind_vertices=...)`` works).
 
     Attributes:
-        skeleton: the source skeleton (J joints), unchanged.
-        bind_vertices: ``(V, 3)`` mesh in the bind pose (as the source stores it).
-        faces: ``(F, 3)``.
-        inverse_bind: ``(J, 4, 4)`` joints' inverse bind matrices.
-        mesh_transform: ``(4, 4)`` global transform of the skinned mesh node.
-        weight_indices, weight_values: ``(V, K)`` sparse weights over the ``J + H`` bones.
+        mesh: the source's skinned mesh (``J`` joints, ``V`` vertices), held without skin weights; read-only
+            shortcuts ``skeleton``, ``bind_vertices (V, 3)``, ``faces (F, 3)``, ``inverse_bind (J, 4, 4)``,
+            ``mesh_transform (4, 4)``.
+        weight_indices, weight_values: ``(V, K)`` sparse weights over the ``J + H`` bones; default (None):
+            the mesh's own skin weights (an LBS rig of the source).
         helper_parents: ``(H,)`` long, parent joint of each helper.
         helper_rest_translation, helper_rest_rotation, helper_rest_scale: ``(H, 3)``, ``(H, 4)``,
             ``(H, 3)`` rest local TRS of each helper relative to its parent.
         helper_names: ``H`` names (default ``helper_<i>``).
+
+    Raises:
+        ValueError: a wrong shape or value (the message names the field), or no weights.
     """
 
-    skeleton: Skeleton
-    bind_vertices: Tensor
-    faces: Tensor
-    inverse_bind: Tensor
-    mesh_transform: Tensor
+    mesh: SkinnedMesh
     weight_indices: Tensor
     weight_values: Tensor
-    helper_parents: Tensor = None
-    helper_rest_translation: Tensor = None
-    helper_rest_rotation: Tensor = None
-    helper_rest_scale: Tensor = None
-    helper_names: list[str] = field(default_factory=list)
+    helper_parents: Tensor
+    helper_rest_translation: Tensor
+    helper_rest_rotation: Tensor
+    helper_rest_scale: Tensor
+    helper_names: list[str]
 
-    def __post_init__(self) -> None:
-        dt = self.bind_vertices.dtype
-        if self.helper_parents is None:
-            self.helper_parents = torch.zeros(0, dtype=torch.long)
-        self.helper_parents = torch.as_tensor(self.helper_parents, dtype=torch.long)
+    def __init__(
+        self,
+        mesh: SkinnedMesh | None = None,
+        weight_indices: Tensor | None = None,
+        weight_values: Tensor | None = None,
+        helper_parents: Tensor | None = None,
+        helper_rest_translation: Tensor | None = None,
+        helper_rest_rotation: Tensor | None = None,
+        helper_rest_scale: Tensor | None = None,
+        helper_names: list[str] | None = None,
+        **mesh_fields: Tensor | Skeleton,
+    ) -> None:
+        unknown = sorted(set(mesh_fields) - {"skeleton", *_MESH_KEYS})
+        if unknown:
+            raise TypeError(f"ConvertedRig: unexpected keyword arguments {unknown}")
+        if mesh is None:
+            mesh = SkinnedMesh(**mesh_fields)
+        elif not isinstance(mesh, SkinnedMesh):
+            raise ValueError(f"ConvertedRig.mesh: expected a SkinnedMesh, got {type(mesh).__name__}")
+        elif mesh_fields:  # e.g. dataclasses.replace(rig, bind_vertices=...): a copy of the mesh with those
+            mesh = replace(mesh, **mesh_fields)
+        if weight_indices is None and weight_values is None:
+            weight_indices, weight_values = mesh.weight_indices, mesh.weight_values
+        if weight_indices is None or weight_values is None:
+            raise ValueError("ConvertedRig: weight_indices and weight_values (V, K) are required (the mesh has none)")
+        self.mesh = mesh.with_weights(None, None) if mesh.has_weights else mesh
+        self.weight_indices, self.weight_values = weight_indices, weight_values
+        dt = mesh.dtype
+        self.helper_parents = torch.as_tensor(
+            torch.zeros(0, dtype=torch.long) if helper_parents is None else helper_parents, dtype=torch.long
+        )
         H = self.helper_parents.shape[0]
-        if self.helper_rest_translation is None:
-            self.helper_rest_translation = torch.zeros(H, 3, dtype=dt)
-        if self.helper_rest_rotation is None:
-            self.helper_rest_rotation = quat_identity(H, dtype=dt)
-        if self.helper_rest_scale is None:
-            self.helper_rest_scale = torch.ones(H, 3, dtype=dt)
-        if not self.helper_names:
-            self.helper_names = [f"helper_{h}" for h in range(H)]
+        rest = (helper_rest_translation, helper_rest_rotation, helper_rest_scale)
+        defaults = (torch.zeros(H, 3, dtype=dt), quat_identity(H, dtype=dt), torch.ones(H, 3, dtype=dt))
+        self.helper_rest_translation, self.helper_rest_rotation, self.helper_rest_scale = (
+            d if x is None else x for x, d in zip(rest, defaults, strict=True)
+        )
+        self.helper_names = list(helper_names) if helper_names else [f"helper_{h}" for h in range(H)]
         for name, shape in [
             ("helper_rest_translation", (H, 3)),
             ("helper_rest_rotation", (H, 4)),
@@ -137,15 +172,11 @@ class ConvertedRig:
         helpers = skinning_transforms(hg, self.helper_inverse_bind(), mesh_inv)
         return torch.cat([joints, helpers], dim=-3)
 
-    def deform(
-        self,
-        rotations: Tensor,
-        helper_translation: Tensor | None = None,
-        helper_rotation: Tensor | None = None,
-        helper_scale: Tensor | None = None,
-    ) -> Tensor:
-        """Skinned vertices ``(Q, V, 3)``; arguments as in :meth:`bone_transforms`."""
-        m = self.bone_transforms(rotations, helper_translation, helper_rotation, helper_scale)
+    def deform(self, rotations: Tensor, *helper_trs: Tensor | None) -> Tensor:
+        """Skinned vertices ``(Q, V, 3)`` of ``rotations (Q, J, 4)`` and the helpers' local TRS ``helper_trs``
+        (translation ``(Q, H, 3)``, rotation ``(Q, H, 4)``, scale ``(Q, H, 3)``; default rest), as in
+        :meth:`bone_transforms`."""
+        m = self.bone_transforms(rotations, *helper_trs)
         return lbs(self.bind_vertices, m, self.weight_indices, self.weight_values)
 
     def state_dict(self) -> dict:
@@ -159,7 +190,8 @@ class ConvertedRig:
             "rest_scales": sk.rest_scales.clone(),
             "root_transform": sk.root_transform.clone(),
             "limits": {k: getattr(sk.limits, k).clone() for k in ("twist_axis", "swing", "twist_min", "twist_max")},
-            **{k: _copy(getattr(self, k)) for k in _STATE_FIELDS},
+            **{k: getattr(self.mesh, k).clone() for k in _MESH_KEYS},
+            **{k: _copy(getattr(self, k)) for k in _RIG_KEYS},
         }
 
     @classmethod
@@ -174,7 +206,7 @@ class ConvertedRig:
             limits=JointLimits(**d["limits"]),
             root_transform=d["root_transform"],
         )
-        return cls(skeleton=sk, **{k: d[k] for k in _STATE_FIELDS})
+        return cls(SkinnedMesh(sk, **{k: d[k] for k in _MESH_KEYS}), **{k: d[k] for k in _RIG_KEYS})
 
     def to(self, *args, **kwargs) -> ConvertedRig:
         d = self.state_dict()
@@ -186,10 +218,6 @@ class ConvertedRig:
                 v = {kk: vv.to(*args, **kwargs) for kk, vv in v.items()}
             out[k] = v
         return ConvertedRig.from_state_dict(out)
-
-
-#: the fields :meth:`ConvertedRig.state_dict` stores under their own names (all but the skeleton)
-_STATE_FIELDS = tuple(f.name for f in fields(ConvertedRig) if f.name != "skeleton")
 
 
 def _copy(value: Tensor | list) -> Tensor | list:

@@ -19,7 +19,7 @@ from torchrig.errors import TorchrigError
 from torchrig.skeleton import Skeleton
 from torchrig.skinning import check_sparse_weights
 
-__all__ = ["SkinnedMesh", "SkinnedMeshError", "MESH_FIELDS"]
+__all__ = ["SkinnedMesh", "SkinnedMeshError", "MESH_FIELDS", "MeshFields"]
 
 #: the fields a :class:`SkinnedMesh` is built from (``SkinnedMesh.from_attributes`` reads these)
 MESH_FIELDS = (
@@ -192,3 +192,31 @@ class SkinnedMesh:
             raise SkinnedMeshError(f"{where}vertices: expected shape ({Q}, {V}, 3), got {tuple(vertices.shape)}")
         if not bool(torch.isfinite(vertices).all()):
             raise SkinnedMeshError(f"{where}vertices: contain non-finite values")
+
+
+class MeshFields:
+    """Read-only shortcuts to the fields of ``self.mesh`` (a :class:`SkinnedMesh`) for a class that holds one:
+    ``skeleton``, ``bind_vertices (V, 3)``, ``faces (F, 3)``, ``inverse_bind (J, 4, 4)``, ``mesh_transform (4, 4)``
+    (e.g. :class:`~torchrig.io.gltf.GltfSource`, :class:`~torchrig.rig.ConvertedRig`)."""
+
+    mesh: SkinnedMesh
+
+    @property
+    def skeleton(self) -> Skeleton:
+        return self.mesh.skeleton
+
+    @property
+    def bind_vertices(self) -> Tensor:
+        return self.mesh.bind_vertices
+
+    @property
+    def faces(self) -> Tensor:
+        return self.mesh.faces
+
+    @property
+    def inverse_bind(self) -> Tensor:
+        return self.mesh.inverse_bind
+
+    @property
+    def mesh_transform(self) -> Tensor:
+        return self.mesh.mesh_transform

@@ -463,11 +463,7 @@ def to_converted_rig(
                 stacklevel=2,
             )
     rig = ConvertedRig(
-        skeleton=source.skeleton.to(dtype),
-        bind_vertices=bind.to(dtype),
-        faces=source.faces,
-        inverse_bind=ibm.to(dtype),
-        mesh_transform=mesh.to(dtype),
+        SkinnedMesh(source.skeleton.to(dtype), bind.to(dtype), source.faces, ibm.to(dtype), mesh.to(dtype)),
         weight_indices=result.weight_indices.clone(),
         weight_values=result.weight_values.clone(),
         helper_parents=parents,

@@ -79,7 +79,7 @@ from torchrig.io._gltf_skins import (
 )
 from torchrig.rotations import quat_normalize
 from torchrig.skeleton import Skeleton
-from torchrig.skinned_mesh import SkinnedMesh, SkinnedMeshError
+from torchrig.skinned_mesh import MeshFields, SkinnedMesh, SkinnedMeshError
 
 __all__ = ["GltfError", "GltfSource", "read_gltf", "load_gltf", "make_deformer", "DEFORMER_KINDS"]
 
@@ -90,7 +90,7 @@ _HARMLESS_EXTENSION_PREFIXES = ("KHR_materials_", "KHR_texture_", "EXT_texture_"
 
 
 @dataclass
-class GltfSource:
+class GltfSource(MeshFields):
     """A source asset as read from a skinned glTF file (tensors in the requested dtype).
 
     Attributes:
@@ -123,27 +123,7 @@ class GltfSource:
     skin_joint_order: list[int]
     meshes: list[MeshPart] = field(default_factory=list)
 
-    # --- the skinned mesh's fields, read-only
-    @property
-    def skeleton(self) -> Skeleton:
-        return self.mesh.skeleton
-
-    @property
-    def bind_vertices(self) -> Tensor:
-        return self.mesh.bind_vertices
-
-    @property
-    def faces(self) -> Tensor:
-        return self.mesh.faces
-
-    @property
-    def inverse_bind(self) -> Tensor:
-        return self.mesh.inverse_bind
-
-    @property
-    def mesh_transform(self) -> Tensor:
-        return self.mesh.mesh_transform
-
+    # --- the skinned mesh's fields, read-only (and those of MeshFields)
     @property
     def weight_indices(self) -> Tensor:
         return self.mesh.weight_indices
