@@ -2,7 +2,7 @@
 
 Bones are the ``J`` skeleton joints followed by the ``H`` helpers (``B = J + H``); weight indices
 address that order. The rig holds the source's :class:`~torchrig.skinned_mesh.SkinnedMesh` (skeleton,
-bind mesh, faces, inverse binds, mesh transform; docs/design.md section 3) whole, and its own weights over
+bind mesh, faces, inverse binds, mesh transform; docs/design.md section 2) whole, and its own weights over
 the ``J + H`` bones beside it. :meth:`ConvertedRig.state_dict` / :meth:`ConvertedRig.from_state_dict` give a
 checkpointable plain dict.
 """
@@ -24,8 +24,15 @@ __all__ = ["ConvertedRig"]
 
 #: the checkpoint keys of the mesh's own fields (after the skeleton's), then those of the rig's, in order
 _MESH_KEYS = ("bind_vertices", "faces", "inverse_bind", "mesh_transform")
-_RIG_KEYS = ("weight_indices", "weight_values", "helper_parents", "helper_rest_translation",
-             "helper_rest_rotation", "helper_rest_scale", "helper_names")  # fmt: skip
+_RIG_KEYS = (
+    "weight_indices",
+    "weight_values",
+    "helper_parents",
+    "helper_rest_translation",
+    "helper_rest_rotation",
+    "helper_rest_scale",
+    "helper_names",
+)
 
 
 @dataclass(init=False)
