@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from torchrig import demos
+from torchrig.configtools import ConfigError
 from torchrig.deformers.base import Deformer
 from torchrig.deformers.skinned import LBSDeformer
 from torchrig.fit import FitDivergedError, SSDSConfig, SSDSFitter
@@ -26,7 +27,7 @@ from torchrig.fit.quadratic import (
     vertex_quadratic,
     vertex_sse,
 )
-from torchrig.fit.steps import helper_step
+from torchrig.fit.steps import HelperProblem, helper_step
 from torchrig.rotations import (
     axis_angle_to_quat,
     quat_angle,
@@ -287,29 +288,37 @@ def _helper_problem(Q=6, H=3, V=60, rigid=False, blocks=None, seed=0):
     return (t, q, ls), start, left, right, SH, R, energy
 
 
+def _problem(start, left, right, SH, R, energy, rigid=False):
+    t, q, ls = start
+    return HelperProblem(
+        translation=t, rotation=q, log_scale=ls, left=left, right=right, SH=SH, R=R, energy=energy, rigid=rigid
+    )
+
+
 @pytest.mark.parametrize("rigid", [False, True])
 def test_levenberg_marquardt_helper_step_finds_the_optimum(rigid):
     (t, q, ls), start, left, right, SH, R, energy = _helper_problem(rigid=rigid)
-    t1, q1, ls1, loss = helper_step_lm(*start, left, right, SH, R, energy, rigid, 100, tolerance=1e-15)
-    *_, loss_default = helper_step_lm(*start, left, right, SH, R, energy, rigid, 30)  # tolerance 1e-7
+    problem = _problem(start, left, right, SH, R, energy, rigid)
+    t1, q1, ls1, loss = helper_step_lm(problem, 100, tolerance=1e-15)
+    *_, loss_default = helper_step_lm(problem, 30)  # tolerance 1e-7
     assert loss_default == pytest.approx(loss, rel=1e-6)
     torch.testing.assert_close(t1, t, atol=1e-6, rtol=0)
     assert float(quat_angle(q1, q).max()) < 1e-6
     torch.testing.assert_close(ls1, ls, atol=1e-6, rtol=0)
     assert loss == pytest.approx(1.0 / energy, rel=1e-9)  # (helper_loss + energy) / energy at the optimum
-    _, _, _, loss_lbfgs = helper_step(*start, left, right, SH, R, energy, 1.0, rigid, "lbfgs", 30, None)
+    _, _, _, loss_lbfgs = helper_step(problem, "lbfgs", 30, None)
     assert loss <= loss_lbfgs
 
 
 def test_independent_helper_groups_are_solved_apart_with_the_same_result():
     truth, start, left, right, SH, R, energy = _helper_problem(H=4, blocks=[[0, 2], [1], [3]])
     assert _coupled_groups(SH) == [[0, 2], [1], [3]]
-    split = helper_step_lm(*start, left, right, SH, R, energy, False, 30, tolerance=1e-15)
+    split = helper_step_lm(_problem(start, left, right, SH, R, energy), 30, tolerance=1e-15)
     SH2 = SH.clone()
     for a, b in ((0, 1), (1, 0), (1, 3), (3, 1)):
         SH2[a, b] += 1e-300  # a negligible coupling: one group of all helpers
     assert _coupled_groups(SH2) == [[0, 1, 2, 3]]
-    whole = helper_step_lm(*start, left, right, SH2, R, energy, False, 30, tolerance=1e-15)
+    whole = helper_step_lm(_problem(start, left, right, SH2, R, energy), 30, tolerance=1e-15)
     for a, b, c in zip(split[:3], whole[:3], truth, strict=True):  # both reach the optimum (q up to sign)
         if a.shape[-1] == 4:
             a, b, c = (x * torch.sign(x[..., 3:]) for x in (a, b, c))
@@ -321,10 +330,11 @@ def test_independent_helper_groups_are_solved_apart_with_the_same_result():
 def test_a_large_coupled_group_goes_to_lbfgs():
     truth, start, left, right, SH, R, energy = _helper_problem(Q=4, H=LM_MAX_GROUP + 1)
     assert len(_coupled_groups(SH)) == 1
-    *_, loss = helper_step_lm(*start, left, right, SH, R, energy, False, 30)
-    *_, loss_lbfgs = helper_step(*start, left, right, SH, R, energy, 1.0, False, "lbfgs", 30, None)
+    problem = _problem(start, left, right, SH, R, energy)
+    *_, loss = helper_step_lm(problem, 30)
+    *_, loss_lbfgs = helper_step(problem, "lbfgs", 30, None)
     assert loss == pytest.approx(loss_lbfgs, rel=1e-6)
-    assert 1.0 / energy <= loss < helper_step(*start, left, right, SH, R, energy, 1.0, False, "lbfgs", 1, None)[3]
+    assert 1.0 / energy <= loss < helper_step(problem, "lbfgs", 1, None)[3]
 
 
 def test_quadratic_forms_equal_direct_skinning():
@@ -455,6 +465,10 @@ def test_bad_config_and_inputs_are_refused():
         SSDSFitter(SSDSConfig(max_influences=0))
     with pytest.raises(ValueError, match="SSDSConfig.helper_init_weight"):
         SSDSFitter(SSDSConfig(helper_init_weight=1.5))
+    for field, bad in (("helper_optimizer", "gauss"), ("weights_optimizer", "lm"), ("init_weights", "skin")):
+        # built directly (no config-file type check): validate names the field, the choices and the value
+        with pytest.raises(ConfigError, match=rf"SSDSConfig\.{field} must be '.*', got '{bad}'"):
+            SSDSFitter(SSDSConfig(**{field: bad}))
     src, P, Y, _ = _lbs_case(Q=5)
     with pytest.raises(ValueError, match=r"SSDSFitter.fit: poses: expected shape \(Q, 4, 4\)"):
         SSDSFitter(_cfg()).fit(src, P[:, :3], Y)

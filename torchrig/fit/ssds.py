@@ -41,6 +41,7 @@ from torchrig.fit.quadratic import (
 from torchrig.fit.ssds_config import SSDSConfig
 from torchrig.fit.steps import (
     FitDivergedError,
+    HelperProblem,
     cpu_threads,
     helper_step,
     reselect_candidates,
@@ -272,25 +273,15 @@ class SSDSFitter:
         right = hb.inverse_bind(self._d.ibm)
         lr = cfg.learning_rates()["helper_lr"]
         energy = max(float(energy), 1e-20 * self._d.norm)
+        problem = HelperProblem(
+            translation=hb.translation, rotation=hb.rotation, log_scale=hb.log_scale, left=left, right=right,
+            SH=SH, R=R, energy=energy, rigid=hb.rigid, unit=self._d.diag,
+            rest=(hb.rest_translation, hb.rest_rotation, hb.rest_scale.log()),
+        )  # fmt: skip
         if cfg.helper_optimizer == "lm":  # per-pose Gauss-Newton, analytic Jacobians (no autograd)
-            t, q, ls, loss = helper_step_lm(
-                hb.translation,
-                hb.rotation,
-                hb.log_scale,
-                left,
-                right,
-                SH,
-                R,
-                energy,
-                hb.rigid,
-                cfg.helper_iterations,
-                unit=self._d.diag,
-            )
+            t, q, ls, loss = helper_step_lm(problem, cfg.helper_iterations)
         else:
-            t, q, ls, loss = helper_step(
-                hb.translation, hb.rotation, hb.log_scale, left, right, SH, R, energy, self._d.diag,
-                hb.rigid, cfg.helper_optimizer, cfg.helper_iterations, lr,
-            )  # fmt: skip
+            t, q, ls, loss = helper_step(problem, cfg.helper_optimizer, cfg.helper_iterations, lr)
         self._check_finite(torch.tensor(loss), "helper", r)
         with torch.no_grad():
             hb.translation.copy_(t)

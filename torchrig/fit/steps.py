@@ -14,8 +14,9 @@ Losses are normalised by ``Q V d^2`` (``d`` the bbox diagonal) so that tolerance
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -34,6 +35,7 @@ __all__ = [
     "safeguard_weights",
     "solve_weights_qp",
     "solve_weights_softmax",
+    "HelperProblem",
     "helper_step",
     "minimise",
     "cpu_threads",
@@ -341,37 +343,79 @@ def solve_weights_softmax(
     return torch.where(lock[:, None], w0, w.to(_F64))
 
 
+@dataclass(kw_only=True)
+class HelperProblem:
+    """One helper step's problem: the per-pose helper TRS it starts from and the quadratic form it minimises.
+
+    The skinning matrix of helper ``h`` in pose ``q`` is ``left_qh @ (T R S)_qh @ right_h``; the loss is
+    :func:`torchrig.fit.quadratic.helper_loss` ``(X, SH, R)`` of the rows ``X = (left (T R S) right)[:3]``.
+    Built by keyword (``HelperProblem(translation=..., ...)``); shared by :func:`helper_step` and
+    :func:`torchrig.fit.helper_lm.helper_step_lm`.
+
+    Fields:
+        translation: ``(Q, H, 3)`` start translations (local, under the parent joint).
+        rotation: ``(Q, H, 4)`` start rotations (quaternions xyzw).
+        log_scale: ``(Q, H, 3)`` start log-scales (ignored if ``rigid``).
+        left: ``(Q, H, 4, 4)`` ``inv(mesh) G_{q,p(h)}``.
+        right: ``(H, 4, 4)`` the helpers' inverse bind ``IBM_h``.
+        SH: ``(H, H, 4, 4)`` and R: ``(Q, H, 3, 4)``: the helper quadratic form (:func:`helper_quadratic`).
+        energy: the affected vertices' skeleton-residual energy (the loss with zero helper weights); the
+            reported loss is ``(helper_loss + energy) / energy``, so it starts near 1.
+        rigid: fix every scale to 1 (default False).
+        unit: length unit of the translations, the bbox diagonal (default 1.0).
+    """
+
+    translation: Tensor
+    rotation: Tensor
+    log_scale: Tensor
+    left: Tensor
+    right: Tensor
+    SH: Tensor
+    R: Tensor
+    energy: float
+    rigid: bool = False
+    unit: float = 1.0
+    rest: tuple[Tensor, Tensor, Tensor] | None = None
+
+    @property
+    def num_poses(self) -> int:
+        """``Q``."""
+        return int(self.translation.shape[0])
+
+    @property
+    def num_helpers(self) -> int:
+        """``H``."""
+        return int(self.translation.shape[1])
+
+    def select(self, helpers: Sequence[int], energy: float) -> HelperProblem:
+        """The sub-problem of ``helpers`` (a group sharing no vertex with the others), with its own ``energy``."""
+        i = torch.as_tensor(list(helpers), device=self.translation.device)
+        return replace(
+            self, translation=self.translation[:, i], rotation=self.rotation[:, i], log_scale=self.log_scale[:, i],
+            left=self.left[:, i], right=self.right[i], SH=self.SH[i][:, i], R=self.R[:, i], energy=float(energy),
+            rest=None if self.rest is None else tuple(x[i] for x in self.rest),
+        )  # fmt: skip
+
+
 def helper_step(
-    translation: Tensor,
-    rotation: Tensor,
-    log_scale: Tensor,
-    left: Tensor,
-    right: Tensor,
-    SH: Tensor,
-    R: Tensor,
-    energy: float,
-    unit: float,
-    rigid: bool,
-    method: str,
-    iterations: int,
-    lr: float | None,
+    problem: HelperProblem, method: str, iterations: int, lr: float | None
 ) -> tuple[Tensor, Tensor, Tensor, float]:
     """Optimise per-pose helper TRS on the helper quadratic form (float64, fresh optimiser).
 
-    The skinning matrix of helper ``h`` in pose ``q`` is ``left_qh @ (T R S)_qh @ right_h`` with
-    ``left = inv(mesh) G_{q,p(h)}`` ``(Q, H, 4, 4)`` and ``right = IBM_h`` ``(H, 4, 4)``.
-    Translations are optimised in units of ``unit`` (the bbox diagonal) for conditioning. The loss
-    is divided by ``energy`` (the affected vertices' skeleton-residual energy, the loss with
-    zero helper weights), so it starts near 1 and LBFGS stops at a relative change of 1e-10.
+    ``method``: ``"lbfgs"`` or ``"adam"``, run for ``iterations`` with learning rate ``lr``.
+    Translations are optimised in units of ``problem.unit`` (the bbox diagonal) for conditioning. The loss
+    is divided by ``problem.energy``, so it starts near 1 and LBFGS stops at a relative change of 1e-10.
 
     Returns:
         ``translation (Q, H, 3)``, unit ``rotation (Q, H, 4)``, ``log_scale (Q, H, 3)`` (zeros if
         ``rigid``), and the final relative loss.
     """
-    t = (translation.detach().to(_F64) / unit).clone().requires_grad_(True)
-    q = quat_normalize(rotation.detach().to(_F64)).clone().requires_grad_(True)
-    ls = log_scale.detach().to(_F64).clone().requires_grad_(not rigid)
-    left, right = left.to(_F64), right.to(_F64)
+    p = problem
+    unit, rigid, energy, SH, R = p.unit, p.rigid, p.energy, p.SH, p.R
+    t = (p.translation.detach().to(_F64) / unit).clone().requires_grad_(True)
+    q = quat_normalize(p.rotation.detach().to(_F64)).clone().requires_grad_(True)
+    ls = p.log_scale.detach().to(_F64).clone().requires_grad_(not rigid)
+    left, right = p.left.to(_F64), p.right.to(_F64)
 
     def f() -> Tensor:
         s = torch.ones_like(ls) if rigid else torch.exp(ls)
