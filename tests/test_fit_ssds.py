@@ -16,6 +16,7 @@ from torchrig.fit import FitDivergedError, SSDSConfig, SSDSFitter
 from torchrig.fit.helper_lm import LM_MAX_GROUP, _coupled_groups, helper_step_lm
 from torchrig.fit.qp import simplex_qp
 from torchrig.fit.quadratic import (
+    add_displacement_prior,
     bone_gram,
     helper_loss,
     helper_quadratic,
@@ -364,6 +365,13 @@ def test_quadratic_forms_equal_direct_skinning():
     energy = vertex_sse(v, Y, X[:, :J], torch.arange(J).expand(30, J), Wj).sum()
     direct = vertex_sse(v, Y, X, all_idx, sparse_to_dense(idx, w, 5)).sum()
     torch.testing.assert_close(helper_loss(X[:, J:], SH, R) + energy, direct, atol=1e-9, rtol=1e-9)
+    # the displacement prior: + nu sum_{q, h, i: w_ih > 0} ||(X_qh - X0_qh) v~_i||^2, exactly
+    nu, X0 = 0.3, X[:, torch.tensor([0, 2])]  # the helpers' "parents": joints 0 and 2
+    SHp, Rp, const = add_displacement_prior(SH, R, vh, Wh, X0, nu)
+    disp = torch.einsum("qhab,ib->qhia", (X[:, J:] - X0)[..., :3, :], vh)  # (Q, H, V, 3)
+    prior = nu * ((disp**2).sum(-1) * (Wh > 0).T[None]).sum()
+    torch.testing.assert_close(helper_loss(X[:, J:], SHp, Rp) + energy + const, direct + prior, atol=1e-9, rtol=1e-9)
+    assert float(prior) > 0 and add_displacement_prior(SH, R, vh, Wh, X0, 0.0) == (SH, R, 0.0)
 
 
 def _kkt_brute_force(A, b, mask):

@@ -15,23 +15,7 @@ from torch import Tensor
 
 from torchrig.fit.quadratic import helper_loss
 from torchrig.fit.steps import FitDivergedError, HelperProblem, cpu_threads, helper_step
-import os
-
-from torchrig.rotations import (
-    quat_conjugate,
-    quat_multiply,
-    quat_normalize,
-    quat_to_matrix,
-    quat_to_rotvec,
-    rotvec_to_quat,
-    trs_to_matrix,
-)
-
-_EXP_PROX = float(os.environ.get('LM_PROX', '0'))
-_EXP_NEWTON = int(os.environ.get('LM_NEWTON', '1'))
-_EXP_PRIOR = int(os.environ.get('LM_PRIOR', '0'))
-_EXP_METRIC = int(os.environ.get('LM_METRIC', '0'))
-_EXP_LAMMIN = float(os.environ.get('LM_LAMMIN', '1e-9'))
+from torchrig.rotations import quat_multiply, quat_normalize, quat_to_matrix, rotvec_to_quat, trs_to_matrix
 
 __all__ = ["helper_step_lm", "LM_MAX_GROUP"]
 
@@ -96,7 +80,8 @@ def helper_step_lm(
 ) -> tuple[Tensor, Tensor, Tensor, float]:
     """The helper step by a per-pose Levenberg-Marquardt (Gauss-Newton) solve with analytic Jacobians.
 
-    Same objective (a :class:`~torchrig.fit.steps.HelperProblem`) as :func:`helper_step`. The loss is a sum over poses of
+    Same objective (a :class:`~torchrig.fit.steps.HelperProblem`) as :func:`helper_step`. The loss is a sum over
+    poses of
     ``l_q = sum_{c} p_qc S p_qc^T - 2 sum_h X_qh . R_qh``, exactly quadratic in the skinning rows
     ``X_qh = (left_qh (T R S)_qh right_h)[:3]``, so with the Jacobian ``J_qh = dX_qh / d theta_qh``
     (``theta`` = translation, a rotation increment ``omega`` with ``R <- R exp([omega]_x)``, log-scale:
@@ -108,8 +93,8 @@ def helper_step_lm(
     helpers is solved on its own, so the cost is ``O(Q sum_groups (9 m)^3)``, not ``O(Q (9H)^3)``.
 
     Args:
-        problem: the start, the quadratic form and ``energy``, ``rigid``, ``unit`` (the length unit of
-            the translations, also that of the LBFGS fallback).
+        problem: the start, the quadratic form, ``energy``, ``rigid`` and ``unit`` (the length unit of
+            the translations, used by the LBFGS fallback).
         iterations: the most Levenberg-Marquardt iterations.
         tolerance: a pose stops once its damped model predicts a decrease below ``tolerance`` x
             ``reference``; the step stops once all poses together do (or after ``iterations``).
@@ -122,10 +107,9 @@ def helper_step_lm(
     Returns:
         ``translation (Q, H, 3)``, unit ``rotation (Q, H, 4)``, ``log_scale (Q, H, 3)``, final relative loss.
     """
-    translation, rotation, log_scale, left, right = (
-        problem.translation, problem.rotation, problem.log_scale, problem.left, problem.right
-    )
-    SH, R, energy, rigid, unit = problem.SH, problem.R, float(problem.energy), problem.rigid, problem.unit
+    translation, rotation, log_scale = problem.translation, problem.rotation, problem.log_scale
+    left, right, SH, R = problem.left, problem.right, problem.SH, problem.R
+    energy, rigid = float(problem.energy), problem.rigid
     Q, H = translation.shape[:2]
     groups = _coupled_groups(SH)
     if len(groups) > 1 or len(groups[0]) > LM_MAX_GROUP:
@@ -185,21 +169,6 @@ def helper_step_lm(
     ref = start + energy if reference is None else reference
     tol_q = tolerance * max(abs(ref), 1e-300)
     act = every  # poses still iterating; each iteration works on these only
-    t0_, q0_, ls0_ = t.clone(), q.clone(), ls.clone()
-    if _EXP_PRIOR and problem.rest is not None:
-        t0_, q0_, ls0_ = (x.to(_F64).expand(Q, *x.shape).clone() for x in problem.rest)
-        q0_ = quat_normalize(q0_)
-    mu = torch.zeros(Q, H, P, dtype=_F64, device=t.device)  # proximal weight per pose (set at the first iteration)
-    wP = torch.ones(P, dtype=_F64, device=t.device)
-    wP[0:3] = 1.0 / unit**2
-
-    def prox(a, t_, q_, ls_):  # (n,) penalty and (n, H, P) its local-coordinate offset
-        d = torch.cat([t_ - t0_[a], quat_to_rotvec(quat_multiply(quat_conjugate(q0_[a]), q_))]
-                      + ([] if rigid else [ls_ - ls0_[a]]), -1)
-        return (mu[a] * d * d).sum((1, 2)), d
-
-    pen = torch.zeros(Q, dtype=_F64, device=t.device)
-    first = True
     with torch.no_grad(), cpu_threads(1, t.device):
         for _ in range(int(iterations)):
             if act.numel() == 0:
@@ -223,21 +192,6 @@ def helper_step_lm(
             K = K.permute(3, 1, 4, 2, 0, 5).reshape(n, H, 12, H * P)  # (q, h, (c, a), (g, r))
             A = 2.0 * (Jm.reshape(n, H, 12, P).transpose(-1, -2) @ K).reshape(n, H * P, H * P)
             A_gn = A
-            if _EXP_PROX > 0 and first:
-                dA0 = torch.diagonal(A, dim1=1, dim2=2).reshape(n, H, P) / wP
-                if _EXP_METRIC == 0:
-                    mu[act] = (_EXP_PROX * dA0.mean((1, 2)))[:, None, None] * wP
-                else:  # per helper and block (t, omega, ls): its mean curvature
-                    dr = dA0 * wP  # raw coordinates
-                    blk = torch.stack([dr[..., b : b + 3].mean(-1) for b in range(0, P, 3)], -1)  # (n, H, P/3)
-                    mu[act] = _EXP_PROX * blk.repeat_interleave(3, -1) + 1e-3 * _EXP_PROX * (dA0.mean((1, 2))[:, None, None] * wP)
-                pen[act] = prox(act, ta, qa, lsa)[0]
-            first = False
-            if _EXP_PROX > 0:
-                _, dpx = prox(act, ta, qa, lsa)
-                g = g + (2.0 * mu[act] * dpx).reshape(n, H * P)
-                A = A + torch.diag_embed(2.0 * mu[act].reshape(n, H * P))
-                A_gn = A
             # Newton: add the curvature of the TRS map, l-part f = <Gam, E(omega) diag(s)> per helper with
             # Gam = B^T (dl/dX) right[:3]^T (3, 3): d2f/domega_i domega_j = <Gam, K_ij diag(s)>,
             # d2f/domega_i dls_k = s_k Gam[:, k] . (e_i x e_k), d2f/dls_k^2 = s_k Gam[k, k]
@@ -249,7 +203,7 @@ def helper_step_lm(
                 C[..., 6:9, 3:6] = C[..., 3:6, 6:9].transpose(-1, -2)
                 C[..., 6:9, 6:9] = torch.diag_embed(sa * torch.diagonal(Gam, dim1=-2, dim2=-1))
             A = A.clone()
-            for h in range(H if _EXP_NEWTON else 0):  # Newton: the TRS curvature, where the matrix stays positive definite
+            for h in range(H):  # Newton: the TRS curvature, where the matrix stays positive definite
                 A[:, h * P : (h + 1) * P, h * P : (h + 1) * P] += C[:, h]
             dA = torch.diagonal(A_gn, dim1=1, dim2=2)
             # Marquardt damping lam diag(A), plus lam 1e-3 mean(diag A) so that directions without curvature
@@ -271,16 +225,14 @@ def helper_step_lm(
             ls_n = lsa if rigid else (lsa + step[..., 6:9]).clamp(-_MAX_LOG_SCALE, _MAX_LOG_SCALE)
             X_n, B_n, s_n = rows(act, t_n, q_n, ls_n)
             lq_n, SX_n = pose_loss(act, X_n)
-            pen_n = prox(act, t_n, q_n, ls_n)[0] if _EXP_PROX > 0 else torch.zeros_like(lq_n)
-            ok = torch.isfinite(lq_n) & (lq_n + pen_n < lq[act] + pen[act])
-            pen[act] = torch.where(ok, pen_n, pen[act])
+            ok = torch.isfinite(lq_n) & (lq_n < lq[act])
             k3, k4 = ok[:, None, None], ok[:, None, None, None]
             t[act], q[act], s[act] = torch.where(k3, t_n, ta), torch.where(k3, q_n, qa), torch.where(k3, s_n, sa)
             ls[act] = torch.where(k3, ls_n, lsa)
             X[act], B[act], SX[act] = torch.where(k4, X_n, Xa), torch.where(k4, B_n, Ba), torch.where(k4, SX_n, SXa)
             lq[act] = torch.where(ok, lq_n, lq[act])
             la = lam[act]
-            lam[act] = torch.where(ok, (la / 3.0).clamp(min=_EXP_LAMMIN), (la * 4.0).clamp(max=1e12))
+            lam[act] = torch.where(ok, (la / 3.0).clamp(min=1e-9), (la * 4.0).clamp(max=1e12))
             done = (predicted < tol_q) | (lam[act] >= 1e12)
             if float(predicted.sum()) < tol_q:  # nothing left to gain anywhere
                 break

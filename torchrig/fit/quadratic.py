@@ -53,6 +53,7 @@ __all__ = [
     "vertex_sse",
     "vertex_error",
     "helper_quadratic",
+    "add_displacement_prior",
     "helper_loss",
 ]
 
@@ -245,6 +246,40 @@ def helper_quadratic(vh: Tensor, Y: Tensor, Wj: Tensor, Wh: Tensor, M: Tensor) -
     Z = (wjwh.T @ (vh[:, :, None] * vh[:, None, :]).reshape(V, 16)).reshape(J, H, 4, 4)
     R = R - torch.einsum("qjca,jhab->qhcb", _rows(M), Z)
     return SH, R
+
+
+def add_displacement_prior(
+    SH: Tensor, R: Tensor, vh: Tensor, Wh: Tensor, X0: Tensor, nu: float
+) -> tuple[Tensor, Tensor, float]:
+    """Add the helpers' displacement prior to the helper step's quadratic form ``(SH, R)``.
+
+    The prior is ``nu sum_q sum_h sum_{i: w_ih > 0} ||(X_qh - X0_qh) v~_i||^2``: how far helper ``h`` would move
+    the vertices it influences away from ``X0`` (its parent joint's skinning matrix, i.e. moving rigidly with
+    the parent, the helper's rest) if its weight were 1. The data term weights that displacement by
+    ``w_ih^2``, so without the prior a helper can trade weight for amplitude (tiny weights, huge transforms)
+    for no loss; the prior fixes the amplitude. It is quadratic in ``X``: ``S^H_hh += nu U_h`` and
+    ``R_qh += nu X0_qh U_h`` with ``U_h = sum_{i: w_ih > 0} v~_i v~_i^T``, plus the constant
+    ``nu sum_qh tr(X0_qh U_h X0_qh^T)`` (returned, so that ``helper_loss + energy + constant`` stays the
+    data term plus the prior, ``>= 0``).
+
+    Args:
+        SH, R: ``(H, H, 4, 4)`` and ``(Q, H, 3, 4)`` from :func:`helper_quadratic`.
+        vh: ``(V, 4)`` homogeneous bind vertices of the affected vertices; Wh: ``(V, H)`` their helper weights.
+        X0: ``(Q, H, 4|3, 4)`` the helpers' parent skinning matrices.
+        nu: the prior's weight (``>= 0``; 0 returns the inputs).
+
+    Returns:
+        ``SH``, ``R`` (new tensors) and the constant.
+    """
+    if nu <= 0:
+        return SH, R, 0.0
+    vh, X0 = vh.to(_F64), _rows(X0)
+    U = torch.einsum("ih,ia,ib->hab", (Wh > 0).to(_F64), vh, vh)  # (H, 4, 4)
+    SH = SH.clone()
+    h = torch.arange(SH.shape[0], device=SH.device)
+    SH[h, h] += nu * U
+    X0U = X0 @ U  # (Q, H, 3, 4)
+    return SH, R + nu * X0U, nu * float((X0U * X0).sum())
 
 
 def helper_loss(Xh: Tensor, SH: Tensor, R: Tensor) -> Tensor:

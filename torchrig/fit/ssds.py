@@ -31,6 +31,7 @@ from torchrig.fit.data import FitData, fit_meshes, initial_weights, prepare_data
 from torchrig.fit.helper_lm import helper_step_lm
 from torchrig.fit.insertion import choose_insertion, grow_region, helper_initialisation, region_parent
 from torchrig.fit.quadratic import (
+    add_displacement_prior,
     extend_quadratics,
     helper_quadratic,
     pose_chunks,
@@ -265,6 +266,8 @@ class SSDSFitter:
         Wh.scatter_add_(1, torch.where(j_a, 0, idx_a - J), torch.where(j_a, 0.0, w_a))
         # the skeleton part of the prediction enters once per step, through Z_jh (see helper_quadratic)
         SH, R = helper_quadratic(self._d.vh[rows], self._d.Y[rows], Wj, Wh, self._d.M)
+        # the helpers' displacement prior nu sum_i ||(X_qh - M_q,p(h)) v~_i||^2 (fixes the weight-amplitude trade)
+        SH, R, prior = add_displacement_prior(SH, R, self._d.vh[rows], Wh, self._d.M[:, hb.parents], cfg.helper_prior)
         energy = vertex_error(  # the affected vertices' error with their helper weights set to 0
             self._d.vh[rows], self._d.S_joints, self._d.T_joints[rows], self._d.c[rows],
             torch.where(j_a, idx_a, 0), torch.where(j_a, w_a, 0.0),
@@ -272,11 +275,10 @@ class SSDSFitter:
         left = self._d.mesh_inv @ self._d.G[:, hb.parents]
         right = hb.inverse_bind(self._d.ibm)
         lr = cfg.learning_rates()["helper_lr"]
-        energy = max(float(energy), 1e-20 * self._d.norm)
+        energy = max(float(energy) + prior, 1e-20 * self._d.norm)  # helper_loss + energy: data term + prior
         problem = HelperProblem(
             translation=hb.translation, rotation=hb.rotation, log_scale=hb.log_scale, left=left, right=right,
             SH=SH, R=R, energy=energy, rigid=hb.rigid, unit=self._d.diag,
-            rest=(hb.rest_translation, hb.rest_rotation, hb.rest_scale.log()),
         )  # fmt: skip
         if cfg.helper_optimizer == "lm":  # per-pose Gauss-Newton, analytic Jacobians (no autograd)
             t, q, ls, loss = helper_step_lm(problem, cfg.helper_iterations)

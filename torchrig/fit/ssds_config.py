@@ -31,6 +31,11 @@ class SSDSConfig:
         ``"lbfgs"`` or ``"adam"`` (autograd) for the per-pose helper transforms.
     helper_iterations: iterations of the helper step (default 30; ``"lm"`` stops a pose once it has converged).
     helper_lr: its learning rate (default None: 1.0 for LBFGS, 0.005 for Adam).
+    helper_prior: weight ``nu`` of the helpers' displacement prior, added to the helper step's objective:
+        ``nu sum_q sum_h sum_{i: w_ih > 0} ||(X_qh - M_{q,p(h)}) v~_i||^2``, how far each helper would move its
+        vertices away from its parent's rigid motion at full weight (default 1e-3; 0: the plain objective).
+        Without it a helper can trade weight for amplitude (weights ~0.001, transforms hundreds of bbox
+        diagonals) that the controller cannot predict (:func:`torchrig.fit.quadratic.add_displacement_prior`).
     tol: relative loss improvement per round below which a round counts as stalled (default 5e-3).
     patience: stalled rounds in a row that mean "converged" at the current helper count (default 2).
     max_rounds: total rounds (block-coordinate iterations), a hard stop (default 0: ``(max_helpers + 1) x
@@ -77,6 +82,7 @@ class SSDSConfig:
     helper_optimizer: Literal["lm", "lbfgs", "adam"] = "lm"
     helper_iterations: int = 30
     helper_lr: float | None = None
+    helper_prior: float = 1e-3
     tol: float = 5e-3
     patience: int = 2
     max_rounds: int = 0
@@ -119,6 +125,7 @@ class SSDSConfig:
             ("helper_reach", n(self.helper_reach, 0, lo_open=True), "a finite number > 0"),
             ("helper_init_weight", n(self.helper_init_weight, 0, 1, lo_open=True) and self.helper_init_weight < 1,
              "in (0, 1)"),
+            ("helper_prior", n(self.helper_prior, 0), "a finite number >= 0"),
             ("smoothness", n(self.smoothness, 0), "a finite number >= 0"),
             ("smoothness_sweeps", i(self.smoothness_sweeps, 1, 10_000), "an integer in [1, 1e4]"),
             ("init_weights", self.init_weights in ("auto", "source", "dependency", "proximity"),

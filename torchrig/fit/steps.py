@@ -375,7 +375,6 @@ class HelperProblem:
     energy: float
     rigid: bool = False
     unit: float = 1.0
-    rest: tuple[Tensor, Tensor, Tensor] | None = None
 
     @property
     def num_poses(self) -> int:
@@ -393,7 +392,6 @@ class HelperProblem:
         return replace(
             self, translation=self.translation[:, i], rotation=self.rotation[:, i], log_scale=self.log_scale[:, i],
             left=self.left[:, i], right=self.right[i], SH=self.SH[i][:, i], R=self.R[:, i], energy=float(energy),
-            rest=None if self.rest is None else tuple(x[i] for x in self.rest),
         )  # fmt: skip
 
 
