@@ -72,6 +72,7 @@ def test_ssds_with_candidate_regions_inserts_its_helpers(tmp_path):
         insertion_candidates=4,
         dtype="float64",
         helper_optimizer="lbfgs",
+        helper_prior=0.0,
     )  # the helper step the candidate scoring was measured with
     fitter = SSDSFitter(cfg).fit(src, poses, y)
     assert fitter.rig_.num_helpers == 2

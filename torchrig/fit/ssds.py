@@ -76,7 +76,10 @@ class SSDSFitter:
     ``M_qj`` the skeleton skinning matrices (``source.skin_transforms``), ``G_qh`` the helper
     skinning matrices (per-pose local scale · rotation · translation under the parent joint),
     ``v_i`` bind vertices, ``y_qi`` targets; weights non-negative, summing to one, at most ``K``
-    non-zeros; ``d`` the bbox diagonal. The reported ``loss`` is ``E / (Q V d^2)``.
+    non-zeros; ``d`` the bbox diagonal. The reported ``loss`` is ``E / (Q V d^2)``. The helper step also
+    minimises the displacement prior ``nu sum_{q,h} sum_{i: w_ih > 0} ||(G_qh - M_{q,p(h)}) v_i||^2``
+    (``fit.helper_prior``, :func:`torchrig.fit.quadratic.add_displacement_prior`), which keeps a helper from
+    trading weight for amplitude; it is not part of the reported loss.
 
     Block-coordinate descent, one *round* = weights step + helper step (Dem Bones style):
 
