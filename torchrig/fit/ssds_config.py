@@ -33,7 +33,7 @@ class SSDSConfig:
     helper_lr: its learning rate (default None: 1.0 for LBFGS, 0.005 for Adam).
     helper_prior: weight ``nu`` of the helpers' displacement prior, added to the helper step's objective:
         ``nu sum_q sum_h sum_{i: w_ih > 0} ||(X_qh - M_{q,p(h)}) v~_i||^2``, how far each helper would move its
-        vertices away from its parent's rigid motion at full weight (default 1e-3; 0: the plain objective).
+        vertices away from its parent's rigid motion at full weight (default 3e-3; 0: the plain objective).
         Without it a helper can trade weight for amplitude (weights ~0.001, transforms hundreds of bbox
         diagonals) that the controller cannot predict (:func:`torchrig.fit.quadratic.add_displacement_prior`).
     tol: relative loss improvement per round below which a round counts as stalled (default 5e-3).
@@ -82,7 +82,7 @@ class SSDSConfig:
     helper_optimizer: Literal["lm", "lbfgs", "adam"] = "lm"
     helper_iterations: int = 30
     helper_lr: float | None = None
-    helper_prior: float = 1e-3
+    helper_prior: float = 3e-3
     tol: float = 5e-3
     patience: int = 2
     max_rounds: int = 0
