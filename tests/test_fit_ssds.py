@@ -166,7 +166,9 @@ def test_lbs_to_lbs_on_the_branched_demo():
 def test_one_helper_fits_a_bulge_and_every_helper_lowers_the_error():
     src, P, Y = _bulge_case()
     base = SSDSFitter(_cfg()).fit(src, P, Y)
-    fitter = SSDSFitter(_cfg(max_helpers=3, max_rounds=40, max_rounds_per_helper=6)).fit(src, P, Y)
+    # the plain objective (no displacement prior): the loss below is then the one each step lowers
+    cfg = _cfg(max_helpers=3, max_rounds=40, max_rounds_per_helper=6, helper_prior=0.0)
+    fitter = SSDSFitter(cfg).fit(src, P, Y)
     hist = fitter.history_
     final = {}
     for h in hist:
@@ -204,6 +206,23 @@ def test_the_round_budget_follows_the_helper_budget_and_a_short_one_is_reported(
     assert all("stop" not in h for h in short.history_[:-1])
 
 
+def test_the_displacement_prior_keeps_helpers_from_trading_weight_for_amplitude():
+    src, P, Y = _bulge_case()
+    d = src.bbox_diagonal()
+    cfg = _cfg(max_helpers=2, max_rounds=20, max_rounds_per_helper=8)
+    out = {}
+    for nu in (0.0, 3e-3):
+        f = SSDSFitter(replace(cfg, helper_prior=nu)).fit(src, P, Y)
+        r, J = f.rig_, f.rig_.skeleton.num_joints
+        weight = min(float(r.weight_values[r.weight_indices == J + h].max()) for h in range(2))
+        amp = float(f.helper_scale_.log().abs().max()), float(f.helper_translation_.norm(dim=-1).max()) / d
+        out[nu] = weight, amp, f.history_[-1]["rmse"]
+    (w0, (ls0, t0), e0), (w1, (ls1, t1), e1) = out[0.0], out[3e-3]
+    assert w0 < 0.1 and ls0 > 5.0  # plain: a helper at weight < 0.1 with its log-scale at the +-6 clamp
+    assert w1 > 0.3 and ls1 < 1.0 and t1 < 0.5 * t0  # the prior: real weights, moderate transforms
+    assert e1 < 1.1 * e0  # at no cost in the training error here
+
+
 def test_rigid_helpers_keep_unit_scale_and_scaled_helpers_fit_a_bulge_better():
     src, P, Y = _bulge_case()
     cfg = _cfg(max_helpers=1, max_rounds=12)
@@ -219,7 +238,7 @@ def test_rigid_helpers_keep_unit_scale_and_scaled_helpers_fit_a_bulge_better():
 @pytest.mark.parametrize("stop", [3, 9])
 def test_resume_from_a_checkpoint_gives_the_uninterrupted_result(stop):
     src, P, Y = _bulge_case(Q=24)
-    cfg = _cfg(max_helpers=2, max_rounds=13, tol=0.05, region_error_ratio=0.5)  # the round layout below
+    cfg = _cfg(max_helpers=2, max_rounds=13, tol=0.05, region_error_ratio=0.5, helper_prior=0.0)  # the layout below
     full = SSDSFitter(cfg).fit(src, P, Y)
     # rounds 0-2 without helpers, 3-9 with one (round 8 is a first stalled round: patience counts)
     assert full.rig_.num_helpers == 2 and full.history_[9]["converged"] and not full.history_[8]["converged"]
@@ -521,7 +540,7 @@ def test_cylinder_demo_one_helper_five_times_better_and_in_the_bulge():
     with torch.no_grad():
         y = src.deform(poses)
     f0 = SSDSFitter(SSDSConfig(max_helpers=0)).fit(src, poses, y)
-    f1 = SSDSFitter(SSDSConfig(max_helpers=1)).fit(src, poses, y)
+    f1 = SSDSFitter(SSDSConfig(max_helpers=1, helper_prior=0.0)).fit(src, poses, y)  # the plain objective
     assert f0.history_[-1]["rmse"] > 5 * f1.history_[-1]["rmse"]
     # the helper takes the vertices the weights-only fit gets worst (the bulge behind the elbow)
     rig = f1.rig_
