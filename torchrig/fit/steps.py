@@ -207,7 +207,8 @@ def safeguard_weights(
 
     The top-``K`` truncation of a weights step is not monotone; comparing each vertex's error with
     that of the weights the step started from (and of those before the last insertion) makes the
-    loss non-increasing from round to round, insertions included. An alternative must beat the
+    loss non-increasing from round to round, insertions included (with ``fit.helper_prior = 0``: the
+    displacement prior lets a helper step trade data loss for a smaller prior). An alternative must beat the
     new weights by more than the rounding of the quadratic forms (``1e-12 c_i``).
 
     Args:
