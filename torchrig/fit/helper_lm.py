@@ -98,7 +98,7 @@ def helper_step_lm(
         iterations: the most Levenberg-Marquardt iterations.
         tolerance: a pose stops once its damped model predicts a decrease below ``tolerance`` x
             ``reference``; the step stops once all poses together do (or after ``iterations``).
-        reference: the loss scale of ``tolerance`` (default: the starting loss plus ``energy``).
+        reference: the loss scale of ``tolerance`` (default: the starting loss plus ``energy`` and ``constant``).
 
     A coupled group of more than :data:`LM_MAX_GROUP` helpers is handed to :func:`helper_step`'s LBFGS:
     its ``(9m, 9m)`` systems per pose cost more than LBFGS' ``O(m^2)`` iterations (measured on the
@@ -110,6 +110,7 @@ def helper_step_lm(
     translation, rotation, log_scale = problem.translation, problem.rotation, problem.log_scale
     left, right, SH, R = problem.left, problem.right, problem.SH, problem.R
     energy, rigid = float(problem.energy), problem.rigid
+    offset = energy + float(problem.constant)  # helper_loss + offset: the step's whole objective
     Q, H = translation.shape[:2]
     groups = _coupled_groups(SH)
     if len(groups) > 1 or len(groups[0]) > LM_MAX_GROUP:
@@ -117,7 +118,7 @@ def helper_step_lm(
             with torch.no_grad():
                 t0, q0, s0 = (x.detach().to(_F64) for x in (translation, rotation, log_scale.exp()))
                 X0 = left.to(_F64) @ trs_to_matrix(t0, q0, s0) @ right.to(_F64)
-                reference = float(helper_loss(X0, SH.to(_F64), R.to(_F64))) + float(energy)
+                reference = float(helper_loss(X0, SH.to(_F64), R.to(_F64))) + offset
         out_t, out_q, out_ls = translation.to(_F64).clone(), rotation.to(_F64).clone(), log_scale.to(_F64).clone()
         total = 0.0
         for g in groups:
@@ -131,7 +132,7 @@ def helper_step_lm(
             out_t[:, gi], out_q[:, gi], out_ls[:, gi] = tg, qg, lg
             total += lossg  # with energy 0 the returned value is the group's absolute loss
         scale = max(float(energy), 1e-300)
-        return out_t, out_q, out_ls, (total + energy) / scale
+        return out_t, out_q, out_ls, (total + offset) / scale
     t = translation.detach().to(_F64).clone()
     q = quat_normalize(rotation.detach().to(_F64))
     ls = torch.zeros_like(t) if rigid else log_scale.detach().to(_F64).clone()
@@ -166,7 +167,7 @@ def helper_step_lm(
     lam = torch.full((Q,), 1e-4, dtype=_F64, device=t.device)
     # a pose stops once its model predicts a decrease below `tolerance` x the current total loss (the
     # helper step's loss plus the skeleton-residual energy, i.e. the affected vertices' remaining error)
-    ref = start + energy if reference is None else reference
+    ref = start + offset if reference is None else reference
     tol_q = tolerance * max(abs(ref), 1e-300)
     act = every  # poses still iterating; each iteration works on these only
     with torch.no_grad(), cpu_threads(1, t.device):
@@ -240,4 +241,4 @@ def helper_step_lm(
     final = float(lq.sum())
     if not math.isfinite(final):
         raise FitDivergedError(f"the Levenberg-Marquardt helper step took the loss from {start:.6g} to {final:.6g}")
-    return t, quat_normalize(q), (torch.zeros_like(t) if rigid else ls), (final + energy) / scale
+    return t, quat_normalize(q), (torch.zeros_like(t) if rigid else ls), (final + offset) / scale

@@ -278,10 +278,10 @@ class SSDSFitter:
         left = self._d.mesh_inv @ self._d.G[:, hb.parents]
         right = hb.inverse_bind(self._d.ibm)
         lr = cfg.learning_rates()["helper_lr"]
-        energy = max(float(energy) + prior, 1e-20 * self._d.norm)  # helper_loss + energy: data term + prior
+        energy = max(float(energy), 1e-20 * self._d.norm)
         problem = HelperProblem(
             translation=hb.translation, rotation=hb.rotation, log_scale=hb.log_scale, left=left, right=right,
-            SH=SH, R=R, energy=energy, rigid=hb.rigid, unit=self._d.diag,
+            SH=SH, R=R, energy=energy, rigid=hb.rigid, unit=self._d.diag, constant=prior,
         )  # fmt: skip
         if cfg.helper_optimizer == "lm":  # per-pose Gauss-Newton, analytic Jacobians (no autograd)
             t, q, ls, loss = helper_step_lm(problem, cfg.helper_iterations)

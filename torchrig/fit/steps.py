@@ -361,9 +361,12 @@ class HelperProblem:
         right: ``(H, 4, 4)`` the helpers' inverse bind ``IBM_h``.
         SH: ``(H, H, 4, 4)`` and R: ``(Q, H, 3, 4)``: the helper quadratic form (:func:`helper_quadratic`).
         energy: the affected vertices' skeleton-residual energy (the loss with zero helper weights); the
-            reported loss is ``(helper_loss + energy) / energy``, so it starts near 1.
+            reported loss is ``(helper_loss + energy + constant) / energy``, so it starts near 1.
         rigid: fix every scale to 1 (default False).
         unit: length unit of the translations, the bbox diagonal (default 1.0).
+        constant: the rest of the objective's constant (the displacement prior's,
+            :func:`torchrig.fit.quadratic.add_displacement_prior`; default 0), so that
+            ``helper_loss + energy + constant`` is the data term plus the prior, ``>= 0``.
     """
 
     translation: Tensor
@@ -376,6 +379,7 @@ class HelperProblem:
     energy: float
     rigid: bool = False
     unit: float = 1.0
+    constant: float = 0.0
 
     @property
     def num_poses(self) -> int:
@@ -388,11 +392,12 @@ class HelperProblem:
         return int(self.translation.shape[1])
 
     def select(self, helpers: Sequence[int], energy: float) -> HelperProblem:
-        """The sub-problem of ``helpers`` (a group sharing no vertex with the others), with its own ``energy``."""
+        """The sub-problem of ``helpers`` (a group sharing no vertex with the others): own ``energy``, constant 0."""
         i = torch.as_tensor(list(helpers), device=self.translation.device)
         return replace(
             self, translation=self.translation[:, i], rotation=self.rotation[:, i], log_scale=self.log_scale[:, i],
             left=self.left[:, i], right=self.right[i], SH=self.SH[i][:, i], R=self.R[:, i], energy=float(energy),
+            constant=0.0,
         )  # fmt: skip
 
 
@@ -411,6 +416,7 @@ def helper_step(
     """
     p = problem
     unit, rigid, energy, SH, R = p.unit, p.rigid, p.energy, p.SH, p.R
+    offset = float(energy) + float(p.constant)
     t = (p.translation.detach().to(_F64) / unit).clone().requires_grad_(True)
     q = quat_normalize(p.rotation.detach().to(_F64)).clone().requires_grad_(True)
     ls = p.log_scale.detach().to(_F64).clone().requires_grad_(not rigid)
@@ -419,7 +425,7 @@ def helper_step(
     def f() -> Tensor:
         s = torch.ones_like(ls) if rigid else torch.exp(ls)
         X = left @ helper_local_transforms(t * unit, q, s) @ right
-        return (helper_loss(X, SH, R) + energy) / scale
+        return (helper_loss(X, SH, R) + offset) / scale
 
     scale = max(float(energy), 1e-300)
     params = [t, q] if rigid else [t, q, ls]
