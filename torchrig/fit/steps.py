@@ -381,16 +381,6 @@ class HelperProblem:
     unit: float = 1.0
     constant: float = 0.0
 
-    @property
-    def num_poses(self) -> int:
-        """``Q``."""
-        return int(self.translation.shape[0])
-
-    @property
-    def num_helpers(self) -> int:
-        """``H``."""
-        return int(self.translation.shape[1])
-
     def select(self, helpers: Sequence[int], energy: float) -> HelperProblem:
         """The sub-problem of ``helpers`` (a group sharing no vertex with the others): own ``energy``, constant 0."""
         i = torch.as_tensor(list(helpers), device=self.translation.device)
