@@ -9,12 +9,14 @@ import pytest
 import torch
 
 from torchrig import demos
+from torchrig.configtools import ConfigError
 from torchrig.deformers.base import Deformer
 from torchrig.deformers.skinned import LBSDeformer
 from torchrig.fit import FitDivergedError, SSDSConfig, SSDSFitter
 from torchrig.fit.helper_lm import LM_MAX_GROUP, _coupled_groups, helper_step_lm
 from torchrig.fit.qp import simplex_qp
 from torchrig.fit.quadratic import (
+    add_displacement_prior,
     bone_gram,
     helper_loss,
     helper_quadratic,
@@ -26,7 +28,7 @@ from torchrig.fit.quadratic import (
     vertex_quadratic,
     vertex_sse,
 )
-from torchrig.fit.steps import helper_step
+from torchrig.fit.steps import HelperProblem, helper_step
 from torchrig.rotations import (
     axis_angle_to_quat,
     quat_angle,
@@ -164,7 +166,9 @@ def test_lbs_to_lbs_on_the_branched_demo():
 def test_one_helper_fits_a_bulge_and_every_helper_lowers_the_error():
     src, P, Y = _bulge_case()
     base = SSDSFitter(_cfg()).fit(src, P, Y)
-    fitter = SSDSFitter(_cfg(max_helpers=3, max_rounds=40, max_rounds_per_helper=6)).fit(src, P, Y)
+    # the plain objective (no displacement prior): the loss below is then the one each step lowers
+    cfg = _cfg(max_helpers=3, max_rounds=40, max_rounds_per_helper=6, helper_prior=0.0)
+    fitter = SSDSFitter(cfg).fit(src, P, Y)
     hist = fitter.history_
     final = {}
     for h in hist:
@@ -202,6 +206,23 @@ def test_the_round_budget_follows_the_helper_budget_and_a_short_one_is_reported(
     assert all("stop" not in h for h in short.history_[:-1])
 
 
+def test_the_displacement_prior_keeps_helpers_from_trading_weight_for_amplitude():
+    src, P, Y = _bulge_case()
+    d = src.bbox_diagonal()
+    cfg = _cfg(max_helpers=2, max_rounds=20, max_rounds_per_helper=8)
+    out = {}
+    for nu in (0.0, 3e-3):
+        f = SSDSFitter(replace(cfg, helper_prior=nu)).fit(src, P, Y)
+        r, J = f.rig_, f.rig_.skeleton.num_joints
+        weight = min(float(r.weight_values[r.weight_indices == J + h].max()) for h in range(2))
+        amp = float(f.helper_scale_.log().abs().max()), float(f.helper_translation_.norm(dim=-1).max()) / d
+        out[nu] = weight, amp, f.history_[-1]["rmse"]
+    (w0, (ls0, t0), e0), (w1, (ls1, t1), e1) = out[0.0], out[3e-3]
+    assert w0 < 0.1 and ls0 > 5.0  # plain: a helper at weight < 0.1 with its log-scale at the +-6 clamp
+    assert w1 > 0.3 and ls1 < 1.0 and t1 < 0.5 * t0  # the prior: real weights, moderate transforms
+    assert e1 < 1.1 * e0  # at no cost in the training error here
+
+
 def test_rigid_helpers_keep_unit_scale_and_scaled_helpers_fit_a_bulge_better():
     src, P, Y = _bulge_case()
     cfg = _cfg(max_helpers=1, max_rounds=12)
@@ -217,7 +238,7 @@ def test_rigid_helpers_keep_unit_scale_and_scaled_helpers_fit_a_bulge_better():
 @pytest.mark.parametrize("stop", [3, 9])
 def test_resume_from_a_checkpoint_gives_the_uninterrupted_result(stop):
     src, P, Y = _bulge_case(Q=24)
-    cfg = _cfg(max_helpers=2, max_rounds=13, tol=0.05, region_error_ratio=0.5)  # the round layout below
+    cfg = _cfg(max_helpers=2, max_rounds=13, tol=0.05, region_error_ratio=0.5, helper_prior=0.0)  # the layout below
     full = SSDSFitter(cfg).fit(src, P, Y)
     # rounds 0-2 without helpers, 3-9 with one (round 8 is a first stalled round: patience counts)
     assert full.rig_.num_helpers == 2 and full.history_[9]["converged"] and not full.history_[8]["converged"]
@@ -287,29 +308,37 @@ def _helper_problem(Q=6, H=3, V=60, rigid=False, blocks=None, seed=0):
     return (t, q, ls), start, left, right, SH, R, energy
 
 
+def _problem(start, left, right, SH, R, energy, rigid=False):
+    t, q, ls = start
+    return HelperProblem(
+        translation=t, rotation=q, log_scale=ls, left=left, right=right, SH=SH, R=R, energy=energy, rigid=rigid
+    )
+
+
 @pytest.mark.parametrize("rigid", [False, True])
 def test_levenberg_marquardt_helper_step_finds_the_optimum(rigid):
     (t, q, ls), start, left, right, SH, R, energy = _helper_problem(rigid=rigid)
-    t1, q1, ls1, loss = helper_step_lm(*start, left, right, SH, R, energy, rigid, 100, tolerance=1e-15)
-    *_, loss_default = helper_step_lm(*start, left, right, SH, R, energy, rigid, 30)  # tolerance 1e-7
+    problem = _problem(start, left, right, SH, R, energy, rigid)
+    t1, q1, ls1, loss = helper_step_lm(problem, 100, tolerance=1e-15)
+    *_, loss_default = helper_step_lm(problem, 30)  # tolerance 1e-7
     assert loss_default == pytest.approx(loss, rel=1e-6)
     torch.testing.assert_close(t1, t, atol=1e-6, rtol=0)
     assert float(quat_angle(q1, q).max()) < 1e-6
     torch.testing.assert_close(ls1, ls, atol=1e-6, rtol=0)
     assert loss == pytest.approx(1.0 / energy, rel=1e-9)  # (helper_loss + energy) / energy at the optimum
-    _, _, _, loss_lbfgs = helper_step(*start, left, right, SH, R, energy, 1.0, rigid, "lbfgs", 30, None)
+    _, _, _, loss_lbfgs = helper_step(problem, "lbfgs", 30, None)
     assert loss <= loss_lbfgs
 
 
 def test_independent_helper_groups_are_solved_apart_with_the_same_result():
     truth, start, left, right, SH, R, energy = _helper_problem(H=4, blocks=[[0, 2], [1], [3]])
     assert _coupled_groups(SH) == [[0, 2], [1], [3]]
-    split = helper_step_lm(*start, left, right, SH, R, energy, False, 30, tolerance=1e-15)
+    split = helper_step_lm(_problem(start, left, right, SH, R, energy), 30, tolerance=1e-15)
     SH2 = SH.clone()
     for a, b in ((0, 1), (1, 0), (1, 3), (3, 1)):
         SH2[a, b] += 1e-300  # a negligible coupling: one group of all helpers
     assert _coupled_groups(SH2) == [[0, 1, 2, 3]]
-    whole = helper_step_lm(*start, left, right, SH2, R, energy, False, 30, tolerance=1e-15)
+    whole = helper_step_lm(_problem(start, left, right, SH2, R, energy), 30, tolerance=1e-15)
     for a, b, c in zip(split[:3], whole[:3], truth, strict=True):  # both reach the optimum (q up to sign)
         if a.shape[-1] == 4:
             a, b, c = (x * torch.sign(x[..., 3:]) for x in (a, b, c))
@@ -321,10 +350,11 @@ def test_independent_helper_groups_are_solved_apart_with_the_same_result():
 def test_a_large_coupled_group_goes_to_lbfgs():
     truth, start, left, right, SH, R, energy = _helper_problem(Q=4, H=LM_MAX_GROUP + 1)
     assert len(_coupled_groups(SH)) == 1
-    *_, loss = helper_step_lm(*start, left, right, SH, R, energy, False, 30)
-    *_, loss_lbfgs = helper_step(*start, left, right, SH, R, energy, 1.0, False, "lbfgs", 30, None)
+    problem = _problem(start, left, right, SH, R, energy)
+    *_, loss = helper_step_lm(problem, 30)
+    *_, loss_lbfgs = helper_step(problem, "lbfgs", 30, None)
     assert loss == pytest.approx(loss_lbfgs, rel=1e-6)
-    assert 1.0 / energy <= loss < helper_step(*start, left, right, SH, R, energy, 1.0, False, "lbfgs", 1, None)[3]
+    assert 1.0 / energy <= loss < helper_step(problem, "lbfgs", 1, None)[3]
 
 
 def test_quadratic_forms_equal_direct_skinning():
@@ -354,6 +384,13 @@ def test_quadratic_forms_equal_direct_skinning():
     energy = vertex_sse(v, Y, X[:, :J], torch.arange(J).expand(30, J), Wj).sum()
     direct = vertex_sse(v, Y, X, all_idx, sparse_to_dense(idx, w, 5)).sum()
     torch.testing.assert_close(helper_loss(X[:, J:], SH, R) + energy, direct, atol=1e-9, rtol=1e-9)
+    # the displacement prior: + nu sum_{q, h, i: w_ih > 0} ||(X_qh - X0_qh) v~_i||^2, exactly
+    nu, X0 = 0.3, X[:, torch.tensor([0, 2])]  # the helpers' "parents": joints 0 and 2
+    SHp, Rp, const = add_displacement_prior(SH, R, vh, Wh, X0, nu)
+    disp = torch.einsum("qhab,ib->qhia", (X[:, J:] - X0)[..., :3, :], vh)  # (Q, H, V, 3)
+    prior = nu * ((disp**2).sum(-1) * (Wh > 0).T[None]).sum()
+    torch.testing.assert_close(helper_loss(X[:, J:], SHp, Rp) + energy + const, direct + prior, atol=1e-9, rtol=1e-9)
+    assert float(prior) > 0 and add_displacement_prior(SH, R, vh, Wh, X0, 0.0) == (SH, R, 0.0)
 
 
 def _kkt_brute_force(A, b, mask):
@@ -455,6 +492,10 @@ def test_bad_config_and_inputs_are_refused():
         SSDSFitter(SSDSConfig(max_influences=0))
     with pytest.raises(ValueError, match="SSDSConfig.helper_init_weight"):
         SSDSFitter(SSDSConfig(helper_init_weight=1.5))
+    for field, bad in (("helper_optimizer", "gauss"), ("weights_optimizer", "lm"), ("init_weights", "skin")):
+        # built directly (no config-file type check): validate names the field, the choices and the value
+        with pytest.raises(ConfigError, match=rf"SSDSConfig\.{field} must be '.*', got '{bad}'"):
+            SSDSFitter(SSDSConfig(**{field: bad}))
     src, P, Y, _ = _lbs_case(Q=5)
     with pytest.raises(ValueError, match=r"SSDSFitter.fit: poses: expected shape \(Q, 4, 4\)"):
         SSDSFitter(_cfg()).fit(src, P[:, :3], Y)
@@ -499,7 +540,7 @@ def test_cylinder_demo_one_helper_five_times_better_and_in_the_bulge():
     with torch.no_grad():
         y = src.deform(poses)
     f0 = SSDSFitter(SSDSConfig(max_helpers=0)).fit(src, poses, y)
-    f1 = SSDSFitter(SSDSConfig(max_helpers=1)).fit(src, poses, y)
+    f1 = SSDSFitter(SSDSConfig(max_helpers=1, helper_prior=0.0)).fit(src, poses, y)  # the plain objective
     assert f0.history_[-1]["rmse"] > 5 * f1.history_[-1]["rmse"]
     # the helper takes the vertices the weights-only fit gets worst (the bulge behind the elbow)
     rig = f1.rig_

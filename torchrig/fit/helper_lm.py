@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from torchrig.fit.quadratic import helper_loss
-from torchrig.fit.steps import FitDivergedError, cpu_threads, helper_step
+from torchrig.fit.steps import FitDivergedError, HelperProblem, cpu_threads, helper_step
 from torchrig.rotations import quat_multiply, quat_normalize, quat_to_matrix, rotvec_to_quat, trs_to_matrix
 
 __all__ = ["helper_step_lm", "LM_MAX_GROUP"]
@@ -73,23 +73,15 @@ def _coupled_groups(SH: Tensor) -> list[list[int]]:
 
 
 def helper_step_lm(
-    translation: Tensor,
-    rotation: Tensor,
-    log_scale: Tensor,
-    left: Tensor,
-    right: Tensor,
-    SH: Tensor,
-    R: Tensor,
-    energy: float,
-    rigid: bool,
+    problem: HelperProblem,
     iterations: int,
     tolerance: float = 1e-7,
     reference: float | None = None,
-    unit: float = 1.0,
 ) -> tuple[Tensor, Tensor, Tensor, float]:
     """The helper step by a per-pose Levenberg-Marquardt (Gauss-Newton) solve with analytic Jacobians.
 
-    Same objective and arguments as :func:`helper_step`. The loss is a sum over poses of
+    Same objective (a :class:`~torchrig.fit.steps.HelperProblem`) as :func:`helper_step`. The loss is a sum over
+    poses of
     ``l_q = sum_{c} p_qc S p_qc^T - 2 sum_h X_qh . R_qh``, exactly quadratic in the skinning rows
     ``X_qh = (left_qh (T R S)_qh right_h)[:3]``, so with the Jacobian ``J_qh = dX_qh / d theta_qh``
     (``theta`` = translation, a rotation increment ``omega`` with ``R <- R exp([omega]_x)``, log-scale:
@@ -100,11 +92,13 @@ def helper_step_lm(
     Helpers that share no vertex (``S^H_hg = 0``) are independent problems: each connected group of
     helpers is solved on its own, so the cost is ``O(Q sum_groups (9 m)^3)``, not ``O(Q (9H)^3)``.
 
-    Args (besides :func:`helper_step`'s):
+    Args:
+        problem: the start, the quadratic form, ``energy``, ``rigid`` and ``unit`` (the length unit of
+            the translations, used by the LBFGS fallback).
+        iterations: the most Levenberg-Marquardt iterations.
         tolerance: a pose stops once its damped model predicts a decrease below ``tolerance`` x
             ``reference``; the step stops once all poses together do (or after ``iterations``).
-        reference: the loss scale of ``tolerance`` (default: the starting loss plus ``energy``).
-        unit: length unit of the translations for the LBFGS fallback (the bbox diagonal).
+        reference: the loss scale of ``tolerance`` (default: the starting loss plus ``energy`` and ``constant``).
 
     A coupled group of more than :data:`LM_MAX_GROUP` helpers is handed to :func:`helper_step`'s LBFGS:
     its ``(9m, 9m)`` systems per pose cost more than LBFGS' ``O(m^2)`` iterations (measured on the
@@ -113,6 +107,10 @@ def helper_step_lm(
     Returns:
         ``translation (Q, H, 3)``, unit ``rotation (Q, H, 4)``, ``log_scale (Q, H, 3)``, final relative loss.
     """
+    translation, rotation, log_scale = problem.translation, problem.rotation, problem.log_scale
+    left, right, SH, R = problem.left, problem.right, problem.SH, problem.R
+    energy, rigid = float(problem.energy), problem.rigid
+    offset = energy + float(problem.constant)  # helper_loss + offset: the step's whole objective
     Q, H = translation.shape[:2]
     groups = _coupled_groups(SH)
     if len(groups) > 1 or len(groups[0]) > LM_MAX_GROUP:
@@ -120,27 +118,21 @@ def helper_step_lm(
             with torch.no_grad():
                 t0, q0, s0 = (x.detach().to(_F64) for x in (translation, rotation, log_scale.exp()))
                 X0 = left.to(_F64) @ trs_to_matrix(t0, q0, s0) @ right.to(_F64)
-                reference = float(helper_loss(X0, SH.to(_F64), R.to(_F64))) + float(energy)
+                reference = float(helper_loss(X0, SH.to(_F64), R.to(_F64))) + offset
         out_t, out_q, out_ls = translation.to(_F64).clone(), rotation.to(_F64).clone(), log_scale.to(_F64).clone()
         total = 0.0
         for g in groups:
             gi = torch.tensor(g, device=translation.device)
             if len(g) > LM_MAX_GROUP:  # a large coupled group: (9m)^3 per pose costs more than LBFGS' O(m^2)
-                tg, qg, lg, rel = helper_step(
-                    translation[:, gi], rotation[:, gi], log_scale[:, gi], left[:, gi], right[gi],
-                    SH[gi][:, gi], R[:, gi], reference, unit, rigid, "lbfgs", iterations, None,
-                )  # fmt: skip
+                tg, qg, lg, rel = helper_step(problem.select(g, reference), "lbfgs", iterations, None)
                 out_t[:, gi], out_q[:, gi], out_ls[:, gi] = tg.to(_F64), qg.to(_F64), lg.to(_F64)
                 total += (rel - 1.0) * reference  # helper_step's loss is (l + reference) / reference
                 continue
-            tg, qg, lg, lossg = helper_step_lm(
-                translation[:, gi], rotation[:, gi], log_scale[:, gi], left[:, gi], right[gi],
-                SH[gi][:, gi], R[:, gi], 0.0, rigid, iterations, tolerance, reference, unit,
-            )  # fmt: skip
+            tg, qg, lg, lossg = helper_step_lm(problem.select(g, 0.0), iterations, tolerance, reference)
             out_t[:, gi], out_q[:, gi], out_ls[:, gi] = tg, qg, lg
             total += lossg  # with energy 0 the returned value is the group's absolute loss
         scale = max(float(energy), 1e-300)
-        return out_t, out_q, out_ls, (total + energy) / scale
+        return out_t, out_q, out_ls, (total + offset) / scale
     t = translation.detach().to(_F64).clone()
     q = quat_normalize(rotation.detach().to(_F64))
     ls = torch.zeros_like(t) if rigid else log_scale.detach().to(_F64).clone()
@@ -175,7 +167,7 @@ def helper_step_lm(
     lam = torch.full((Q,), 1e-4, dtype=_F64, device=t.device)
     # a pose stops once its model predicts a decrease below `tolerance` x the current total loss (the
     # helper step's loss plus the skeleton-residual energy, i.e. the affected vertices' remaining error)
-    ref = start + energy if reference is None else reference
+    ref = start + offset if reference is None else reference
     tol_q = tolerance * max(abs(ref), 1e-300)
     act = every  # poses still iterating; each iteration works on these only
     with torch.no_grad(), cpu_threads(1, t.device):
@@ -249,4 +241,4 @@ def helper_step_lm(
     final = float(lq.sum())
     if not math.isfinite(final):
         raise FitDivergedError(f"the Levenberg-Marquardt helper step took the loss from {start:.6g} to {final:.6g}")
-    return t, quat_normalize(q), (torch.zeros_like(t) if rigid else ls), (final + energy) / scale
+    return t, quat_normalize(q), (torch.zeros_like(t) if rigid else ls), (final + offset) / scale

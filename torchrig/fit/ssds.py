@@ -31,6 +31,7 @@ from torchrig.fit.data import FitData, fit_meshes, initial_weights, prepare_data
 from torchrig.fit.helper_lm import helper_step_lm
 from torchrig.fit.insertion import choose_insertion, grow_region, helper_initialisation, region_parent
 from torchrig.fit.quadratic import (
+    add_displacement_prior,
     extend_quadratics,
     helper_quadratic,
     pose_chunks,
@@ -41,6 +42,7 @@ from torchrig.fit.quadratic import (
 from torchrig.fit.ssds_config import SSDSConfig
 from torchrig.fit.steps import (
     FitDivergedError,
+    HelperProblem,
     cpu_threads,
     helper_step,
     reselect_candidates,
@@ -74,7 +76,10 @@ class SSDSFitter:
     ``M_qj`` the skeleton skinning matrices (``source.skin_transforms``), ``G_qh`` the helper
     skinning matrices (per-pose local scale · rotation · translation under the parent joint),
     ``v_i`` bind vertices, ``y_qi`` targets; weights non-negative, summing to one, at most ``K``
-    non-zeros; ``d`` the bbox diagonal. The reported ``loss`` is ``E / (Q V d^2)``.
+    non-zeros; ``d`` the bbox diagonal. The reported ``loss`` is ``E / (Q V d^2)``. The helper step also
+    minimises the displacement prior ``nu sum_{q,h} sum_{i: w_ih > 0} ||(G_qh - M_{q,p(h)}) v_i||^2``
+    (``fit.helper_prior``, :func:`torchrig.fit.quadratic.add_displacement_prior`), which keeps a helper from
+    trading weight for amplitude; it is not part of the reported loss.
 
     Block-coordinate descent, one *round* = weights step + helper step (Dem Bones style):
 
@@ -264,6 +269,8 @@ class SSDSFitter:
         Wh.scatter_add_(1, torch.where(j_a, 0, idx_a - J), torch.where(j_a, 0.0, w_a))
         # the skeleton part of the prediction enters once per step, through Z_jh (see helper_quadratic)
         SH, R = helper_quadratic(self._d.vh[rows], self._d.Y[rows], Wj, Wh, self._d.M)
+        # the helpers' displacement prior nu sum_i ||(X_qh - M_q,p(h)) v~_i||^2 (fixes the weight-amplitude trade)
+        SH, R, prior = add_displacement_prior(SH, R, self._d.vh[rows], Wh, self._d.M[:, hb.parents], cfg.helper_prior)
         energy = vertex_error(  # the affected vertices' error with their helper weights set to 0
             self._d.vh[rows], self._d.S_joints, self._d.T_joints[rows], self._d.c[rows],
             torch.where(j_a, idx_a, 0), torch.where(j_a, w_a, 0.0),
@@ -272,25 +279,14 @@ class SSDSFitter:
         right = hb.inverse_bind(self._d.ibm)
         lr = cfg.learning_rates()["helper_lr"]
         energy = max(float(energy), 1e-20 * self._d.norm)
+        problem = HelperProblem(
+            translation=hb.translation, rotation=hb.rotation, log_scale=hb.log_scale, left=left, right=right,
+            SH=SH, R=R, energy=energy, rigid=hb.rigid, unit=self._d.diag, constant=prior,
+        )  # fmt: skip
         if cfg.helper_optimizer == "lm":  # per-pose Gauss-Newton, analytic Jacobians (no autograd)
-            t, q, ls, loss = helper_step_lm(
-                hb.translation,
-                hb.rotation,
-                hb.log_scale,
-                left,
-                right,
-                SH,
-                R,
-                energy,
-                hb.rigid,
-                cfg.helper_iterations,
-                unit=self._d.diag,
-            )
+            t, q, ls, loss = helper_step_lm(problem, cfg.helper_iterations)
         else:
-            t, q, ls, loss = helper_step(
-                hb.translation, hb.rotation, hb.log_scale, left, right, SH, R, energy, self._d.diag,
-                hb.rigid, cfg.helper_optimizer, cfg.helper_iterations, lr,
-            )  # fmt: skip
+            t, q, ls, loss = helper_step(problem, cfg.helper_optimizer, cfg.helper_iterations, lr)
         self._check_finite(torch.tensor(loss), "helper", r)
         with torch.no_grad():
             hb.translation.copy_(t)
