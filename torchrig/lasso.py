@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchrig.lasso_newton import duality_gap, newton_solve, padded_gram
+from torchrig.lasso_newton import Grams, duality_gap, newton_rows, path_step
 
 __all__ = ["LassoConvergenceWarning", "LassoCVResult", "lasso", "lasso_cv", "alpha_max", "gram"]
 
@@ -251,16 +251,16 @@ def _solve(
     tol: float,
     V0: Tensor | None = None,
     dalpha: float = 0.0,
-    Ge: Tensor | None = None,
+    gr: Grams | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Batched solve: ``G (B, P, P)``, ``c (B, P, T)``, ``yy (B, T)``, ``W0 (B, P, T)`` -> ``W (B, P, T)``.
 
-    Active-set Newton steps first (:func:`torchrig.lasso_newton.newton_solve`: exact, 1-3 Cholesky solves
-    per problem from a warm start); the problems they leave (no fixed point, a singular support, or a
-    duality gap above the tolerance) are finished by coordinate descent, target column by column.
-    Also returns each solution's face direction ``(B, P, T)`` (0 where coordinate descent finished);
-    ``V0`` is that of ``W0``, found at ``alpha + dalpha`` (a path step), ``Ge`` the padded Gram matrices
-    (:func:`torchrig.lasso_newton.padded_gram`, built here if None).
+    Active-set Newton steps first (:func:`torchrig.lasso_newton.path_step`: exact, 1-3 Cholesky solves per
+    problem from a warm start, the alpha step split where they reach no fixed point); the problems they leave
+    (a singular support, or a duality gap above the tolerance) are finished by coordinate descent, target
+    column by column. Also returns each solution's face direction ``(B, P, T)`` (0 where coordinate descent
+    finished); ``V0`` is that of ``W0``, found at ``alpha + dalpha`` (a path step), ``gr`` the blocks'
+    matrices (:class:`torchrig.lasso_newton.Grams`, built here if None).
     """
     B, P, T = c.shape
     W = c.new_zeros(c.shape) if W0 is None else W0.to(c).clone()
@@ -268,12 +268,20 @@ def _solve(
         need = torch.ones(B, T, dtype=torch.bool)
         V = torch.zeros_like(W)
         if alpha > 0.0 and P and T:
-            cm, Wm = c.transpose(1, 2).contiguous(), W.transpose(1, 2).contiguous()  # (B, T, P): one row per problem
-            Vm = None if V0 is None else V0.transpose(1, 2).contiguous()
-            done, Vm = newton_solve(G, cm, alpha, Wm, Vm, dalpha, Ge=Ge)
+            gr = Grams.of(G) if gr is None else gr
+            cm = c.transpose(1, 2).reshape(B * T, P)  # one row per problem (b, t)
+            Wm = W.transpose(1, 2).reshape(B * T, P)
+            blk = torch.arange(B).repeat_interleave(T)
+            if V0 is None or dalpha <= 0.0:
+                Vm0 = None if V0 is None else V0.transpose(1, 2).reshape(B * T, P)
+                done, Vm = newton_rows(gr, cm, blk, alpha, Wm, Vm0, dalpha)
+            else:
+                done, Vm = path_step(gr, cm, blk, alpha + dalpha, alpha, Wm, V0.transpose(1, 2).reshape(B * T, P))
             thr = tol * yy + 1e-13 * (1.0 + yy)
-            need = ~(done & (duality_gap(G, cm, yy, Wm, alpha) <= thr))
-            W, V = Wm.transpose(1, 2).contiguous(), (Vm * ~need[:, :, None]).transpose(1, 2).contiguous()
+            Wb = Wm.view(B, T, P)
+            need = ~(done.view(B, T) & (duality_gap(G, cm.view(B, T, P), yy, Wb, alpha) <= thr))
+            W = Wb.transpose(1, 2).contiguous()
+            V = (Vm.view(B, T, P) * ~need[:, :, None]).transpose(1, 2).contiguous()
         cols = torch.nonzero(need.any(0))[:, 0]
         ok = True
         if cols.numel():
@@ -300,10 +308,10 @@ def _solve_cold(G: Tensor, c: Tensor, yy: Tensor, alpha: float, max_iter: int, t
         return _solve(G, c, yy, alpha, None, max_iter, tol)[0]
     steps = min(40, math.ceil(math.log2(a_max / alpha)))
     path = torch.logspace(math.log10(a_max), math.log10(alpha), steps + 1, dtype=torch.float64).tolist()
-    Ge = padded_gram(G)
+    gr = Grams.of(G)
     W, V = None, None
     for prev, a in zip(path[:-1], path[1:], strict=True):
-        W, V = _solve(G, c, yy, a, W, max_iter, tol if a == path[-1] else max(tol, 1e-4), V, prev - a, Ge)
+        W, V = _solve(G, c, yy, a, W, max_iter, tol if a == path[-1] else max(tol, 1e-4), V, prev - a, gr)
     return W
 
 
@@ -466,14 +474,14 @@ def lasso_cv(
         W = torch.zeros(K + 1, P, T, dtype=torch.float64)
         V = torch.zeros_like(W)  # each solution's face direction: W + (alpha_prev - alpha) V predicts the next
         prev = float(alphas[0])
-        Ge = padded_gram(G)
+        gr = Grams.of(G)
         live = torch.arange(T)  # targets still on the path (all of them unless per_target)
         best = torch.full((T if per_target else 1,), math.inf, dtype=torch.float64)
         since = torch.zeros_like(best, dtype=torch.long)  # alphas since the last new minimum
         for a, alpha in enumerate(alphas.tolist()):
             sel = slice(None) if live.numel() == T else live
             Wp, Vp = W[:, :, sel], V[:, :, sel]
-            Wl, Vl = _solve(G, c[:, :, sel], yy[:, sel], alpha, Wp, max_iter, tol, Vp, prev - alpha, Ge)
+            Wl, Vl = _solve(G, c[:, :, sel], yy[:, sel], alpha, Wp, max_iter, tol, Vp, prev - alpha, gr)
             W[:, :, live], V[:, :, live], prev = Wl, Vl, alpha
             path[a][:, live] = Wl[K]
             for k in range(K):

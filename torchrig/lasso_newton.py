@@ -1,6 +1,7 @@
 """Exact LASSO solves by a primal-dual active-set (semismooth Newton) method, batched over problems.
 
-Problem ``b`` (one Gram matrix per block, shared by all its targets): minimise over ``w (P,)``::
+Problem ``i`` (one Gram matrix per block ``b = blk[i]``, shared by all the block's targets): minimise over
+``w (P,)``::
 
     w^T G w / 2 - c^T w + alpha |w|_1            (the normalised sklearn objective less |y|^2 / 2N)
 
@@ -11,23 +12,35 @@ of coordinate descent). One Newton step (Ito and Kunisch 2008, "PDAS"): from the
     z = d w + g,   A = {j : |z_j| > alpha},   s = sign(z_A),   solve G_AA w_A = c_A - alpha s,   w_I = 0
 
 and stop when ``A`` and ``s`` repeat; a repeated ``(A, s)`` satisfies the KKT conditions exactly (up to
-round-off), so the solution has exact zeros and needs no tolerance. Warm-started along a
-regularisation path it takes 1-3 steps per alpha, each one batched Cholesky solve per problem on its
-support (problems packed by support size). It is not globally convergent: problems that have not
-reached a fixed point after ``steps`` are handed back (the caller finishes them by coordinate
-descent, :mod:`torchrig.lasso`).
+round-off), so the solution has exact zeros and needs no tolerance. It is not globally convergent: on a
+regularisation path :func:`path_step` splits an alpha step whose Newton steps do not reach a fixed point
+(many kinks of the path between the two alphas, common on ill-conditioned ``G``) into two geometric half
+steps, recursively, so each piece starts close to its solution; what is still left is handed back (the
+caller finishes it by coordinate descent, :mod:`torchrig.lasso`).
 
-Layout here: ``G (B, P, P)``, ``c``/``W`` ``(B, T, P)`` (problem-major: row ``(b, t)`` is one problem).
+The face systems ``G_AA x = r_A`` (:func:`solve_faces`) are solved in the cheaper of two ways, problems
+packed by size into batched Cholesky factorisations: directly on the support (``k = |A|`` unknowns), or,
+for large supports, on the inactive set ``I`` (``P - k`` unknowns) through the block's inverse
+``H = G^{-1}`` (shared by all targets): with ``r`` zero on ``I``, ``x = H (r + mu)`` where
+``H_II mu_I = -(H r)_I`` (the Schur complement identity ``(G_AA)^{-1} = H_AA - H_AI H_II^{-1} H_IA``).
+Late on a path most features are active, so the second is the cheap one.
+
+Layout: ``G (B, P, P)``; problems are rows: ``c``/``W`` ``(n, P)`` with ``blk (n,)`` their blocks
+(:func:`newton_solve` keeps the ``(B, T, P)`` layout, problem ``(b, t)`` is row ``b * T + t``).
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor
 
-__all__ = ["newton_solve", "duality_gap", "padded_gram"]
+__all__ = ["Grams", "duality_gap", "newton_rows", "newton_solve", "padded_gram", "path_step", "solve_faces"]
 
 _MAX_ELEMENTS = 1 << 21  # matrix elements per packed Cholesky batch
+_INVERSE_COND = 1e10  # the inactive-set (Schur) solves are used where cond(G) is below this
 
 
 def duality_gap(G: Tensor, c: Tensor, yy: Tensor, W: Tensor, alpha: float) -> Tensor:
@@ -42,55 +55,222 @@ def duality_gap(G: Tensor, c: Tensor, yy: Tensor, W: Tensor, alpha: float) -> Te
 
 
 def padded_gram(G: Tensor) -> Tensor:
-    """``(B, 2P, 2P)``: ``G (B, P, P)`` with an identity block appended (the padding of packed supports)."""
+    """``(B, P + 1, P + 1)``: ``G (B, P, P)`` with a zero row and column appended (where packed sets pad)."""
     B, P, _ = G.shape
-    Ge = torch.zeros(B, 2 * P, 2 * P, dtype=G.dtype)
-    Ge[:, :P, :P] = G
-    Ge[:, P:, P:] = torch.eye(P, dtype=G.dtype)
-    return Ge
+    Gp = G.new_zeros(B, P + 1, P + 1)
+    Gp[:, :P, :P] = G
+    return Gp
 
 
-def _solve_on_supports(Ge: Tensor, rhs: Tensor, act: Tensor, prob: Tensor, T: int) -> tuple[Tensor, Tensor]:
-    """Solve ``G_AA x = rhs_A`` for each problem in ``prob`` (flat ``b * T + t``) on its support ``act``.
+@dataclass
+class Grams:
+    """The per-block matrices the solves use: ``G (B, P, P)``, ``d (B, P)`` its diagonal, ``usable (B, P)``
+    (non-constant columns), ``Ge`` (:func:`padded_gram`), ``H (B, P, P)`` the inverses (zero where a block
+    is too ill-conditioned: ``inverse (B,)`` False there), ``He`` their padded form."""
 
-    ``Ge (B, 2P, 2P)`` (:func:`padded_gram`), ``rhs (m, P, R)`` (``R`` right-hand sides), ``act (m, P)`` (rows
-    of ``prob``). Returns ``x (m, P, R)`` (zero off the support) and ``ok (m,)`` (the factorisation
-    succeeded and ``x`` is finite).
+    G: Tensor
+    d: Tensor
+    usable: Tensor
+    Ge: Tensor
+    H: Tensor
+    inverse: Tensor
+    He: Tensor
+
+    @classmethod
+    def of(cls, G: Tensor) -> Grams:
+        """Build from ``G (B, P, P)`` float64 (one Cholesky factorisation and inverse per block)."""
+        B, P, _ = G.shape
+        d = torch.diagonal(G, dim1=1, dim2=2)
+        usable = d > 1e-12 * d.amax(-1, keepdim=True).clamp(min=1e-300)  # constant columns stay 0
+        inverse = torch.zeros(B, dtype=torch.bool)
+        H = torch.zeros_like(G)
+        if P:
+            L, info = torch.linalg.cholesky_ex(G)
+            Hc = torch.cholesky_inverse(L)
+            ev = torch.linalg.eigvalsh(G)  # (B, P): the condition number decides whether H is accurate enough
+            inverse = (info == 0) & (ev[:, 0] * _INVERSE_COND > ev[:, -1]) & torch.isfinite(Hc).flatten(1).all(-1)
+            H = torch.where(inverse[:, None, None], Hc, H)
+        return cls(G, d, usable, padded_gram(G), H, inverse, padded_gram(H))
+
+
+def _times(M: Tensor, X: Tensor, blk: Tensor) -> Tensor:
+    """``X[i] @ M[blk[i]]`` for rows ``X (n, P)`` (``M (B, P, P)`` symmetric), one GEMM per block."""
+    out = torch.empty_like(X)
+    if blk.numel() > 1 and not bool((blk[1:] >= blk[:-1]).all()):
+        for b in torch.unique(blk).tolist():
+            rows = torch.nonzero(blk == b)[:, 0]
+            out[rows] = X[rows] @ M[b]
+        return out
+    i = 0  # rows sorted by block (as the solvers keep them): contiguous slices
+    for b, n in enumerate(torch.bincount(blk, minlength=M.shape[0]).tolist()):
+        if n:
+            torch.matmul(X[i : i + n], M[b], out=out[i : i + n])
+        i += n
+    return out
+
+
+def _packed_solve(Mp: Tensor, rhs: Tensor, sets: Tensor, blk: Tensor) -> tuple[Tensor, Tensor]:
+    """Solve ``M_SS x_S = rhs_S`` per row on its set ``sets (n, P)``; ``M = Mp[blk, :P, :P]``.
+
+    ``Mp (B, P + 1, P + 1)`` (:func:`padded_gram`: a zero row and column appended), ``rhs (n, P, R)``. Problems
+    are packed by set size into batched Cholesky factorisations, padded with unit pivots. Returns
+    ``x (n, P, R)`` (zero off the set) and ``ok (n,)`` (factorised, finite).
     """
-    m, P = act.shape
+    n, P = sets.shape
     R = rhs.shape[-1]
     x = torch.zeros_like(rhs)
-    ok = torch.ones(m, dtype=torch.bool)
-    k = act.sum(-1)
+    ok = torch.ones(n, dtype=torch.bool)
+    k = sets.sum(-1)
     order = torch.argsort(k, stable=True)
     ks = k[order].tolist()
-    Gf = Ge.reshape(-1)
+    Mf = Mp.reshape(-1)
+    Q = P + 1
     i = 0
-    while i < m:
+    while i < n:
         if ks[i] == 0:
             i += 1
             continue
-        end = i + 1  # a chunk of problems of similar support size, padded to its largest
-        while end < m and (end - i + 1) * ks[end] ** 2 <= _MAX_ELEMENTS and ks[end] <= 1.25 * ks[i] + 4:
+        end = i + 1  # a chunk of problems of similar size, padded to its largest
+        while end < n and (end - i + 1) * ks[end] ** 2 <= _MAX_ELEMENTS and ks[end] <= 1.25 * ks[i] + 4:
             end += 1
-        n = ks[end - 1]
+        m = ks[end - 1]
         rows = order[i:end]
         i = end
-        idx = torch.argsort((~act[rows]).to(torch.int8), dim=-1, stable=True)[:, :n]  # (r, n): support first
-        slot = torch.arange(n)
-        idx = torch.where(slot < k[rows][:, None], idx, P + slot)  # padding slot i -> unit pivot P + i
-        off = (prob[rows] // T)[:, None] * (4 * P * P) + idx * (2 * P)  # (r, n) row offsets into Ge
-        M = torch.take(Gf, off[:, :, None] + idx[:, None, :])  # (r, n, n) = G_AA, identity-padded
-        b = rhs[rows].gather(1, idx.clamp(max=P - 1)[:, :, None].expand(-1, -1, R))  # (r, n, R)
-        b = b * (slot < k[rows][:, None])[:, :, None]
+        idx = torch.argsort((~sets[rows]).to(torch.int8), dim=-1, stable=True)[:, :m]  # (r, m): the set first
+        inside = torch.arange(m) < k[rows][:, None]
+        idx = torch.where(inside, idx, P)  # padding slots -> the zero row and column P
+        off = blk[rows][:, None] * (Q * Q) + idx * Q  # (r, m) row offsets into Mp
+        M = torch.take(Mf, off[:, :, None] + idx[:, None, :])  # (r, m, m) = M_SS, zero-padded
+        M.diagonal(dim1=1, dim2=2).add_((~inside).to(M.dtype))  # unit pivots on the padding
+        b = rhs[rows].gather(1, idx.clamp(max=P - 1)[:, :, None].expand(-1, -1, R)) * inside[:, :, None]
         L, info = torch.linalg.cholesky_ex(M)
         sol = torch.linalg.solve_triangular(L.mT, torch.linalg.solve_triangular(L, b, upper=False), upper=True)
         good = (info == 0) & torch.isfinite(sol).flatten(1).all(-1)
-        xr = torch.zeros(len(rows), P + n, R, dtype=rhs.dtype)
+        xr = torch.zeros(len(rows), Q, R, dtype=rhs.dtype)
         xr.scatter_(1, idx[:, :, None].expand(-1, -1, R), sol * good[:, None, None])
         x[rows] = xr[:, :P]
         ok[rows] = good
     return x, ok
+
+
+def solve_faces(gr: Grams, rhs: Tensor, act: Tensor, blk: Tensor) -> tuple[Tensor, Tensor]:
+    """Solve ``G_AA x_A = rhs_A``, ``x_I = 0`` per row on its support ``act (n, P)``; ``rhs (n, P, R)``.
+
+    Small supports directly, large ones (more active than inactive features, where the block has an accurate
+    inverse) on the inactive set through ``H = G^{-1}`` (module docstring). Returns ``x (n, P, R)``, ``ok (n,)``.
+    """
+    n, P = act.shape
+    k = act.sum(-1)
+    schur = gr.inverse[blk] & (2 * k > P)
+    x = torch.zeros_like(rhs)
+    ok = torch.ones(n, dtype=torch.bool)
+    direct = torch.nonzero(~schur)[:, 0]
+    if direct.numel():
+        x[direct], ok[direct] = _packed_solve(gr.Ge, rhs[direct], act[direct], blk[direct])
+    rows = torch.nonzero(schur)[:, 0]
+    if rows.numel():
+        a, bl = act[rows], blk[rows]
+        r = rhs[rows] * a[:, :, None]  # (m, P, R), zero on I
+        R = r.shape[-1]
+        y = _times(gr.H, r.transpose(1, 2).reshape(-1, P), bl.repeat_interleave(R)).view(-1, R, P).transpose(1, 2)
+        mu, good = _packed_solve(gr.He, -y, ~a, bl)  # H_II mu_I = -(H r)_I, mu zero on A
+        xs = y + _times(gr.H, mu.transpose(1, 2).reshape(-1, P), bl.repeat_interleave(R)).view(-1, R, P).transpose(1, 2)
+        x[rows] = xs * a[:, :, None]
+        ok[rows] = good & torch.isfinite(xs).flatten(1).all(-1)
+    return x, ok
+
+
+def newton_rows(
+    gr: Grams,
+    c: Tensor,
+    blk: Tensor,
+    alpha: float,
+    W: Tensor,
+    V: Tensor | None = None,
+    dalpha: float = 0.0,
+    steps: int = 12,
+) -> tuple[Tensor, Tensor]:
+    """Active-set Newton steps for every row problem, from ``W (n, P)`` (modified in place); ``c (n, P)``.
+
+    With ``V`` (the ``direction`` returned for the previous solution ``W``, at ``alpha + dalpha``) the start
+    is ``W + dalpha V``: the previous solution moved along its face, which is this alpha's solution unless
+    the path crossed a kink (then the steps start from it; a zero ``V`` row with a nonzero ``W`` row means no
+    known face). Returns ``done (n,)`` (an exact KKT point; the other rows keep their starting ``W``) and
+    ``direction (n, P)``: ``G_AA^{-1} s_A`` on each done row's face (0 elsewhere).
+    """
+    n, P = c.shape
+    W0 = W.clone()
+    d, usable = gr.d[blk], gr.usable[blk]
+    if V is None:  # solved: W's row solves the face system of (prev_act, prev_sgn) at this alpha
+        solved = torch.zeros(n, dtype=torch.bool)
+        prev_act = torch.zeros(n, P, dtype=torch.bool)
+        prev_sgn = torch.zeros(n, P, dtype=W.dtype)
+        V = torch.zeros_like(W)
+    else:
+        prev_act, prev_sgn = W != 0, torch.sign(W)
+        solved = ~prev_act.any(-1) | (V != 0).any(-1)
+        W += dalpha * V
+        V = V.clone()
+    # z = d w + g: the coordinate-descent fixed point argument, scaled; (A, s) from it
+    z = W * d + (c - _times(gr.G, W, blk))
+    act = (z.abs() > alpha) & usable
+    sgn = torch.where(act, torch.sign(z), torch.zeros((), dtype=z.dtype))
+    done = solved & (act == prev_act).all(-1) & (sgn == prev_sgn).all(-1)  # (A, s) repeated at a face solution
+    todo = torch.nonzero(~done)[:, 0]
+    for _ in range(steps):  # only the rows solved in the last step change
+        if todo.numel() == 0:
+            break
+        a, s = act[todo], sgn[todo]
+        x, ok = solve_faces(gr, torch.stack([c[todo], s], -1), a, blk[todo])  # u = G^-1 c, v = G^-1 s
+        v = x[..., 1]
+        w = x[..., 0] - alpha * v
+        V[todo], W[todo] = v, w
+        zt = w * d[todo] + (c[todo] - _times(gr.G, w, blk[todo]))
+        at = (zt.abs() > alpha) & usable[todo]
+        st = torch.where(at, torch.sign(zt), torch.zeros((), dtype=z.dtype))
+        same = ok & (at == a).all(-1) & (st == s).all(-1)
+        done[todo] = same
+        act[todo], sgn[todo] = at, st
+        todo = todo[~same & ok]  # a failed factorisation (singular support) leaves the row to the caller
+    keep = ~done
+    W[keep] = W0[keep]
+    V[keep] = 0.0
+    return done, V
+
+
+def path_step(
+    gr: Grams,
+    c: Tensor,
+    blk: Tensor,
+    a_from: float,
+    a_to: float,
+    W: Tensor,
+    V: Tensor,
+    depth: int = 6,
+    steps: int = 6,
+) -> tuple[Tensor, Tensor]:
+    """Move the rows' solutions ``W (n, P)`` at ``a_from`` (faces ``V``) to ``a_to`` (``W`` in place).
+
+    Newton steps (:func:`newton_rows`) from the face prediction; rows that reach no fixed point in ``steps``
+    restart from their ``a_from`` solution through ``sqrt(a_from a_to)`` (two half steps in log alpha),
+    recursively up to ``depth`` times. Returns ``done (n,)`` and the faces ``(n, P)`` (0 where not done;
+    there ``W`` is a warm start: the solution at some alpha between the two).
+    """
+    done, Vn = newton_rows(gr, c, blk, a_to, W, V, a_from - a_to, steps)
+    if depth > 0 and a_from > a_to and not bool(done.all()):
+        rows = torch.nonzero(~done)[:, 0]
+        Wr, Vr, cr, br = W[rows], V[rows], c[rows], blk[rows]
+        mid = math.sqrt(a_from * a_to)
+        half, Vr = path_step(gr, cr, br, a_from, mid, Wr, Vr, depth - 1, steps)
+        if bool(half.any()):
+            sub = torch.nonzero(half)[:, 0]
+            Ws = Wr[sub]
+            ok, Vs = path_step(gr, cr[sub], br[sub], mid, a_to, Ws, Vr[sub], depth - 1, steps)
+            Wr[sub], Vr[sub] = Ws, Vs
+            half[sub] = ok
+        W[rows], Vn[rows] = Wr, Vr * half[:, None]
+        done[rows] = half
+    return done, Vn
 
 
 def newton_solve(
@@ -101,63 +281,14 @@ def newton_solve(
     V: Tensor | None = None,
     dalpha: float = 0.0,
     steps: int = 12,
-    Ge: Tensor | None = None,
+    gr: Grams | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Active-set Newton steps for every problem, from ``W`` (modified in place).
-
-    ``G (B, P, P)``, ``c``/``W`` ``(B, T, P)`` float64, ``alpha > 0``. With ``V`` (the ``direction`` returned
-    for the previous solution ``W``, at ``alpha + dalpha``) the start is ``W + dalpha V``: the previous
-    solution moved along its face, which is this alpha's solution unless the path crossed a kink (then
-    the steps start from it; a zero ``V`` row with a nonzero ``W`` row means no known face).
-
-    Returns ``done (B, T)``: the problems whose active set and signs repeated at a face solution (an
-    exact KKT point); the others keep their starting rows of ``W`` (the method is not monotone); and
-    ``direction (B, T, P)``: ``G_AA^{-1} s_A`` on the final face of each done problem (0 elsewhere),
-    so that ``W + (alpha - alpha') direction`` is the solution at ``alpha'`` while the face holds.
-    """
+    """:func:`newton_rows` in the ``(B, T, P)`` layout: ``G (B, P, P)``, ``c``/``W``/``V`` ``(B, T, P)`` float64,
+    ``alpha > 0``, ``W`` modified in place. Returns ``done (B, T)`` and ``direction (B, T, P)``."""
     B, T, P = c.shape
-    Ge = padded_gram(G) if Ge is None else Ge
-    W0 = W.clone()
-    d = torch.diagonal(G, dim1=1, dim2=2)  # (B, P)
-    usable = (d > 1e-12 * d.amax(-1, keepdim=True).clamp(min=1e-300))[:, None, :]  # constant columns stay 0
-    failed = torch.zeros(B, T, dtype=torch.bool)
-    # solved: W's row solves the face system of (prev_act, prev_sgn) at this alpha
-    if V is None:
-        solved = torch.zeros(B, T, dtype=torch.bool)
-        prev_act = torch.zeros(B, T, P, dtype=torch.bool)
-        prev_sgn = torch.zeros(B, T, P, dtype=W.dtype)
-        V = torch.zeros_like(W)
-    else:
-        prev_act, prev_sgn = W != 0, torch.sign(W)
-        solved = ~prev_act.any(-1) | (V != 0).any(-1)
-        W += dalpha * V
-        V = V.clone()
-    Wf, Vf, cf = W.view(B * T, P), V.view(B * T, P), c.reshape(B * T, P)
-    z = W * d[:, None, :] + (c - W @ G)  # d w + g: the coordinate-descent fixed point argument, scaled
-    zf = z.view(B * T, P)
-    todo = torch.zeros(0, dtype=torch.long)  # the rows solved in the previous step
-    for step in range(steps + 1):
-        if step:  # only the rows solved in the last step changed
-            for blk in range(B):
-                rows = todo[(todo // T) == blk]
-                if rows.numel():
-                    zf[rows] = Wf[rows] * d[blk] + (cf[rows] - Wf[rows] @ G[blk])
-        act = (z.abs() > alpha) & usable
-        sgn = torch.where(act, torch.sign(z), torch.zeros((), dtype=z.dtype))
-        same = (act == prev_act).all(-1) & (sgn == prev_sgn).all(-1)
-        done = solved & same  # (A, s) repeated at a face solution: the KKT conditions hold
-        todo = torch.nonzero((~done & ~failed).reshape(-1))[:, 0]
-        if todo.numel() == 0 or step == steps:
-            break
-        a, s = act.reshape(B * T, P)[todo], sgn.reshape(B * T, P)[todo]
-        x, ok = _solve_on_supports(Ge, torch.stack([cf[todo], s], -1), a, todo, T)  # u = G^-1 c, v = G^-1 s
-        Vf[todo] = x[..., 1]
-        Wf[todo] = x[..., 0] - alpha * x[..., 1]
-        prev_act.view(B * T, P)[todo] = a
-        prev_sgn.view(B * T, P)[todo] = s
-        solved.view(-1)[todo] = ok
-        failed.view(-1)[todo[~ok]] = True
-    keep = ~done
-    W[keep] = W0[keep]
-    V[keep] = 0.0
-    return done, V
+    gr = Grams.of(G) if gr is None else gr
+    blk = torch.arange(B).repeat_interleave(T)
+    Wf = W.view(B * T, P)
+    done, Vf = newton_rows(gr, c.reshape(B * T, P), blk, alpha, Wf, None if V is None else V.reshape(B * T, P),
+                           dalpha, steps)  # fmt: skip
+    return done.view(B, T), Vf.view(B, T, P)
