@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["Grams", "duality_gap", "newton_rows", "newton_solve", "padded_gram", "path_step", "solve_faces"]
+__all__ = ["Grams", "duality_gap", "homotopy", "newton_rows", "newton_solve", "padded_gram", "path_step", "solve_faces"]
 
 _MAX_ELEMENTS = 1 << 21  # matrix elements per packed Cholesky batch
 _INVERSE_COND = 1e10  # the inactive-set (Schur) solves are used where cond(G) is below this
@@ -86,7 +86,8 @@ class Grams:
         H = torch.zeros_like(G)
         if P:
             L, info = torch.linalg.cholesky_ex(G)
-            Hc = torch.cholesky_inverse(L)
+            eye = torch.eye(P, dtype=G.dtype)
+            Hc = torch.cholesky_inverse(torch.where((info == 0)[:, None, None], L, eye))  # (no error where singular)
             ev = torch.linalg.eigvalsh(G)  # (B, P): the condition number decides whether H is accurate enough
             inverse = (info == 0) & (ev[:, 0] * _INVERSE_COND > ev[:, -1]) & torch.isfinite(Hc).flatten(1).all(-1)
             H = torch.where(inverse[:, None, None], Hc, H)
@@ -209,7 +210,7 @@ def newton_rows(
     else:
         prev_act, prev_sgn = W != 0, torch.sign(W)
         solved = ~prev_act.any(-1) | (V != 0).any(-1)
-        W += dalpha * V
+        W += (dalpha[:, None] if torch.is_tensor(dalpha) else dalpha) * V
         V = V.clone()
     # z = d w + g: the coordinate-descent fixed point argument, scaled; (A, s) from it
     z = W * d + (c - _times(gr.G, W, blk))
@@ -238,6 +239,86 @@ def newton_rows(
     return done, V
 
 
+def homotopy(
+    gr: Grams,
+    c: Tensor,
+    blk: Tensor,
+    a_from: float | Tensor,
+    a_to: float,
+    W: Tensor,
+    V: Tensor,
+    max_events: int,
+    state: tuple[Tensor, Tensor, Tensor] | None = None,
+) -> tuple[Tensor, Tensor]:
+    """The exact path (LARS-lasso homotopy) from the solutions ``W (n, P)`` at ``a_from`` on their faces ``V``
+    to ``a_to``, event by event (``W`` and ``V`` modified in place; all rows together, one face solve each
+    per event).
+
+    On a face ``(A, s)`` the solution moves as ``w(alpha) = w + (a - alpha) v`` and the correlations as
+    ``g(alpha) = g - (a - alpha) G v``; the next kink is the first coefficient of ``A`` reaching 0 (it leaves
+    ``A``) or the first ``|g_j|``, ``j`` outside ``A``, reaching ``alpha`` (it joins ``A`` with the sign of
+    ``g_j``), after which the face is solved anew at the kink. Returns ``ok (n,)``: ``a_to`` reached within
+    ``max_events`` kinks (then ``W`` is the solution there, ``V`` its face; else ``W`` and ``V`` are those at
+    the last kink reached), and that alpha ``(n,)`` (``a_from`` may also be one per row). ``state``: each row's
+    face ``(act (n, P), sgn (n, P), last (n,))`` (``last`` the feature of its last kink, -1: none), default from
+    ``W``; updated in place, so that a later call goes on from where this one stopped.
+    """
+    n, P = W.shape
+    if state is None:
+        state = (W != 0, torch.sign(W), torch.full((n,), -1, dtype=torch.long))
+    act, sgn, jl = state  # jl: the feature of each row's last kink (not taken again at once), -1: none
+    alpha = torch.as_tensor(a_from, dtype=W.dtype).expand(n).clone()
+    ok = torch.zeros(n, dtype=torch.bool)
+    usable = gr.usable[blk]
+    rows = torch.arange(n)
+    inf = torch.full((), math.inf, dtype=W.dtype)
+    cols = torch.arange(P)
+    for _ in range(max_events):
+        w, v, a, b = W[rows], V[rows], act[rows], blk[rows]
+        al = alpha[rows][:, None]
+        g, u = c[rows] - _times(gr.G, w, b), _times(gr.G, v, b)
+        # event times t >= 0 (alpha = al - t); the feature of the last event only beyond round-off
+        last = cols == jl[rows][:, None]
+        floor = torch.where(last, 1e-9 * al, 0.0)
+        drop = torch.where(a & (w * v < 0), -w / v, inf)
+        drop = torch.where((drop > floor) | (~last & (drop == 0)), drop, inf)
+        up, down = (g - al) / (u - 1.0), (g + al) / (u + 1.0)  # g - t u = +-(alpha - t)
+        up = torch.where(torch.isfinite(up) & ((up > floor) | (~last & (up == 0))), up, inf)
+        down = torch.where(torch.isfinite(down) & ((down > floor) | (~last & (down == 0))), down, inf)
+        out = ~a & usable[rows]
+        add = torch.where(out, torch.minimum(up, down), inf)
+        add = torch.where(out & (floor == 0) & (g.abs() > al), 0.0, add)  # already past its kink
+        td, jd = drop.min(-1)
+        ta, ja = add.min(-1)
+        t = torch.minimum(td, ta)
+        fin = al[:, 0] - t <= a_to
+        if bool(fin.any()):
+            f = rows[fin]
+            W[f] += (alpha[f] - a_to)[:, None] * V[f]
+            ok[f] = True
+        ev = ~fin
+        rows, t, td, ta, jd, ja = rows[ev], t[ev], td[ev], ta[ev], jd[ev], ja[ev]
+        if rows.numel() == 0:
+            break
+        alpha[rows] -= t
+        W[rows] += t[:, None] * V[rows]
+        dropping = td <= ta
+        jl[rows] = torch.where(dropping, jd, ja)
+        r_d, j_d = rows[dropping], jd[dropping]
+        act[r_d, j_d] = False
+        sgn[r_d, j_d] = 0.0
+        r_a, j_a = rows[~dropping], ja[~dropping]
+        gj = c[r_a, j_a] - (W[r_a] * gr.G[blk[r_a], j_a]).sum(-1)
+        act[r_a, j_a] = True
+        sgn[r_a, j_a] = torch.sign(gj)
+        x, good = solve_faces(gr, torch.stack([c[rows], sgn[rows]], -1), act[rows], blk[rows])
+        V[rows] = x[..., 1]
+        W[rows] = x[..., 0] - alpha[rows][:, None] * x[..., 1]
+        rows = rows[good]
+    alpha[ok] = a_to
+    return ok, alpha
+
+
 def path_step(
     gr: Grams,
     c: Tensor,
@@ -246,30 +327,41 @@ def path_step(
     a_to: float,
     W: Tensor,
     V: Tensor,
-    depth: int = 6,
-    steps: int = 6,
+    steps: int = 3,
+    events: int = 4,
+    rounds: int = 50,
 ) -> tuple[Tensor, Tensor]:
     """Move the rows' solutions ``W (n, P)`` at ``a_from`` (faces ``V``) to ``a_to`` (``W`` in place).
 
     Newton steps (:func:`newton_rows`) from the face prediction; rows that reach no fixed point in ``steps``
-    restart from their ``a_from`` solution through ``sqrt(a_from a_to)`` (two half steps in log alpha),
-    recursively up to ``depth`` times. Returns ``done (n,)`` and the faces ``(n, P)`` (0 where not done;
-    there ``W`` is a warm start: the solution at some alpha between the two).
+    (several kinks of the path in between, on an ill-conditioned ``G``) follow the exact path instead
+    (:func:`homotopy`) for ``events`` kinks, then try the Newton steps again from there, up to ``rounds``
+    times. Returns ``done (n,)`` and the faces ``(n, P)`` (0 where not done; there ``W`` is a warm start).
     """
     done, Vn = newton_rows(gr, c, blk, a_to, W, V, a_from - a_to, steps)
-    if depth > 0 and a_from > a_to and not bool(done.all()):
-        rows = torch.nonzero(~done)[:, 0]
-        Wr, Vr, cr, br = W[rows], V[rows], c[rows], blk[rows]
-        mid = math.sqrt(a_from * a_to)
-        half, Vr = path_step(gr, cr, br, a_from, mid, Wr, Vr, depth - 1, steps)
-        if bool(half.any()):
-            sub = torch.nonzero(half)[:, 0]
-            Ws = Wr[sub]
-            ok, Vs = path_step(gr, cr[sub], br[sub], mid, a_to, Ws, Vr[sub], depth - 1, steps)
-            Wr[sub], Vr[sub] = Ws, Vs
-            half[sub] = ok
-        W[rows], Vn[rows] = Wr, Vr * half[:, None]
-        done[rows] = half
+    known = (V != 0).any(-1) | (W == 0).all(-1)  # rows whose face is known
+    rows = torch.nonzero(~done & known)[:, 0] if a_from > a_to else torch.zeros(0, dtype=torch.long)
+    if rows.numel() == 0:
+        return done, Vn
+    Wr, Vr, cr, br = W[rows], V[rows].clone(), c[rows], blk[rows]
+    alpha = torch.full((rows.numel(),), float(a_from), dtype=W.dtype)
+    ok = torch.zeros(rows.numel(), dtype=torch.bool)
+    go = torch.arange(rows.numel())
+    act, sgn, last = Wr != 0, torch.sign(Wr), torch.full((rows.numel(),), -1, dtype=torch.long)
+    for _ in range(rounds):
+        Wg, Vg, st = Wr[go], Vr[go], (act[go], sgn[go], last[go])
+        reached, alpha[go] = homotopy(gr, cr[go], br[go], alpha[go], a_to, Wg, Vg, events, st)
+        Wr[go], Vr[go], act[go], sgn[go], last[go] = Wg, Vg, *st
+        # from the kink reached: Newton steps to a_to (at a_to itself: the KKT check, no solve where exact)
+        Wt = Wg.clone()
+        fin, Vt = newton_rows(gr, cr[go], br[go], a_to, Wt, Vg, alpha[go] - a_to, steps)
+        Wr[go[fin]], Vr[go[fin]] = Wt[fin], Vt[fin]
+        ok[go[fin]] = True
+        go = go[~fin & ~reached & (alpha[go] > a_to)]
+        if go.numel() == 0:
+            break
+    W[rows], Vn[rows] = Wr, Vr * ok[:, None]
+    done[rows] = ok
     return done, Vn
 
 
