@@ -31,6 +31,7 @@ Layout: ``G (B, P, P)``; problems are rows: ``c``/``W`` ``(n, P)`` with ``blk (n
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -40,6 +41,7 @@ from torch import Tensor
 __all__ = ["Grams", "duality_gap", "homotopy", "newton_rows", "newton_solve", "padded_gram", "path_step", "solve_faces"]
 
 _MAX_ELEMENTS = 1 << 21  # matrix elements per packed Cholesky batch
+_GROW, _PAD = 1.5, 8  # a packed batch takes sizes up to _GROW * (its smallest) + _PAD
 _INVERSE_COND = 1e10  # the inactive-set (Schur) solves are used where cond(G) is below this
 
 
@@ -131,9 +133,9 @@ def _packed_solve(Mp: Tensor, rhs: Tensor, sets: Tensor, blk: Tensor) -> tuple[T
         if ks[i] == 0:
             i += 1
             continue
-        end = i + 1  # a chunk of problems of similar size, padded to its largest
-        while end < n and (end - i + 1) * ks[end] ** 2 <= _MAX_ELEMENTS and ks[end] <= 1.25 * ks[i] + 4:
-            end += 1
+        # a chunk of problems of similar size (at most _GROW ks[i] + _PAD), padded to its largest
+        end = bisect.bisect_right(ks, _GROW * ks[i] + _PAD, i + 1)
+        end = max(i + 1, min(end, i + _MAX_ELEMENTS // ks[end - 1] ** 2))
         m = ks[end - 1]
         rows = order[i:end]
         i = end

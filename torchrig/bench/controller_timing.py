@@ -38,7 +38,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["BIPED_NAMES", "BIPED_PARENTS", "character_case", "main"]
+__all__ = ["BIPED_NAMES", "BIPED_PARENTS", "character_case", "load_baseline", "main"]
 
 BIPED_NAMES = [
     "pelvis", "spine1", "spine2", "spine3", "neck", "head", "jaw",
@@ -92,15 +92,24 @@ def _timed(f):
     return out, time.process_time() - c0, time.perf_counter() - w0
 
 
-def _load_baseline(commit: str):
-    """``torchrig/lasso.py`` of ``commit`` as a stand-alone module (it imports only torch)."""
-    src = subprocess.run(["git", "show", f"{commit}:torchrig/lasso.py"], capture_output=True, text=True, check=True)
-    path = Path(tempfile.mkdtemp()) / "lasso_baseline.py"
-    path.write_text(src.stdout)
-    spec = importlib.util.spec_from_file_location("lasso_baseline", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["lasso_baseline"] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
+def load_baseline(commit: str):
+    """``torchrig/lasso.py`` of ``commit`` (with its ``torchrig/lasso_newton.py``, where that commit has one) as
+    stand-alone modules (they import only torch and each other); returns the ``lasso`` one."""
+    root = Path(__file__).resolve().parents[2]
+    tmp = Path(tempfile.mkdtemp())
+    mod = None
+    for name in ("lasso_newton", "lasso"):
+        src = subprocess.run(["git", "show", f"{commit}:torchrig/{name}.py"], capture_output=True, text=True, cwd=root)
+        if src.returncode != 0:
+            if name == "lasso_newton":
+                continue  # older commits: one file
+            raise RuntimeError(f"git show {commit}:torchrig/{name}.py failed: {src.stderr.strip()}")
+        path = tmp / f"{name}_baseline.py"
+        path.write_text(src.stdout.replace("from torchrig.lasso_newton import", "from lasso_newton_baseline import"))
+        spec = importlib.util.spec_from_file_location(f"{name}_baseline", path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[f"{name}_baseline"] = mod  # dataclasses and the lasso -> lasso_newton import look it up
+        spec.loader.exec_module(mod)
     return mod
 
 
@@ -133,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     new, cpu, wall = _timed(lambda: lasso_cv(Z, Y, **cv))
     rows.append(("lasso_cv (this commit)", cpu, wall))
     if args.baseline_commit:
-        base = _load_baseline(args.baseline_commit)
+        base = load_baseline(args.baseline_commit)
         old, cpu, wall = _timed(lambda: base.lasso_cv(Z, Y, **cv))
         rows.append((f"lasso_cv ({args.baseline_commit})", cpu, wall))
         same = torch.equal(old.index, new.index)
