@@ -113,6 +113,9 @@ def load_baseline(commit: str):
     return mod
 
 
+_load_baseline = load_baseline  # the older name (docs/benchmarks.md's snippets import it)
+
+
 def main(argv: list[str] | None = None) -> int:
     from sklearn.linear_model import LassoCV
 
