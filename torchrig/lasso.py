@@ -15,15 +15,18 @@ Solver (float64, every target and every CV fold solved together, one problem per
   each solution also gives its face direction ``G_AA^{-1} s_A``, so the next alpha starts from the
   previous solution moved along its face (exact when no kink lies between the two alphas): 1-2
   solves per problem and alpha. Uncentered polynomial features (``fit_intercept=False``, the
-  controller's default) make ``G`` ill-conditioned (condition ~1e3 on a 24-joint case), where
-  coordinate descent needs hundreds of sweeps and this needs none;
-- what the Newton steps leave (no fixed point in 12 steps, e.g. a cold start far from the solution,
-  or a singular support when ``P > N``) is finished by the coordinate descent below, target columns
-  that need it only: cyclic coordinate descent on ``G = Xc^T Xc / N`` and ``c = Xc^T yc / N`` with
-  soft thresholding (coefficients become exactly zero), one coordinate at a time for all problems
-  at once; an active set (at most 10 sweeps over the coordinates that are nonzero somewhere, then a
-  full sweep); after each full sweep a monotone Newton step on the current support ("polish",
-  :func:`_polish`);
+  controller's default) make ``G`` ill-conditioned (condition 3e4-7e5 on the character runs), where
+  coordinate descent needs hundreds of sweeps and this needs none. Large supports are solved on the
+  inactive set through the fold's inverse Gram matrix (:func:`torchrig.lasso_newton.solve_faces`);
+- on a path, the problems whose Newton steps reach no fixed point in 3 steps (many kinks between two
+  alphas: they cycle) follow the exact path instead, kink by kink (LARS-lasso homotopy,
+  :func:`torchrig.lasso_newton.path_step`), trying the Newton steps again every 4 kinks;
+- what is still left (a cold start far from the solution, or a singular support when ``P > N``) is
+  finished by the coordinate descent below, target columns that need it only: cyclic coordinate
+  descent on ``G = Xc^T Xc / N`` and ``c = Xc^T yc / N`` with soft thresholding (coefficients become
+  exactly zero), one coordinate at a time for all problems at once; an active set (at most 10 sweeps
+  over the coordinates that are nonzero somewhere, then a full sweep); after each full sweep a
+  monotone Newton step on the current support ("polish", :func:`_polish`);
 - scikit-learn's stopping rule throughout: a problem is solved when its duality gap is at most
   ``tol * ||yc||^2 / N`` (the gap of ``sklearn.linear_model._cd_fast``); a warning past ``max_iter``.
 
