@@ -261,7 +261,8 @@ def homotopy(
     ``A``) or the first ``|g_j|``, ``j`` outside ``A``, reaching ``alpha`` (it joins ``A`` with the sign of
     ``g_j``), after which the face is solved anew at the kink. Returns ``ok (n,)``: ``a_to`` reached within
     ``max_events`` kinks (then ``W`` is the solution there, ``V`` its face; else ``W`` and ``V`` are those at
-    the last kink reached), and that alpha ``(n,)`` (``a_from`` may also be one per row). ``state``: each row's
+    the last kink reached), and that alpha ``(n,)`` (-inf where a face was singular; ``a_from`` may also be one
+    per row). ``state``: each row's
     face ``(act (n, P), sgn (n, P), last (n,))`` (``last`` the feature of its last kink, -1: none), default from
     ``W``; updated in place, so that a later call goes on from where this one stopped.
     """
@@ -316,6 +317,7 @@ def homotopy(
         x, good = solve_faces(gr, torch.stack([c[rows], sgn[rows]], -1), act[rows], blk[rows])
         V[rows] = x[..., 1]
         W[rows] = x[..., 0] - alpha[rows][:, None] * x[..., 1]
+        alpha[rows[~good]] = -math.inf  # a singular face: given up (left to the caller)
         rows = rows[good]
     alpha[ok] = a_to
     return ok, alpha
@@ -354,6 +356,10 @@ def path_step(
         Wg, Vg, st = Wr[go], Vr[go], (act[go], sgn[go], last[go])
         reached, alpha[go] = homotopy(gr, cr[go], br[go], alpha[go], a_to, Wg, Vg, events, st)
         Wr[go], Vr[go], act[go], sgn[go], last[go] = Wg, Vg, *st
+        alive = torch.isfinite(alpha[go])  # not given up on a singular face
+        go, Wg, Vg, reached = go[alive], Wg[alive], Vg[alive], reached[alive]
+        if go.numel() == 0:
+            break
         # from the kink reached: Newton steps to a_to (at a_to itself: the KKT check, no solve where exact)
         Wt = Wg.clone()
         fin, Vt = newton_rows(gr, cr[go], br[go], a_to, Wt, Vg, alpha[go] - a_to, steps)
