@@ -121,13 +121,15 @@ def _packed_solve(Mp: Tensor, rhs: Tensor, sets: Tensor, blk: Tensor) -> tuple[T
     """
     n, P = sets.shape
     R = rhs.shape[-1]
-    x = torch.zeros_like(rhs)
+    Q = P + 1
+    xq = rhs.new_zeros(n, Q, R)  # row P: where the padding slots write (dropped)
+    rq = torch.cat([rhs, rhs.new_zeros(n, 1, R)], 1)  # (n, Q, R): a zero right-hand side for the padding
     ok = torch.ones(n, dtype=torch.bool)
     k = sets.sum(-1)
     order = torch.argsort(k, stable=True)
     ks = k[order].tolist()
+    first = torch.argsort((~sets).to(torch.int8), dim=-1, stable=True)  # (n, P): each row's set first
     Mf = Mp.reshape(-1)
-    Q = P + 1
     i = 0
     while i < n:
         if ks[i] == 0:
@@ -139,21 +141,18 @@ def _packed_solve(Mp: Tensor, rhs: Tensor, sets: Tensor, blk: Tensor) -> tuple[T
         m = ks[end - 1]
         rows = order[i:end]
         i = end
-        idx = torch.argsort((~sets[rows]).to(torch.int8), dim=-1, stable=True)[:, :m]  # (r, m): the set first
         inside = torch.arange(m) < k[rows][:, None]
-        idx = torch.where(inside, idx, P)  # padding slots -> the zero row and column P
+        idx = torch.where(inside, first[rows, :m], P)  # (r, m): the set; padding slots -> the zero row/column P
         off = blk[rows][:, None] * (Q * Q) + idx * Q  # (r, m) row offsets into Mp
         M = torch.take(Mf, off[:, :, None] + idx[:, None, :])  # (r, m, m) = M_SS, zero-padded
         M.diagonal(dim1=1, dim2=2).add_((~inside).to(M.dtype))  # unit pivots on the padding
-        b = rhs[rows].gather(1, idx.clamp(max=P - 1)[:, :, None].expand(-1, -1, R)) * inside[:, :, None]
+        b = rq[rows[:, None], idx]  # (r, m, R)
         L, info = torch.linalg.cholesky_ex(M)
         sol = torch.linalg.solve_triangular(L.mT, torch.linalg.solve_triangular(L, b, upper=False), upper=True)
         good = (info == 0) & torch.isfinite(sol).flatten(1).all(-1)
-        xr = torch.zeros(len(rows), Q, R, dtype=rhs.dtype)
-        xr.scatter_(1, idx[:, :, None].expand(-1, -1, R), sol * good[:, None, None])
-        x[rows] = xr[:, :P]
+        xq[rows[:, None], idx] = sol * good[:, None, None]
         ok[rows] = good
-    return x, ok
+    return xq[:, :P], ok
 
 
 def solve_faces(gr: Grams, rhs: Tensor, act: Tensor, blk: Tensor) -> tuple[Tensor, Tensor]:
