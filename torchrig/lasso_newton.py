@@ -339,7 +339,8 @@ def path_step(
     Newton steps (:func:`newton_rows`) from the face prediction; rows that reach no fixed point in ``steps``
     (several kinks of the path in between, on an ill-conditioned ``G``) follow the exact path instead
     (:func:`homotopy`) for ``events`` kinks, then try the Newton steps again from there, up to ``rounds``
-    times. Returns ``done (n,)`` and the faces ``(n, P)`` (0 where not done; there ``W`` is a warm start).
+    times (the kinks per round doubling, up to 16 ``events``: a row with many kinks left tries less often).
+    Returns ``done (n,)`` and the faces ``(n, P)`` (0 where not done; there ``W`` is a warm start).
     """
     done, Vn = newton_rows(gr, c, blk, a_to, W, V, a_from - a_to, steps)
     known = (V != 0).any(-1) | (W == 0).all(-1)  # rows whose face is known
@@ -351,9 +352,9 @@ def path_step(
     ok = torch.zeros(rows.numel(), dtype=torch.bool)
     go = torch.arange(rows.numel())
     act, sgn, last = Wr != 0, torch.sign(Wr), torch.full((rows.numel(),), -1, dtype=torch.long)
-    for _ in range(rounds):
+    for r in range(rounds):
         Wg, Vg, st = Wr[go], Vr[go], (act[go], sgn[go], last[go])
-        reached, alpha[go] = homotopy(gr, cr[go], br[go], alpha[go], a_to, Wg, Vg, events, st)
+        reached, alpha[go] = homotopy(gr, cr[go], br[go], alpha[go], a_to, Wg, Vg, events << min(r, 4), st)
         Wr[go], Vr[go], act[go], sgn[go], last[go] = Wg, Vg, *st
         alive = torch.isfinite(alpha[go])  # not given up on a singular face
         go, Wg, Vg, reached = go[alive], Wg[alive], Vg[alive], reached[alive]
