@@ -189,16 +189,18 @@ def newton_rows(
     alpha: float,
     W: Tensor,
     V: Tensor | None = None,
-    dalpha: float = 0.0,
+    dalpha: float | Tensor = 0.0,
     steps: int = 12,
+    face: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Active-set Newton steps for every row problem, from ``W (n, P)`` (modified in place); ``c (n, P)``.
 
     With ``V`` (the ``direction`` returned for the previous solution ``W``, at ``alpha + dalpha``) the start
     is ``W + dalpha V``: the previous solution moved along its face, which is this alpha's solution unless
     the path crossed a kink (then the steps start from it; a zero ``V`` row with a nonzero ``W`` row means no
-    known face). Returns ``done (n,)`` (an exact KKT point; the other rows keep their starting ``W``) and
-    ``direction (n, P)``: ``G_AA^{-1} s_A`` on each done row's face (0 elsewhere).
+    known face; ``face``: the support and signs ``(n, P)`` that ``W`` solves, default ``W != 0`` and
+    ``sign(W)``). ``dalpha`` may be one per row ``(n,)``. Returns ``done (n,)`` (an exact KKT point; the other
+    rows keep their starting ``W``) and ``direction (n, P)``: ``G_AA^{-1} s_A`` on each done row's face (0 elsewhere).
     """
     n, P = c.shape
     W0 = W.clone()
@@ -209,7 +211,7 @@ def newton_rows(
         prev_sgn = torch.zeros(n, P, dtype=W.dtype)
         V = torch.zeros_like(W)
     else:
-        prev_act, prev_sgn = W != 0, torch.sign(W)
+        prev_act, prev_sgn = (W != 0, torch.sign(W)) if face is None else (face[0].clone(), face[1].clone())
         solved = ~prev_act.any(-1) | (V != 0).any(-1)
         W += (dalpha[:, None] if torch.is_tensor(dalpha) else dalpha) * V
         V = V.clone()
@@ -362,7 +364,8 @@ def path_step(
             break
         # from the kink reached: Newton steps to a_to (at a_to itself: the KKT check, no solve where exact)
         Wt = Wg.clone()
-        fin, Vt = newton_rows(gr, cr[go], br[go], a_to, Wt, Vg, alpha[go] - a_to, steps)
+        # (against the homotopy's face: on an ill-conditioned G a feature that joined may move with the wrong sign)
+        fin, Vt = newton_rows(gr, cr[go], br[go], a_to, Wt, Vg, alpha[go] - a_to, steps, (act[go], sgn[go]))
         Wr[go[fin]], Vr[go[fin]] = Wt[fin], Vt[fin]
         ok[go[fin]] = True
         go = go[~fin & ~reached & (alpha[go] > a_to)]
