@@ -42,7 +42,7 @@ def test_overrides_typed():
     "override, match",
     [
         ("fit.max_helper=2", r"unknown key 'fit\.max_helper'"),
-        ("fit.max_helpers=two", r"'fit\.max_helpers' expects an integer"),
+        ("fit.max_helpers=two", r"'fit\.max_helpers' expects int \| 'auto', got 'two'"),
         ("sampling.method=sobol", r"'sampling\.method' must be one of"),
         ("controller.alpha=fast", r"controller\.alpha must be a finite number >= 0 or 'cv', got 'fast'"),
         ("sampling.budget=0", r"sampling\.budget must be an integer in \[1, 10000\].*got 0$"),

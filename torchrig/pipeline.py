@@ -163,7 +163,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
                 sets = stages.sample(source, cfg.sampling, cfg.run.seed)
                 ckpt.save(sets=sets.to_state(), seconds=seconds)
         train = sets.train
-        stages.check_enough_poses(train, source, cfg.controller, cfg.fit.max_helpers)
+        stages.check_enough_poses(train, source, cfg.controller, cfg.fit.helper_budget())
 
         # 3. SSDS fit: weights + per-pose helper transforms, helpers inserted one by one
         monitor = TrainMonitor(tb, diag, source.faces, progress=cfg.run.progress, on_round=on_round)

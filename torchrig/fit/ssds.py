@@ -28,6 +28,7 @@ from torch import Tensor
 
 from torchrig.deformers.base import Deformer
 from torchrig.fit.data import FitData, fit_meshes, initial_weights, prepare_data
+from torchrig.fit.heldback import AutoHelperBudget
 from torchrig.fit.helper_lm import helper_step_lm
 from torchrig.fit.insertion import choose_insertion, grow_region, helper_initialisation, region_parent
 from torchrig.fit.quadratic import (
@@ -112,6 +113,7 @@ class SSDSFitter:
         self._has_data = False
         self._cache = None
         self._fallback: tuple[Tensor, Tensor] | None = None
+        self._auto: AutoHelperBudget | None = None
 
     # ============================================================================== public API
     def fit(
@@ -175,22 +177,27 @@ class SSDSFitter:
 
     @property
     def stop_reason_(self) -> str:
-        """Why the fit ended: ``"helper_budget"``, ``"target_rmse"`` or ``"max_rounds"`` ("" while running)."""
+        """Why the fit ended: ``"helper_budget"``, ``"target_rmse"``, ``"max_rounds"`` or ``"helper_gain"`` (under
+        ``max_helpers: auto``, the last helper's held-back gain was below ``auto_min_gain``) ("" while running)."""
         return str(self.history_[-1].get("stop", "")) if self.history_ else ""
 
     def _stop_reason(self, info: dict, budget: int) -> str:
         cfg = self.config
+        info["helper_budget"] = cfg.helper_budget()
         if info["rmse"] <= cfg.target_rmse * self._d.diag:
             return "target_rmse"
+        if info.get("auto_rejected"):
+            return "helper_gain"
         if self._done:
             return "helper_budget"
-        if self._helpers.num_helpers < cfg.max_helpers:
-            log.warning(
-                "SSDS fit: fit.max_rounds=%d ended the fit with %d of fit.max_helpers=%d helpers; raise "
-                "fit.max_rounds or leave it 0 (automatic: (max_helpers + 1) x max_rounds_per_helper = %d)",
-                budget, self._helpers.num_helpers, cfg.max_helpers,
-                (cfg.max_helpers + 1) * cfg.max_rounds_per_helper,
-            )  # fmt: skip
+        if self._helpers.num_helpers < cfg.helper_budget():
+            cap = f"auto (at most {cfg.auto_max_helpers})" if cfg.max_helpers == "auto" else cfg.max_helpers
+            info["stop_detail"] = (
+                f"fit.max_rounds={budget} ended the fit with {self._helpers.num_helpers} of fit.max_helpers={cap} "
+                f"helpers; raise fit.max_rounds or leave it 0 (automatic: (max_helpers + 1) x max_rounds_per_helper "
+                f"= {(cfg.helper_budget() + 1) * cfg.max_rounds_per_helper})"
+            )
+            log.warning("SSDS fit: %s", info["stop_detail"])
         return "max_rounds"
 
     def reconstruct(self) -> Tensor:
@@ -354,7 +361,12 @@ class SSDSFitter:
             return False
         if not converged:
             return False
-        if self._helpers.num_helpers >= cfg.max_helpers:
+        if self._auto is not None and self._auto.check(self, info):  # max_helpers: auto (heldback.py)
+            log.info("SSDS fit: helper %d gained %.4f < fit.auto_min_gain=%g on the held-back poses; %d helpers kept",
+                     info["helpers"] + 1, info["heldback_gain"], cfg.auto_min_gain, info["helpers"])  # fmt: skip
+            self._done = True
+            return False
+        if self._helpers.num_helpers >= cfg.helper_budget():
             self._done = True
             return False
         t0 = time.perf_counter()
@@ -411,17 +423,18 @@ class SSDSFitter:
         cfg = self.config
         V, J, dev, dt = self._d.V, self._d.J, self._d.device, self._d.dtype
         w_init, prior = initial_weights(self._d, cfg.init_weights)
-        C = cfg.candidates or min(J + cfg.max_helpers, 2 * cfg.max_influences)
+        C = cfg.candidates or min(J + cfg.helper_budget(), 2 * cfg.max_influences)
         self._sw = SparseWeights.from_dense(
             prior, cfg.max_influences, C, weights=w_init, floor=None, lock=self._d.lock
         ).to(dev)
-        self._allowed = torch.zeros(V, J + cfg.max_helpers, dtype=torch.bool, device=dev)
+        self._allowed = torch.zeros(V, J + cfg.helper_budget(), dtype=torch.bool, device=dev)
         sw = self._sw
         self._allowed[:, :J].scatter_(1, sw.candidates, sw.valid)
         self._helpers = HelperBones(self._d.Q, rigid=cfg.rigid_helpers, dtype=dt, device=dev)
         self._vertex_sse = torch.zeros(V, dtype=torch.float64, device=dev)
         self._round, self._done, self._stall, self._at_count, self._prev_loss = -1, False, 0, 0, None
         self._fallback = None
+        self._auto = AutoHelperBudget(cfg.auto_min_gain) if cfg.max_helpers == "auto" else None
         self.history_, self.stage_seconds_ = [], {}
         self._publish()
 
@@ -514,6 +527,7 @@ class SSDSFitter:
             "vertex_sse": self._vertex_sse.cpu(),
             "weld_inverse": self._d.weld.inverse.cpu(),
             "fallback": None if self._fallback is None else [x.cpu() for x in self._fallback],
+            "auto": None if self._auto is None else self._auto.state(),
             "poses": self._d.poses.cpu(),
             "rig": {k: (v.cpu() if isinstance(v, Tensor) else v) for k, v in self.rig_.state_dict().items()},
         }
@@ -552,6 +566,9 @@ class SSDSFitter:
         self._vertex_sse = d["vertex_sse"].to(dev)
         fb = d.get("fallback")
         self._fallback = None if fb is None else (fb[0].to(dev), fb[1].to(dev, dt))
+        self._auto = AutoHelperBudget(cfg.auto_min_gain) if cfg.max_helpers == "auto" else None
+        if self._auto is not None:
+            self._auto.load(d.get("auto"))
         self._publish()
 
     def _check_resume(self, d: dict) -> None:
@@ -561,8 +578,9 @@ class SSDSFitter:
             )
         got = (int(d["shape"]["poses"]), int(d["shape"]["vertices"]), int(d["shape"]["joints"]))
         have = (self._d.Q, self._d.V, self._d.J)
-        if got != have or int(d["allowed"].shape[1]) != self._d.J + self.config.max_helpers:
+        if got != have or int(d["allowed"].shape[1]) != self._d.J + self.config.helper_budget():
             raise ValueError(
                 f"SSDSFitter.fit(resume_state=...): the checkpoint is for (Q, V, J) = {got} and "
-                f"{int(d['allowed'].shape[1]) - got[2]} max helpers; this fit has {have} and {self.config.max_helpers}"
+                f"{int(d['allowed'].shape[1]) - got[2]} max helpers; this fit has {have} and "
+                f"{self.config.helper_budget()}"
             )

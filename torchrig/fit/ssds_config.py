@@ -17,7 +17,14 @@ __all__ = ["SSDSConfig"]
 class SSDSConfig:
     """Settings of the SSDS fit (every field has a default).
 
-    max_helpers: helper-bone budget ``H`` (default 4; 0 fits skin weights only).
+    max_helpers: helper-bone budget ``H`` (default 4; 0 fits skin weights only), or ``"auto"``: insert helpers
+        while each one lowers the held-back RMSE through a stand-in controller by at least ``auto_min_gain``
+        (relative), up to ``auto_max_helpers``; a helper that gains less is removed again
+        (:class:`torchrig.fit.heldback.AutoHelperBudget`; each converged helper count's ``heldback_rmse_pct``
+        and ``heldback_gain`` are in the history).
+    auto_max_helpers: the cap of ``max_helpers: "auto"`` (default 16).
+    auto_min_gain: the relative held-back gain a helper must bring under ``"auto"`` (default 0.02: 2 % of
+        the held-back RMSE before it; on the built-in characters the 8th helper still gains 2-4 %, docs/benchmarks.md).
     max_influences: ``K``, non-zero weights per vertex (default 4).
     candidates: ``C``, candidate bones per vertex (default 0: ``min(J + max_helpers, 2 K)``).
     init_weights: ``"auto"`` (default: the source's skin weights if it has them, else the
@@ -67,7 +74,9 @@ class SSDSConfig:
     weld: fit coincident vertices whose targets agree as one (default True; :mod:`torchrig.fit.weld`).
     """
 
-    max_helpers: int = 4
+    max_helpers: int | Literal["auto"] = 4
+    auto_max_helpers: int = 16
+    auto_min_gain: float = 0.02
     max_influences: int = 4
     candidates: int = 0
     init_weights: Literal["auto", "source", "dependency", "proximity"] = "auto"
@@ -101,7 +110,10 @@ class SSDSConfig:
         """Raise :class:`~torchrig.configtools.ConfigError` naming ``<key>.<field>``, expected and actual value."""
         n, i = is_number, is_int
         check_fields(key, self, [
-            ("max_helpers", i(self.max_helpers, 0, 1024), "an integer in [0, 1024]"),
+            ("max_helpers", self.max_helpers == "auto" or i(self.max_helpers, 0, 1024),
+             "an integer in [0, 1024] or 'auto'"),
+            ("auto_max_helpers", i(self.auto_max_helpers, 1, 1024), "an integer in [1, 1024]"),
+            ("auto_min_gain", n(self.auto_min_gain, 0, 1), "a number in [0, 1]"),
             ("max_influences", i(self.max_influences, 1, 64), "an integer in [1, 64]"),
             ("candidates", self.candidates == 0 or i(self.candidates, self.max_influences, 1024),
              "0 or an integer in [max_influences, 1024]"),
@@ -129,9 +141,13 @@ class SSDSConfig:
         ])  # fmt: skip
         check_device(f"{key}.device", self.device)
 
+    def helper_budget(self) -> int:
+        """The most helpers the fit may insert: ``max_helpers``, or ``auto_max_helpers`` under ``"auto"``."""
+        return self.auto_max_helpers if self.max_helpers == "auto" else int(self.max_helpers)
+
     def round_budget(self) -> int:
-        """The effective ``max_rounds``: as given, or ``(max_helpers + 1) x max_rounds_per_helper`` when 0."""
-        return self.max_rounds or (self.max_helpers + 1) * self.max_rounds_per_helper
+        """The effective ``max_rounds``: as given, or ``(helper_budget() + 1) x max_rounds_per_helper`` when 0."""
+        return self.max_rounds or (self.helper_budget() + 1) * self.max_rounds_per_helper
 
     def learning_rates(self) -> dict[str, float]:
         """Effective learning rates of the autograd blocks (no ``weights_lr`` for the exact ``qp`` step).

@@ -1,0 +1,154 @@
+"""``fit.max_helpers: auto``: the held-back measure (torchrig.fit.heldback) and the fit's decision."""
+
+import io
+from dataclasses import replace
+
+import pytest
+import torch
+
+from torchrig import demos
+from torchrig.config import load_config
+from torchrig.configtools import ConfigError
+from torchrig.fit import SSDSConfig, SSDSFitter
+from torchrig.fit.heldback import heldback_rmse, heldback_split, helper_gain
+from torchrig.rotations import axis_angle_to_quat
+
+D = torch.float64
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _case(name, Q=50, angle=0.9, seed=0):
+    src = demos.make_demo(name, dtype=D)
+    J = src.num_joints
+    g = torch.Generator().manual_seed(seed)
+    rel = axis_angle_to_quat(torch.randn(Q, J, 3, generator=g, dtype=D), angle * torch.rand(Q, J, generator=g, dtype=D))
+    P = src.skeleton.from_relative(rel)
+    return src, P, src.deform(P)
+
+
+def _auto(**kw):
+    return SSDSConfig(**{"dtype": "float64", "max_helpers": "auto", "max_rounds_per_helper": 4, **kw})
+
+
+def _kept_and_rejected(fitter):
+    """The held-back measurements of the history: [(helpers, heldback %, gain or None)]."""
+    hist = fitter.history_
+    return [(h["helpers"], h["heldback_rmse_pct"], h.get("heldback_gain")) for h in hist if "heldback_rmse_pct" in h]
+
+
+def test_heldback_split_holds_back_every_tenth_pose():
+    held = heldback_split(35)
+    assert held.tolist() == [q % 10 == 9 for q in range(35)]
+    assert heldback_split(3).tolist() == [False, False, True]
+    assert heldback_split(1).tolist() == [True]
+    with pytest.raises(ValueError, match="every >= 2"):
+        heldback_split(10, every=1)
+    assert helper_gain(2.0, 1.5) == pytest.approx(0.25) and helper_gain(0.0, 0.0) == 0.0
+
+
+def test_heldback_rmse_without_helpers_is_the_lbs_error_and_rest_helpers_change_nothing():
+    src, P, Y = _case("psd_arm", Q=30)
+    fit = SSDSFitter(SSDSConfig(dtype="float64", max_helpers=2, max_rounds=8, max_rounds_per_helper=4)).fit(src, P, Y)
+    d, hb = fit._d, fit._helpers
+    idx, w = fit._current_weights()
+    held = heldback_split(d.Q)
+    targets = d.Y.reshape(d.V, d.Q, 3).transpose(0, 1)
+    args = (d.poses, d.skeleton.rest_rotations, d.v, targets, d.G, d.M, d.ibm, d.mesh_inv)
+    e = heldback_rmse(*args, hb, idx, w, held)
+    # helpers held at their rest TRS in every pose: the regression predicts rest exactly (targets 0)
+    with torch.no_grad():
+        hb.translation.copy_(hb.rest_translation.expand_as(hb.translation))
+        hb.rotation.copy_(hb.rest_rotation.expand_as(hb.rotation))
+        hb.log_scale.copy_(hb.rest_scale.log().expand_as(hb.log_scale))
+    rest = heldback_rmse(*args, hb, idx, w, held)
+    bones = torch.cat([d.M, hb.skin_transforms(d.G, d.ibm, d.mesh_inv)], 1)[held]
+    from torchrig.skinning import lbs
+
+    direct = float(((lbs(d.v, bones.detach(), idx, w) - targets[held]) ** 2).sum(-1).mean().sqrt())
+    assert rest == pytest.approx(direct, rel=1e-9)
+    assert e < rest  # the fitted, controller-predicted helpers beat helpers frozen at rest
+
+
+def test_auto_gives_a_plain_lbs_source_no_helper():
+    src, P, Y = _case("branched", Q=40)
+    fit = SSDSFitter(_auto(auto_max_helpers=3)).fit(src, P, Y)
+    assert fit.rig_.num_helpers == 0 and fit.stop_reason_ == "helper_gain"
+    last = fit.history_[-1]
+    assert last["auto_rejected"] == 1 and last["helpers"] == 0 and last["heldback_gain"] < 0.02
+    assert fit.helper_translation_.shape == (40, 0, 3)
+    # the result is the state before the rejected helper: LBS recovered (the quadratic form's float floor)
+    rmse = float(((fit.reconstruct() - Y) ** 2).sum(-1).mean().sqrt())
+    assert rmse < 1e-6 * src.bbox_diagonal() and last["rmse"] < 1e-6 * src.bbox_diagonal()
+
+
+def test_auto_keeps_inserting_while_the_heldback_gain_passes_the_threshold():
+    src, P, Y = _case("psd_arm", Q=50)
+    fit = SSDSFitter(_auto(auto_max_helpers=6, auto_min_gain=0.05)).fit(src, P, Y)
+    m = _kept_and_rejected(fit)
+    H = fit.rig_.num_helpers
+    assert H >= 2  # five pose-space correctives need several helpers
+    kept = [g for h, _, g in m[1:] if g is not None][:H]
+    assert all(g >= 0.05 for g in kept)  # every kept helper paid on the held-back poses
+    if fit.stop_reason_ == "helper_gain":
+        assert fit.history_[-1]["heldback_gain"] < 0.05 and fit.history_[-1]["helpers"] == H
+    else:
+        assert fit.stop_reason_ == "helper_budget" and H == 6
+    # a stricter threshold never keeps more helpers
+    strict = SSDSFitter(_auto(auto_max_helpers=6, auto_min_gain=0.3)).fit(src, P, Y)
+    assert strict.rig_.num_helpers <= H
+    assert fit.history_[-1]["helper_budget"] == 6
+
+
+def test_a_numeric_max_helpers_still_inserts_exactly_that_many_without_measuring():
+    src, P, Y = _case("psd_arm", Q=30)
+    fit = SSDSFitter(SSDSConfig(dtype="float64", max_helpers=2, max_rounds_per_helper=3)).fit(src, P, Y)
+    assert fit.rig_.num_helpers == 2 and fit.stop_reason_ == "helper_budget"
+    assert not any("heldback_rmse_pct" in h for h in fit.history_)
+    assert fit.history_[-1]["helper_budget"] == 2 and "stop_detail" not in fit.history_[-1]
+
+
+def test_a_short_round_budget_is_said_in_the_history():
+    src, P, Y = _case("psd_arm", Q=30)
+    fit = SSDSFitter(SSDSConfig(dtype="float64", max_helpers=3, max_rounds=5, max_rounds_per_helper=2, tol=0.0))
+    fit.fit(src, P, Y)
+    last = fit.history_[-1]
+    assert last["stop"] == "max_rounds" and fit.rig_.num_helpers == 2
+    assert "ended the fit with 2 of fit.max_helpers=3 helpers" in last["stop_detail"]
+    auto = SSDSFitter(_auto(max_rounds=3, max_rounds_per_helper=2, tol=0.0, auto_min_gain=0.0)).fit(src, P, Y)
+    assert "of fit.max_helpers=auto (at most 16) helpers" in auto.history_[-1]["stop_detail"]
+
+
+def test_auto_resumes_to_the_uninterrupted_result():
+    src, P, Y = _case("psd_arm", Q=30)
+    cfg = _auto(auto_max_helpers=3, auto_min_gain=0.05)
+    full = SSDSFitter(cfg).fit(src, P, Y)
+    stop = next(i for i, h in enumerate(full.history_) if h.get("heldback_gain") is not None) + 1
+    part = SSDSFitter(replace(cfg, max_rounds=stop)).fit(src, P, Y)
+    buf = io.BytesIO()
+    torch.save(part.state_dict(), buf)
+    buf.seek(0)
+    resumed = SSDSFitter(cfg).fit(src, P, Y, resume_state=torch.load(buf, weights_only=True))
+    assert [h["loss"] for h in resumed.history_] == [h["loss"] for h in full.history_]
+    assert resumed.rig_.num_helpers == full.rig_.num_helpers
+    assert torch.equal(resumed.rig_.weight_values, full.rig_.weight_values)
+
+
+def test_auto_settings_are_validated_and_read_from_a_config(tmp_path):
+    for kw, field in [({"max_helpers": "many"}, "max_helpers"), ({"auto_min_gain": 1.5}, "auto_min_gain"),
+                      ({"auto_max_helpers": 0}, "auto_max_helpers")]:  # fmt: skip
+        with pytest.raises(ConfigError, match=f"SSDSConfig.{field}"):
+            SSDSConfig(**kw).validate()
+    assert SSDSConfig(max_helpers="auto").helper_budget() == 16 and SSDSConfig(max_helpers=3).helper_budget() == 3
+    path = tmp_path / "c.yaml"
+    path.write_text("fit:\n  max_helpers: auto\n")
+    cfg = load_config(path, ["fit.auto_min_gain=0.05"])
+    assert cfg.fit.max_helpers == "auto" and cfg.fit.auto_min_gain == 0.05
+    with pytest.raises(ConfigError, match="max_helpers"):
+        load_config(path, ["fit.max_helpers=lots"])
