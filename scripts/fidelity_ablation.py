@@ -6,7 +6,10 @@
 Like ``scripts/refine_ablation.py`` (same SSDS fit restored from ``RUN_DIR/checkpoints/state.pt``, the controller
 refitted with the run's config, deterministic), but each row also reports the source's animation clips, the sets
 of ``metrics.json``. Each argument is a set of ``RefineConfig`` fields (Python keyword syntax) changed from the
-run's ``refine`` section; ``""`` is the run's own refine. RMSE through the controller, % of the bbox diagonal.
+run's ``refine`` section; ``""`` is the run's own refine. Two extra keys: ``pre_resolve=True`` re-solves every
+vertex's weights by top-K NNLS against the skeleton and the *controller-predicted* helper transforms on the training
+poses before refine (:func:`torchrig.baselines.resolve.resolve_weights`, the strongest peer's step), and
+``post_resolve=True`` after it. RMSE through the controller, % of the bbox diagonal.
 """
 
 from __future__ import annotations
@@ -44,6 +47,19 @@ def main(argv: list[str]) -> int:
     module = fit_controller(poses, src.skeleton, rig, fitted.motion, cfg.controller)
     pose_sets = {"train": (poses, targets), "test": (sets["test_poses"], sets["test_vertices"]), **clip_sets(src)}
 
+    def resolve(r, m):
+        from dataclasses import replace as dc_replace
+
+        from torchrig.baselines.resolve import resolve_weights
+
+        with torch.no_grad():
+            bones = r.bone_transforms(poses, *(x.to(r.bind_vertices) for x in m(poses.to(torch.float32))))
+        res = resolve_weights(r.bind_vertices, r.faces, bones, targets, r.weight_indices, r.weight_values,
+                              max_influences=r.max_influences)  # fmt: skip
+        print(f"  resolve: train {100 * res.rmse_before / diag:.4f} -> {100 * res.rmse_after / diag:.4f}, "
+              f"{res.changed} vertices changed", flush=True)  # fmt: skip
+        return dc_replace(r, weight_indices=res.weight_indices, weight_values=res.weight_values.to(r.weight_values))
+
     def report(name, r, m, seconds):
         table = error_table(Converted(r, m), pose_sets, diag)
         cols = " ".join(f"{k} {v['rmse_pct']:.4f}" for k, v in table.items())
@@ -53,8 +69,14 @@ def main(argv: list[str]) -> int:
     report("no refine", rig, module, 0.0)
     for v in variants:
         t0 = time.process_time()
-        r2, m2 = refine(rig, module, poses, targets, replace(cfg.refine, **v), bbox_diagonal=diag)
-        report(str(v) or "run's refine", r2, m2, time.process_time() - t0)
+        v = dict(v)
+        pre, post = v.pop("pre_resolve", False), v.pop("post_resolve", False)
+        r2 = resolve(rig, module) if pre else rig
+        r2, m2 = refine(r2, module, poses, targets, replace(cfg.refine, **v), bbox_diagonal=diag)
+        if post:
+            r2 = resolve(r2, m2)
+        name = str(v) + (" pre_resolve" if pre else "") + (" post_resolve" if post else "")
+        report(name, r2, m2, time.process_time() - t0)
     return 0
 
 

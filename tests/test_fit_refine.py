@@ -1,4 +1,8 @@
-"""Refine: weights and controller end to end through the controller, sparsity kept, never worse on validation."""
+"""Refine: weights and controller end to end through the controller, sparsity kept, never worse on validation.
+
+``resolve="none"`` where a test checks refine's own optimisation (the NNLS re-solve around it:
+test_fit_resolve_step.py).
+"""
 
 from dataclasses import replace
 from pathlib import Path
@@ -37,7 +41,8 @@ def test_refine_lowers_the_error_through_the_controller_and_keeps_sparsity(fitte
     logits0 = torch.where(rig.weight_values > 0, rig.weight_values.log(), float("-inf"))
     with torch.no_grad():
         before = float(_loss(_Skinner(rig, poses), module, logits0, targets))
-    new_rig, new_module = refine(rig, module, poses, targets, RefineConfig(method="masked", iterations=60, lr=3e-3))
+    cfg = RefineConfig(resolve="none", method="masked", iterations=60, lr=3e-3)
+    new_rig, new_module = refine(rig, module, poses, targets, cfg)
     logits1 = torch.where(new_rig.weight_values > 0, new_rig.weight_values.log(), float("-inf"))
     with torch.no_grad():
         after = float(_loss(_Skinner(new_rig, poses), new_module, logits1, targets))
@@ -85,7 +90,7 @@ def test_an_anchored_controller_stays_exact_at_rest_through_refine(fitted):
         poses, src.skeleton, fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_,
         r.helper_rest_translation, r.helper_rest_rotation, r.helper_rest_scale,
     ).to_module()  # fmt: skip
-    new_rig, new_module = refine(r, module, poses, targets, RefineConfig(iterations=30, lr=1e-2))
+    new_rig, new_module = refine(r, module, poses, targets, RefineConfig(resolve="none", iterations=30, lr=1e-2))
     rest = src.skeleton.rest_pose(1)
     with torch.no_grad():
         err = (new_rig.deform(rest, *new_module(rest)) - src.deform(rest)).norm(dim=-1).max()
@@ -155,7 +160,7 @@ def test_joint_refine_lowers_held_out_error_where_the_masked_refine_barely_moves
         with torch.no_grad():
             return float(((r.deform(test, *m(test)) - test_y) ** 2).sum(-1).mean()) ** 0.5
 
-    cfg = RefineConfig(iterations=150, lr=1e-2, batch_poses=0)
+    cfg = RefineConfig(resolve="none", iterations=150, lr=1e-2, batch_poses=0)
     start = test_rmse(rig, module)
     masked = test_rmse(*refine(rig, module, poses, targets, replace(cfg, method="masked")))
     full = replace(cfg, method="joint", learn_pattern=True, l1=1e-3, phases=2, candidates_extra=4)  # every part on
@@ -174,7 +179,7 @@ def test_joint_refine_is_never_worse_on_the_held_back_poses(fitted):
     _, rig, module, poses, targets = fitted
     before = _val_rmse(rig, module, poses, targets)
     for lr in (1e-2, 10.0):  # a wild learning rate is caught by the best-iterate selection
-        cfg = RefineConfig(method="joint", iterations=20, lr=lr, batch_poses=0, phases=1)
+        cfg = RefineConfig(resolve="none", method="joint", iterations=20, lr=lr, batch_poses=0, phases=1)
         new_rig, new_module = refine(rig, module, poses, targets, cfg)
         assert _val_rmse(new_rig, new_module, poses, targets) <= before * (1 + 1e-5)
 
@@ -187,7 +192,7 @@ def test_joint_refine_keeps_an_anchored_controller_exact_at_rest(fitted):
         poses, src.skeleton, fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_,
         r.helper_rest_translation, r.helper_rest_rotation, r.helper_rest_scale,
     ).to_module()  # fmt: skip
-    cfg = RefineConfig(method="joint", iterations=40, lr=1e-2, phases=1)
+    cfg = RefineConfig(resolve="none", method="joint", iterations=40, lr=1e-2, phases=1)
     new_rig, new_module = refine(r, module, poses, targets, cfg)
     rest = src.skeleton.rest_pose(1)
     with torch.no_grad():
@@ -203,7 +208,7 @@ def test_refine_method_is_checked(fitted):
 
 def test_joint_refine_with_the_lasso_pattern_kept_trains_inside_it(fitted):
     _, rig, module, poses, targets = fitted
-    cfg = RefineConfig(method="joint", learn_pattern=False, iterations=20, lr=1e-2, phases=1)
+    cfg = RefineConfig(resolve="none", method="joint", learn_pattern=False, iterations=20, lr=1e-2, phases=1)
     _, new_module = refine(rig, module, poses, targets, cfg)
     assert torch.all(new_module.effective_coef()[module.mask == 0] == 0)
     assert not torch.equal(new_module.effective_coef(), module.effective_coef())

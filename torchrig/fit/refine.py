@@ -60,6 +60,10 @@ class RefineConfig:
     learn_pattern: joint: learn the controller's sparsity pattern by the L1 proximal step (default False:
         keep the LASSO pattern and train the coefficients inside it; learning it over-fitted muscle_leg).
     debias: joint: the last stage re-fits the learned coefficient pattern without L1 (default True).
+    resolve: re-solve every vertex's weights by top-K NNLS against the controller's predicted helper transforms
+        on the training poses (:mod:`torchrig.fit.resolve_step`): ``"before"`` refine, ``"after"`` it, ``"both"``
+        (default: held-out RMSE 0.1548 -> 0.1509 % on biped_dqs and 0.1864 -> 0.1833 % on quadruped_dqs, every
+        clip as good or better, docs/benchmarks.md) or ``"none"`` (the previous behaviour).
     """
 
     enabled: bool = True
@@ -75,6 +79,7 @@ class RefineConfig:
     train_bind: bool = True
     learn_pattern: bool = False
     debias: bool = True
+    resolve: Literal["none", "before", "after", "both"] = "both"
 
     def validate(self, key: str = "RefineConfig") -> None:
         """Raise :class:`~torchrig.configtools.ConfigError` naming ``<key>.<field>``, expected and actual value."""
@@ -88,6 +93,7 @@ class RefineConfig:
             ("phases", is_int(self.phases, 1, 100), "an integer in [1, 100]"),
             ("candidates_extra", is_int(self.candidates_extra, 0, 64), "an integer in [0, 64]"),
             ("candidate_rings", is_int(self.candidate_rings, 1, 16), "an integer in [1, 16]"),
+            ("resolve", self.resolve in ("none", "before", "after", "both"), "'none', 'before', 'after' or 'both'"),
         ])  # fmt: skip
 
 
@@ -187,12 +193,21 @@ def refine(
     if poses.shape[0] != targets.shape[0]:
         raise ValueError(f"refine: {poses.shape[0]} poses but {targets.shape[0]} target meshes")
     cfg.validate()
+    from torchrig.fit.resolve_step import resolve_through_controller
+
     with cpu_threads(cfg.num_threads, rig.bind_vertices.device):
+        if cfg.iterations > 0 and cfg.resolve in ("before", "both"):
+            rig = resolve_through_controller(rig, module, poses, targets)
         if cfg.method == "joint":  # supports re-selected, helper binds and a learned sparsity pattern
             from torchrig.fit.joint import joint_refine
 
-            return joint_refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every)
-        return _refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every)
+            args = (cfg, tb, bbox_diagonal, validation_every, eval_every)
+            rig, module = joint_refine(rig, module, poses, targets, *args)
+        else:
+            rig, module = _refine(rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every)
+        if cfg.iterations > 0 and cfg.resolve in ("after", "both"):
+            rig = resolve_through_controller(rig, module, poses, targets)
+        return rig, module
 
 
 def rig_rows(rig: ConvertedRig, rows: Tensor) -> ConvertedRig:
