@@ -54,7 +54,7 @@ def test_heldback_split_holds_back_every_tenth_pose():
 
 
 def test_heldback_rmse_without_helpers_is_the_lbs_error_and_rest_helpers_change_nothing():
-    src, P, Y = _case("psd_arm", Q=30)
+    src, P, Y = _case("psd_arm", Q=80)
     fit = SSDSFitter(SSDSConfig(dtype="float64", max_helpers=2, max_rounds=8, max_rounds_per_helper=4)).fit(src, P, Y)
     d, hb = fit._d, fit._helpers
     idx, w = fit._current_weights()
@@ -81,7 +81,8 @@ def test_auto_gives_a_plain_lbs_source_no_helper():
     fit = SSDSFitter(_auto(auto_max_helpers=3)).fit(src, P, Y)
     assert fit.rig_.num_helpers == 0 and fit.stop_reason_ == "helper_gain"
     last = fit.history_[-1]
-    assert last["auto_rejected"] == 1 and last["helpers"] == 0 and last["heldback_gain"] < 0.02
+    # two helpers in a row (AutoHelperBudget.patience) gained nothing on the held-back poses: both given back
+    assert last["auto_rejected"] == 2 and last["helpers"] == 0 and last["heldback_gain"] < 0.02
     assert fit.helper_translation_.shape == (40, 0, 3)
     # the result is the state before the rejected helper: LBS recovered (the quadratic form's float floor)
     rmse = float(((fit.reconstruct() - Y) ** 2).sum(-1).mean().sqrt())
@@ -94,16 +95,22 @@ def test_auto_keeps_inserting_while_the_heldback_gain_passes_the_threshold():
     m = _kept_and_rejected(fit)
     H = fit.rig_.num_helpers
     assert H >= 2  # five pose-space correctives need several helpers
-    kept = [g for h, _, g in m[1:] if g is not None][:H]
-    assert all(g >= 0.05 for g in kept)  # every kept helper paid on the held-back poses
-    if fit.stop_reason_ == "helper_gain":
-        assert fit.history_[-1]["heldback_gain"] < 0.05 and fit.history_[-1]["helpers"] == H
+    # every measured count up to the result gained at least the threshold per helper
+    upto = [(h, e, g) for h, e, g in m if h <= H and g is not None]
+    assert upto and all(g >= 0.05 for _, _, g in upto[:H])
+    errors = [e for h, e, g in m if h <= H and (g is None or g >= 0.05)]
+    assert errors == sorted(errors, reverse=True)
+    last = fit.history_[-1]
+    if fit.stop_reason_ == "helper_gain":  # the helpers after H did not pay: given back, the state of H helpers
+        assert last["heldback_gain"] < 0.05 and last["helpers"] == H and last["auto_rejected"] >= 1
+        rmse = float(((fit.reconstruct() - Y) ** 2).sum(-1).mean().sqrt())
+        assert rmse == pytest.approx(last["rmse"], rel=1e-5)
     else:
         assert fit.stop_reason_ == "helper_budget" and H == 6
+    assert last["helper_budget"] == 6
     # a stricter threshold never keeps more helpers
-    strict = SSDSFitter(_auto(auto_max_helpers=6, auto_min_gain=0.3)).fit(src, P, Y)
-    assert strict.rig_.num_helpers <= H
-    assert fit.history_[-1]["helper_budget"] == 6
+    strict = SSDSFitter(_auto(auto_max_helpers=6, auto_min_gain=0.5)).fit(src, P, Y)
+    assert strict.rig_.num_helpers < H
 
 
 def test_a_numeric_max_helpers_still_inserts_exactly_that_many_without_measuring():

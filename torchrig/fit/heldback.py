@@ -6,8 +6,10 @@ the fit would insert a helper, :func:`heldback_rmse` measures the fit on every `
 (the held-back poses, ``q % every == every - 1``) with the helpers' local TRS replaced by a ridge
 regression from pose features (degree 2, per joint: the controller's default features,
 :func:`torchrig.features.pose_features`) to the controller's targets (:func:`torchrig.features.encode_targets`),
-fitted on the other training poses' per-pose TRS. The ridge is a closed-form stand-in for the LASSO
-controller (one solve of a ``(P, P)`` system, no cross-validation), cheap enough to run at every insertion.
+fitted on the other training poses' per-pose TRS, its strength chosen per target by leave-one-out error
+(:func:`ridge_loo`). The ridge is a closed-form stand-in for the cross-validated LASSO controller (one SVD),
+cheap enough to run at every insertion; with a fixed small strength it extrapolated badly (on biped_dqs the
+first helper then *raised* the held-back RMSE from 0.217 % to 0.338 %).
 The skin weights were fitted on the held-back poses too (with their own per-pose transforms), so the
 measure sees the controller's generalisation loss, not the weights'.
 """
@@ -24,7 +26,7 @@ from torchrig.helper_bones import HelperBones, helper_globals, helper_local_tran
 from torchrig.rotations import quat_conjugate, quat_multiply, quat_normalize
 from torchrig.skinning import lbs, skinning_transforms
 
-__all__ = ["heldback_split", "heldback_rmse", "helper_gain", "AutoHelperBudget"]
+__all__ = ["heldback_split", "heldback_rmse", "ridge_loo", "helper_gain", "AutoHelperBudget"]
 log = logging.getLogger(__name__)
 
 
@@ -55,7 +57,7 @@ def heldback_rmse(
     indices: Tensor,
     weights: Tensor,
     held: Tensor,
-    ridge: float = 1e-3,
+    ridge_grid: int = 25,
 ) -> float:
     """RMSE (asset units) of the fit on the held-back poses, helpers driven by a ridge stand-in controller.
 
@@ -69,7 +71,7 @@ def heldback_rmse(
         helpers: the fit's helpers (``H`` may be 0: then plain LBS of the joints, no regression).
         indices, weights: ``(V, K)`` sparse weights over ``J + H`` bones.
         held: ``(Q,)`` bool, the held-back poses (:func:`heldback_split`).
-        ridge: ridge strength relative to the mean diagonal of the features' Gram matrix.
+        ridge_grid: ridge strengths tried per target by :func:`ridge_loo`.
     """
     held = held.to(poses.device)
     dt = torch.float64
@@ -83,11 +85,7 @@ def heldback_rmse(
         ).reshape(poses.shape[0], 9 * H)  # fmt: skip
         rel = quat_multiply(quat_conjugate(quat_normalize(rest_rotations.to(dt))), quat_normalize(poses.to(dt)))
         F = pose_features(rel, degree=2, interactions="joint")  # (Q, P)
-        Ff, yf = F[~held], y[~held]
-        gram = Ff.T @ Ff
-        lam = ridge * float(gram.diagonal().mean().clamp(min=1e-30))
-        coef = torch.linalg.solve(gram + lam * torch.eye(gram.shape[0], dtype=dt, device=gram.device), Ff.T @ yf)
-        pred = (F[held] @ coef).reshape(-1, H, 9)
+        pred = ridge_loo(F[~held], y[~held], F[held], ridge_grid).reshape(-1, H, 9)
         tp, qp, sp = decode_targets(
             pred, helpers.rest_translation.to(dt), helpers.rest_rotation.to(dt), helpers.rest_scale.to(dt)
         )
@@ -96,6 +94,34 @@ def heldback_rmse(
         bones = torch.cat([bones, xh], dim=1)
     predicted = lbs(vertices.to(dt), bones, indices, weights.to(dt))
     return float(((predicted - targets[held].to(dt)) ** 2).sum(-1).mean().sqrt())
+
+
+def ridge_loo(X: Tensor, Y: Tensor, X_new: Tensor, grid: int = 25) -> Tensor:
+    """Ridge regression of ``Y (n, T)`` on ``X (n, P)`` (both centred, an intercept), its strength chosen per
+    target by the exact leave-one-out error, predicted at ``X_new (m, P)``: ``(m, T)``.
+
+    One SVD ``X = U S V^T``; for each of ``grid`` strengths ``lam = s_max^2 10^a``, ``a`` in ``[-8, 1]``, the
+    leave-one-out residual of sample ``i`` is ``r_i / (1 - h_ii)`` (``h`` the hat matrix' diagonal), so the
+    choice costs no refits; features are scaled to unit standard deviation first (as the LASSO controller's).
+    """
+    mx, my = X.mean(0), Y.mean(0)
+    sd = X.std(0).clamp(min=1e-12)
+    Xc, Yc = (X - mx) / sd, Y - my
+    U, S, Vt = torch.linalg.svd(Xc, full_matrices=False)
+    UtY = U.T @ Yc  # (k, T)
+    lams = float(S.max()) ** 2 * torch.logspace(-8, 1, grid, dtype=X.dtype, device=X.device)
+    best_err = torch.full((Y.shape[1],), float("inf"), dtype=X.dtype, device=X.device)
+    best = torch.zeros(Xc.shape[1], Y.shape[1], dtype=X.dtype, device=X.device)
+    for lam in lams:
+        f = S**2 / (S**2 + lam)  # (k,) shrinkage
+        fit = U @ (f[:, None] * UtY)  # (n, T)
+        h = (U**2 * f).sum(1).clamp(max=1 - 1e-9)  # (n,)
+        err = (((Yc - fit) / (1 - h)[:, None]) ** 2).sum(0)
+        better = err < best_err
+        coef = Vt.T @ ((S / (S**2 + lam))[:, None] * UtY)  # (P, T)
+        best = torch.where(better[None], coef, best)
+        best_err = torch.where(better, err, best_err)
+    return my + ((X_new - mx) / sd) @ best
 
 
 def helper_gain(before: float, after: float) -> float:
@@ -118,20 +144,23 @@ class AutoHelperBudget:
     """The decision of ``fit.max_helpers: auto`` inside :class:`torchrig.fit.ssds.SSDSFitter`.
 
     At every point where the fit has converged at ``H`` helpers (before inserting the next), :meth:`check`
-    measures the held-back RMSE ``E_H`` (:func:`heldback_rmse`) and keeps a snapshot of the fit's state. When
-    the helper inserted last gained less than ``min_gain`` (``(E_{H-1} - E_H) / E_{H-1}``,
-    :func:`helper_gain`), the fit is restored to the snapshot of ``H - 1`` helpers and ends: the result has
-    the helpers whose held-back gain passed the threshold, each one's gain in the history.
+    measures the held-back RMSE ``E_H`` (:func:`heldback_rmse`). A count is *accepted* (and a snapshot of the
+    fit's state kept) when the helpers added since the last accepted count ``A`` gained at least ``min_gain``
+    each on average, ``(E_A - E_H) / E_A / (H - A) >= min_gain`` (:func:`helper_gain`); after ``patience``
+    helpers without that, the fit is restored to the accepted snapshot and ends. One helper of little gain
+    may thus be followed by one that pays (on biped_dqs the first helper gains 2 %, docs/benchmarks.md).
     """
+
+    patience = 2
 
     def __init__(self, min_gain: float, every: int = 10) -> None:
         self.min_gain, self.every = float(min_gain), int(every)
-        self.prev: float | None = None
+        self.prev: float | None = None  # E_A, the accepted count's held-back RMSE
         self.snapshot: dict | None = None
 
     def check(self, fitter, info: dict) -> bool:
-        """Measure the converged fit, record ``heldback_rmse_pct`` (and ``heldback_gain``) in ``info``;
-        True when the last helper did not pay (the fitter was then restored to ``H - 1`` helpers)."""
+        """Measure the converged fit, record ``heldback_rmse_pct`` and ``heldback_gain`` (the average gain per
+        helper since the last accepted count) in ``info``; True when the fit was restored to that count."""
         d, hb = fitter._d, fitter._helpers
         idx, w = fitter._current_weights()
         targets = d.Y.reshape(d.V, d.Q, 3).transpose(0, 1)
@@ -140,15 +169,20 @@ class AutoHelperBudget:
             d.poses, d.skeleton.rest_rotations, d.v, targets, d.G, d.M, d.ibm, d.mesh_inv, hb, idx, w, held
         )
         info["heldback_rmse_pct"] = 100.0 * e / d.diag
-        gain = None if self.prev is None else helper_gain(self.prev, e)
-        last = "" if gain is None else f", gain of the last helper {gain:.4f}"
-        log.info("SSDS fit (max_helpers: auto): %d helpers, held-back RMSE %.4f%% of bbox%s",
-                 hb.num_helpers, info["heldback_rmse_pct"], last)  # fmt: skip
-        if gain is not None:
+        H = hb.num_helpers
+        gain = None
+        if self.prev is not None:
+            added = H - int(self.snapshot["info"]["helpers"])
+            gain = helper_gain(self.prev, e) / max(added, 1)
             info["heldback_gain"] = gain
-            if gain < self.min_gain and self.snapshot is not None:
+        last = "" if gain is None else f", gain per helper since the last accepted count {gain:.4f}"
+        log.info("SSDS fit (max_helpers: auto): %d helpers, held-back RMSE %.4f%% of bbox%s",
+                 H, info["heldback_rmse_pct"], last)  # fmt: skip
+        if gain is not None and gain < self.min_gain:
+            if added >= self.patience:
                 self._restore(fitter, info)
                 return True
+            return False
         self.prev = e
         self.snapshot = {
             "weights": fitter._sw.state(),
@@ -159,6 +193,11 @@ class AutoHelperBudget:
             "info": {k: info[k] for k in ("helpers", "loss", "rmse", "rmse_pct_bbox", "heldback_rmse_pct")},
         }
         return False
+
+    def at_budget(self, fitter, info: dict) -> None:
+        """At ``auto_max_helpers`` (the fit ends): restore the accepted snapshot if the last helpers did not pay."""
+        if self.snapshot is not None and int(self.snapshot["info"]["helpers"]) < fitter._helpers.num_helpers:
+            self._restore(fitter, info)
 
     def _restore(self, fitter, info: dict) -> None:
         from torchrig.helper_bones import HelperBones
@@ -171,7 +210,7 @@ class AutoHelperBudget:
         fitter._vertex_sse = s["vertex_sse"].to(dev).clone()
         fitter._prev_loss = s["prev_loss"]
         fitter._cache, fitter._fallback = None, None
-        info["auto_rejected"] = 1  # the helper measured last was given back: info now describes H - 1 helpers
+        info["auto_rejected"] = int(info["helpers"]) - int(s["info"]["helpers"])  # helpers given back
         info.update(s["info"])
 
     def state(self) -> dict:

@@ -362,11 +362,14 @@ class SSDSFitter:
         if not converged:
             return False
         if self._auto is not None and self._auto.check(self, info):  # max_helpers: auto (heldback.py)
-            log.info("SSDS fit: helper %d gained %.4f < fit.auto_min_gain=%g on the held-back poses; %d helpers kept",
-                     info["helpers"] + 1, info["heldback_gain"], cfg.auto_min_gain, info["helpers"])  # fmt: skip
+            log.info("SSDS fit: the last %d helpers gained %.4f each < fit.auto_min_gain=%g on the held-back poses; "
+                     "%d helpers kept", info["auto_rejected"], info["heldback_gain"], cfg.auto_min_gain,
+                     info["helpers"])  # fmt: skip
             self._done = True
             return False
         if self._helpers.num_helpers >= cfg.helper_budget():
+            if self._auto is not None:  # at auto_max_helpers: helpers not yet accepted are given back
+                self._auto.at_budget(self, info)
             self._done = True
             return False
         t0 = time.perf_counter()
