@@ -82,7 +82,7 @@ def test_auto_gives_a_plain_lbs_source_no_helper():
     assert fit.rig_.num_helpers == 0 and fit.stop_reason_ == "helper_gain"
     last = fit.history_[-1]
     # two helpers in a row (AutoHelperBudget.patience) gained nothing on the held-back poses: both given back
-    assert last["auto_rejected"] == 2 and last["helpers"] == 0 and last["heldback_gain"] < 0.02
+    assert last["auto_rejected"] == 2 and last["helpers"] == 0 and last["heldback_gain"] < 0.01
     assert fit.helper_translation_.shape == (40, 0, 3)
     # the result is the state before the rejected helper: LBS recovered (the quadratic form's float floor)
     rmse = float(((fit.reconstruct() - Y) ** 2).sum(-1).mean().sqrt())

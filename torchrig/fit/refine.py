@@ -9,7 +9,9 @@ over the skin weights ``w`` (softmax of logits on each vertex's fixed support: t
 exactly zero) and the controller's coefficients ``C`` and intercepts ``b`` (``C * mask``: the L1
 sparsity pattern is kept). Adam, full batch. A share of the training poses is held out for
 validation and the iterate with the lowest validation error is kept (the starting point included),
-so refine never returns a rig worse than it received on those poses.
+so refine never returns a rig worse than it received on those poses. With ``resolve`` (default ``"both"``) the
+weights are also re-solved exactly against the controller's predictions before and after the optimisation
+(:mod:`torchrig.fit.resolve_step`).
 """
 
 from __future__ import annotations

@@ -18,13 +18,14 @@ class SSDSConfig:
     """Settings of the SSDS fit (every field has a default).
 
     max_helpers: helper-bone budget ``H`` (default 4; 0 fits skin weights only), or ``"auto"``: insert helpers
-        while each one lowers the held-back RMSE through a stand-in controller by at least ``auto_min_gain``
-        (relative), up to ``auto_max_helpers``; a helper that gains less is removed again
+        while the helpers lower the held-back RMSE through a stand-in controller by at least ``auto_min_gain``
+        (relative) each, up to ``auto_max_helpers``; after two helpers that gain less, both are removed again
         (:class:`torchrig.fit.heldback.AutoHelperBudget`; each converged helper count's ``heldback_rmse_pct``
         and ``heldback_gain`` are in the history).
     auto_max_helpers: the cap of ``max_helpers: "auto"`` (default 16).
-    auto_min_gain: the relative held-back gain a helper must bring under ``"auto"`` (default 0.02: 2 % of
-        the held-back RMSE before it; on the built-in characters the 8th helper still gains 2-4 %, docs/benchmarks.md).
+    auto_min_gain: the relative held-back gain per helper required under ``"auto"`` (default 0.01: 1 % of the
+        held-back RMSE of the last accepted count, per helper added since; 0.02 stopped biped_dqs at 6 and
+        quadruped_dqs at 2 helpers, both worse than 8 on held-out poses, docs/benchmarks.md).
     max_influences: ``K``, non-zero weights per vertex (default 4).
     candidates: ``C``, candidate bones per vertex (default 0: ``min(J + max_helpers, 2 K)``).
     init_weights: ``"auto"`` (default: the source's skin weights if it has them, else the
@@ -76,7 +77,7 @@ class SSDSConfig:
 
     max_helpers: int | Literal["auto"] = 4
     auto_max_helpers: int = 16
-    auto_min_gain: float = 0.02
+    auto_min_gain: float = 0.01
     max_influences: int = 4
     candidates: int = 0
     init_weights: Literal["auto", "source", "dependency", "proximity"] = "auto"
