@@ -159,3 +159,17 @@ def test_auto_settings_are_validated_and_read_from_a_config(tmp_path):
     assert cfg.fit.max_helpers == "auto" and cfg.fit.auto_min_gain == 0.05
     with pytest.raises(ConfigError, match="max_helpers"):
         load_config(path, ["fit.max_helpers=lots"])
+
+
+def test_ridge_loo_recovers_a_linear_map_and_shrinks_noise_to_the_mean():
+    from torchrig.fit.heldback import ridge_loo
+
+    g = torch.Generator().manual_seed(0)
+    X = torch.randn(200, 10, generator=g, dtype=D)
+    b = torch.randn(10, 2, generator=g, dtype=D)
+    Y = torch.cat([X @ b + 3.0 + 0.01 * torch.randn(200, 2, generator=g, dtype=D),
+                   torch.randn(200, 1, generator=g, dtype=D)], 1)  # fmt: skip
+    Xn = torch.randn(50, 10, generator=g, dtype=D)
+    pred = ridge_loo(X, Y, Xn)
+    torch.testing.assert_close(pred[:, :2], Xn @ b + 3.0, atol=0.02, rtol=0)
+    assert float((pred[:, 2] - Y[:, 2].mean()).abs().max()) < 0.3  # pure noise: strongly shrunk

@@ -178,7 +178,8 @@ class SSDSFitter:
     @property
     def stop_reason_(self) -> str:
         """Why the fit ended: ``"helper_budget"``, ``"target_rmse"``, ``"max_rounds"`` or ``"helper_gain"`` (under
-        ``max_helpers: auto``, the last helper's held-back gain was below ``auto_min_gain``) ("" while running)."""
+        ``max_helpers: auto``, the helpers after the last accepted count gained less than ``auto_min_gain`` on the
+        held-back poses and were removed) ("" while running)."""
         return str(self.history_[-1].get("stop", "")) if self.history_ else ""
 
     def _stop_reason(self, info: dict, budget: int) -> str:
