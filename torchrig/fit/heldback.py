@@ -1,0 +1,224 @@
+"""Held-back error of an SSDS fit through a stand-in controller: the measure of ``fit.max_helpers: auto``.
+
+The SSDS fit has per-pose helper transforms only for its training poses, but what a helper is worth is
+its gain *at runtime*, where a controller predicts those transforms from the pose. At every point where
+the fit would insert a helper, :func:`heldback_rmse` measures the fit on every ``every``-th training pose
+(the held-back poses, ``q % every == every - 1``) with the helpers' local TRS replaced by a ridge
+regression from pose features (degree 2, per joint: the controller's default features,
+:func:`torchrig.features.pose_features`) to the controller's targets (:func:`torchrig.features.encode_targets`),
+fitted on the other training poses' per-pose TRS, its strength chosen per target by leave-one-out error
+(:func:`ridge_loo`). The ridge is a closed-form stand-in for the cross-validated LASSO controller (one SVD),
+cheap enough to run at every insertion; with a fixed small strength it extrapolated badly (on biped_dqs the
+first helper then *raised* the held-back RMSE from 0.217 % to 0.338 %).
+The skin weights were fitted on the held-back poses too (with their own per-pose transforms), so the
+measure sees the controller's generalisation loss, not the weights'.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import torch
+from torch import Tensor
+
+from torchrig.features import decode_targets, encode_targets, pose_features
+from torchrig.helper_bones import HelperBones, helper_globals, helper_local_transforms
+from torchrig.rotations import quat_conjugate, quat_multiply, quat_normalize
+from torchrig.skinning import lbs, skinning_transforms
+
+__all__ = ["heldback_split", "heldback_rmse", "ridge_loo", "helper_gain", "AutoHelperBudget"]
+log = logging.getLogger(__name__)
+
+
+def heldback_split(num_poses: int, every: int = 10) -> Tensor:
+    """``(Q,)`` bool, True for the held-back poses ``q % every == every - 1`` (at least one, the last pose,
+    and at least one pose left to fit the regression on when ``Q >= 2``)."""
+    if num_poses < 1 or every < 2:
+        raise ValueError(f"heldback_split: need num_poses >= 1 and every >= 2, got {num_poses} and {every}")
+    held = torch.arange(num_poses) % every == every - 1
+    if not bool(held.any()):
+        held[-1] = True
+    if num_poses >= 2 and bool(held.all()):
+        held[0] = False
+    return held
+
+
+@torch.no_grad()
+def heldback_rmse(
+    poses: Tensor,
+    rest_rotations: Tensor,
+    vertices: Tensor,
+    targets: Tensor,
+    joint_globals: Tensor,
+    joint_skin: Tensor,
+    joint_inverse_bind: Tensor,
+    mesh_inverse: Tensor,
+    helpers: HelperBones,
+    indices: Tensor,
+    weights: Tensor,
+    held: Tensor,
+    ridge_grid: int = 25,
+) -> float:
+    """RMSE (asset units) of the fit on the held-back poses, helpers driven by a ridge stand-in controller.
+
+    Args:
+        poses: ``(Q, J, 4)`` local joint rotations of the training poses.
+        rest_rotations: ``(J, 4)`` the joints' rest rotations.
+        vertices: ``(V, 3)`` bind vertices.
+        targets: ``(Q, V, 3)`` the source's vertices (only the held-back rows are read).
+        joint_globals: ``(Q, J, 4, 4)`` joint global transforms; joint_skin ``(Q, J, 4, 4)`` joint skinning matrices.
+        joint_inverse_bind: ``(J, 4, 4)``; mesh_inverse ``(4, 4)``.
+        helpers: the fit's helpers (``H`` may be 0: then plain LBS of the joints, no regression).
+        indices, weights: ``(V, K)`` sparse weights over ``J + H`` bones.
+        held: ``(Q,)`` bool, the held-back poses (:func:`heldback_split`).
+        ridge_grid: ridge strengths tried per target by :func:`ridge_loo`.
+    """
+    held = held.to(poses.device)
+    dt = torch.float64
+    bones = joint_skin[held].to(dt)
+    H = helpers.num_helpers
+    if H > 0:
+        t, q, s = helpers.local()
+        y = encode_targets(
+            t.to(dt), q.to(dt), s.to(dt), helpers.rest_translation.to(dt), helpers.rest_rotation.to(dt),
+            helpers.rest_scale.to(dt),
+        ).reshape(poses.shape[0], 9 * H)  # fmt: skip
+        rel = quat_multiply(quat_conjugate(quat_normalize(rest_rotations.to(dt))), quat_normalize(poses.to(dt)))
+        F = pose_features(rel, degree=2, interactions="joint")  # (Q, P)
+        pred = ridge_loo(F[~held], y[~held], F[held], ridge_grid).reshape(-1, H, 9)
+        tp, qp, sp = decode_targets(
+            pred, helpers.rest_translation.to(dt), helpers.rest_rotation.to(dt), helpers.rest_scale.to(dt)
+        )
+        hg = helper_globals(joint_globals[held].to(dt), helpers.parents, helper_local_transforms(tp, qp, sp))
+        xh = skinning_transforms(hg, helpers.inverse_bind(joint_inverse_bind).to(dt), mesh_inverse.to(dt))
+        bones = torch.cat([bones, xh], dim=1)
+    predicted = lbs(vertices.to(dt), bones, indices, weights.to(dt))
+    return float(((predicted - targets[held].to(dt)) ** 2).sum(-1).mean().sqrt())
+
+
+def ridge_loo(X: Tensor, Y: Tensor, X_new: Tensor, grid: int = 25) -> Tensor:
+    """Ridge regression of ``Y (n, T)`` on ``X (n, P)`` (both centred, an intercept), its strength chosen per
+    target by the exact leave-one-out error, predicted at ``X_new (m, P)``: ``(m, T)``.
+
+    One SVD ``X = U S V^T``; for each of ``grid`` strengths ``lam = s_max^2 10^a``, ``a`` in ``[-8, 1]``, the
+    leave-one-out residual of sample ``i`` is ``r_i / (1 - h_ii)`` (``h`` the hat matrix' diagonal), so the
+    choice costs no refits; features are scaled to unit standard deviation first (as the LASSO controller's).
+    """
+    mx, my = X.mean(0), Y.mean(0)
+    sd = X.std(0).clamp(min=1e-12)
+    Xc, Yc = (X - mx) / sd, Y - my
+    U, S, Vt = torch.linalg.svd(Xc, full_matrices=False)
+    UtY = U.T @ Yc  # (k, T)
+    lams = float(S.max()) ** 2 * torch.logspace(-8, 1, grid, dtype=X.dtype, device=X.device)
+    best_err = torch.full((Y.shape[1],), float("inf"), dtype=X.dtype, device=X.device)
+    best = torch.zeros(Xc.shape[1], Y.shape[1], dtype=X.dtype, device=X.device)
+    for lam in lams:
+        f = S**2 / (S**2 + lam)  # (k,) shrinkage
+        fit = U @ (f[:, None] * UtY)  # (n, T)
+        h = (U**2 * f).sum(1).clamp(max=1 - 1e-9)  # (n,)
+        err = (((Yc - fit) / (1 - h)[:, None]) ** 2).sum(0)
+        better = err < best_err
+        coef = Vt.T @ ((S / (S**2 + lam))[:, None] * UtY)  # (P, T)
+        best = torch.where(better[None], coef, best)
+        best_err = torch.where(better, err, best_err)
+    return my + ((X_new - mx) / sd) @ best
+
+
+def helper_gain(before: float, after: float) -> float:
+    """Relative gain of one helper on the held-back RMSE: ``(before - after) / before`` (0 when ``before`` is 0)."""
+    return 0.0 if before <= 0 else (before - after) / before
+
+
+def _copy(x, device=None):
+    """Deep copy of nested dicts / lists of tensors (onto ``device`` when given)."""
+    if isinstance(x, Tensor):
+        return x.detach().clone() if device is None else x.detach().to(device).clone()
+    if isinstance(x, dict):
+        return {k: _copy(v, device) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_copy(v, device) for v in x]
+    return x
+
+
+class AutoHelperBudget:
+    """The decision of ``fit.max_helpers: auto`` inside :class:`torchrig.fit.ssds.SSDSFitter`.
+
+    At every point where the fit has converged at ``H`` helpers (before inserting the next), :meth:`check`
+    measures the held-back RMSE ``E_H`` (:func:`heldback_rmse`). A count is *accepted* (and a snapshot of the
+    fit's state kept) when the helpers added since the last accepted count ``A`` gained at least ``min_gain``
+    each on average, ``(E_A - E_H) / E_A / (H - A) >= min_gain`` (:func:`helper_gain`); after ``patience``
+    helpers without that, the fit is restored to the accepted snapshot and ends. One helper of little gain
+    may thus be followed by one that pays (on biped_dqs the first helper gains 2 %, docs/benchmarks.md).
+    """
+
+    patience = 2
+
+    def __init__(self, min_gain: float, every: int = 10) -> None:
+        self.min_gain, self.every = float(min_gain), int(every)
+        self.prev: float | None = None  # E_A, the accepted count's held-back RMSE
+        self.snapshot: dict | None = None
+
+    def check(self, fitter, info: dict) -> bool:
+        """Measure the converged fit, record ``heldback_rmse_pct`` and ``heldback_gain`` (the average gain per
+        helper since the last accepted count) in ``info``; True when the fit was restored to that count."""
+        d, hb = fitter._d, fitter._helpers
+        idx, w = fitter._current_weights()
+        targets = d.Y.reshape(d.V, d.Q, 3).transpose(0, 1)
+        held = heldback_split(d.Q, self.every)
+        e = heldback_rmse(
+            d.poses, d.skeleton.rest_rotations, d.v, targets, d.G, d.M, d.ibm, d.mesh_inv, hb, idx, w, held
+        )
+        info["heldback_rmse_pct"] = 100.0 * e / d.diag
+        H = hb.num_helpers
+        gain = None
+        if self.prev is not None:
+            added = H - int(self.snapshot["info"]["helpers"])
+            gain = helper_gain(self.prev, e) / max(added, 1)
+            info["heldback_gain"] = gain
+        last = "" if gain is None else f", gain per helper since the last accepted count {gain:.4f}"
+        log.info("SSDS fit (max_helpers: auto): %d helpers, held-back RMSE %.4f%% of bbox%s",
+                 H, info["heldback_rmse_pct"], last)  # fmt: skip
+        if gain is not None and gain < self.min_gain:
+            if added >= self.patience:
+                self._restore(fitter, info)
+                return True
+            return False
+        self.prev = e
+        self.snapshot = {
+            "weights": fitter._sw.state(),
+            "allowed": fitter._allowed.clone(),
+            "helpers": _copy(hb.state()),
+            "vertex_sse": fitter._vertex_sse.clone(),
+            "prev_loss": fitter._prev_loss,
+            "info": {k: info[k] for k in ("helpers", "loss", "rmse", "rmse_pct_bbox", "heldback_rmse_pct")},
+        }
+        return False
+
+    def at_budget(self, fitter, info: dict) -> None:
+        """At ``auto_max_helpers`` (the fit ends): restore the accepted snapshot if the last helpers did not pay."""
+        if self.snapshot is not None and int(self.snapshot["info"]["helpers"]) < fitter._helpers.num_helpers:
+            self._restore(fitter, info)
+
+    def _restore(self, fitter, info: dict) -> None:
+        from torchrig.helper_bones import HelperBones
+        from torchrig.weights import SparseWeights
+
+        s, dev = self.snapshot, fitter._d.device
+        fitter._sw = SparseWeights.from_state(_copy(s["weights"], dev))
+        fitter._allowed = s["allowed"].to(dev).clone()
+        fitter._helpers = HelperBones.from_state(_copy(s["helpers"], dev), device=dev)
+        fitter._vertex_sse = s["vertex_sse"].to(dev).clone()
+        fitter._prev_loss = s["prev_loss"]
+        fitter._cache, fitter._fallback = None, None
+        info["auto_rejected"] = int(info["helpers"]) - int(s["info"]["helpers"])  # helpers given back
+        info.update(s["info"])
+
+    def state(self) -> dict:
+        """Plain dict (CPU tensors) for the fitter's ``state_dict``."""
+        return {"prev": self.prev, "snapshot": _copy(self.snapshot, "cpu")}
+
+    def load(self, d: dict | None) -> None:
+        """Restore :meth:`state` (None: nothing measured yet)."""
+        d = d or {}
+        self.prev = d.get("prev")
+        self.snapshot = _copy(d.get("snapshot"))
