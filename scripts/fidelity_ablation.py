@@ -21,6 +21,13 @@ from dataclasses import replace
 
 import torch
 
+from torchrig.baselines.resolve import resolve_weights
+from torchrig.config import load_config
+from torchrig.fit.refine import refine
+from torchrig.pipeline import load_source
+from torchrig.rundir import load_checkpoint
+from torchrig.stages import Converted, clip_sets, error_table, fit_controller, restore_fit
+
 
 def _fields(text: str) -> dict:
     call = ast.parse(f"dict({text})", mode="eval").body
@@ -28,12 +35,6 @@ def _fields(text: str) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    from torchrig.config import load_config
-    from torchrig.fit.refine import refine
-    from torchrig.pipeline import load_source
-    from torchrig.rundir import load_checkpoint
-    from torchrig.stages import Converted, clip_sets, error_table, fit_controller, restore_fit
-
     torch.set_num_threads(1)
     run, variants = argv[0], [_fields(a) for a in argv[1:]]
     cfg = load_config(f"{run}/config.yaml")
@@ -48,17 +49,13 @@ def main(argv: list[str]) -> int:
     pose_sets = {"train": (poses, targets), "test": (sets["test_poses"], sets["test_vertices"]), **clip_sets(src)}
 
     def resolve(r, m):
-        from dataclasses import replace as dc_replace
-
-        from torchrig.baselines.resolve import resolve_weights
-
         with torch.no_grad():
             bones = r.bone_transforms(poses, *(x.to(r.bind_vertices) for x in m(poses.to(torch.float32))))
         res = resolve_weights(r.bind_vertices, r.faces, bones, targets, r.weight_indices, r.weight_values,
                               max_influences=r.max_influences)  # fmt: skip
         print(f"  resolve: train {100 * res.rmse_before / diag:.4f} -> {100 * res.rmse_after / diag:.4f}, "
               f"{res.changed} vertices changed", flush=True)  # fmt: skip
-        return dc_replace(r, weight_indices=res.weight_indices, weight_values=res.weight_values.to(r.weight_values))
+        return replace(r, weight_indices=res.weight_indices, weight_values=res.weight_values.to(r.weight_values))
 
     def report(name, r, m, seconds):
         table = error_table(Converted(r, m), pose_sets, diag)

@@ -27,13 +27,13 @@ from pathlib import Path
 
 import torch
 
+from torchrig.config import load_config
+from torchrig.pipeline import load_source
+from torchrig.rundir import load_checkpoint
+from torchrig.stages import TrainingPoses, fit
+
 
 def main(argv: list[str]) -> int:
-    from torchrig.config import load_config
-    from torchrig.pipeline import load_source
-    from torchrig.rundir import load_checkpoint
-    from torchrig.stages import TrainingPoses, fit
-
     torch.set_num_threads(1)
     run, overrides = Path(argv[0]), argv[1:]
     cfg = load_config(run / "config.yaml", overrides)

@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
 
     base = None
     if args.baseline_commit:
-        from torchrig.bench.controller_timing import load_baseline
+        from torchrig.bench.controller_timing import load_baseline  # lazy: only for --baseline-commit
 
         current = controller_mod.lasso_cv
         controller_mod.lasso_cv = load_baseline(args.baseline_commit).lasso_cv

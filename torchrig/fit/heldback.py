@@ -25,6 +25,7 @@ from torchrig.features import decode_targets, encode_targets, pose_features
 from torchrig.helper_bones import HelperBones, helper_globals, helper_local_transforms
 from torchrig.rotations import quat_conjugate, quat_multiply, quat_normalize
 from torchrig.skinning import lbs, skinning_transforms
+from torchrig.weights import SparseWeights
 
 __all__ = ["heldback_split", "heldback_rmse", "ridge_loo", "helper_gain", "AutoHelperBudget"]
 log = logging.getLogger(__name__)
@@ -200,9 +201,6 @@ class AutoHelperBudget:
             self._restore(fitter, info)
 
     def _restore(self, fitter, info: dict) -> None:
-        from torchrig.helper_bones import HelperBones
-        from torchrig.weights import SparseWeights
-
         s, dev = self.snapshot, fitter._d.device
         fitter._sw = SparseWeights.from_state(_copy(s["weights"], dev))
         fitter._allowed = s["allowed"].to(dev).clone()

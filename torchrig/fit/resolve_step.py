@@ -42,7 +42,7 @@ def resolve_through_controller(
     Returns:
         A new rig (weights ``(V, K)``, never a higher training error through ``module`` per vertex).
     """
-    from torchrig.baselines.resolve import resolve_weights
+    from torchrig.baselines.resolve import resolve_weights  # lazy: scipy stays out of `import torchrig.fit`
 
     if rig.num_helpers == 0:
         return rig
