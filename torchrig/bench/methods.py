@@ -162,17 +162,18 @@ def _dembones(source, train: dict, cfg, helpers: int, probe) -> list[Result]:
     poses, targets = train["poses"], train["vertices"]
     with torch.no_grad():
         m = source.skin_transforms(poses.to(source.bind_vertices))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = fit_dembones(
         source.bind_vertices, source.faces, m, targets, num_helpers=int(helpers),
         max_influences=cfg.fit.max_influences,
     )  # fmt: skip
-    fit_s = time.perf_counter() - t0
+    fit_s, cpu = time.perf_counter() - t0, {"fit": time.process_time() - c0}
     probe("fit")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     rig, t, q, s = to_converted_rig(res, source.mesh, poses)
-    convert_s = time.perf_counter() - t0
+    convert_s, cpu["convert"] = time.perf_counter() - t0, time.process_time() - c0
     detail = {
+        "cpu_seconds": cpu,  # process CPU seconds per stage (every thread of the process: with one thread, its work)
         "solver_seconds": res.solver_seconds,
         "fit_train_rmse_pct": 100.0 * res.train_rmse / float(source.bbox_diagonal()),
         "rmse_history": list(res.rmse_history),
@@ -180,7 +181,9 @@ def _dembones(source, train: dict, cfg, helpers: int, probe) -> list[Result]:
     seconds = {"fit": fit_s, "convert": convert_s}
     module = None
     if rig.num_helpers:
+        c0 = time.process_time()
         module, seconds["controller"] = fit_controller(cfg, poses, source.skeleton, t, q, s, rig)
+        cpu["controller"] = time.process_time() - c0
         probe("controller")
     rows = [Result("dembones", rig, module, seconds, detail)]
     rows.append(_resolved(rig, module, poses, targets, cfg, seconds, detail, float(source.bbox_diagonal())))
@@ -192,7 +195,7 @@ def _resolved(rig, module, poses: Tensor, targets: Tensor, cfg, seconds: dict, d
     """``dembones_resolved``: the weights re-solved by top-K NNLS against the controller's predicted helpers."""
     from torchrig.baselines.resolve import resolve_weights
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     p = poses.to(rig.bind_vertices)
     with torch.no_grad():  # without helpers (H = 0) the skeleton's transforms alone
         m = rig.bone_transforms(p) if module is None else rig.bone_transforms(p, *(x.to(p) for x in module(p)))
@@ -201,7 +204,8 @@ def _resolved(rig, module, poses: Tensor, targets: Tensor, cfg, seconds: dict, d
     new = replace(rig, weight_indices=res.weight_indices, weight_values=res.weight_values.to(rig.weight_values))
     r_detail = dict(detail, resolve_changed=res.changed, resolve_seconds=res.seconds,
                     resolve_train_rmse_pct_before=100.0 * res.rmse_before / diag,
-                    resolve_train_rmse_pct_after=100.0 * res.rmse_after / diag)  # fmt: skip
+                    resolve_train_rmse_pct_after=100.0 * res.rmse_after / diag,
+                    cpu_seconds=dict(detail.get("cpu_seconds", {}), resolve=time.process_time() - c0))  # fmt: skip
     return Result("dembones_resolved", new, module, dict(seconds, resolve=time.perf_counter() - t0), r_detail)
 
 
