@@ -30,10 +30,12 @@ from pathlib import Path
 
 import torch
 
+from torchrig import stages
 from torchrig.bench.cases import case_config, configs_dir, get_case, load_sets, set_path
 from torchrig.bench.report import machine_info
 from torchrig.bench.runner import _run_isolated
 from torchrig.bench.worker import write_json
+from torchrig.pipeline import load_source
 from torchrig.rundir import load_checkpoint
 
 __all__ = ["CHARACTER_CASES", "plan", "job_key", "run_torchrig", "export_sets", "run_all", "load_results"]
@@ -157,9 +159,6 @@ def _run_sets(run_dir: Path) -> dict:
 def export_sets(job: dict, run_dir: Path) -> dict:
     """Write the run's pose sets as the benchmark's ``two_step`` and ``eval`` sets of its case (first run of a
     case), or compare them with the stored ones (later runs). Returns ``{"same_train_poses", "max_abs_diff"}``."""
-    from torchrig import stages
-    from torchrig.pipeline import load_source
-
     work, case = Path(job["work"]), job["case"]
     sets = _run_sets(run_dir)
     p_train = set_path(work, case, "two_step")
