@@ -64,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
         summary["command"] = command.strip()
         (work / "summary.json").write_text(json.dumps(summary, indent=1))
     summary["results"] = {k: summary["results"][k] for k in keys if k in summary["results"]}
+    if (work / "load.txt").is_file():  # every sample of the measurement, across restarts (resumed runs)
+        text = (work / "load.txt").read_text().splitlines()
+        summary["load_samples"] = [[float(x) for x in line.split()] for line in text if len(line.split()) == 2]
     summary.setdefault("command", command.strip())
     plot = Path(args.plot) if args.plot else work / "bench_characters.png"
     made = plot_error_vs_h(summary, plot)
