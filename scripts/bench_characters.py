@@ -36,6 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cases", nargs="+", default=list(CHARACTER_CASES), help="benchmark cases (default: characters)")
     p.add_argument("--helpers", nargs="+", type=int, default=[4, 8], help="timed helper counts (default 4 8)")
     p.add_argument("--curve-helpers", nargs="*", type=int, default=[16], help="extra H of the error curve (16)")
+    p.add_argument("--methods", nargs="+", default=["torchrig", "peer"], help="torchrig, peer or both (default)")
     p.add_argument("--work", default="/tmp/bench_chars", help="work directory (default /tmp/bench_chars)")
     p.add_argument("--threads", type=int, default=1, help="threads per job (default 1)")
     p.add_argument("--parallel", type=int, default=1, help="cases run at the same time (default 1)")
@@ -49,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     if any("=" not in o for o in args.overrides):
         p.error(f"overrides must be key=value, got {args.overrides}")
     try:
-        units = plan(args.cases, args.helpers, args.curve_helpers, args.work, args.threads, args.overrides)
+        units = plan(args.cases, args.helpers, args.curve_helpers, args.work, args.threads, args.overrides,
+                     tuple(args.methods))  # fmt: skip
     except KeyError as e:
         p.error(str(e.args[0]))
     work = Path(args.work)

@@ -38,8 +38,10 @@ from torchrig.bench.worker import write_json
 from torchrig.pipeline import load_source
 from torchrig.rundir import load_checkpoint
 
-__all__ = ["CHARACTER_CASES", "plan", "job_key", "run_torchrig", "export_sets", "run_all", "load_results"]
+__all__ = ["METHODS", "CHARACTER_CASES", "plan", "job_key", "run_torchrig", "export_sets", "run_all", "load_results"]
 
+#: the two methods, in run order: torchrig's command (it writes the pose sets), then the peer
+METHODS = ("torchrig", "peer")
 #: the multi-joint character cases of issue 10 / 11
 CHARACTER_CASES = ("biped_dqs", "biped_deltamush", "quadruped_dqs", "quadruped_deltamush")
 
@@ -50,7 +52,7 @@ def job_key(job: dict) -> str:
 
 
 def plan(cases: list[str], helpers: list[int], curve_helpers: list[int], work: str, threads: int = 1,
-         overrides: list[str] | None = None) -> list[list[dict]]:  # fmt: skip
+         overrides: list[str] | None = None, methods: tuple[str, ...] = METHODS) -> list[list[dict]]:  # fmt: skip
     """The job list as units of jobs that must run in order, in priority order.
 
     First one unit per case: ``torchrig`` then ``peer`` at each of ``helpers`` (the timed comparison); then one
@@ -63,12 +65,15 @@ def plan(cases: list[str], helpers: list[int], curve_helpers: list[int], work: s
     """
     for c in cases:
         get_case(c)
+    bad = sorted(set(methods) - set(METHODS))
+    if bad or not methods:
+        raise KeyError(f"unknown methods {bad or methods}; valid: {', '.join(METHODS)}")
     common = {"work": str(Path(work).resolve()), "threads": int(threads), "overrides": list(overrides or [])}
     extra = [h for h in curve_helpers if h not in helpers]
 
     def unit(c: str, hs: list[int], timed: bool) -> list[dict]:
         return [{**common, "case": c, "method": m, "helpers": int(h), "timed": timed} for h in hs
-                for m in ("torchrig", "peer")]  # fmt: skip
+                for m in METHODS if m in methods]  # fmt: skip
 
     return [unit(c, list(helpers), True) for c in cases] + [unit(c, extra, False) for c in cases if extra]
 

@@ -113,13 +113,15 @@ def fidelity_rows(summary: dict) -> list[dict]:
                 a = te.get(s, {}).get("rmse_pct")
                 b = pe.get(s, {}).get("rmse_pct")
                 d = pd["errors"].get(s, {}).get("rmse_pct") if pd else None
-                out.append({"case": c, "H": h, "set": s, "torchrig": a, "peer": b, "peer_no_resolve": d,
+                n = te.get(s, {}).get("poses") or pe.get(s, {}).get("poses")
+                out.append({"case": c, "H": h, "set": s, "poses": n, "torchrig": a, "peer": b, "peer_no_resolve": d,
                             "ratio": a / b if a is not None and b else None})  # fmt: skip
     return out
 
 
-def _set_label(s: str) -> str:
-    return {"test": "random (200 held-out)", "train": "training poses"}.get(s, s.replace("clip:", "clip "))
+def _set_label(s: str, poses: int | None = None) -> str:
+    n = f"{poses} " if poses else ""
+    return {"test": f"random ({n}held-out)", "train": f"training ({n}poses)"}.get(s, s.replace("clip:", "clip "))
 
 
 def _load_text(summary: dict) -> str:
@@ -181,8 +183,9 @@ def render(summary: dict, plot_path: Path | None = None, out: Path | None = None
     ]
     for r in fidelity_rows(summary):
         peer = f"{_f(r['peer'], '.4f')} ({_f(r['peer_no_resolve'], '.4f')})"
-        lines.append(f"| {r['case']} | {r['H']} | {_set_label(r['set'])} | {_f(r['torchrig'], '.4f')} | {peer} | "
-                     f"{_f(r['ratio'], '.2f')}x |")  # fmt: skip
+        name = _set_label(r["set"], r["poses"])
+        ratio = _f(r["ratio"], ".2f")
+        lines.append(f"| {r['case']} | {r['H']} | {name} | {_f(r['torchrig'], '.4f')} | {peer} | {ratio}x |")
     lines += ["", *criteria_lines(summary)]
     lines += ["", *detail_lines(summary)]
     if plot_path is not None:
