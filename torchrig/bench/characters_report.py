@@ -143,7 +143,7 @@ def render(summary: dict, plot_path: Path | None = None, out: Path | None = None
         "```",
         "",
         f"Commit {summary.get('commit', '?')}; {m.get('cpu', '?')}, {m.get('cores', '?')} cores, torch "
-        f"{m.get('torch', '?')}; one thread per job, {summary.get('parallel', 1)} case(s) at a time; "
+        f"{m.get('torch', '?')}; one thread per job, {summary.get('parallel', 1)} jobs at a time; "
         f"{_load_text(summary)}; whole run {_f(summary.get('wall_seconds'), '.0f')} s wall.",
         "",
         "### Time: the whole `scripts/train.py` command vs the peer's fit (Dem Bones + LASSO + NNLS re-solve)",
