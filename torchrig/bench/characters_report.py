@@ -53,8 +53,8 @@ def _peer_row(res: dict | None, row: str = PEER_ROW) -> dict | None:
     return next((r for r in res.get("rows", []) if r["row"] == row), None)
 
 
-def _f(x, fmt: str = ".1f") -> str:
-    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
+def _f(x, fmt: str = ".1f", unit: str = "") -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt) + unit
 
 
 def timing_rows(summary: dict) -> list[dict]:
@@ -144,7 +144,8 @@ def render(summary: dict, plot_path: Path | None = None, out: Path | None = None
         "",
         f"Commit {summary.get('commit', '?')}; {m.get('cpu', '?')}, {m.get('cores', '?')} cores, torch "
         f"{m.get('torch', '?')}; one thread per job, {summary.get('parallel', 1)} jobs at a time; "
-        f"{_load_text(summary)}; whole run {_f(summary.get('wall_seconds'), '.0f')} s wall.",
+        f"{_load_text(summary)}"
+        + (f"; whole run {summary['wall_seconds']:.0f} s wall." if summary.get("wall_seconds") else "."),
         "",
         "### Time: the whole `scripts/train.py` command vs the peer's fit (Dem Bones + LASSO + NNLS re-solve)",
         "",
@@ -166,8 +167,8 @@ def render(summary: dict, plot_path: Path | None = None, out: Path | None = None
         lines.append(
             f"| {r['case']} | {r['H']} | {_f(r['torchrig_wall'])} | {_f(r['torchrig_cpu'])} | "
             + " | ".join(_f(r["stages"].get(s)) for s in STAGES)
-            + f" | {_f(r['peer_wall'])} | {_f(r['peer_cpu'])} ({parts}) | {_f(r['ratio_cpu'], '.2f')}x | "
-            f"{_f(r['ratio_wall'], '.2f')}x |"
+            + f" | {_f(r['peer_wall'])} | {_f(r['peer_cpu'])}{f' ({parts})' if parts else ''} | "
+            f"{_f(r['ratio_cpu'], '.2f', 'x')} | {_f(r['ratio_wall'], '.2f', 'x')} |"
         )
     lines += [
         "",
@@ -184,8 +185,8 @@ def render(summary: dict, plot_path: Path | None = None, out: Path | None = None
     for r in fidelity_rows(summary):
         peer = f"{_f(r['peer'], '.4f')} ({_f(r['peer_no_resolve'], '.4f')})"
         name = _set_label(r["set"], r["poses"])
-        ratio = _f(r["ratio"], ".2f")
-        lines.append(f"| {r['case']} | {r['H']} | {name} | {_f(r['torchrig'], '.4f')} | {peer} | {ratio}x |")
+        ratio = _f(r["ratio"], ".2f", "x")
+        lines.append(f"| {r['case']} | {r['H']} | {name} | {_f(r['torchrig'], '.4f')} | {peer} | {ratio} |")
     lines += ["", *criteria_lines(summary)]
     lines += ["", *detail_lines(summary)]
     if plot_path is not None:
@@ -218,8 +219,9 @@ def detail_lines(summary: dict) -> list[str]:
     """Helpers inserted, fit rounds, per-pose training RMSE of both fits, the pose-set check, peak memory."""
     res = summary["results"]
     out = ["| case | H | torchrig helpers | rounds | torchrig per-pose fit, train % | peer per-pose fit, train % | "
-           "peer re-solve: train % before -> after | same training poses | torchrig / peer peak RSS MB |",
-           "|---|---:|---:|---:|---:|---:|---|---|---|"]  # fmt: skip
+           "peer re-solve: train % before -> after | same training poses | torchrig / peer peak RSS MB | "
+           "peer job CPU s (with loading, evaluation) |",
+           "|---|---:|---:|---:|---:|---:|---|---|---|---:|"]  # fmt: skip
     cases, hs = _cases_helpers(res)
     for c in cases:
         for h in hs:
@@ -238,7 +240,8 @@ def detail_lines(summary: dict) -> list[str]:
                 f"{_f(tk.get('fit_train_rmse_pct'), '.4f')} | {_f(d.get('fit_train_rmse_pct'), '.4f')} | "
                 f"{_f(d.get('resolve_train_rmse_pct_before'), '.4f')} -> "
                 f"{_f(d.get('resolve_train_rmse_pct_after'), '.4f')} | {same_s} | "
-                f"{_f(rss_t, '.0f')} / {_f(rss_p, '.0f')} |"
+                f"{_f(rss_t, '.0f')} / {_f(rss_p, '.0f')} | "
+                f"{_f(p.get('process', {}).get('cpu_seconds') if p and 'error' not in p else None)} |"
             )
     return out
 
