@@ -275,6 +275,9 @@ def plot_error_vs_h(summary: dict, path: Path) -> Path | None:
         ax.set_xlabel("helpers H")
         ax.set_ylabel("held-out RMSE, % of bbox diagonal")
         ax.set_xscale("log", base=2)
+        hs = sorted({f["H"] for f in fid})
+        ax.set_xticks(hs, [str(h) for h in hs])
+        ax.set_xlim(min(hs) / 1.3, max(hs) * 1.3)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
     for ax in list(axes.flat)[n:]:
