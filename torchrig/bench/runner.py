@@ -81,7 +81,7 @@ def job_key(job: dict) -> str:
 def _helpers(case: str, opts: BenchOptions) -> int:
     from torchrig.bench.cases import case_config
 
-    return int(case_config(get_case(case), tuple(opts.overrides)).fit.max_helpers)
+    return case_config(get_case(case), tuple(opts.overrides)).fit.helper_budget()
 
 
 def plan_jobs(opts: BenchOptions) -> list[dict]:

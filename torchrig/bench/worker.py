@@ -139,7 +139,7 @@ def _method(job: dict, case, cfg) -> dict:
         rss[stage] = max_rss_mb()
 
     t0 = time.perf_counter()
-    rows = run_method(job["method"], source, train, cfg, int(job.get("helpers", cfg.fit.max_helpers)), probe=probe)
+    rows = run_method(job["method"], source, train, cfg, int(job.get("helpers", cfg.fit.helper_budget())), probe=probe)
     wall = time.perf_counter() - t0
     errors = evaluate_rows(rows, {"train": (train["poses"], train["vertices"]), **ev}, diag)
     out = {
