@@ -29,13 +29,15 @@ import shlex
 import sys
 from pathlib import Path
 
+from torchrig.bench.cases import CASES
+from torchrig.bench.report import plot_error_vs_helpers, render_markdown, splice_report
+from torchrig.bench.runner import BenchOptions, run_benchmark
+from torchrig.errors import TorchrigError
+
 QUICK_CASES = ["cylinder", "psd_arm", "riggedsimple_dqs", "riggedsimple_deltamush"]
 
 
 def main(argv: list[str] | None = None) -> int:
-    from torchrig.bench.cases import CASES
-    from torchrig.bench.runner import BenchOptions, run_benchmark
-
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="a smaller, faster benchmark")
@@ -85,8 +87,6 @@ def main(argv: list[str] | None = None) -> int:
     if any("=" not in o for o in opts.overrides):
         p.error(f"overrides must be key=value, got {opts.overrides}")
 
-    from torchrig.errors import TorchrigError
-
     try:
         summary = run_benchmark(opts, log=lambda s: print(s, flush=True))
     except TorchrigError as e:  # a bad override or config: a clear message, no traceback
@@ -102,8 +102,6 @@ def main(argv: list[str] | None = None) -> int:
 
 def _write_report(summary: dict, command: str, args, default_dir: Path) -> int:
     """Plot + Markdown; an existing ``--out`` file keeps everything outside its generated section."""
-    from torchrig.bench.report import plot_error_vs_helpers, render_markdown, splice_report
-
     plot = Path(args.plot) if args.plot else default_dir / "bench_error_vs_helpers.png"
     made = plot_error_vs_helpers(summary, plot)
     out = Path(args.out) if args.out else default_dir / "benchmarks.md"

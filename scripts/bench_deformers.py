@@ -20,11 +20,12 @@ import time
 
 import torch
 
+from torchrig import rotations as R
+from torchrig.demos import DEMOS, make_demo
+
 
 def random_limited_poses(skeleton, n: int, seed: int = 0) -> torch.Tensor:
     """``n`` random poses ``(n, J, 4)`` inside ``skeleton.limits`` (swing in the cone, twist in range)."""
-    from torchrig import rotations as R
-
     g = torch.Generator().manual_seed(seed)
     lim, J, dt = skeleton.limits, skeleton.num_joints, skeleton.dtype
     axis = lim.twist_axis.expand(n, J, 3)
@@ -57,8 +58,6 @@ def extras(d) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from torchrig.demos import DEMOS, make_demo
-
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--poses", type=int, default=256, help="poses per deform call (default 256)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per demo (default 3)")

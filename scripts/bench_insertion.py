@@ -23,17 +23,20 @@ from pathlib import Path
 
 import torch
 
+from torchrig.config import load_config
+from torchrig.deformers.delta_mush import DeltaMushDeformer
+from torchrig.demos import make_demo
+from torchrig.fit.refine import refine
+from torchrig.fit.ssds import SSDSFitter
+from torchrig.pipeline import build_pose_sets, load_source
+from torchrig.stages import FitResult, fit_controller
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _source(case: str, cfg):
-    from torchrig.pipeline import load_source
-
     if case != "branched_dm":
         return load_source(cfg)
-    from torchrig.deformers.delta_mush import DeltaMushDeformer
-    from torchrig.demos import make_demo
-
     b = make_demo("branched", dtype=getattr(torch, cfg.run.dtype))
     src = DeltaMushDeformer(
         b.skeleton, b.bind_vertices, b.faces, b.inverse_bind, b.mesh_transform, b.weight_indices, b.weight_values,
@@ -43,12 +46,6 @@ def _source(case: str, cfg):
 
 
 def run_case(case: str, helpers: int, candidates: int, overrides: list[str]) -> dict:
-    from torchrig.config import load_config
-    from torchrig.fit.refine import refine
-    from torchrig.fit.ssds import SSDSFitter
-    from torchrig.pipeline import build_pose_sets
-    from torchrig.stages import FitResult, fit_controller
-
     config = ROOT / "configs" / ("branched.yaml" if case == "branched_dm" else f"{case}.yaml")
     cfg = load_config(config, overrides)
     cfg.fit = replace(cfg.fit, max_helpers=helpers, insertion_candidates=candidates)
@@ -83,7 +80,7 @@ def run_case(case: str, helpers: int, candidates: int, overrides: list[str]) -> 
 
 
 def plot(rows: list[dict], out: Path) -> None:
-    import matplotlib
+    import matplotlib  # lazy: matplotlib (~1 s) only where the plot is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -17,13 +17,13 @@ import shlex
 import sys
 from pathlib import Path
 
+from torchrig.bench import scaling
+
 QUICK_AXES = {"V": [500, 1000, 2000], "Q": [50, 100, 200], "J": [4, 8], "H": [1, 2]}
 QUICK_MID = {"V": 1000, "Q": 100, "J": 8, "H": 2}
 
 
 def main(argv: list[str] | None = None) -> int:
-    from torchrig.bench import scaling
-
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")

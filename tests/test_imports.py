@@ -26,24 +26,6 @@ HEAVY_BY_DESIGN = {
     "torchrig.baselines.dembones": "the benchmark's baselines (scipy)",
     "torchrig.baselines.resolve": "the benchmark's baselines (scipy)",
 }
-#: files other helpers are still moving imports out of; the lead shrinks this list as they are merged
-TEMPORARY_EXEMPT = {
-    "torchrig/bench/cases.py",
-    "torchrig/bench/controller_features.py",
-    "torchrig/bench/controller_timing.py",
-    "torchrig/bench/lbs_timing.py",
-    "torchrig/bench/methods.py",
-    "torchrig/bench/report.py",
-    "torchrig/bench/runner.py",
-    "torchrig/bench/scaling.py",
-    "torchrig/bench/timing.py",
-    "torchrig/bench/worker.py",
-    "torchrig/fit/refine.py",
-    "scripts/bench.py",
-    "scripts/bench_deformers.py",
-    "scripts/bench_insertion.py",
-    "scripts/bench_scaling.py",
-}
 
 
 def unexplained_imports(path: Path) -> list[str]:
@@ -76,13 +58,9 @@ def test_every_function_level_import_says_why():
         bad = unexplained_imports(path)
         if bad:
             failing[path.relative_to(ROOT).as_posix()] = bad
-    new = {f: v for f, v in failing.items() if f not in TEMPORARY_EXEMPT}
-    assert not new, "imports inside functions without a `# lazy: <why>` comment (move them to module top): " + (
-        "; ".join(f"{f}:{b}" for f, v in new.items() for b in v)
+    assert not failing, "imports inside functions without a `# lazy: <why>` comment (move them to module top): " + (
+        "; ".join(f"{f}:{b}" for f, v in failing.items() for b in v)
     )
-    print("temporarily exempt, still to clean:", sorted(failing))
-    clean = sorted(TEMPORARY_EXEMPT - failing.keys())
-    assert not clean, f"now clean, remove from TEMPORARY_EXEMPT in {__file__}: {clean}"
 
 
 def test_the_scan_finds_an_unexplained_import(tmp_path):

@@ -20,6 +20,13 @@ import time
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+import torch
+
+import torchrig
+from torchrig import stages
+from torchrig.config import load_config
+from torchrig.pipeline import load_source
+
 __all__ = ["Case", "CASES", "get_case", "configs_dir", "case_config", "prepare_sets", "load_sets", "set_path"]
 
 
@@ -84,8 +91,6 @@ def get_case(name: str) -> Case:
 
 def configs_dir() -> Path:
     """The checkout's ``configs/`` folder (the benchmark runs from a torchrig checkout)."""
-    import torchrig
-
     d = Path(torchrig.__file__).resolve().parent.parent / "configs"
     if not d.is_dir():
         raise FileNotFoundError(f"the benchmark needs torchrig's configs/ folder; not found at {d}")
@@ -94,8 +99,6 @@ def configs_dir() -> Path:
 
 def case_config(case: Case, overrides: tuple[str, ...] = ()):
     """The case's :class:`torchrig.config.TrainConfig` (its YAML, the case's overrides, then ``overrides``)."""
-    from torchrig.config import load_config
-
     cfg = load_config(configs_dir() / case.config, [*case.overrides, "run.progress=false", *overrides])
     if case.helpers is not None:
         cfg.fit.max_helpers = case.helpers
@@ -118,11 +121,6 @@ def prepare_sets(case: Case, cfg, work: Path, test_poses: int | None = None) -> 
         ``{"two_step_seconds", "random_seconds", "train_poses", "test_poses", "clips", "vertices",
         "joints", "bbox_diagonal"}``.
     """
-    import torch
-
-    from torchrig import stages
-    from torchrig.pipeline import load_source
-
     cfg.validate()  # the whole config (the held-out seed differs from the training seed, among others)
     source = load_source(cfg)
     diag = float(source.bbox_diagonal())
@@ -142,8 +140,6 @@ def prepare_sets(case: Case, cfg, work: Path, test_poses: int | None = None) -> 
 
 def load_sets(work: Path, case: str, kind: str) -> dict:
     """A stored pose set (see :func:`prepare_sets`); a FileNotFoundError saying to prepare it first."""
-    import torch
-
     p = set_path(work, case, kind)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: pose set not prepared (run the case's 'prepare' job first)")

@@ -25,6 +25,13 @@ from pathlib import Path
 
 import torch
 
+from torchrig.bench.cases import case_config, get_case, load_sets, prepare_sets, set_path
+from torchrig.controller import LassoController
+from torchrig.evaluate import error_metrics
+from torchrig.fit.ssds import SSDSFitter
+from torchrig.pipeline import load_source
+from torchrig.stages import predict
+
 __all__ = ["FEATURE_SETS", "main"]
 
 FEATURE_SETS = {
@@ -37,13 +44,6 @@ FEATURE_SETS = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    from torchrig.bench.cases import case_config, get_case, load_sets, prepare_sets, set_path
-    from torchrig.controller import LassoController
-    from torchrig.evaluate import error_metrics
-    from torchrig.fit.ssds import SSDSFitter
-    from torchrig.pipeline import load_source
-    from torchrig.stages import predict
-
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--cases", nargs="+", default=["muscle_leg", "psd_arm", "cylinder"])
     p.add_argument("--work", default="runs/bench")

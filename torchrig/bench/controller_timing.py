@@ -38,6 +38,13 @@ from pathlib import Path
 
 import torch
 
+from torchrig.controller import LassoController
+from torchrig.features import evaluate_monomials, monomials, relative_vector
+from torchrig.lasso import lasso_cv
+from torchrig.rotations import rotvec_to_quat
+from torchrig.sampling.grid import random_poses
+from torchrig.skeleton import JointLimits, Skeleton
+
 __all__ = ["BIPED_NAMES", "BIPED_PARENTS", "character_case", "load_baseline", "main"]
 
 BIPED_NAMES = [
@@ -54,11 +61,6 @@ def character_case(poses: int = 700, helpers: int = 8, noise: float = 0.05, seed
     ``offset``: subtract each target's mean over the poses, so targets are no longer 0 at rest and the
     anchored controller (no intercept) is misspecified, as real helpers often are: denser, slower fits.
     """
-    from torchrig.features import evaluate_monomials, monomials, relative_vector
-    from torchrig.rotations import rotvec_to_quat
-    from torchrig.sampling.grid import random_poses
-    from torchrig.skeleton import JointLimits, Skeleton
-
     f64 = torch.float64
     g = torch.Generator().manual_seed(seed)
     J = len(BIPED_NAMES)
@@ -117,10 +119,7 @@ _load_baseline = load_baseline  # the older name (docs/benchmarks.md's snippets 
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sklearn.linear_model import LassoCV
-
-    from torchrig.controller import LassoController
-    from torchrig.lasso import lasso_cv
+    from sklearn.linear_model import LassoCV  # lazy: scikit-learn is heavy; only the reference this command times
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--poses", type=int, default=700)

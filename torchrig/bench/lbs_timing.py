@@ -20,12 +20,17 @@ import sys
 import numpy as np
 import torch
 
+import torchrig.skinning as skinning
+from torchrig.bench.controller_timing import BIPED_NAMES, character_case
+from torchrig.bench.timing import round_robin
+from torchrig.rig import ConvertedRig
+from torchrig.rotations import quat_identity, random_quat
+from torchrig.skinning import top_k_weights
+
 __all__ = ["main"]
 
 
 def _skin(V: int, B: int, K: int, dtype, seed: int = 0):
-    from torchrig.skinning import top_k_weights
-
     g = torch.Generator().manual_seed(seed)
     v = torch.randn(V, 3, generator=g, dtype=torch.float64).to(dtype)
     idx, val = top_k_weights(torch.rand(V, B, generator=g, dtype=torch.float64) ** 4, K)
@@ -50,12 +55,6 @@ def _numpy_gemm(m: np.ndarray, idx: np.ndarray, val: np.ndarray, verts: np.ndarr
 
 
 def main(argv: list[str] | None = None) -> int:
-    import torchrig.skinning as skinning
-    from torchrig.bench.controller_timing import BIPED_NAMES, character_case
-    from torchrig.bench.timing import round_robin
-    from torchrig.rig import ConvertedRig
-    from torchrig.rotations import quat_identity, random_quat
-
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="fewer sizes, shorter timings")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)

@@ -36,8 +36,6 @@ import torch
 from torch import Tensor
 
 from torchrig import stages
-from torchrig.baselines.dembones import fit_dembones, to_converted_rig
-from torchrig.baselines.resolve import resolve_weights
 from torchrig.stages import Converted, HelperMotion, TrainingPoses, predict
 
 __all__ = [
@@ -159,6 +157,8 @@ def _rmse_per_count(history: list[dict]) -> dict[int, float]:
 
 
 def _dembones(source, train: dict, cfg, helpers: int, probe) -> list[Result]:
+    from torchrig.baselines.dembones import fit_dembones, to_converted_rig  # lazy: scipy, only for this peer
+
     poses, targets = train["poses"], train["vertices"]
     with torch.no_grad():
         m = source.skin_transforms(poses.to(source.bind_vertices))
@@ -193,6 +193,8 @@ def _dembones(source, train: dict, cfg, helpers: int, probe) -> list[Result]:
 
 def _resolved(rig, module, poses: Tensor, targets: Tensor, cfg, seconds: dict, detail: dict, diag: float) -> Result:
     """``dembones_resolved``: the weights re-solved by top-K NNLS against the controller's predicted helpers."""
+    from torchrig.baselines.resolve import resolve_weights  # lazy: scipy, only for this peer
+
     t0, c0 = time.perf_counter(), time.process_time()
     p = poses.to(rig.bind_vertices)
     with torch.no_grad():  # without helpers (H = 0) the skeleton's transforms alone

@@ -12,6 +12,7 @@ import os
 import platform
 import subprocess
 import sys
+from importlib.metadata import version
 from pathlib import Path
 
 from torchrig.bench.cases import CASES
@@ -76,8 +77,6 @@ def _cpu_model() -> str:
 
 def _version(module: str) -> str:
     try:
-        from importlib.metadata import version
-
         return version(module)
     except Exception:  # noqa: BLE001 - a missing package is reported as such
         return "not installed"
@@ -258,7 +257,7 @@ def plot_error_vs_helpers(summary: dict, path: str | Path) -> Path | None:
     table = {c: t for c, t in table.items() if t}
     if not table:
         return None
-    import matplotlib
+    import matplotlib  # lazy: matplotlib (~1 s) only where the plot is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

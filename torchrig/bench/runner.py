@@ -26,7 +26,9 @@ import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from torchrig.bench.cases import CASES, get_case
+from torchrig.bench.cases import CASES, case_config, get_case
+from torchrig.bench.report import machine_info
+from torchrig.bench.worker import run_job, write_json
 
 __all__ = ["BenchOptions", "plan_jobs", "run_jobs", "run_benchmark", "job_key"]
 
@@ -79,8 +81,6 @@ def job_key(job: dict) -> str:
 
 
 def _helpers(case: str, opts: BenchOptions) -> int:
-    from torchrig.bench.cases import case_config
-
     return case_config(get_case(case), tuple(opts.overrides)).fit.helper_budget()
 
 
@@ -158,8 +158,6 @@ def _run_isolated(job: dict, job_file: Path, log_file: Path, threads: int, timeo
         tail = log_file.read_text(errors="replace").splitlines()[-15:]
         why = "timed out" if wall >= timeout else f"exit code {proc.returncode}"
         return {"job": job, "error": f"{why}; log {log_file}:\n" + "\n".join(tail)}
-    from torchrig.bench.worker import write_json
-
     res = json.loads(out.read_text())
     cpu = usage.ru_utime + usage.ru_stime
     res["process"] = {"max_rss_mb": usage.ru_maxrss / 1024.0, "wall_seconds": wall, "cpu_seconds": cpu}
@@ -169,8 +167,6 @@ def _run_isolated(job: dict, job_file: Path, log_file: Path, threads: int, timeo
 
 def run_jobs(jobs: list[dict], opts: BenchOptions, log=print) -> dict[str, dict]:
     """Run ``jobs`` in order (prepare jobs must come first); ``{key: result}`` (failed jobs: ``{"error"}``)."""
-    from torchrig.bench.worker import run_job, write_json
-
     work = Path(opts.work).resolve()
     for sub in ("jobs", "logs", "results"):
         (work / sub).mkdir(parents=True, exist_ok=True)
@@ -212,8 +208,6 @@ def run_jobs(jobs: list[dict], opts: BenchOptions, log=print) -> dict[str, dict]
 
 def run_benchmark(opts: BenchOptions, log=print) -> dict:
     """Plan and run every job; returns the summary dict the report is made from."""
-    from torchrig.bench.report import machine_info
-
     t0 = time.perf_counter()
     machine = machine_info(opts.threads)
     jobs = plan_jobs(opts)

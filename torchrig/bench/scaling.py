@@ -29,6 +29,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchrig.bench.report import machine_info
+from torchrig.deformers import DQSDeformer
+from torchrig.demo_meshes import segment_weights, tube
+from torchrig.fit.ssds import SSDSFitter
+from torchrig.fit.ssds_config import SSDSConfig
+from torchrig.sampling import random_poses
+from torchrig.skeleton import JointLimits, Skeleton
+from torchrig.skinned_mesh import SkinnedMesh
+
 __all__ = ["AXES", "MID", "synthetic_case", "time_fit", "run_scaling", "slopes", "render_markdown", "plot_scaling"]
 
 #: the mid point every axis varies around
@@ -45,11 +54,6 @@ BEGIN, END = "<!-- scaling:begin -->", "<!-- scaling:end -->"
 
 def synthetic_case(V: int, J: int, seed: int = 0):
     """A DQS tube of about ``V`` vertices on a chain of ``J`` joints (see the module docstring)."""
-    from torchrig.deformers import DQSDeformer
-    from torchrig.demo_meshes import segment_weights, tube
-    from torchrig.skeleton import JointLimits, Skeleton
-    from torchrig.skinned_mesh import SkinnedMesh
-
     sections = max(8, int(round(math.sqrt(V / 4.0))))
     caps = 2
     rings = max(2, int(round((V - 2 - 2 * caps * sections) / sections)))
@@ -84,10 +88,6 @@ def _sync(device: str) -> None:
 
 def time_fit(V: int, Q: int, J: int, H: int, device: str = "cpu", threads: int = 1, seed: int = 0) -> dict:
     """Time one SSDS fit of the synthetic case; ``{"V", "Q", "J", "H", "vertices", "seconds", ...}``."""
-    from torchrig.fit.ssds import SSDSFitter
-    from torchrig.fit.ssds_config import SSDSConfig
-    from torchrig.sampling import random_poses
-
     src = synthetic_case(V, J, seed)
     poses = random_poses(src.skeleton, Q, seed=seed + 1).to(torch.float32)
     with torch.no_grad():
@@ -140,8 +140,6 @@ def run_scaling(
     Returns ``{"points": {axis: [point, ...]}, "slopes", "slopes_per_round", "mid", "device", "threads",
     "wall_seconds", "machine"}``.
     """
-    from torchrig.bench.report import machine_info
-
     axes = dict(AXES if axes is None else axes)
     mid = dict(MID if mid is None else mid)
     if device.startswith("cuda") and not torch.cuda.is_available():
@@ -230,7 +228,7 @@ def render_markdown(result: dict, command: str) -> str:
 
 def plot_scaling(result: dict, path: str | Path) -> Path:
     """PNG: log-log fit seconds (and seconds per round) against each axis, one panel per axis."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib (~1 s) only where the plot is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -17,6 +17,8 @@ import statistics
 import time
 from collections.abc import Callable
 
+import torch
+
 __all__ = ["round_robin", "runtime_cost"]
 
 
@@ -69,8 +71,6 @@ def runtime_cost(
     Returns:
         ``{str(batch): {"ms_per_frame": {call: ms}, "rounds": n, "ratio": {call: source / call}}}``.
     """
-    import torch
-
     if poses.shape[0] < max(batches):
         raise ValueError(f"runtime_cost: need at least {max(batches)} poses, got {poses.shape[0]}")
     out = {}

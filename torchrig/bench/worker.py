@@ -30,7 +30,20 @@ import resource
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrig import stages
+from torchrig.bench.cases import case_config, get_case, load_sets, prepare_sets
+from torchrig.bench.methods import evaluate_rows, run_method
+from torchrig.bench.timing import runtime_cost
+from torchrig.evaluate import error_metrics
+from torchrig.pipeline import load_source
+from torchrig.runtime import RuntimeRig
+from torchrig.sampling import random_poses
 
 __all__ = ["run_job", "max_rss_mb", "main"]
 
@@ -42,8 +55,6 @@ def max_rss_mb() -> float:
 
 
 def _warm_up() -> None:
-    import torch
-
     x = torch.zeros(3, dtype=torch.float64, requires_grad=True)
     opt = torch.optim.LBFGS([x], max_iter=3, line_search_fn="strong_wolfe")
 
@@ -61,23 +72,11 @@ def _warm_up() -> None:
 
 
 def _prepare(job: dict, case, cfg) -> dict:
-    from torchrig.bench.cases import prepare_sets
-
     return {"prepare": prepare_sets(case, cfg, Path(job["work"]), test_poses=job.get("test_poses"))}
 
 
 def _runtime_checks(job: dict, source, cfg, row, ev: dict, diag: float) -> dict:
     """Export ``row``'s rig, evaluate the exported files with RuntimeRig (parity), time the runtime cost."""
-    from dataclasses import replace
-
-    import numpy as np
-
-    from torchrig import stages
-    from torchrig.bench.timing import runtime_cost
-    from torchrig.evaluate import error_metrics
-    from torchrig.runtime import RuntimeRig
-    from torchrig.sampling import random_poses
-
     out: dict = {}
     runtime = None
     with tempfile.TemporaryDirectory(prefix="torchrig-bench-") as tmp:
@@ -118,14 +117,8 @@ def _runtime_checks(job: dict, source, cfg, row, ev: dict, diag: float) -> dict:
 
 
 def _method(job: dict, case, cfg) -> dict:
-    import torch
-
-    from torchrig.bench.cases import load_sets
-    from torchrig.bench.methods import evaluate_rows, run_method
-    from torchrig.pipeline import load_source
-
-    if job["method"] == "dembones":
-        from torchrig.baselines.dembones import import_dem_bones
+    if job["method"] == "dembones":  # its imports (scipy, py_dem_bones) before the clock and rss_mb.start
+        from torchrig.baselines.dembones import import_dem_bones  # lazy: scipy, only the Dem Bones jobs load it
 
         import_dem_bones()
     source = load_source(cfg)
@@ -170,10 +163,6 @@ def _method(job: dict, case, cfg) -> dict:
 
 def run_job(job: dict) -> dict:
     """Run one job (module docstring) in this process and return its result dict (``job`` included)."""
-    import torch
-
-    from torchrig.bench.cases import case_config, get_case
-
     if job.get("threads"):
         torch.set_num_threads(int(job["threads"]))
     case = get_case(job["case"])

@@ -26,6 +26,7 @@ from torch import Tensor
 
 from torchrig.configtools import check_fields, is_int, is_number
 from torchrig.controller import ControllerModule
+from torchrig.fit.resolve_step import resolve_through_controller
 from torchrig.fit.steps import cpu_threads
 from torchrig.helper_bones import helper_globals, helper_local_transforms
 from torchrig.rig import ConvertedRig
@@ -195,13 +196,11 @@ def refine(
     if poses.shape[0] != targets.shape[0]:
         raise ValueError(f"refine: {poses.shape[0]} poses but {targets.shape[0]} target meshes")
     cfg.validate()
-    from torchrig.fit.resolve_step import resolve_through_controller
-
     with cpu_threads(cfg.num_threads, rig.bind_vertices.device):
         if cfg.iterations > 0 and cfg.resolve in ("before", "both"):
             rig = resolve_through_controller(rig, module, poses, targets)
         if cfg.method == "joint":  # supports re-selected, helper binds and a learned sparsity pattern
-            from torchrig.fit.joint import joint_refine
+            from torchrig.fit.joint import joint_refine  # lazy: torchrig.fit.joint imports this module (a cycle)
 
             args = (cfg, tb, bbox_diagonal, validation_every, eval_every)
             rig, module = joint_refine(rig, module, poses, targets, *args)
