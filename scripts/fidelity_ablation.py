@@ -1,15 +1,15 @@
 #!/usr/bin/env python
 """Refine variants on a finished run's fit, measured on every pose set (train, held-out test, each clip).
 
-    OMP_NUM_THREADS=1 PYTHONPATH=. python scripts/fidelity_ablation.py RUN_DIR "iterations=1500" "lr=3e-3" ...
+    OMP_NUM_THREADS=1 PYTHONPATH=. python scripts/fidelity_ablation.py RUN_DIR "resolve='none'" "iterations=1500" ...
 
-Like ``scripts/refine_ablation.py`` (same SSDS fit restored from ``RUN_DIR/checkpoints/state.pt``, the controller
-refitted with the run's config, deterministic), but each row also reports the source's animation clips, the sets
-of ``metrics.json``. Each argument is a set of ``RefineConfig`` fields (Python keyword syntax) changed from the
-run's ``refine`` section; ``""`` is the run's own refine. Two extra keys: ``pre_resolve=True`` re-solves every
-vertex's weights by top-K NNLS against the skeleton and the *controller-predicted* helper transforms on the training
-poses before refine (:func:`torchrig.baselines.resolve.resolve_weights`, the strongest peer's step), and
-``post_resolve=True`` after it. RMSE through the controller, % of the bbox diagonal.
+The fit is restored from ``RUN_DIR/checkpoints/state.pt`` and the controller refitted with the run's config
+(deterministic), so every row starts from the same SSDS fit and LASSO controller. Each argument is a set of
+``RefineConfig`` fields (Python keyword syntax) changed from the run's ``refine`` section (``""`` is the run's own
+refine; ``resolve=...`` chooses the NNLS weight re-solves around it). Each row prints the RMSE through the
+controller (% of the bbox diagonal) on the training poses, the held-out test poses and the source's animation clips
+(the sets of ``metrics.json``), the controller's non-zeros and the refine's CPU seconds. (It replaces the earlier
+``scripts/refine_ablation.py``, which printed the train and test columns only.)
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from dataclasses import replace
 
 import torch
 
-from torchrig.baselines.resolve import resolve_weights
 from torchrig.config import load_config
 from torchrig.fit.refine import refine
 from torchrig.pipeline import load_source
@@ -48,15 +47,6 @@ def main(argv: list[str]) -> int:
     module = fit_controller(poses, src.skeleton, rig, fitted.motion, cfg.controller)
     pose_sets = {"train": (poses, targets), "test": (sets["test_poses"], sets["test_vertices"]), **clip_sets(src)}
 
-    def resolve(r, m):
-        with torch.no_grad():
-            bones = r.bone_transforms(poses, *(x.to(r.bind_vertices) for x in m(poses.to(torch.float32))))
-        res = resolve_weights(r.bind_vertices, r.faces, bones, targets, r.weight_indices, r.weight_values,
-                              max_influences=r.max_influences)  # fmt: skip
-        print(f"  resolve: train {100 * res.rmse_before / diag:.4f} -> {100 * res.rmse_after / diag:.4f}, "
-              f"{res.changed} vertices changed", flush=True)  # fmt: skip
-        return replace(r, weight_indices=res.weight_indices, weight_values=res.weight_values.to(r.weight_values))
-
     def report(name, r, m, seconds):
         table = error_table(Converted(r, m), pose_sets, diag)
         cols = " ".join(f"{k} {v['rmse_pct']:.4f}" for k, v in table.items())
@@ -66,14 +56,8 @@ def main(argv: list[str]) -> int:
     report("no refine", rig, module, 0.0)
     for v in variants:
         t0 = time.process_time()
-        v = dict(v)
-        pre, post = v.pop("pre_resolve", False), v.pop("post_resolve", False)
-        r2 = resolve(rig, module) if pre else rig
-        r2, m2 = refine(r2, module, poses, targets, replace(cfg.refine, **v), bbox_diagonal=diag)
-        if post:
-            r2 = resolve(r2, m2)
-        name = str(v) + (" pre_resolve" if pre else "") + (" post_resolve" if post else "")
-        report(name, r2, m2, time.process_time() - t0)
+        r2, m2 = refine(rig, module, poses, targets, replace(cfg.refine, **v), bbox_diagonal=diag)
+        report(str(v), r2, m2, time.process_time() - t0)
     return 0
 
 
