@@ -16,12 +16,7 @@ from torchrig.rotations import axis_angle_to_quat
 D = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _case(name, Q=50, angle=0.9, seed=0):
