@@ -80,19 +80,20 @@ def test_refine_checks_shapes(fitted):
         refine(rig, module, poses, targets[:-1], RefineConfig(iterations=1))
 
 
-def test_an_anchored_controller_stays_exact_at_rest_through_refine(fitted):
-    src, rig, _, poses, targets = fitted
-    from torchrig.controller import LassoController
-
-    # re-fit the controller anchored at rest (no intercept), as the pipeline does by default
-    from torchrig.fit.ssds import SSDSConfig, SSDSFitter
-
+def _anchored(src, poses, targets):
+    """A one-helper fit and its controller anchored at rest (no intercept), as the pipeline fits it by default."""
     fitter = SSDSFitter(SSDSConfig(max_helpers=1, max_rounds=6, max_rounds_per_helper=3)).fit(src, poses, targets)
     r = fitter.rig_
     module = LassoController(alpha=0.05, fit_intercept=False).fit(
         poses, src.skeleton, fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_,
         r.helper_rest_translation, r.helper_rest_rotation, r.helper_rest_scale,
     ).to_module()  # fmt: skip
+    return r, module
+
+
+def test_an_anchored_controller_stays_exact_at_rest_through_refine(fitted):
+    src, rig, _, poses, targets = fitted
+    r, module = _anchored(src, poses, targets)
     new_rig, new_module = refine(r, module, poses, targets, RefineConfig(resolve="none", iterations=30, lr=1e-2))
     rest = src.skeleton.rest_pose(1)
     with torch.no_grad():
@@ -189,12 +190,7 @@ def test_joint_refine_is_never_worse_on_the_held_back_poses(fitted):
 
 def test_joint_refine_keeps_an_anchored_controller_exact_at_rest(fitted):
     src, _, _, poses, targets = fitted
-    fitter = SSDSFitter(SSDSConfig(max_helpers=1, max_rounds=6, max_rounds_per_helper=3)).fit(src, poses, targets)
-    r = fitter.rig_
-    module = LassoController(alpha=0.05, fit_intercept=False).fit(
-        poses, src.skeleton, fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_,
-        r.helper_rest_translation, r.helper_rest_rotation, r.helper_rest_scale,
-    ).to_module()  # fmt: skip
+    r, module = _anchored(src, poses, targets)
     cfg = RefineConfig(resolve="none", method="joint", iterations=40, lr=1e-2, phases=1)
     new_rig, new_module = refine(r, module, poses, targets, cfg)
     rest = src.skeleton.rest_pose(1)
