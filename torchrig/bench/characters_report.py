@@ -47,6 +47,15 @@ def _get(results: dict, case: str, method: str, h: int) -> dict | None:
     return results.get(f"{case}.{method}.H{h}")
 
 
+def _pairs(summary: dict):
+    """``(case, H, torchrig result or None, peer result or None)`` for every case and helper count, in order."""
+    res = summary["results"]
+    cases, hs = _cases_helpers(res)
+    for c in cases:
+        for h in hs:
+            yield c, h, _get(res, c, "torchrig", h), _get(res, c, "peer", h)
+
+
 def _peer_row(res: dict | None, row: str = PEER_ROW) -> dict | None:
     if not res or "error" in res:
         return None
@@ -64,58 +73,50 @@ def timing_rows(summary: dict) -> list[dict]:
         ``[{"case", "H", "torchrig_wall", "torchrig_cpu", "stages": {..}, "peer_wall", "peer_cpu",
         "peer_stage_cpu": {..}, "peer_process_cpu", "ratio_cpu", "ratio_wall", "load"}]`` (None where missing).
     """
-    res = summary["results"]
     out = []
-    cases, hs = _cases_helpers(res)
-    for c in cases:
-        for h in hs:
-            t, p = _get(res, c, "torchrig", h), _get(res, c, "peer", h)
-            if not ((t and t["job"].get("timed")) or (p and p["job"].get("timed"))):
-                continue
-            row = {"case": c, "H": h, "torchrig_wall": None, "torchrig_cpu": None, "stages": {}, "peer_wall": None,
-                   "peer_cpu": None, "peer_stage_cpu": {}, "peer_process_cpu": None, "ratio_cpu": None,
-                   "ratio_wall": None, "failed": []}  # fmt: skip
-            if t and "error" not in t:
-                row.update(torchrig_wall=t["process"]["wall_seconds"], torchrig_cpu=t["process"]["cpu_seconds"],
-                           stages=t["stage_seconds"], helpers=t["helpers"])  # fmt: skip
-            elif t:
-                row["failed"].append("torchrig")
-            pr = _peer_row(p)
-            if pr is not None:
-                cpu = pr["detail"].get("cpu_seconds", {})
-                row.update(peer_wall=sum(pr["seconds"].get(s, 0.0) for s in PEER_STAGES),
-                           peer_cpu=sum(cpu.get(s, 0.0) for s in PEER_STAGES), peer_stage_cpu=cpu,
-                           peer_stage_wall=pr["seconds"], peer_process_cpu=p["process"]["cpu_seconds"],
-                           peer_process_wall=p["process"]["wall_seconds"])  # fmt: skip
-            elif p:
-                row["failed"].append("peer")
-            if row["torchrig_cpu"] is not None and row["peer_cpu"]:
-                row["ratio_cpu"] = row["torchrig_cpu"] / row["peer_cpu"]
-                row["ratio_wall"] = row["torchrig_wall"] / row["peer_wall"]
-            out.append(row)
+    for c, h, t, p in _pairs(summary):
+        if not ((t and t["job"].get("timed")) or (p and p["job"].get("timed"))):
+            continue
+        row = {"case": c, "H": h, "torchrig_wall": None, "torchrig_cpu": None, "stages": {}, "peer_wall": None,
+               "peer_cpu": None, "peer_stage_cpu": {}, "peer_process_cpu": None, "ratio_cpu": None,
+               "ratio_wall": None, "failed": []}  # fmt: skip
+        if t and "error" not in t:
+            row.update(torchrig_wall=t["process"]["wall_seconds"], torchrig_cpu=t["process"]["cpu_seconds"],
+                       stages=t["stage_seconds"], helpers=t["helpers"])  # fmt: skip
+        elif t:
+            row["failed"].append("torchrig")
+        pr = _peer_row(p)
+        if pr is not None:
+            cpu = pr["detail"].get("cpu_seconds", {})
+            row.update(peer_wall=sum(pr["seconds"].get(s, 0.0) for s in PEER_STAGES),
+                       peer_cpu=sum(cpu.get(s, 0.0) for s in PEER_STAGES), peer_stage_cpu=cpu,
+                       peer_stage_wall=pr["seconds"], peer_process_cpu=p["process"]["cpu_seconds"],
+                       peer_process_wall=p["process"]["wall_seconds"])  # fmt: skip
+        elif p:
+            row["failed"].append("peer")
+        if row["torchrig_cpu"] is not None and row["peer_cpu"]:
+            row["ratio_cpu"] = row["torchrig_cpu"] / row["peer_cpu"]
+            row["ratio_wall"] = row["torchrig_wall"] / row["peer_wall"]
+        out.append(row)
     return out
 
 
 def fidelity_rows(summary: dict) -> list[dict]:
     """Per (case, H, pose set): torchrig's RMSE % (runtime path), the peer's (through its controller), ratio."""
-    res = summary["results"]
     out = []
-    cases, hs = _cases_helpers(res)
-    for c in cases:
-        for h in hs:
-            t, p = _get(res, c, "torchrig", h), _get(res, c, "peer", h)
-            te = t["errors"] if t and "error" not in t else {}
-            pr, pd = _peer_row(p), _peer_row(p, "dembones")
-            pe = pr["errors"] if pr else {}
-            for s in dict.fromkeys([*te, *pe]):
-                if s == "train" and not (te.get(s) and pe.get(s)):
-                    continue
-                a = te.get(s, {}).get("rmse_pct")
-                b = pe.get(s, {}).get("rmse_pct")
-                d = pd["errors"].get(s, {}).get("rmse_pct") if pd else None
-                n = te.get(s, {}).get("poses") or pe.get(s, {}).get("poses")
-                out.append({"case": c, "H": h, "set": s, "poses": n, "torchrig": a, "peer": b, "peer_no_resolve": d,
-                            "ratio": a / b if a is not None and b else None})  # fmt: skip
+    for c, h, t, p in _pairs(summary):
+        te = t["errors"] if t and "error" not in t else {}
+        pr, pd = _peer_row(p), _peer_row(p, "dembones")
+        pe = pr["errors"] if pr else {}
+        for s in dict.fromkeys([*te, *pe]):
+            if s == "train" and not (te.get(s) and pe.get(s)):
+                continue
+            a = te.get(s, {}).get("rmse_pct")
+            b = pe.get(s, {}).get("rmse_pct")
+            d = pd["errors"].get(s, {}).get("rmse_pct") if pd else None
+            n = te.get(s, {}).get("poses") or pe.get(s, {}).get("poses")
+            out.append({"case": c, "H": h, "set": s, "poses": n, "torchrig": a, "peer": b, "peer_no_resolve": d,
+                        "ratio": a / b if a is not None and b else None})  # fmt: skip
     return out
 
 
@@ -217,32 +218,28 @@ def criteria_lines(summary: dict) -> list[str]:
 
 def detail_lines(summary: dict) -> list[str]:
     """Helpers inserted, fit rounds, per-pose training RMSE of both fits, the pose-set check, peak memory."""
-    res = summary["results"]
     out = ["| case | H | torchrig helpers | rounds | torchrig per-pose fit, train % | peer per-pose fit, train % | "
            "peer re-solve: train % before -> after | same training poses | torchrig / peer peak RSS MB | "
            "peer job CPU s (with loading, evaluation) |",
            "|---|---:|---:|---:|---:|---:|---|---|---|---:|"]  # fmt: skip
-    cases, hs = _cases_helpers(res)
-    for c in cases:
-        for h in hs:
-            t, p = _get(res, c, "torchrig", h), _get(res, c, "peer", h)
-            if not t and not p:
-                continue
-            tk = t if t and "error" not in t else {}
-            pr = _peer_row(p) or {"detail": {}}
-            d = pr["detail"]
-            same = tk.get("sets", {})
-            same_s = "-" if not same else "yes" if same.get("same_train_poses") else f"NO ({same['max_abs_diff']:.3g})"
-            rss_t = tk.get("process", {}).get("max_rss_mb")
-            rss_p = p.get("process", {}).get("max_rss_mb") if p and "error" not in p else None
-            out.append(
-                f"| {c} | {h} | {tk.get('helpers', '-')} | {tk.get('rounds', '-')} | "
-                f"{_f(tk.get('fit_train_rmse_pct'), '.4f')} | {_f(d.get('fit_train_rmse_pct'), '.4f')} | "
-                f"{_f(d.get('resolve_train_rmse_pct_before'), '.4f')} -> "
-                f"{_f(d.get('resolve_train_rmse_pct_after'), '.4f')} | {same_s} | "
-                f"{_f(rss_t, '.0f')} / {_f(rss_p, '.0f')} | "
-                f"{_f(p.get('process', {}).get('cpu_seconds') if p and 'error' not in p else None)} |"
-            )
+    for c, h, t, p in _pairs(summary):
+        if not t and not p:
+            continue
+        tk = t if t and "error" not in t else {}
+        pr = _peer_row(p) or {"detail": {}}
+        d = pr["detail"]
+        same = tk.get("sets", {})
+        same_s = "-" if not same else "yes" if same.get("same_train_poses") else f"NO ({same['max_abs_diff']:.3g})"
+        rss_t = tk.get("process", {}).get("max_rss_mb")
+        rss_p = p.get("process", {}).get("max_rss_mb") if p and "error" not in p else None
+        out.append(
+            f"| {c} | {h} | {tk.get('helpers', '-')} | {tk.get('rounds', '-')} | "
+            f"{_f(tk.get('fit_train_rmse_pct'), '.4f')} | {_f(d.get('fit_train_rmse_pct'), '.4f')} | "
+            f"{_f(d.get('resolve_train_rmse_pct_before'), '.4f')} -> "
+            f"{_f(d.get('resolve_train_rmse_pct_after'), '.4f')} | {same_s} | "
+            f"{_f(rss_t, '.0f')} / {_f(rss_p, '.0f')} | "
+            f"{_f(p.get('process', {}).get('cpu_seconds') if p and 'error' not in p else None)} |"
+        )
     return out
 
 
