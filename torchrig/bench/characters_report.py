@@ -11,6 +11,8 @@ import os
 import statistics
 from pathlib import Path
 
+from torchrig.bench.report import save_figure
+
 __all__ = ["BEGIN", "END", "splice", "render", "timing_rows", "fidelity_rows", "plot_error_vs_h", "PEER_ROW"]
 
 #: markers of the generated section in ``docs/benchmarks.md``
@@ -280,8 +282,4 @@ def plot_error_vs_h(summary: dict, path: Path) -> Path | None:
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)

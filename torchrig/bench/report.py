@@ -251,6 +251,17 @@ def sweep_table(summary: dict) -> dict[str, dict[str, dict[int, float]]]:
     return out
 
 
+def save_figure(fig, path: str | Path, **savefig_kwargs) -> Path:
+    """Write a matplotlib figure to ``path`` (its folder created) and close it; returns the path."""
+    import matplotlib.pyplot as plt  # lazy: matplotlib (~1 s) only when a plot is written
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, **savefig_kwargs)
+    plt.close(fig)
+    return path
+
+
 def plot_error_vs_helpers(summary: dict, path: str | Path) -> Path | None:
     """PNG: held-out RMSE (% of bbox diagonal) vs number of helpers, one panel per sweep case."""
     table = sweep_table(summary)
@@ -280,11 +291,7 @@ def plot_error_vs_helpers(summary: dict, path: str | Path) -> Path | None:
         ax.legend(fontsize=8)
     fig.suptitle("Held-out error vs number of helpers (through each method's controller)")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # ------------------------------------------------------------------------------------------ markdown

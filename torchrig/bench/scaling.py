@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchrig.bench.report import machine_info
+from torchrig.bench.report import machine_info, save_figure
 from torchrig.deformers import DQSDeformer
 from torchrig.demo_meshes import segment_weights, tube
 from torchrig.fit.ssds import SSDSFitter
@@ -249,11 +249,7 @@ def plot_scaling(result: dict, path: str | Path) -> Path:
         ax.legend(fontsize=8)
     fig.suptitle(f"SSDS fit time, {result['device']}, {result['threads']} thread(s)", fontsize=10)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def splice(existing: str, section: str) -> str:
