@@ -2,7 +2,7 @@
 
 import torch
 
-from torchrig.fit.insertion import blend_gain, choose_insertion
+from torchrig.fit.insertion import blend_gain, choose_insertion, dilate, grow_region
 from torchrig.fit.ssds import SSDSConfig, SSDSFitter
 from torchrig.weights import mesh_edges
 
@@ -73,7 +73,9 @@ def test_ssds_with_candidate_regions_inserts_its_helpers(tmp_path):
         dtype="float64",
         helper_optimizer="lbfgs",
         helper_prior=0.0,
-    )  # the helper step the candidate scoring was measured with
+        helper_reach=2.0,
+        helper_growth=0,
+    )  # the helper step and fixed reach the candidate scoring was measured with
     fitter = SSDSFitter(cfg).fit(src, poses, y)
     assert fitter.rig_.num_helpers == 2
     assert len(set(fitter.rig_.helper_parents.tolist())) == 2  # two candidate regions of different joints won
@@ -90,3 +92,26 @@ def test_helper_weights_are_credited_to_their_parent_joint():
     # region {0, 1}: joint 0 gets 0.4 + 0.4, joint 1 0.6, joint 2 (via the helper) 0.6
     assert region_parent(torch.tensor([0, 1]), 3, None, idx, w, hp) == 0
     assert region_parent(torch.tensor([0, 2]), 3, None, idx, w, hp) == 2  # 0.4 vs 0 vs 0.6 + 0.5 + 0.5
+
+
+def test_dilate_grows_each_column_by_whole_rings():
+    n = 12
+    v, faces = _strip(n)
+    V = 2 * n
+    edges = mesh_edges(faces, V)
+    mask = torch.zeros(V, 3, dtype=torch.bool)
+    mask[0, 0] = True  # a corner
+    mask[n + 5, 1] = True  # the middle of the other row; column 2 stays empty
+    assert torch.equal(dilate(mask, edges, 0), mask)
+    adj = torch.zeros(V, V, dtype=torch.bool)
+    adj[edges[:, 0], edges[:, 1]] = adj[edges[:, 1], edges[:, 0]] = True
+    adj |= torch.eye(V, dtype=torch.bool)
+    for rings in (1, 2, 5):
+        want = mask.clone()
+        for _ in range(rings):
+            want = (adj.double() @ want.double()) > 0
+        got = dilate(mask, edges, rings)
+        assert torch.equal(got, want)
+        assert not got[:, 2].any()
+        # one seed's rings are grow_region's rings (no size or error rule at min_size = V)
+        assert torch.equal(torch.nonzero(got[:, 0])[:, 0], grow_region(0, edges, V, V, max_size=int(got[:, 0].sum())))

@@ -14,6 +14,7 @@ from torchrig.deformers.base import Deformer
 from torchrig.deformers.skinned import LBSDeformer
 from torchrig.fit import FitDivergedError, SSDSConfig, SSDSFitter
 from torchrig.fit.helper_lm import LM_MAX_GROUP, _coupled_groups, helper_step_lm
+from torchrig.fit.insertion import dilate
 from torchrig.fit.qp import simplex_qp
 from torchrig.fit.quadratic import (
     add_displacement_prior,
@@ -215,6 +216,32 @@ def test_the_displacement_prior_keeps_helpers_from_trading_weight_for_amplitude(
     assert w0 < 0.1 and ls0 > 5.0  # plain: a helper at weight < 0.1 with its log-scale at the +-6 clamp
     assert w1 > 0.3 and ls1 < 1.0 and t1 < 0.5 * t0  # the prior: real weights, moderate transforms
     assert e1 < 1.1 * e0  # at no cost in the training error here
+
+
+@pytest.mark.parametrize("growth", [0, 1, 3])
+def test_a_helper_reach_grows_by_helper_growth_rings_around_its_weights(growth):
+    src, P, Y = _bulge_case(Q=20)
+    J = src.skeleton.num_joints
+    seen = []  # per round end: (allowed, support) of the helper bones
+
+    def record(fitter, info):
+        idx, w = fitter._current_weights()
+        support = torch.zeros(fitter._d.V, fitter._sw.num_bones, dtype=torch.bool).scatter_(1, idx, w > 0)
+        seen.append((fitter._allowed[:, J : J + info["helpers"]].clone(), support[:, J:].clone()))
+
+    cfg = _cfg(max_helpers=2, max_rounds=10, max_rounds_per_helper=3, tol=0.0, helper_growth=growth)
+    fitter = SSDSFitter(cfg, callbacks=[record]).fit(src, P, Y)
+    edges = fitter._d.edges
+    grew = False
+    for (a0, s0), (a1, _) in zip(seen, seen[1:], strict=False):
+        H0 = a0.shape[1]  # helpers that existed at the end of the previous round (a new one may follow)
+        assert torch.equal(a1[:, :H0], a0 | dilate(s0[:, :H0], edges, growth))
+        grew |= bool((a1[:, :H0] & ~a0).any())
+    assert grew == (growth > 0)
+    # and no helper weight ever lies outside its reach
+    idx, w = fitter._current_weights()
+    on = (idx >= J) & (w > 0)
+    assert bool(fitter._allowed[torch.nonzero(on)[:, 0], idx[on]].all())
 
 
 def test_rigid_helpers_keep_unit_scale_and_scaled_helpers_fit_a_bulge_better():

@@ -150,9 +150,12 @@ class AutoHelperBudget:
     each on average, ``(E_A - E_H) / E_A / (H - A) >= min_gain`` (:func:`helper_gain`); after ``patience``
     helpers without that, the fit is restored to the accepted snapshot and ends. One helper of little gain
     may thus be followed by one that pays (on biped_dqs the first helper gains 2 %, docs/benchmarks.md).
+    A fit already exact to round-off (``E_A`` below ``exact`` bbox diagonals, a plain LBS source) counts every
+    gain as 0: relative changes of round-off noise are not gains.
     """
 
     patience = 2
+    exact = 1e-6  # held-back RMSE, in bbox diagonals, below which the fit counts as exact (no gain to be had)
 
     def __init__(self, min_gain: float, every: int = 10) -> None:
         self.min_gain, self.every = float(min_gain), int(every)
@@ -174,7 +177,8 @@ class AutoHelperBudget:
         gain = None
         if self.prev is not None:
             added = H - int(self.snapshot["info"]["helpers"])
-            gain = helper_gain(self.prev, e) / max(added, 1)
+            # a fit already exact to round-off (held-back RMSE < 1e-6 bbox diagonals) gains nothing from a helper
+            gain = 0.0 if self.prev < self.exact * d.diag else helper_gain(self.prev, e) / max(added, 1)
             info["heldback_gain"] = gain
         last = "" if gain is None else f", gain per helper since the last accepted count {gain:.4f}"
         log.info("SSDS fit (max_helpers: auto): %d helpers, held-back RMSE %.4f%% of bbox%s",

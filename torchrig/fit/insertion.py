@@ -63,6 +63,15 @@ def grow_region(
     return torch.nonzero(inside)[:, 0]
 
 
+def dilate(mask: Tensor, edges: Tensor, rings: int) -> Tensor:
+    """``mask (V, N)`` bool grown by ``rings`` mesh rings along ``edges (E, 2)``, per column: ``(V, N)``."""
+    a, b = edges[:, 0], edges[:, 1]
+    out = mask.to(torch.float32)
+    for _ in range(int(rings)):
+        out = out.index_add(0, b, out[a]).index_add(0, a, out[b])
+    return out > 0
+
+
 def _credit_helpers(idx: Tensor, num_joints: int, helper_parents: Tensor | None) -> Tensor:
     """Bone indices ``idx`` over ``J + H`` bones with each helper ``J + h`` replaced by its parent joint."""
     if helper_parents is None or not helper_parents.numel():

@@ -30,7 +30,7 @@ from torchrig.deformers.base import Deformer
 from torchrig.fit.data import FitData, fit_meshes, initial_weights, prepare_data
 from torchrig.fit.heldback import AutoHelperBudget
 from torchrig.fit.helper_lm import helper_step_lm
-from torchrig.fit.insertion import choose_insertion, grow_region, helper_initialisation, region_parent
+from torchrig.fit.insertion import choose_insertion, dilate, grow_region, helper_initialisation, region_parent
 from torchrig.fit.quadratic import (
     add_displacement_prior,
     extend_quadratics,
@@ -235,6 +235,8 @@ class SSDSFitter:
         S, T = self._quadratics()
         with torch.no_grad():
             idx, w = sw(support=sw.support())
+        if cfg.helper_growth > 0 and self._helpers.num_helpers:
+            self._grow_helper_reach(idx, w)
         cand, valid, w0 = reselect_candidates(
             self._d.vh, S, T, idx, w, self._allowed[:, : sw.num_bones], sw.num_candidates
         )
@@ -257,6 +259,14 @@ class SSDSFitter:
         self._fallback = None
         sw.set_candidates(cand, valid, _support_logits(w, exact=torch.ones_like(sw.lock)))
         self._tick("weights", t0)
+
+    def _grow_helper_reach(self, idx: Tensor, w: Tensor) -> None:
+        """Let each helper reach ``helper_growth`` more rings around the vertices it already weights."""
+        J, H = self._d.J, self._helpers.num_helpers
+        support = torch.zeros(self._d.V, J + H, dtype=torch.bool, device=idx.device)
+        support.scatter_(1, idx, w > 0)
+        grown = dilate(support[:, J:], self._d.edges, self.config.helper_growth)
+        self._allowed[:, J : J + H] |= grown & ~self._sw.lock[:, None]
 
     def _helper_step(self, r: int) -> None:
         hb = self._helpers

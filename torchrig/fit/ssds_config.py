@@ -63,7 +63,13 @@ class SSDSConfig:
         joint region) and scored by a one-step helper fit (:func:`torchrig.fit.insertion.choose_insertion`);
         1 = the worst vertex's region (default 1).
     helper_reach: vertices within ``helper_reach`` x the region's radius of its centroid may use the
-        new helper (default 2.0).
+        new helper at first (default 1.0).
+    helper_growth: mesh rings by which each helper's reach grows per round, around the vertices it weights at
+        the start of the round's weights step (default 2; 0: the reach stays fixed). A helper starts local and
+        spreads only where the weights step gives it weight, as Dem Bones' support grows through its smoothed
+        weights; a wide fixed reach instead lets a new helper's first steps spread it thin (biped_dqs, H = 8,
+        per-pose training RMSE: reach 2 fixed 0.136 %, reach 1000 0.146 %, reach 1 growing by 2 rings 0.073 %;
+        docs/benchmarks.md, "Helpers that grow").
     helper_init_weight: the new helper's initial weight on the region's vertices (default 0.5).
     smoothness: Laplacian smoothness ``lambda`` of the weights, in the objective as
         ``lambda Q d^2 sum_edges ||w_a - w_b||^2`` (default 0.0: off).
@@ -103,8 +109,9 @@ class SSDSConfig:
     region_error_ratio: float = 0.2
     region_max_fraction: float = 0.25
     insertion_candidates: int = 1
-    helper_reach: float = 2.0
+    helper_reach: float = 1.0
     helper_init_weight: float = 0.5
+    helper_growth: int = 2
     smoothness: float = 0.0
     smoothness_sweeps: int = 8
     dtype: Literal["float32", "float64"] = "float32"
@@ -135,6 +142,7 @@ class SSDSConfig:
             ("region_error_ratio", n(self.region_error_ratio, 0, 1), "in [0, 1]"),
             ("region_max_fraction", n(self.region_max_fraction, 0, 1, lo_open=True), "in (0, 1]"),
             ("insertion_candidates", i(self.insertion_candidates, 1, 1024), "an integer in [1, 1024]"),
+            ("helper_growth", i(self.helper_growth, 0, 1024), "an integer in [0, 1024]"),
             ("helper_reach", n(self.helper_reach, 0, lo_open=True), "a finite number > 0"),
             ("helper_init_weight", n(self.helper_init_weight, 0, 1, lo_open=True) and self.helper_init_weight < 1,
              "in (0, 1)"),
