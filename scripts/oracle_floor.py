@@ -14,7 +14,10 @@ Reads the run's config and pose sets (``RUN_DIR/config.yaml``, ``RUN_DIR/checkpo
 
 and prints each one's RMSE on the held-out poses in % of the bbox diagonal, beside the run's own held-out RMSE
 through the controller (``metrics.json``). SSDS is a local (block-coordinate) method, so each number is what this
-fitter reaches, an upper bound of the model class's true floor.
+fitter reaches, an upper bound of the model class's true floor, not the floor itself: with helpers that start local
+and grow (``fit.helper_growth``) the same H = 8 biped DQS fit reached 0.073 % per pose on its training poses where
+the fixed reach had stopped at 0.136 %, and refine and the re-solves can take a pipeline's held-out RMSE below this
+number (docs/benchmarks.md, "Helpers that start local and grow").
 """
 
 from __future__ import annotations

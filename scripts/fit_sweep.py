@@ -1,0 +1,62 @@
+#!/usr/bin/env python
+"""The SSDS fit alone, with config overrides, on a finished run's training poses: its per-pose training RMSE.
+
+    OMP_NUM_THREADS=1 PYTHONPATH=. python scripts/fit_sweep.py RUN_DIR [fit.key=value ...]
+
+Reads the run's config (``RUN_DIR/config.yaml``, the overrides applied) and its training poses
+(``RUN_DIR/checkpoints/state.pt``), fits SSDS to them (no controller, no refine) and prints one JSON line: the
+overrides, the per-pose training RMSE in % of the bbox diagonal (the fitted rig with its fitted per-pose helper
+transforms: what the fit itself reaches), its CPU seconds, each helper's parent joint, the training RMSE before
+each insertion and at the end (``rmse_at_insertions``) and the number of rounds. One fit per call, so a sweep is a
+shell loop and every row is one command. What a fit change does through the whole pipeline is a separate
+``scripts/train.py`` run: the per-pose fit is only where the pipeline starts.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from torchrig.config import load_config
+from torchrig.pipeline import load_source
+from torchrig.rundir import load_checkpoint
+from torchrig.stages import TrainingPoses, fit
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0].startswith("-"):
+        print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    run, overrides = Path(argv[0]), argv[1:]
+    cfg = load_config(run / "config.yaml", overrides)
+    src = load_source(cfg)
+    sets = load_checkpoint(run / "checkpoints" / "state.pt")["sets"]
+    poses, targets = sets["train_poses"], sets["train_vertices"]
+    t0 = time.process_time()
+    train = TrainingPoses(poses, targets, sets.get("dependency"), sets.get("kind", "two_step"))
+    res = fit(src, train, cfg.fit_config())
+    cpu = time.process_time() - t0
+    with torch.no_grad():
+        err = res.fitter.reconstruct().double() - targets.double()
+    rmse = 100 * float((err**2).sum(-1).mean().sqrt()) / src.bbox_diagonal()
+    hist = res.fitter.history_
+    names = src.skeleton.names
+    print(json.dumps({
+        "overrides": overrides,
+        "train_per_pose_rmse_pct": round(rmse, 4),
+        "cpu_s": round(cpu, 1),
+        "helper_parents": [names[p] for p in res.rig.helper_parents.tolist()],
+        "rmse_at_insertions": [round(h["rmse_pct_bbox"], 4) for h in hist if "seed_vertex" in h]
+        + [round(hist[-1]["rmse_pct_bbox"], 4)],
+        "rounds": len(hist),
+    }), flush=True)  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
