@@ -7,9 +7,12 @@ Reads the run's config (``RUN_DIR/config.yaml``, the overrides applied) and its 
 (``RUN_DIR/checkpoints/state.pt``), fits SSDS to them (no controller, no refine) and prints one JSON line: the
 overrides, the per-pose training RMSE in % of the bbox diagonal (the fitted rig with its fitted per-pose helper
 transforms: what the fit itself reaches), its CPU seconds, each helper's parent joint, the training RMSE before
-each insertion and at the end (``rmse_at_insertions``) and the number of rounds. One fit per call, so a sweep is a
-shell loop and every row is one command. What a fit change does through the whole pipeline is a separate
-``scripts/train.py`` run: the per-pose fit is only where the pipeline starts.
+each insertion and at the end (``rmse_at_insertions``), the number of rounds and, for a source with skin weights,
+the share of the squared error on the vertices of each joint (a vertex counted on the joint it follows most; the
+eight largest, ``sse_share_by_joint``). One fit per call, so a sweep is a shell loop and every row is one command.
+The run's ``config.yaml`` holds every setting the run had (its defaults included), so give the settings being
+compared explicitly. What a fit change does through the whole pipeline is a separate ``scripts/train.py`` run: the
+per-pose fit is only where the pipeline starts.
 """
 
 from __future__ import annotations
@@ -46,6 +49,13 @@ def main(argv: list[str]) -> int:
     rmse = 100 * float((err**2).sum(-1).mean().sqrt()) / src.bbox_diagonal()
     hist = res.fitter.history_
     names = src.skeleton.names
+    share = {}
+    if src.weight_indices is not None:  # where the error is: each vertex's SSE on the joint it follows most
+        vertex_sse = (err**2).sum((0, 2))
+        dominant = src.weight_indices.gather(1, src.weight_values.argmax(1, keepdim=True))[:, 0]
+        by_joint = torch.zeros(len(names), dtype=torch.float64).index_add_(0, dominant, vertex_sse)
+        by_joint = by_joint / by_joint.sum().clamp(min=1e-300)
+        share = {names[j]: round(float(by_joint[j]), 3) for j in by_joint.argsort(descending=True)[:8].tolist()}
     print(json.dumps({
         "overrides": overrides,
         "train_per_pose_rmse_pct": round(rmse, 4),
@@ -54,6 +64,7 @@ def main(argv: list[str]) -> int:
         "rmse_at_insertions": [round(h["rmse_pct_bbox"], 4) for h in hist if "seed_vertex" in h]
         + [round(hist[-1]["rmse_pct_bbox"], 4)],
         "rounds": len(hist),
+        "sse_share_by_joint": share,
     }), flush=True)  # fmt: skip
     return 0
 

@@ -61,7 +61,8 @@ class SSDSConfig:
     region_max_fraction: a region never exceeds this fraction of the mesh (default 0.25).
     insertion_candidates: candidate regions tried per insertion, picked over the whole body (one per
         joint region) and scored by a one-step helper fit (:func:`torchrig.fit.insertion.choose_insertion`);
-        1 = the worst vertex's region (default 1).
+        1 = the worst vertex's region (default 1; the Delta Mush character configs use 6: there the worst vertex
+        keeps seeding helpers on the thighs that gain little, docs/benchmarks.md).
     helper_reach: vertices within ``helper_reach`` x the region's radius of its centroid may use the
         new helper at first (default 1.0).
     helper_growth: mesh rings by which each helper's reach grows per round, around the vertices it weights at
@@ -69,7 +70,7 @@ class SSDSConfig:
         spreads only where the weights step gives it weight, as Dem Bones' support grows through its smoothed
         weights; a wide fixed reach instead lets a new helper's first steps spread it thin (biped_dqs, H = 8,
         per-pose training RMSE: reach 2 fixed 0.136 %, reach 1000 0.146 %, reach 1 growing by 2 rings 0.073 %;
-        docs/benchmarks.md, "Helpers that grow").
+        docs/benchmarks.md, "Issue 11: helpers that start local and grow").
     helper_init_weight: the new helper's initial weight on the region's vertices (default 0.5).
     smoothness: Laplacian smoothness ``lambda`` of the weights, in the objective as
         ``lambda Q d^2 sum_edges ||w_a - w_b||^2`` (default 0.0: off).
