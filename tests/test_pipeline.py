@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -291,3 +292,23 @@ def test_float64_run_goes_through_every_stage(tmp_path):
                              "run.dtype=float64", f"run.dir={tmp_path / 'f64'}"])  # fmt: skip
     m = json.loads((convert(cfg) / "metrics.json").read_text())
     assert m["helpers"] == 1 and m["sets"]["test"]["rmse_pct"] < 5
+
+
+def test_fit_sweep_script_refits_the_run_and_applies_overrides(finished_run: Path):
+    """scripts/fit_sweep.py: the run's own fit again from its checkpoint (same poses, dependency and config)."""
+    script = ROOT / "scripts" / "fit_sweep.py"
+
+    def sweep(*overrides: str) -> dict:
+        env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+        cmd = [sys.executable, str(script), str(finished_run), *overrides]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT, env=env)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    m = json.loads((finished_run / "metrics.json").read_text())
+    same = sweep()
+    assert same["rmse_at_insertions"][-1] == pytest.approx(m["fit_history"][-1]["rmse_pct_bbox"], abs=1e-4)
+    assert same["rounds"] == len(m["fit_history"]) and len(same["helper_parents"]) == m["helpers"] == 1
+    assert set(same["helper_parents"]) <= {"Bone", "Bone.001"}
+    assert sum(same["sse_share_by_joint"].values()) == pytest.approx(1.0, abs=1e-2)
+    none = sweep("fit.max_helpers=0")
+    assert none["helper_parents"] == [] and none["train_per_pose_rmse_pct"] > same["train_per_pose_rmse_pct"]
