@@ -513,6 +513,9 @@ def test_bad_config_and_inputs_are_refused():
         SSDSFitter(SSDSConfig(max_influences=0))
     with pytest.raises(ValueError, match="SSDSConfig.helper_init_weight"):
         SSDSFitter(SSDSConfig(helper_init_weight=1.5))
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ConfigError, match=r"SSDSConfig\.helper_growth must be an integer in \[0, 1024\], got"):
+            SSDSFitter(SSDSConfig(helper_growth=bad))
     for field, bad in (("helper_optimizer", "gauss"), ("weights_optimizer", "lm"), ("init_weights", "skin")):
         # built directly (no config-file type check): validate names the field, the choices and the value
         with pytest.raises(ConfigError, match=rf"SSDSConfig\.{field} must be '.*', got '{bad}'"):

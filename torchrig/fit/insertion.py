@@ -68,7 +68,7 @@ def dilate(mask: Tensor, edges: Tensor, rings: int) -> Tensor:
     a, b = edges[:, 0], edges[:, 1]
     out = mask.to(torch.float32)
     for _ in range(int(rings)):
-        out = out.index_add(0, b, out[a]).index_add(0, a, out[b])
+        out = out.index_add(0, b, out[a]).index_add(0, a, out[b]).clamp_(max=1.0)  # one ring, both directions
     return out > 0
 
 
