@@ -7,7 +7,8 @@ Reads the run's config (``RUN_DIR/config.yaml``, the overrides applied) and its 
 (``RUN_DIR/checkpoints/state.pt``), fits SSDS to them (no controller, no refine) and prints one JSON line: the
 overrides, the per-pose training RMSE in % of the bbox diagonal (the fitted rig with its fitted per-pose helper
 transforms: what the fit itself reaches), its CPU seconds, each helper's parent joint, the training RMSE before
-each insertion and at the end (``rmse_at_insertions``), the number of rounds and, for a source with skin weights,
+each insertion and at the end (``rmse_at_insertions``: the fit's own history, over the fitted vertices, where a
+seam's coincident copies count once), the number of rounds and, for a source with skin weights,
 the share of the squared error on the vertices of each joint (a vertex counted on the joint it follows most; the
 eight largest, ``sse_share_by_joint``). One fit per call, so a sweep is a shell loop and every row is one command.
 The run's ``config.yaml`` holds every setting the run had (its defaults included), so give the settings being
