@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from script_loader import load_script
 
 from torchrig.bench.report import (
     BEGIN,
@@ -109,11 +110,7 @@ def test_sweep_and_report(summary, tmp_path):
 
 
 def test_render_keeps_the_hand_written_text(summary, tmp_path):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bench_script", Path(__file__).parents[1] / "scripts" / "bench.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("bench")
     stored = tmp_path / "summary.json"
     stored.write_text(json.dumps(dict(summary, command="python scripts/bench.py --smoke")))
     doc = tmp_path / "doc.md"

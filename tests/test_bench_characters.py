@@ -8,20 +8,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from script_loader import load_script
 
 from torchrig.bench.cases import load_sets
 from torchrig.bench.characters import job_key, plan
 from torchrig.bench.characters_report import BEGIN, END, criteria_lines, fidelity_rows, render, splice, timing_rows
 from torchrig.rundir import load_checkpoint
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("bench_characters", ROOT / "scripts" / "bench_characters.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_plan_puts_the_timed_units_first(tmp_path):
@@ -86,7 +78,7 @@ def test_the_command_end_to_end(tmp_path, capsys):
     out.write_text("# doc\n\nkept\n")
     args = ["--cases", "simpleskin_dqs", "--helpers", "1", "--curve-helpers", "--work", str(work), "--out", str(out),
             "sampling.budget=30", "fit.max_rounds=2", "refine.iterations=2"]  # fmt: skip
-    assert _script().main(args) == 0
+    assert load_script("bench_characters").main(args) == 0
     res = {p.stem: json.loads(p.read_text()) for p in (work / "results").glob("*.json")}
     t, p = res["simpleskin_dqs.torchrig.H1"], res["simpleskin_dqs.peer.H1"]
     assert t["process"]["cpu_seconds"] > 0 and set(t["stage_seconds"]) >= {"sampling", "fit", "evaluate"}
@@ -103,8 +95,8 @@ def test_the_command_end_to_end(tmp_path, capsys):
     assert (work / "bench_characters.png").stat().st_size > 0
     capsys.readouterr()
     mtime = (work / "results" / "simpleskin_dqs.peer.H1.json").stat().st_mtime_ns
-    assert _script().main([*args, "--render"]) == 0  # render only: no job runs, the same tables
-    assert _script().main(args) == 0  # resumed: both jobs reused
+    assert load_script("bench_characters").main([*args, "--render"]) == 0  # render only: no job runs, the same tables
+    assert load_script("bench_characters").main(args) == 0  # resumed: both jobs reused
     assert capsys.readouterr().out.count(": reused") == 2
     assert (work / "results" / "simpleskin_dqs.peer.H1.json").stat().st_mtime_ns == mtime
     rows = [line for line in out.read_text().splitlines() if line.startswith("| simpleskin_dqs |")]

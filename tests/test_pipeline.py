@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from script_loader import load_script
 
 from torchrig.config import ConfigError, load_config
 from torchrig.fit.ssds import FitDivergedError
@@ -221,15 +222,6 @@ def test_tensorboard_has_losses_histograms_and_the_error_mesh(finished_run: Path
     assert mesh["COLOR"].min() >= 0 and mesh["COLOR"].max() <= 255 and len(set(mesh["COLOR"][:, 0])) > 1
 
 
-def _script(name: str):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(f"script_{name}", ROOT / "scripts" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.mark.parametrize(
     "override, key",
     [("run.checkpoint_every=0", "run.checkpoint_every"), ("export.fps=0", "export.fps"),
@@ -237,7 +229,7 @@ def _script(name: str):
      ("fit.device=bogus", "run.device"), ("sampling.budget=1000000000", "sampling.budget")],
 )  # fmt: skip
 def test_cli_refuses_bad_values_before_any_work(tmp_path, capsys, override, key):
-    rc = _script("train").main(
+    rc = load_script("train").main(
         ["--config", str(ROOT / "configs" / "cylinder.yaml"), override, f"run.dir={tmp_path / 'x'}"]
     )
     err = capsys.readouterr().err
@@ -263,16 +255,16 @@ def test_cli_catches_only_the_package_errors(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(torchrig.pipeline, "convert", bug)
     with pytest.raises(ValueError, match="a real bug"):  # not swallowed: its traceback shows
-        _script("train").main(args)
+        load_script("train").main(args)
 
     def refused(cfg):
         raise RunError("cannot go on")
 
     monkeypatch.setattr(torchrig.pipeline, "convert", refused)
-    assert _script("train").main(args) == 2 and "error: cannot go on" in capsys.readouterr().err
+    assert load_script("train").main(args) == 2 and "error: cannot go on" in capsys.readouterr().err
     monkeypatch.setattr(torchrig.pipeline, "evaluate_run", bug)
     with pytest.raises(ValueError, match="a real bug"):
-        _script("evaluate").main([str(tmp_path)])
+        load_script("evaluate").main([str(tmp_path)])
 
 
 def test_old_fit_dtype_key_sets_the_run_precision(tmp_path):

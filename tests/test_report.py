@@ -4,7 +4,6 @@ and extra evaluation sets (``evaluate.poses``) from a baked source made by scrip
 from __future__ import annotations
 
 import base64
-import importlib.util
 import json
 import re
 from pathlib import Path
@@ -12,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from script_loader import load_script
 
 from torchrig.cli import main
 from torchrig.io.npz import NpzError, load_baked
@@ -104,13 +104,6 @@ def test_viewer_data(run: Path):
     assert "./vendor/three-viewer.min.js" in html and "http" not in re.sub(r"http\.server|https?://localhost", "", html)
 
 
-def _bake_example():
-    spec = importlib.util.spec_from_file_location("bake_example", ROOT / "scripts" / "bake_example.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_pose_set_file_errors(tmp_path):
     src = load_baked(_baked(tmp_path))
     good = tmp_path / "good.npz"
@@ -131,7 +124,7 @@ def test_pose_set_file_errors(tmp_path):
 def _baked(tmp_path: Path) -> Path:
     out = tmp_path / "baked"
     if not (out / "arm.npz").is_file():
-        assert _bake_example().main(["--out", str(out), "--poses", "60", "--frames", "12"]) == 0
+        assert load_script("bake_example").main(["--out", str(out), "--poses", "60", "--frames", "12"]) == 0
     return out / "arm.npz"
 
 
@@ -141,7 +134,7 @@ def test_bake_example_converts_with_its_clip_as_evaluation_set(tmp_path, capsys)
     baked = _baked(tmp_path)
     clips = baked.parent / "arm_clips.npz"
     assert f"torchrig convert {baked} evaluate.poses={clips}" in capsys.readouterr().out
-    ex = _bake_example()
+    ex = load_script("bake_example")
     src = load_baked(baked)
     assert np.allclose(
         ex.external_deform(src.poses[:5].double().numpy(), ex.arm_mesh()[0]), src.vertices[:5], atol=1e-5
