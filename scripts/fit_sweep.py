@@ -21,13 +21,11 @@ from __future__ import annotations
 import json
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-from torchrig.config import load_config
-from torchrig.pipeline import load_source
-from torchrig.rundir import load_checkpoint
+from torchrig.errors import TorchrigError
+from torchrig.pipeline import load_finished_run
 from torchrig.stages import TrainingPoses, fit
 
 
@@ -36,10 +34,12 @@ def main(argv: list[str]) -> int:
         print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
         return 2
     torch.set_num_threads(1)
-    run, overrides = Path(argv[0]), argv[1:]
-    cfg = load_config(run / "config.yaml", overrides)
-    src = load_source(cfg)
-    sets = load_checkpoint(run / "checkpoints" / "state.pt")["sets"]
+    try:
+        run = load_finished_run(argv[0], overrides=argv[1:])
+    except TorchrigError as e:  # not a finished run directory, a bad override: one clear line
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    cfg, src, sets, overrides = run.cfg, run.source, run.sets, argv[1:]
     poses, targets = sets["train_poses"], sets["train_vertices"]
     t0 = time.process_time()
     train = TrainingPoses(poses, targets, sets.get("dependency"), sets.get("kind", "two_step"))

@@ -30,19 +30,21 @@ from pathlib import Path
 
 import torch
 
-from torchrig.config import load_config
-from torchrig.pipeline import load_source
-from torchrig.rundir import load_checkpoint
+from torchrig.errors import TorchrigError
+from torchrig.pipeline import load_finished_run
 from torchrig.stages import TrainingPoses, fit
 
 
 def main(argv: list[str]) -> int:
     torch.set_num_threads(1)
     run, overrides = Path(argv[0]), argv[1:]
-    cfg = load_config(run / "config.yaml", overrides)
-    src = load_source(cfg)
+    try:
+        finished = load_finished_run(run, overrides=overrides)
+    except TorchrigError as e:  # not a finished run directory, a bad override: one clear line
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    cfg, src, sets = finished.cfg, finished.source, finished.sets
     diag = src.bbox_diagonal()
-    sets = load_checkpoint(run / "checkpoints" / "state.pt")["sets"]
     tp, ty = sets["test_poses"], sets["test_vertices"]
     fit_cfg = cfg.fit_config()
     metrics = json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").is_file() else {}

@@ -304,3 +304,7 @@ def test_fit_sweep_script_refits_the_run_and_applies_overrides(finished_run: Pat
     assert sum(same["sse_share_by_joint"].values()) == pytest.approx(1.0, abs=1e-2)
     none = sweep("fit.max_helpers=0")
     assert none["helper_parents"] == [] and none["train_per_pose_rmse_pct"] > same["train_per_pose_rmse_pct"]
+    bad = subprocess.run([sys.executable, str(script), str(finished_run.parent)], capture_output=True, text=True,
+                         cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})  # fmt: skip
+    assert bad.returncode == 2 and "is not a finished run directory: config.yaml is missing" in bad.stderr
+    assert "Traceback" not in bad.stderr

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,9 +80,12 @@ class FinishedRun:
     runtime: Any
 
 
-def load_finished_run(run_dir: str | Path, also_required: tuple[str, ...] = ()) -> FinishedRun:
-    """Load a finished run from its files: the source rig named by ``config.yaml``, the pose sets saved in
-    ``checkpoints/state.pt``, and the exported ``rig.glb`` + ``controller.onnx``.
+def load_finished_run(
+    run_dir: str | Path, also_required: tuple[str, ...] = (), overrides: Sequence[str] = ()
+) -> FinishedRun:
+    """Load a finished run from its files: the source rig named by ``config.yaml`` (with ``overrides``, ``key=value``
+    config overrides, applied), the pose sets saved in ``checkpoints/state.pt``, and the exported ``rig.glb`` +
+    ``controller.onnx``.
 
     Raises:
         RunError: a required file (those above, then ``also_required``) is missing, or the checkpoint has no sets.
@@ -92,7 +95,7 @@ def load_finished_run(run_dir: str | Path, also_required: tuple[str, ...] = ()) 
     for f in required:
         if not (run_dir / f).is_file():
             raise RunError(f"{run_dir} is not a finished run directory: {f} is missing")
-    cfg = load_config(run_dir / "config.yaml")
+    cfg = load_config(run_dir / "config.yaml", overrides)
     source = load_source(cfg)
     state = load_checkpoint(run_dir / "checkpoints" / "state.pt")  # weights_only=True: plain data, never code
     if "sets" not in state:
