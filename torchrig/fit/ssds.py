@@ -263,9 +263,10 @@ class SSDSFitter:
     def _grow_helper_reach(self, idx: Tensor, w: Tensor) -> None:
         """Let each helper reach ``helper_growth`` more rings around the vertices it already weights."""
         J, H = self._d.J, self._helpers.num_helpers
-        support = torch.zeros(self._d.V, J + H, dtype=torch.bool, device=idx.device)
-        support.scatter_(1, idx, w > 0)
-        grown = dilate(support[:, J:], self._d.edges, self.config.helper_growth)
+        on = (idx >= J) & (w > 0)  # (V, K) slots weighting a helper
+        support = torch.zeros(self._d.V, H, dtype=torch.bool, device=idx.device)
+        support[torch.nonzero(on)[:, 0], idx[on] - J] = True
+        grown = dilate(support, self._d.edges, self.config.helper_growth)
         self._allowed[:, J : J + H] |= grown & ~self._sw.lock[:, None]
 
     def _helper_step(self, r: int) -> None:
