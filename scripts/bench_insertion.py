@@ -26,9 +26,9 @@ import torch
 from torchrig.config import load_config
 from torchrig.deformers.delta_mush import DeltaMushDeformer
 from torchrig.demos import make_demo
-from torchrig.fit.refine import refine
 from torchrig.fit.ssds import SSDSFitter
 from torchrig.pipeline import build_pose_sets, load_source
+from torchrig.refine import refine
 from torchrig.stages import FitResult, fit_controller
 
 ROOT = Path(__file__).resolve().parents[1]

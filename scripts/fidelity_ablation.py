@@ -22,8 +22,8 @@ from dataclasses import replace
 import torch
 
 from torchrig.config import load_config
-from torchrig.fit.refine import refine
 from torchrig.pipeline import load_source
+from torchrig.refine import refine
 from torchrig.rundir import load_checkpoint
 from torchrig.stages import Converted, clip_sets, error_table, fit_controller, restore_fit
 

@@ -1,10 +1,10 @@
-"""The top-K NNLS weight re-solve (torchrig.baselines.resolve)."""
+"""The top-K NNLS weight re-solve (torchrig.refine.weight_solve)."""
 
 import pytest
 import torch
 
-from torchrig.baselines.resolve import resolve_weights, weight_normal_equations
 from torchrig.demos import make_demo
+from torchrig.refine.weight_solve import resolve_weights, weight_normal_equations
 from torchrig.sampling import random_poses
 from torchrig.skinning import lbs, top_k_weights
 

@@ -9,8 +9,8 @@ import yaml
 
 from torchrig.config import MAX_BUDGET, ConfigError, TrainConfig, dump_config, load_config
 from torchrig.controller import ControllerConfig, LassoController
-from torchrig.fit.refine import RefineConfig
 from torchrig.fit.ssds_config import SSDSConfig
+from torchrig.refine import RefineConfig
 
 CONFIGS = sorted((Path(__file__).parent.parent / "configs").glob("*.yaml"))
 

@@ -10,7 +10,7 @@ import torch
 from sklearn.linear_model import Lasso
 
 from torchrig.controller import ControllerModule, LassoController
-from torchrig.features import (
+from torchrig.controller.features import (
     decode_targets,
     encode_targets,
     feature_joints,
@@ -19,7 +19,7 @@ from torchrig.features import (
     num_features,
     pose_features,
 )
-from torchrig.lasso import alpha_max, gram, lasso, lasso_cv
+from torchrig.controller.lasso import alpha_max, gram, lasso, lasso_cv
 from torchrig.rotations import quat_multiply, random_quat, rotvec_to_quat
 from torchrig.skeleton import Skeleton
 

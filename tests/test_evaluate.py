@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchrig.evaluate import error_metrics, format_table, render_error_png, vertex_errors
+from torchrig.evaluate import error_metrics, format_table, vertex_errors
+from torchrig.evaluate.render import render_error_png
 
 
 def test_metrics_known_values():

@@ -132,7 +132,7 @@ def test_export_is_fast_for_a_character_sized_controller(tmp_path):
     import time
 
     from torchrig.controller import ControllerModule
-    from torchrig.features import monomials
+    from torchrig.controller.features import monomials
 
     g = torch.Generator().manual_seed(0)
     J24, H8 = 24, 8

@@ -12,9 +12,10 @@ import torch
 
 from torchrig.config import RefineConfig
 from torchrig.controller import LassoController
-from torchrig.fit.refine import _loss, _Skinner, refine
 from torchrig.fit.ssds import SSDSConfig, SSDSFitter
 from torchrig.io.gltf import load_gltf
+from torchrig.refine import refine
+from torchrig.refine.masked import _loss, _Skinner
 from torchrig.sampling import random_poses
 
 ASSET = Path(__file__).parent / "assets" / "RiggedSimple.glb"
@@ -102,16 +103,16 @@ def test_an_anchored_controller_stays_exact_at_rest_through_refine(fitted):
     assert torch.equal(new_module.intercept, module.intercept)
 
 
-# ---------------------------------------------------------------- refine.method = "joint" (fit/joint.py, fit/prox.py)
+# ---------------------------------------------------------------- refine.method = "joint" (refine/end_to_end.py, refine/prox.py)
 def test_soft_threshold_gives_exact_zeros():
-    from torchrig.fit.prox import soft_threshold
+    from torchrig.refine.prox import soft_threshold
 
     x = torch.tensor([2.0, 0.3, -0.05, -1.0], dtype=torch.float64)
     assert torch.equal(soft_threshold(x, 0.5), torch.tensor([1.5, 0.0, 0.0, -0.5], dtype=torch.float64))
 
 
 def test_adam_proximal_step_solves_a_lasso_with_exact_zeros():
-    from torchrig.fit.prox import adam_prox_l1_
+    from torchrig.refine.prox import adam_prox_l1_
 
     # min 0.5 |x - a|^2 + l1 |x|_1 has the solution soft_threshold(a, l1): small entries exactly 0
     a = torch.tensor([2.0, 0.3, -0.05, -1.0], dtype=torch.float64)
@@ -131,7 +132,7 @@ def test_adam_proximal_step_solves_a_lasso_with_exact_zeros():
 
 
 def test_candidate_supports_keep_the_support_and_add_neighbour_bones():
-    from torchrig.fit.joint import candidate_supports
+    from torchrig.refine.end_to_end import candidate_supports
 
     # a strip of triangles over vertices 0..5; bone 1 appears at vertex 2, bone 2 only at vertices 4 and 5
     faces = torch.tensor([[0, 1, 2], [1, 2, 3], [2, 3, 4], [3, 4, 5]])

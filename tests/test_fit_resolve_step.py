@@ -8,10 +8,10 @@ import torch
 
 from torchrig.config import RefineConfig
 from torchrig.controller import LassoController
-from torchrig.fit.refine import refine
-from torchrig.fit.resolve_step import resolve_through_controller
 from torchrig.fit.ssds import SSDSConfig, SSDSFitter
 from torchrig.io.gltf import load_gltf
+from torchrig.refine import refine
+from torchrig.refine.resolve import resolve_through_controller
 from torchrig.sampling import random_poses
 
 ASSET = Path(__file__).parent / "assets" / "RiggedSimple.glb"  # 160 vertices, 96 distinct positions (seams)

@@ -24,7 +24,6 @@ HEAVY_BY_DESIGN = {
     "torchrig.export.onnx": "the ONNX exporter (onnx); export/bundle.py imports it lazily",
     "torchrig.baselines": "the benchmark's baselines (scipy); torchrig.bench imports them lazily",
     "torchrig.baselines.dembones": "the benchmark's baselines (scipy)",
-    "torchrig.baselines.resolve": "the benchmark's baselines (scipy)",
 }
 
 

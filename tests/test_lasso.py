@@ -1,4 +1,4 @@
-"""The LASSO solvers (torchrig.lasso, torchrig.lasso_newton) against scikit-learn and the slow path."""
+"""The LASSO solvers (torchrig.controller.lasso and .lasso_newton) against scikit-learn and the slow path."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import pytest
 import torch
 from sklearn.linear_model import Lasso, LassoCV
 
-from torchrig.lasso import _coordinate_descent, _solve, gram, lasso, lasso_cv
-from torchrig.lasso_newton import duality_gap, newton_solve
+from torchrig.controller.lasso import _coordinate_descent, _solve, gram, lasso, lasso_cv
+from torchrig.controller.lasso_newton import duality_gap, newton_solve
 
 F64 = torch.float64
 

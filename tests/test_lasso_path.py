@@ -1,4 +1,4 @@
-"""The path machinery of torchrig.lasso_newton: face solves (direct and inactive-set), the exact homotopy,
+"""The path machinery of torchrig.controller.lasso_newton: face solves (direct and inactive-set), the exact homotopy,
 and path steps that finish the rows whose Newton steps cycle."""
 
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 import torch
 from test_lasso import _data
 
-from torchrig.lasso import _coordinate_descent, alpha_max, gram
-from torchrig.lasso_newton import Grams, homotopy, newton_rows, path_step, solve_faces
+from torchrig.controller.lasso import _coordinate_descent, alpha_max, gram
+from torchrig.controller.lasso_newton import Grams, homotopy, newton_rows, path_step, solve_faces
 
 F64 = torch.float64
 

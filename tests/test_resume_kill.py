@@ -52,11 +52,11 @@ def wrap(owner, attr, name, after=False, when=lambda *a, **k: True):
         return out
     setattr(owner, attr, wrapped)
 
-import torchrig.controller, torchrig.export.bundle, torchrig.fit.refine, torchrig.monitor, torchrig.sampling
+import torchrig.controller.estimator, torchrig.export.bundle, torchrig.monitor, torchrig.sampling, torchrig.stages
 wrap(torchrig.sampling, "select_poses", "sampling", after=True)  # poses chosen, not yet checkpointed
 wrap(torchrig.monitor.TrainMonitor, "on_round", "fit", after=True, when=lambda s, f, info: info["round"] == 2)
-wrap(torchrig.controller.LassoController, "fit", "controller")
-wrap(torchrig.fit.refine, "refine", "refine")
+wrap(torchrig.controller.estimator.LassoController, "fit", "controller")
+wrap(torchrig.stages, "refine_rig", "refine")
 wrap(torchrig.export.bundle, "write_rig_glb", "export")  # controller.onnx written into .export.tmp-*
 sys.argv = [sys.argv[1], *sys.argv[2:]]
 runpy.run_path(sys.argv[0], run_name="__main__")

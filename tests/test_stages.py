@@ -13,8 +13,8 @@ from torchrig import stages
 from torchrig.config import ConfigError, SamplingConfig, SourceConfig, load_config
 from torchrig.controller import ControllerConfig
 from torchrig.errors import RunError
-from torchrig.fit.refine import RefineConfig
 from torchrig.fit.ssds_config import SSDSConfig
+from torchrig.refine import RefineConfig
 from torchrig.stages import Converted, PoseSets, TrainingPoses
 
 ASSETS = Path(__file__).parent / "assets"

@@ -2,7 +2,7 @@
 
 Unknown keys and wrongly typed values are errors that name the key, the file, the expected type
 and the value found. Each component's config dataclass (``fit`` in :mod:`torchrig.fit.ssds_config`,
-``controller`` in :mod:`torchrig.controller`, ``refine`` in :mod:`torchrig.fit.refine`, the rest in
+``controller`` in :mod:`torchrig.controller`, ``refine`` in :mod:`torchrig.refine`, the rest in
 :mod:`torchrig.config`) has a ``validate(key)`` that checks its ranges with :func:`check_fields` /
 :func:`check_device` and names each field as ``<key>.<field>``. This module imports no torch at import time.
 """

@@ -26,25 +26,29 @@ import torch
 from torch import Tensor
 
 from torchrig import sampling
-from torchrig.config import EvaluateConfig, ExportConfig, SamplingConfig, SourceConfig
+from torchrig.config import SourceConfig
 from torchrig.configtools import ConfigError
 from torchrig.controller import ControllerConfig, ControllerModule, LassoController
+from torchrig.controller.features import num_features
 from torchrig.deformers.base import Deformer
 from torchrig.demos import make_demo
 from torchrig.errors import RunError
-from torchrig.evaluate import error_metrics, render_error_png
+from torchrig.evaluate.config import EvaluateConfig
+from torchrig.evaluate.metrics import error_metrics
+from torchrig.evaluate.render import render_error_png
 from torchrig.export.bundle import write_export
-from torchrig.features import num_features
-from torchrig.fit.refine import RefineConfig
-from torchrig.fit.refine import refine as refine_rig
+from torchrig.export.config import ExportConfig
 from torchrig.fit.ssds import SSDSConfig, SSDSFitter
 from torchrig.io.gltf import load_gltf
 from torchrig.io.npz import load_baked
 from torchrig.portable import check_sha256, portable_source_info
+from torchrig.refine import RefineConfig
+from torchrig.refine import refine as refine_rig
 from torchrig.report.posesets import load_pose_sets
 from torchrig.rig import ConvertedRig
 from torchrig.runtime import RuntimeRig
 from torchrig.sampling import random_poses
+from torchrig.sampling.config import SamplingConfig
 from torchrig.skeleton import Skeleton
 
 __all__ = [
@@ -292,7 +296,7 @@ def fit_controller(
 def refine(
     converted: Converted, train: TrainingPoses, cfg: RefineConfig, tb=None, bbox_diagonal: float = 1.0
 ) -> Converted:
-    """The refine stage: weights and controller end to end through the controller (:func:`torchrig.fit.refine.refine`).
+    """The refine stage: weights and controller end to end through the controller (:func:`torchrig.refine.refine`).
 
     A rig without helpers (or without a controller) is returned as it is. ``cfg.enabled`` is the caller's
     decision (the pipeline skips the stage when it is False).

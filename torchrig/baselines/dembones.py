@@ -52,11 +52,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from scipy.sparse import coo_matrix
 from torch import Tensor
 
 from torchrig.deformers.base import pose_chunks
 from torchrig.helper_bones import helper_inverse_bind
+from torchrig.refine.weight_solve import vertex_adjacency
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import matrix_to_trs, quat_identity, transform_points, trs_to_matrix, umeyama
 from torchrig.skinned_mesh import SkinnedMesh
@@ -192,14 +192,6 @@ def _best_joint_labels(u: Tensor, joints: Tensor, targets: Tensor) -> Tensor:
     return torch.stack(errors, 1).argmin(1)
 
 
-def _adjacency(faces: Tensor, V: int):
-    """Symmetric vertex adjacency ``(V, V)`` of a triangle mesh (scipy CSR, self loops included)."""
-    f = faces.numpy()
-    a = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]], np.repeat(np.arange(V)[:, None], 2, 1)])
-    a = np.concatenate([a, a[:, ::-1]])
-    return coo_matrix((np.ones(len(a)), (a[:, 0], a[:, 1])), shape=(V, V)).tocsr()
-
-
 def _neighbourhood(adj, i: int, rings: int, min_vertices: int = 4) -> Tensor:
     """Vertex ``i`` and its ``rings``-ring (grown further until ``min_vertices``, if it can): long ``(N,)``."""
     mask = np.zeros(adj.shape[0], dtype=bool)
@@ -315,7 +307,7 @@ def fit_dembones(
     idx, val = _sparse_weights(w, max_influences)
     err = _vertex_errors(u, m, idx, val, targets)
     history.append(float(torch.sqrt(err.sum() / (Q * V))))
-    adj = _adjacency(faces, V) if num_helpers else None
+    adj = vertex_adjacency(faces, V) if num_helpers else None
     used = torch.zeros(V, dtype=torch.bool)  # worst vertices already seeded on: never seed twice there
     for h in range(num_helpers):
         worst = int(torch.where(used, torch.full_like(err, -1.0), err).argmax())

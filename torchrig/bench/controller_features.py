@@ -6,7 +6,7 @@ Per case: the case's pose sets (:func:`torchrig.bench.cases.prepare_sets`, compu
 missing), one SSDS fit with the case's config (non-rigid helpers, no refine), then the LASSO
 controller with each feature set, its alpha chosen per target by 5-fold CV on the training poses
 (the held-back poses; the pipeline's 1-SE rule), and the converted rig evaluated through each
-controller on the held-out random poses. Feature sets (:mod:`torchrig.features`):
+controller on the held-out random poses. Feature sets (:mod:`torchrig.controller.features`):
 
 - ``linear``: the 3J base features only (``interactions="none"``);
 - ``joint d2`` (the default), ``joint d3``: monomials within a joint, degree 2 / 3;

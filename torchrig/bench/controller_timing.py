@@ -15,7 +15,7 @@ Timed in one process, one thread (CPU seconds of the process; wall seconds besid
 
 - ``controller``: :meth:`torchrig.controller.LassoController.fit` with the pipeline's settings
   (``alpha="cv"``, anchored fit, 5 folds, 30 alphas, per-target 1-SE rule): the pipeline stage;
-- ``lasso_cv``: :func:`torchrig.lasso.lasso_cv` on the controller's standardised data (the solver alone);
+- ``lasso_cv``: :func:`torchrig.controller.lasso.lasso_cv` on the controller's standardised data (the solver alone);
 - ``baseline``: the same call of ``torchrig/lasso.py`` of ``--baseline-commit`` (loaded with ``git show``);
 - ``sklearn``: ``sklearn.linear_model.LassoCV`` per target with the same alphas, folds, tolerance and
   ``precompute=True`` (its Gram solver), on ``--sklearn-targets`` targets, scaled to all ``T``.
@@ -39,8 +39,8 @@ from pathlib import Path
 import torch
 
 from torchrig.controller import LassoController
-from torchrig.features import evaluate_monomials, monomials, relative_vector
-from torchrig.lasso import lasso_cv
+from torchrig.controller.features import evaluate_monomials, monomials, relative_vector
+from torchrig.controller.lasso import lasso_cv
 from torchrig.rotations import rotvec_to_quat
 from torchrig.sampling.grid import random_poses
 from torchrig.skeleton import JointLimits, Skeleton
@@ -107,7 +107,9 @@ def load_baseline(commit: str):
                 continue  # older commits: one file
             raise RuntimeError(f"git show {commit}:torchrig/{name}.py failed: {src.stderr.strip()}")
         path = tmp / f"{name}_baseline.py"
-        path.write_text(src.stdout.replace("from torchrig.lasso_newton import", "from lasso_newton_baseline import"))
+        path.write_text(
+            src.stdout.replace("from torchrig.controller.lasso_newton import", "from lasso_newton_baseline import")
+        )
         spec = importlib.util.spec_from_file_location(f"{name}_baseline", path)
         mod = importlib.util.module_from_spec(spec)
         sys.modules[f"{name}_baseline"] = mod  # dataclasses and the lasso -> lasso_newton import look it up

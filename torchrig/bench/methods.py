@@ -16,7 +16,7 @@ row                    what it is
                        same training poses, + the same LASSO controller fitted to its helper transforms
 ``dembones_resolved``  the same + one top-K NNLS re-solve of all weights against the skeleton and the
                        controller's *predicted* helper transforms on the training poses
-                       (:func:`torchrig.baselines.resolve.resolve_weights`): the strongest peer
+                       (:func:`torchrig.refine.weight_solve.resolve_weights`): the strongest peer
 =====================  ===========================================================================
 
 A *method* (``lbs``, ``rigid``, ``nonrigid``, ``dembones``) is one fit; ``rigid`` and ``nonrigid`` yield
@@ -193,7 +193,7 @@ def _dembones(source, train: dict, cfg, helpers: int, probe) -> list[Result]:
 
 def _resolved(rig, module, poses: Tensor, targets: Tensor, cfg, seconds: dict, detail: dict, diag: float) -> Result:
     """``dembones_resolved``: the weights re-solved by top-K NNLS against the controller's predicted helpers."""
-    from torchrig.baselines.resolve import resolve_weights  # lazy: scipy, only for this peer
+    from torchrig.refine.weight_solve import resolve_weights  # lazy: scipy, only for this peer
 
     t0, c0 = time.perf_counter(), time.process_time()
     p = poses.to(rig.bind_vertices)

@@ -9,7 +9,7 @@ float32, with a dynamic batch ``N`` (names and shapes in :mod:`torchrig.contract
 
 The graph is written directly with ``onnx.helper`` (no tracing): it is the fixed computation of
 :meth:`torchrig.controller.ControllerModule.forward`, node for node (equations in
-:mod:`torchrig.controller` and :mod:`torchrig.features`)::
+:mod:`torchrig.controller` and :mod:`torchrig.controller.features`)::
 
     q = rotations / sqrt(|rotations|^2 + 1e-12)                 quat_normalize
     rel_j = L(conj(rest_j)) q_j                                  quaternion product as a 4x4 matrix

@@ -5,7 +5,8 @@ its gain *at runtime*, where a controller predicts those transforms from the pos
 the fit would insert a helper, :func:`heldback_rmse` measures the fit on every ``every``-th training pose
 (the held-back poses, ``q % every == every - 1``) with the helpers' local TRS replaced by a ridge
 regression from pose features (degree 2, per joint: the controller's default features,
-:func:`torchrig.features.pose_features`) to the controller's targets (:func:`torchrig.features.encode_targets`),
+:func:`torchrig.controller.features.pose_features`) to the controller's targets
+(:func:`torchrig.controller.features.encode_targets`),
 fitted on the other training poses' per-pose TRS, its strength chosen per target by leave-one-out error
 (:func:`ridge_loo`). The ridge is a closed-form stand-in for the cross-validated LASSO controller (one SVD),
 cheap enough to run at every insertion; with a fixed small strength it extrapolated badly (on biped_dqs the
@@ -21,7 +22,7 @@ import logging
 import torch
 from torch import Tensor
 
-from torchrig.features import decode_targets, encode_targets, pose_features
+from torchrig.controller.features import decode_targets, encode_targets, pose_features
 from torchrig.helper_bones import HelperBones, helper_globals, helper_local_transforms
 from torchrig.rotations import quat_conjugate, quat_multiply, quat_normalize
 from torchrig.skinning import lbs, skinning_transforms

@@ -14,8 +14,9 @@ import torch
 from torch import Tensor
 
 from torchrig.fit.quadratic import helper_loss
-from torchrig.fit.steps import FitDivergedError, HelperProblem, cpu_threads, helper_step
+from torchrig.fit.steps import FitDivergedError, HelperProblem, helper_step
 from torchrig.rotations import quat_multiply, quat_normalize, quat_to_matrix, rotvec_to_quat, trs_to_matrix
+from torchrig.threads import cpu_threads
 
 __all__ = ["helper_step_lm", "LM_MAX_GROUP"]
 

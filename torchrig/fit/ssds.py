@@ -44,7 +44,6 @@ from torchrig.fit.ssds_config import SSDSConfig
 from torchrig.fit.steps import (
     FitDivergedError,
     HelperProblem,
-    cpu_threads,
     helper_step,
     reselect_candidates,
     safeguard_weights,
@@ -57,6 +56,7 @@ from torchrig.rig import ConvertedRig
 from torchrig.rotations import quat_standardize
 from torchrig.sampling.measures import stable_argmax
 from torchrig.skinning import lbs
+from torchrig.threads import cpu_threads
 from torchrig.weights import SparseWeights, laplacian_smoothness
 from torchrig.weights import support_logits as _support_logits
 

@@ -14,8 +14,7 @@ Losses are normalised by ``Q V d^2`` (``d`` the bbox diagonal) so that tolerance
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import torch
@@ -26,6 +25,7 @@ from torchrig.fit.qp import simplex_qp
 from torchrig.fit.quadratic import helper_loss, pool_gradients, quadratic_loss, slot_error, vertex_error
 from torchrig.helper_bones import helper_local_transforms
 from torchrig.rotations import quat_normalize
+from torchrig.threads import cpu_threads
 from torchrig.weights import laplacian_smoothness, sparse_softmax, support_logits
 
 __all__ = [
@@ -38,29 +38,9 @@ __all__ = [
     "HelperProblem",
     "helper_step",
     "minimise",
-    "cpu_threads",
 ]
 
 _F64 = torch.float64
-
-
-@contextmanager
-def cpu_threads(n: int, device: torch.device) -> Iterator[None]:
-    """Run CPU work on ``n`` intra-op threads (``n = 0``: leave torch's setting), restored afterwards.
-
-    The fit's tensors are small to medium (``(V, C, C)``, ``(Q, H, ...)``): thread hand-offs cost
-    more than the arithmetic, and on a shared 2-core machine two threads ran a 16k-vertex fit about
-    6x slower in CPU time than one.
-    """
-    if device.type != "cpu" or n <= 0 or n == torch.get_num_threads():
-        yield
-        return
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 class FitDivergedError(TorchrigError, RuntimeError):

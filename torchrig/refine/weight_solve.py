@@ -27,14 +27,22 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.optimize import nnls
 from torch import Tensor
 
-from torchrig.baselines.dembones import _adjacency
 from torchrig.deformers.base import pose_chunks
 from torchrig.skinning import check_sparse_weights
 
-__all__ = ["ResolveResult", "resolve_weights", "weight_normal_equations"]
+__all__ = ["ResolveResult", "resolve_weights", "vertex_adjacency", "weight_normal_equations"]
+
+
+def vertex_adjacency(faces: Tensor, V: int):
+    """Symmetric vertex adjacency ``(V, V)`` of a triangle mesh ``faces (F, 3)`` (scipy CSR, self loops included)."""
+    from scipy.sparse import coo_matrix  # lazy: scipy stays out of `import torchrig.refine`
+
+    f = faces.numpy()
+    a = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]], np.repeat(np.arange(V)[:, None], 2, 1)])
+    a = np.concatenate([a, a[:, ::-1]])
+    return coo_matrix((np.ones(len(a)), (a[:, 0], a[:, 1])), shape=(V, V)).tocsr()
 
 
 @dataclass
@@ -85,7 +93,7 @@ def _candidates(indices: Tensor, values: Tensor, faces: Tensor, num_bones: int, 
     on = values.reshape(-1).numpy() > 0
     used[rows[on], indices.reshape(-1).numpy()[on]] = 1.0
     if rings:
-        adj = _adjacency(faces, V)  # self loops included: each product grows the set by one ring
+        adj = vertex_adjacency(faces, V)  # self loops included: each product grows the set by one ring
         for _ in range(rings):
             used = adj @ used
     return used > 0
@@ -98,6 +106,8 @@ def _sse(W: Tensor, G: Tensor, g: Tensor, yy: Tensor) -> Tensor:
 
 def _nnls_sum_one(G: np.ndarray, g: np.ndarray, lam: float) -> np.ndarray:
     """``argmin_{w >= 0} w^T G w - 2 g^T w + lam (1^T w - 1)^2`` through scipy's NNLS on a Cholesky factor."""
+    from scipy.optimize import nnls  # lazy: scipy stays out of `import torchrig.refine`
+
     n = len(g)
     H = G + lam * np.ones((n, n)) + 1e-12 * max(np.trace(G) / n, 1e-300) * np.eye(n)
     rhs = g + lam

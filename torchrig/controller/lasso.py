@@ -8,7 +8,7 @@ with the intercept ``b`` obtained by centering ``X`` and ``Y`` (``fit_intercept=
 
 Solver (float64, every target and every CV fold solved together, one problem per ``(fold, target)``):
 
-- **active-set Newton steps** first (:mod:`torchrig.lasso_newton`, a primal-dual active-set /
+- **active-set Newton steps** first (:mod:`torchrig.controller.lasso_newton`, a primal-dual active-set /
   semismooth Newton method): guess the support and signs from ``d w + g``, solve the quadratic on
   that face exactly (batched Cholesky, problems packed by support size), repeat until the face
   repeats, which is an exact KKT point (exact zeros, gap at round-off). Along a regularisation path
@@ -17,10 +17,10 @@ Solver (float64, every target and every CV fold solved together, one problem per
   solves per problem and alpha. Uncentered polynomial features (``fit_intercept=False``, the
   controller's default) make ``G`` ill-conditioned (condition 3e4-7e5 on the character runs), where
   coordinate descent needs hundreds of sweeps and this needs none. Large supports are solved on the
-  inactive set through the fold's inverse Gram matrix (:func:`torchrig.lasso_newton.solve_faces`);
+  inactive set through the fold's inverse Gram matrix (:func:`torchrig.controller.lasso_newton.solve_faces`);
 - on a path, the problems whose Newton steps reach no fixed point in 3 steps (many kinks between two
   alphas: they cycle) follow the exact path instead, kink by kink (LARS-lasso homotopy,
-  :func:`torchrig.lasso_newton.path_step`), trying the Newton steps again every 4 kinks;
+  :func:`torchrig.controller.lasso_newton.path_step`), trying the Newton steps again every 4 kinks;
 - what is still left (a cold start far from the solution, or a singular support when ``P > N``) is
   finished by the coordinate descent below, target columns that need it only: cyclic coordinate
   descent on ``G = Xc^T Xc / N`` and ``c = Xc^T yc / N`` with soft thresholding (coefficients become
@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchrig.lasso_newton import Grams, duality_gap, newton_rows, path_step
+from torchrig.controller.lasso_newton import Grams, duality_gap, newton_rows, path_step
 
 __all__ = ["LassoConvergenceWarning", "LassoCVResult", "lasso", "lasso_cv", "alpha_max", "gram"]
 
@@ -258,12 +258,12 @@ def _solve(
 ) -> tuple[Tensor, Tensor]:
     """Batched solve: ``G (B, P, P)``, ``c (B, P, T)``, ``yy (B, T)``, ``W0 (B, P, T)`` -> ``W (B, P, T)``.
 
-    Active-set Newton steps first (:func:`torchrig.lasso_newton.path_step`: exact, 1-3 Cholesky solves per
+    Active-set Newton steps first (:func:`torchrig.controller.lasso_newton.path_step`: exact, 1-3 Cholesky solves per
     problem from a warm start, the alpha step split where they reach no fixed point); the problems they leave
     (a singular support, or a duality gap above the tolerance) are finished by coordinate descent, target
     column by column. Also returns each solution's face direction ``(B, P, T)`` (0 where coordinate descent
     finished); ``V0`` is that of ``W0``, found at ``alpha + dalpha`` (a path step), ``gr`` the blocks'
-    matrices (:class:`torchrig.lasso_newton.Grams`, built here if None).
+    matrices (:class:`torchrig.controller.lasso_newton.Grams`, built here if None).
     """
     B, P, T = c.shape
     W = c.new_zeros(c.shape) if W0 is None else W0.to(c).clone()

@@ -3,7 +3,7 @@
 The SSDS fit solves the weights against the *per-pose* helper transforms; at runtime the controller's
 *predictions* drive the helpers. :func:`resolve_through_controller` re-solves every vertex's top-K weights by
 non-negative least squares against the skeleton's and the controller-predicted helper skinning matrices on the
-training poses (:func:`torchrig.baselines.resolve.resolve_weights`: exact per vertex, over the bones its 1-ring
+training poses (:func:`torchrig.refine.weight_solve.resolve_weights`: exact per vertex, over the bones its 1-ring
 already uses, a vertex keeps its weights where the new ones would not lower its training error). It is the last
 step of the strongest peer pipeline (docs/benchmarks.md); here it runs before refine (a better start: the exact
 optimum of the weights for the LASSO controller) and after it (the exact optimum for the refined controller and
@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 
 from torchrig.controller import ControllerModule
+from torchrig.refine.weight_solve import resolve_weights
 from torchrig.rig import ConvertedRig
 
 __all__ = ["resolve_through_controller"]
@@ -42,8 +43,6 @@ def resolve_through_controller(
     Returns:
         A new rig (weights ``(V, K)``, never a higher training error through ``module`` per vertex).
     """
-    from torchrig.baselines.resolve import resolve_weights  # lazy: scipy stays out of `import torchrig.fit`
-
     if rig.num_helpers == 0:
         return rig
     v, idx, val = rig.bind_vertices, rig.weight_indices, rig.weight_values

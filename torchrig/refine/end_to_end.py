@@ -16,7 +16,7 @@ jointly, by autograd, over
   S(s0 exp(y_s))`` move together, so an anchored controller stays exact at rest;
 * the controller ``y = (z C^T + b) * target_std`` as a linear layer. With ``learn_pattern`` all
   ``T x P`` coefficients train (the LASSO pattern is only the start): after every Adam step the L1
-  term of (1) is applied as a proximal soft threshold in Adam's metric (:mod:`torchrig.fit.prox`), so
+  term of (1) is applied as a proximal soft threshold in Adam's metric (:mod:`torchrig.refine.prox`), so
   zeros are exact and the sparsity pattern is learned; the last stage then re-fits the learned
   pattern's coefficients without the L1 term (``debias``, as the relaxed lasso). By default
   (``learn_pattern=False``, which generalised better on muscle_leg, docs/benchmarks.md) the LASSO
@@ -41,10 +41,10 @@ import torch
 from torch import Tensor
 
 from torchrig.controller import ControllerModule
-from torchrig.features import TARGETS_PER_HELPER, decode_targets
-from torchrig.fit.prox import adam_prox_l1_
-from torchrig.fit.refine import fixed_joint_points, rig_rows, validation_split
+from torchrig.controller.features import TARGETS_PER_HELPER, decode_targets
 from torchrig.helper_bones import helper_globals, helper_local_transforms
+from torchrig.refine.common import fixed_joint_points, rig_rows, validation_split
+from torchrig.refine.prox import adam_prox_l1_
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import quat_multiply, quat_normalize, rotvec_to_quat, trs_to_matrix
 from torchrig.skinning import skinning_transforms
@@ -137,7 +137,7 @@ class _Path:
 
 
 def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every):
-    """See the module docstring; arguments and result as :func:`torchrig.fit.refine.refine`."""
+    """See the module docstring; arguments and result as :func:`torchrig.refine.refine`."""
     J, K, H = full_rig.skeleton.num_joints, full_rig.max_influences, full_rig.num_helpers
     extra = int(cfg.candidates_extra)
     cand, valid = candidate_supports(

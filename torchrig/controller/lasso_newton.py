@@ -16,7 +16,7 @@ round-off), so the solution has exact zeros and needs no tolerance. It is not gl
 regularisation path :func:`path_step` splits an alpha step whose Newton steps do not reach a fixed point
 (many kinks of the path between the two alphas, common on ill-conditioned ``G``) into two geometric half
 steps, recursively, so each piece starts close to its solution; what is still left is handed back (the
-caller finishes it by coordinate descent, :mod:`torchrig.lasso`).
+caller finishes it by coordinate descent, :mod:`torchrig.controller.lasso`).
 
 The face systems ``G_AA x = r_A`` (:func:`solve_faces`) are solved in the cheaper of two ways, problems
 packed by size into batched Cholesky factorisations: directly on the support (``k = |A|`` unknowns), or,

@@ -1,6 +1,7 @@
 """The sparse linear controller: helper-bone local TRS as a LASSO-selected linear function of pose features.
 
-Model (features and targets are defined in :mod:`torchrig.features`; the solver is :mod:`torchrig.lasso`)::
+Model (features and targets are defined in :mod:`torchrig.controller.features`; the solver is
+:mod:`torchrig.controller.lasso`)::
 
     f = features(q)                   (N, P)  polynomial in the vector parts of conj(rest_j) q_j
     f = clamp(f, feature_min, feature_max)      the training range (bounded extrapolation)
@@ -29,21 +30,16 @@ by the mask) and exports to ONNX (:mod:`torchrig.export.onnx`).
 
 from __future__ import annotations
 
-import copy
-import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, fields, replace
-from typing import Literal
+from dataclasses import fields, replace
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from torchrig.configtools import check_fields, is_int, is_number
-from torchrig.features import (
-    INTERACTIONS,
+from torchrig.controller.config import ControllerConfig
+from torchrig.controller.features import (
     TARGETS_PER_HELPER,
-    decode_targets,
     encode_targets,
     evaluate_monomials,
     feature_joints,
@@ -52,159 +48,13 @@ from torchrig.features import (
     relative_vector,
     target_names,
 )
-from torchrig.lasso import lasso, lasso_cv
+from torchrig.controller.lasso import lasso, lasso_cv
+from torchrig.controller.module import ControllerModule
 from torchrig.skeleton import Skeleton
 
-__all__ = ["ControllerConfig", "ControllerModule", "LassoController"]
+__all__ = ["LassoController"]
 
 _CONST_STD = 1e-10  # a column with std <= this (relative to 1 + its max |value|) is constant: std set to 1
-
-_BUFFERS = (
-    "rest_rotations",
-    "monomials",
-    "feature_mean",
-    "feature_std",
-    "coef",
-    "intercept",
-    "target_std",
-    "mask",
-    "helper_rest_translation",
-    "helper_rest_rotation",
-    "helper_rest_scale",
-    "feature_min",
-    "feature_max",
-)
-
-
-class ControllerModule(nn.Module):
-    """Runtime controller: local joint rotations -> helper local TRS (buffers only, see module docstring).
-
-    Args:
-        rest_rotations: ``(J, 4)`` joints' rest rotations.
-        monomials: ``(P, d)`` long, feature monomials (:func:`torchrig.features.monomials`).
-        feature_mean, feature_std: ``(P,)``.
-        coef: ``(T, P)``; intercept: ``(T,)``; target_std: ``(T,)``, ``T = 9H``.
-        helper_rest_translation, helper_rest_rotation, helper_rest_scale: ``(H, 3)``, ``(H, 4)``, ``(H, 3)``.
-        mask: ``(T, P)`` sparsity pattern (default: ``coef != 0``), 1 where a coefficient may be nonzero.
-        info: names and options kept in the state dict (``get_extra_state``): ``joint_names``,
-            ``helper_names``, ``parents``, ``degree``, ``interactions``, ``fit_intercept``, ``alpha``.
-    """
-
-    def __init__(
-        self,
-        rest_rotations: Tensor,
-        monomials: Tensor,
-        feature_mean: Tensor,
-        feature_std: Tensor,
-        coef: Tensor,
-        intercept: Tensor,
-        target_std: Tensor,
-        helper_rest_translation: Tensor,
-        helper_rest_rotation: Tensor,
-        helper_rest_scale: Tensor,
-        mask: Tensor | None = None,
-        info: dict | None = None,
-        feature_min: Tensor | None = None,
-        feature_max: Tensor | None = None,
-    ) -> None:
-        super().__init__()
-        dt = coef.dtype if coef.is_floating_point() else torch.get_default_dtype()
-        J, P, H = rest_rotations.shape[0], monomials.shape[0], helper_rest_translation.shape[0]
-        T = TARGETS_PER_HELPER * H
-        mask = (coef != 0) if mask is None else mask
-        feature_min = torch.full((P,), -math.inf) if feature_min is None else feature_min
-        feature_max = torch.full((P,), math.inf) if feature_max is None else feature_max
-        values = (rest_rotations, monomials, feature_mean, feature_std, coef, intercept, target_std, mask,
-                  helper_rest_translation, helper_rest_rotation, helper_rest_scale,
-                  feature_min, feature_max)  # fmt: skip
-        shapes = ((J, 4), (P, monomials.shape[-1]), (P,), (P,), (T, P), (T,), (T,), (T, P), (H, 3), (H, 4), (H, 3),
-                  (P,), (P,))  # fmt: skip
-        for name, x, shape in zip(_BUFFERS, values, shapes, strict=True):
-            if tuple(x.shape) != shape:
-                raise ValueError(f"ControllerModule.{name}: expected shape {shape}, got {tuple(x.shape)}")
-            x = x.detach().long() if name == "monomials" else x.detach().to(dt)
-            self.register_buffer(name, x.clone())
-        if monomials.dim() != 2 or (P and not 0 <= int(monomials.min()) <= int(monomials.max()) <= 3 * J):
-            raise ValueError(f"ControllerModule.monomials: expected (P, d) indices in [0, {3 * J}], got {monomials}")
-        self.info = dict(info or {})
-
-    @property
-    def num_joints(self) -> int:
-        return int(self.rest_rotations.shape[0])
-
-    @property
-    def num_helpers(self) -> int:
-        return int(self.helper_rest_translation.shape[0])
-
-    @property
-    def num_features(self) -> int:
-        return int(self.monomials.shape[0])
-
-    def get_extra_state(self) -> dict:
-        return copy.deepcopy(self.info)
-
-    def set_extra_state(self, state: dict) -> None:
-        self.info = dict(state or {})
-
-    def set_trainable(self, trainable: bool = True) -> ControllerModule:
-        """Make ``coef`` and ``intercept`` ``nn.Parameter``s (or buffers again); state-dict keys are unchanged.
-
-        Zero coefficients stay exactly zero: the forward uses ``coef * mask``, whose gradient is 0
-        outside the mask.
-        """
-        for name in ("coef", "intercept"):
-            value = getattr(self, name).detach().clone()
-            delattr(self, name)
-            if trainable:
-                self.register_parameter(name, nn.Parameter(value))
-            else:
-                self.register_buffer(name, value)
-        return self
-
-    def effective_coef(self) -> Tensor:
-        """``coef * mask`` ``(T, P)``: the coefficients the forward uses."""
-        return self.coef * self.mask
-
-    def features(self, rotations: Tensor) -> Tensor:
-        """Raw pose features ``(N, P)`` of local rotations ``(N, J, 4)``."""
-        u = relative_vector(rotations, self.rest_rotations)  # (N, J, 3)
-        return evaluate_monomials(u.flatten(1), self.monomials)
-
-    def forward(self, rotations: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Helper local TRS for local joint rotations ``(N, J, 4)`` xyzw.
-
-        Returns:
-            ``helper_translation (N, H, 3)``, ``helper_rotation (N, H, 4)`` (unit xyzw),
-            ``helper_scale (N, H, 3)`` (positive).
-        """
-        J = self.num_joints
-        if rotations.dim() != 3 or tuple(rotations.shape[1:]) != (J, 4):
-            raise ValueError(f"ControllerModule: rotations must have shape (N, {J}, 4), got {tuple(rotations.shape)}")
-        rotations = rotations.to(self.rest_rotations.dtype)
-        H = self.num_helpers
-        if H == 0:  # (N, 0, .) outputs, still data-dependent in N (no reshape of an empty tensor)
-            return rotations[:, :0, :3], rotations[:, :0, :], rotations[:, :0, :3]
-        # features clamped to the training range: a pose beyond it (outside the joint limits, say) is
-        # extrapolated no further than the most extreme training pose, so outputs stay finite and bounded
-        f = torch.clamp(self.features(rotations), self.feature_min, self.feature_max)
-        z = (f - self.feature_mean) / self.feature_std
-        y = (z @ self.effective_coef().T + self.intercept) * self.target_std  # (N, T)
-        return decode_targets(
-            y.reshape(-1, H, TARGETS_PER_HELPER),
-            self.helper_rest_translation,
-            self.helper_rest_rotation,
-            self.helper_rest_scale,
-        )
-
-    @classmethod
-    def from_state_dict(cls, state: dict) -> ControllerModule:
-        """A module rebuilt from ``module.state_dict()`` (shapes, values and ``info``)."""
-        missing = [k for k in _BUFFERS if k not in state]
-        if missing:
-            raise KeyError(f"ControllerModule.from_state_dict: missing keys {missing}")
-        m = cls(**{k: state[k] for k in _BUFFERS})
-        m.load_state_dict(state)
-        return m
 
 
 def _std(x: Tensor) -> Tensor:
@@ -214,62 +64,6 @@ def _std(x: Tensor) -> Tensor:
     std = x.std(0, correction=0)
     const = std <= _CONST_STD * (1.0 + x.abs().amax(0))
     return torch.where(const, torch.ones_like(std), std)
-
-
-@dataclass
-class ControllerConfig:
-    """Settings of the LASSO controller (the ``controller`` section of a run's config); every field has a default.
-
-    alpha: L1 penalty in standardised units (one for all targets), or ``"cv"`` (default): K-fold
-        cross-validation over a log-spaced path with warm starts (:func:`torchrig.lasso.lasso_cv`).
-    degree: polynomial degree of the pose features (default 2, as in the paper; at most 4).
-    interactions: ``"joint"`` (products within a joint, default), ``"parent"`` (also joint x parent),
-        ``"all"``, or ``"none"`` (no products) (:mod:`torchrig.features`).
-    fit_intercept: center features and targets (scikit-learn's default) instead of anchoring the fit at
-        rest. Default False: anchored, the rest pose gives exactly the rest mesh (refine keeps it so), and
-        real animation clips, which stay near rest, fit far better (RiggedSimple's clip: 0.17% -> 0.03%
-        RMSE of the bbox diagonal) for a small cost on extreme random poses.
-    max_iter, tol: coordinate-descent sweeps and duality-gap tolerance, relative (defaults 5000, 1e-6).
-    n_alphas, alpha_min_ratio: the CV path, ``alpha_max`` down to ``alpha_min_ratio * alpha_max``
-        (defaults 30, 1e-3).
-    cv_folds, cv_seed: K (default 5) and the seed of the (deterministic) fold permutation (default 0).
-    cv_rule: ``"1se"`` (default): the largest alpha within one standard error of the least CV error;
-        ``"min"``: the least CV error.
-    cv_per_target: choose an alpha per target (default) rather than one for all; ``alpha_`` is then a
-        ``(T,)`` tensor.
-    cv_patience: stop the path after this many alphas without a new CV minimum (default 5; None: never).
-    """
-
-    alpha: float | str = "cv"
-    degree: int = 2
-    interactions: Literal["none", "joint", "parent", "all"] = "joint"
-    fit_intercept: bool = False
-    max_iter: int = 5000
-    tol: float = 1e-6
-    n_alphas: int = 30
-    alpha_min_ratio: float = 1e-3
-    cv_folds: int = 5
-    cv_rule: Literal["1se", "min"] = "1se"
-    cv_per_target: bool = True
-    cv_patience: int | None = 5
-    cv_seed: int = 0
-
-    def validate(self, key: str = "ControllerConfig") -> None:
-        """Raise :class:`~torchrig.configtools.ConfigError` naming ``<key>.<field>``, expected and actual value."""
-        check_fields(key, self, [
-            ("alpha", self.alpha == "cv" or is_number(self.alpha, 0), "a finite number >= 0 or 'cv'"),
-            ("degree", is_int(self.degree, 1, 4), "an integer in [1, 4]"),
-            ("interactions", self.interactions in INTERACTIONS, f"one of {INTERACTIONS}"),
-            ("max_iter", is_int(self.max_iter, 1, 10_000_000), "an integer in [1, 1e7]"),
-            ("tol", is_number(self.tol, 0, lo_open=True), "a finite number > 0"),
-            ("n_alphas", is_int(self.n_alphas, 1, 1000), "an integer in [1, 1000]"),
-            ("alpha_min_ratio", is_number(self.alpha_min_ratio, 0, 1, lo_open=True) and self.alpha_min_ratio < 1,
-             "in (0, 1)"),
-            ("cv_folds", is_int(self.cv_folds, 2, 100), "an integer in [2, 100]"),
-            ("cv_rule", self.cv_rule in ("1se", "min"), "'1se' or 'min'"),
-            ("cv_patience", self.cv_patience is None or is_int(self.cv_patience, 1), "null or an integer >= 1"),
-            ("cv_seed", is_int(self.cv_seed, 0, 2**63 - 1), "an integer in [0, 2^63)"),
-        ])  # fmt: skip
 
 
 class LassoController:
