@@ -103,7 +103,7 @@ def test_an_anchored_controller_stays_exact_at_rest_through_refine(fitted):
     assert torch.equal(new_module.intercept, module.intercept)
 
 
-# ---------------------------------------------------------------- refine.method = "joint" (refine/end_to_end.py, refine/prox.py)
+# ------------------------------------------- refine.method = "joint" (refine/end_to_end.py, refine/prox.py)
 def test_soft_threshold_gives_exact_zeros():
     from torchrig.refine.prox import soft_threshold
 
