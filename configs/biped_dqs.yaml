@@ -10,4 +10,4 @@ fit:
   max_helpers: 8
   max_influences: 4
 refine:
-  iterations: 1500  # 3x the default: held-out and every clip better on both DQS characters (docs/benchmarks.md, issue 11)
+  iterations: 1500  # 3x the default: held-out and every clip better on both DQS characters (docs/benchmarks.md)

@@ -9,4 +9,4 @@ sampling:
 fit:
   max_helpers: 8
   max_influences: 4
-  insertion_candidates: 6  # the best of 6 regions per insertion: Delta Mush spreads its error over the body (docs/benchmarks.md, issue 11)
+  insertion_candidates: 6  # the best of 6 regions per insertion: Delta Mush spreads its error over the body (docs/benchmarks.md)
