@@ -149,12 +149,13 @@ def test_lasso_matches_sklearn(fit_intercept):
 
 def test_lasso_cv_deterministic_and_on_the_path():
     X, Y = _design(seed=3)
-    a = lasso_cv(X, Y, folds=4, rule="min", n_alphas=15)
-    b = lasso_cv(X, Y, folds=4, rule="min", n_alphas=15)
+    shared = dict(folds=4, n_alphas=15, per_target=False)  # one alpha for all targets
+    a = lasso_cv(X, Y, rule="min", **shared)
+    b = lasso_cv(X, Y, rule="min", **shared)
     assert a.alpha == b.alpha and torch.equal(a.coef, b.coef)
     assert a.alpha in a.alphas.tolist() and a.alphas[a.index] == a.alpha
     assert a.index == int(torch.argmin(a.mse.mean(-1).mean(0)))  # least mean CV error
-    one_se = lasso_cv(X, Y, folds=4, rule="1se", n_alphas=15)
+    one_se = lasso_cv(X, Y, rule="1se", **shared)
     assert one_se.alpha >= a.alpha
     per = lasso_cv(X, Y, folds=4, rule="min", n_alphas=15, per_target=True)
     assert per.alpha.shape == (Y.shape[1],) and all(x in per.alphas.tolist() for x in per.alpha.tolist())
@@ -316,3 +317,24 @@ def test_character_timing_case_and_benchmark_smoke(capsys):
     assert main(["--poses", "300", "--helpers", "1", "--sklearn-targets", "2"]) == 0
     out = capsys.readouterr().out
     assert "same alpha for 2/2 targets" in out and "| controller (LassoController.fit) |" in out
+
+
+def test_the_solvers_defaults_are_the_controller_sections():
+    """One set of defaults: lasso / lasso_cv default to ControllerConfig's values."""
+    import inspect
+
+    from torchrig.controller import ControllerConfig
+    from torchrig.controller.lasso import lasso
+
+    cfg = ControllerConfig()
+    cv = inspect.signature(lasso_cv).parameters
+    same = {"n_alphas": "n_alphas", "alpha_min_ratio": "alpha_min_ratio", "folds": "cv_folds", "rule": "cv_rule",
+            "per_target": "cv_per_target", "patience": "cv_patience", "seed": "cv_seed",
+            "fit_intercept": "fit_intercept", "max_iter": "max_iter", "tol": "tol"}  # fmt: skip
+    assert {k: cv[k].default for k in same} == {k: getattr(cfg, f) for k, f in same.items()}
+    one = inspect.signature(lasso).parameters
+    assert (one["fit_intercept"].default, one["max_iter"].default, one["tol"].default) == (
+        cfg.fit_intercept,
+        cfg.max_iter,
+        cfg.tol,
+    )

@@ -47,7 +47,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from torchrig.controller.config import ControllerConfig
 from torchrig.controller.lasso_newton import Grams, duality_gap, newton_rows, path_step
+
+#: the solvers' defaults are the ``controller`` section's (one set of defaults: :class:`ControllerConfig`)
+_D = ControllerConfig()
 
 __all__ = ["LassoConvergenceWarning", "LassoCVResult", "lasso", "lasso_cv", "alpha_max", "gram"]
 
@@ -332,9 +336,9 @@ def lasso(
     Y: Tensor,
     alpha: float,
     *,
-    fit_intercept: bool = True,
-    max_iter: int = 1000,
-    tol: float = 1e-6,
+    fit_intercept: bool = _D.fit_intercept,
+    max_iter: int = _D.max_iter,
+    tol: float = _D.tol,
     coef_init: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """L1-penalised least squares, one problem per column of ``Y`` (sklearn ``Lasso`` objective).
@@ -401,17 +405,17 @@ def lasso_cv(
     X: Tensor,
     Y: Tensor,
     *,
-    n_alphas: int = 30,
-    alpha_min_ratio: float = 1e-3,
+    n_alphas: int = _D.n_alphas,
+    alpha_min_ratio: float = _D.alpha_min_ratio,
     alphas: Tensor | None = None,
-    folds: int = 5,
-    rule: str = "min",
-    per_target: bool = False,
-    patience: int | None = 5,
-    seed: int = 0,
-    fit_intercept: bool = True,
-    max_iter: int = 1000,
-    tol: float = 1e-6,
+    folds: int = _D.cv_folds,
+    rule: str = _D.cv_rule,
+    per_target: bool = _D.cv_per_target,
+    patience: int | None = _D.cv_patience,
+    seed: int = _D.cv_seed,
+    fit_intercept: bool = _D.fit_intercept,
+    max_iter: int = _D.max_iter,
+    tol: float = _D.tol,
 ) -> LassoCVResult:
     """K-fold cross-validated LASSO over a log-spaced ``alpha`` path with warm starts.
 
