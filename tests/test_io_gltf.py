@@ -71,9 +71,15 @@ def test_simple_skin_decoded_values():
     assert rig.skeleton.num_joints == 2 and rig.skeleton.parents.tolist() == [-1, 0]
     assert rig.skeleton.names == ["joint_0", "joint_1"]  # the nodes are unnamed
     assert rig.joint_node_indices == [1, 2] and rig.skin_joint_order == [0, 1]
-    np.testing.assert_allclose(rig.bind_vertices.numpy(), raw["positions"])
+    stored = rig.stored_mesh  # the file's values; rig.mesh is re-bound at the rest pose
+    np.testing.assert_allclose(stored.bind_vertices.numpy(), raw["positions"])
+    np.testing.assert_allclose(stored.inverse_bind.numpy(), raw["ibm"])
     np.testing.assert_array_equal(rig.faces.numpy(), raw["indices"])
-    np.testing.assert_allclose(rig.inverse_bind.numpy(), raw["ibm"])
+    # SimpleSkin binds the mesh shifted by +0.5 in x from its rest: the rest mesh is POSITION - 0.5 x,
+    # and the rest pose's inverse binds are the inverse rest globals
+    assert rig.rebind.rebound and rig.rebind.spread_max == pytest.approx(0.0, abs=1e-12)
+    np.testing.assert_allclose(rig.bind_vertices.numpy(), raw["positions"] - [0.5, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(rig.inverse_bind.numpy(), np.linalg.inv(rig.skeleton.rest_globals().numpy()), atol=1e-12)
     np.testing.assert_allclose(rig.skeleton.rest_translations.numpy(), [[0, 1, 0], [0, 0, 0]])
     dense = np.zeros((10, 2))
     np.add.at(dense, (np.arange(10)[:, None].repeat(4, 1), raw["joints"]), raw["weights"])
@@ -143,9 +149,12 @@ def test_rigged_simple():
     lbs, dqs = rig.to_deformer("lbs"), rig.to_deformer("dqs")
     rest = lbs.rest_vertices()
     assert torch.isfinite(rest).all()
-    # the bind frame is rotated: at rest the cylinder is the stored one turned +90 degrees about z
-    bind = rig.bind_vertices
+    # the bind frame is rotated: at rest the cylinder is the stored one turned +90 degrees about z; the mesh is
+    # re-bound there (bind vertices = the rest mesh, rest skinning matrices = identity)
+    bind = rig.stored_mesh.bind_vertices
     torch.testing.assert_close(rest, torch.stack([-bind[:, 1], bind[:, 0], bind[:, 2]], 1), atol=1e-5, rtol=0)
+    torch.testing.assert_close(rig.bind_vertices, rest, atol=1e-12, rtol=0)
+    assert rig.rebind.rebound and rig.rebind.spread_max < 1e-5
     # most bent frame: DQS keeps the volume better than LBS (which collapses at the bend)
     angle = 2 * torch.acos((clip[:, 1] * rig.skeleton.rest_rotations[1]).sum(-1).abs().clamp(max=1))
     k = int(angle.argmax())

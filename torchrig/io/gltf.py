@@ -17,7 +17,13 @@ drop the skin):
 - **Skinning**: skin matrix = ``inv(global of the skinned mesh node) @ global of the joint @ IBM``
   (``mesh_transform`` and ``inverse_bind`` are handed to the :class:`~torchrig.deformers.Deformer`),
   so deformed vertices live in the (first) mesh node's space. The bind pose need not be the rest pose:
-  the rest mesh is the skinning of the nodes' rest TRS.
+  the rest mesh is the skinning of the nodes' rest TRS, and the mesh is **re-bound at the rest pose**
+  (:mod:`torchrig.io._gltf_rebind`): ``bind_vertices`` = the rest mesh as a viewer renders it,
+  ``inverse_bind`` = ``inv(rest joint global) @ mesh global``, so every stage (source rig, fit, baselines,
+  export) starts from the rest mesh whatever frame ``POSITION`` is stored in and whatever scaled or rotated
+  node sits above the skeleton and the mesh. The mesh as stored stays in :attr:`GltfSource.stored_mesh`;
+  a bind pose that differs from the rest joint by joint (not by one frame per vertex) is warned about with
+  the largest difference it can make away from rest.
 - **Meshes** (:mod:`torchrig.io._gltf_skins`): every skinned mesh node (file order), or those named by
   ``mesh`` (one name or a list), is read into one vertex list: a character of several meshes on one
   skeleton converts as one mesh, its ranges kept in :attr:`GltfSource.meshes`. The skeleton is the skin
@@ -45,6 +51,7 @@ Anything malformed or unsupported raises :class:`GltfError` naming the file and 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,6 +75,7 @@ from torchrig.io._gltf_nodes import (
     skeleton_parents,
     topological_order,
 )
+from torchrig.io._gltf_rebind import Rebind, rebind_at_rest
 from torchrig.io._gltf_skins import (
     bind_offset,
     check_ibm,
@@ -87,6 +95,8 @@ __all__ = ["GltfError", "GltfSource", "read_gltf", "load_gltf", "make_deformer",
 DEFORMER_KINDS = ("lbs", "dqs", "delta_mush")
 #: required extensions that do not change geometry, skins or animations
 _HARMLESS_EXTENSION_PREFIXES = ("KHR_materials_", "KHR_texture_", "EXT_texture_", "KHR_lights_")
+#: a rest spread (:mod:`torchrig.io._gltf_rebind`) above this fraction of the bbox diagonal is warned about
+SPREAD_WARNING = 1e-3
 
 
 @dataclass
@@ -112,6 +122,10 @@ class GltfSource(MeshFields):
             order was not topological).
         meshes: the skinned mesh nodes read, in file order, with their ranges of ``bind_vertices`` and
             ``faces`` (:class:`~torchrig.contract.MeshPart`).
+        stored_mesh: the skinned mesh as the file stores it (``POSITION`` in the bind space, the skin's inverse
+            bind matrices); ``mesh`` is it re-bound at the rest pose (the same object when bind = rest).
+        rebind: what re-binding found (:class:`~torchrig.io._gltf_rebind.Rebind`: whether the binding changed,
+            how far the stored bind mesh is from the rest mesh, the rest spread).
     """
 
     path: Path
@@ -122,6 +136,8 @@ class GltfSource(MeshFields):
     joint_node_indices: list[int]
     skin_joint_order: list[int]
     meshes: list[MeshPart] = field(default_factory=list)
+    stored_mesh: SkinnedMesh | None = None
+    rebind: Rebind | None = None
 
     # --- the skinned mesh's fields, read-only (and those of MeshFields)
     @property
@@ -243,18 +259,40 @@ def read_gltf(
         rest_scales=tens(rest_s),
         root_transform=tens(root_globals[0]),
     )
-    try:
-        skinned = SkinnedMesh(
-            skeleton=skeleton,
-            bind_vertices=tens(np.concatenate(pos)),
-            faces=torch.as_tensor(np.concatenate(fcs), dtype=torch.long),
-            inverse_bind=tens(ibm),
-            mesh_transform=tens(mesh_global),
-            weight_indices=torch.as_tensor(wj, dtype=torch.long),
-            weight_values=tens(wv),
+    positions = np.concatenate(pos)
+    if not np.isfinite(positions).all():
+        raise f.error("SkinnedMesh.bind_vertices: contains non-finite values")
+    rest_globals = np.stack([h.globl(n) for n in joint_nodes])
+    singular = np.nonzero(~(np.abs(np.linalg.det(rest_globals[:, :3, :3])) > 1e-30))[0]
+    if singular.size:
+        j = int(singular[0])
+        raise f.error(f"joint {names[j]!r} (node {joint_nodes[j]}) has a singular rest global transform (a zero scale)")
+    rebind = rebind_at_rest(positions, wj, wv, ibm, rest_globals, mesh_global)
+    if rebind.spread_max > SPREAD_WARNING * max(rebind.diagonal, 1e-30):
+        warnings.warn(
+            f"{f.path}: the skin binds joints in another pose than their rest, joint by joint (not in one frame per "
+            f"vertex): torchrig converts the mesh re-bound at the rest pose, which equals the asset at rest and "
+            f"differs from the asset's own skinning away from rest by up to "
+            f"{100.0 * rebind.spread_max / rebind.diagonal:.3g} % of the bbox diagonal",
+            stacklevel=2,
         )
-    except SkinnedMeshError as e:
-        raise f.error(str(e)) from None
+
+    def skinned_mesh(vertices: np.ndarray, inverse_bind: np.ndarray) -> SkinnedMesh:
+        try:
+            return SkinnedMesh(
+                skeleton=skeleton,
+                bind_vertices=tens(vertices),
+                faces=torch.as_tensor(np.concatenate(fcs), dtype=torch.long),
+                inverse_bind=tens(inverse_bind),
+                mesh_transform=tens(mesh_global),
+                weight_indices=torch.as_tensor(wj, dtype=torch.long),
+                weight_values=tens(wv),
+            )
+        except SkinnedMeshError as e:
+            raise f.error(str(e)) from None
+
+    stored = skinned_mesh(positions, ibm)
+    skinned = skinned_mesh(rebind.bind_vertices, rebind.inverse_bind) if rebind.rebound else stored
     return GltfSource(
         path=Path(path),
         mesh=skinned,
@@ -264,6 +302,8 @@ def read_gltf(
         joint_node_indices=joint_nodes,
         skin_joint_order=[int(k) for k in order],
         meshes=parts,
+        stored_mesh=stored,
+        rebind=rebind,
     )
 
 

@@ -5,8 +5,10 @@ Reported: the meshes (primitives, vertices), the skins (joint counts), the skinn
 node: the joint tree (parents), the animation clips (frames, duration), vertex and distinct-position counts
 (glTF splits vertices at UV/normal seams: positions shared by several vertices), whether the bind
 pose (inverse bind matrices) equals the nodes' rest pose (max distance of the bind mesh from the rest mesh,
-% of the bbox diagonal), and how far each joint moves in the clips (max swing, twist range, degrees,
-:func:`torchrig.sampling.rom.clip_ranges`) -- what ``sampling.rom=clips`` would start from.
+% of the bbox diagonal) and, where not, how far the mesh re-bound at the rest pose (what converts) can be from
+the asset's own skinning away from rest (:mod:`torchrig.io._gltf_rebind`), and how far each joint moves in the
+clips (max swing, twist range, degrees, :func:`torchrig.sampling.rom.clip_ranges`) -- what ``sampling.rom=clips``
+would start from.
 """
 
 from __future__ import annotations
@@ -51,10 +53,12 @@ def _skeleton_info(skeleton, clips: dict[str, torch.Tensor]) -> list[dict]:
     return out
 
 
-def _deformer_info(src, clips: dict, durations: dict) -> dict:
+def _deformer_info(src, clips: dict, durations: dict, stored_bind=None, spread: float = 0.0) -> dict:
+    """``stored_bind``: ``(V, 3)`` the bind vertices as the file stores them (default: the source's);
+    ``spread``: the largest rest spread of re-binding at the rest pose (asset units)."""
     with torch.no_grad():
         rest = src.rest_vertices().double()
-    bind = src.bind_vertices.double()
+    bind = (src.bind_vertices if stored_bind is None else stored_bind).double()
     diag = float(torch.linalg.norm(rest.max(0).values - rest.min(0).values)) or 1.0
     bind_dist = float(torch.linalg.norm(bind - rest, dim=-1).max())
     return {
@@ -64,6 +68,7 @@ def _deformer_info(src, clips: dict, durations: dict) -> dict:
         "bbox_diagonal": diag,
         "bind_equals_rest": bind_dist <= 1e-5 * diag,
         "bind_vs_rest_max_pct": 100.0 * bind_dist / diag,
+        "rebind_spread_max_pct": 100.0 * spread / diag,
         "clips": [{"name": k, "frames": int(v.shape[0]), "duration_s": durations.get(k)} for k, v in clips.items()],
         "joints": _skeleton_info(src.skeleton, clips),
     }
@@ -99,7 +104,12 @@ def _inspect_gltf(path: Path, fps: float) -> dict:
         try:
             rig = read_gltf(path, mesh=name, fps=fps, dtype=torch.float64)
             durations = {k: float(t[-1] - t[0]) if len(t) else 0.0 for k, t in rig.clip_times.items()}
-            entry.update(_deformer_info(rig.to_deformer("lbs"), rig.animations, durations))
+            entry.update(
+                _deformer_info(
+                    rig.to_deformer("lbs"), rig.animations, durations, rig.stored_mesh.bind_vertices,
+                    rig.rebind.spread_max,
+                )
+            )  # fmt: skip
         except TorchrigError as e:  # a mesh torchrig cannot read: say why, go on with the others
             entry["error"] = str(e)
         info["skinned_mesh_nodes"].append(entry)
@@ -196,6 +206,15 @@ def format_inspection(info: dict) -> str:
             else f"no (bind mesh up to {e['bind_vs_rest_max_pct']:.3g} % of the bbox diagonal from the rest mesh)"
         )
         lines.append(f"  bind pose equals rest pose: {same}")
+        if not e["bind_equals_rest"]:
+            spread = e.get("rebind_spread_max_pct", 0.0)
+            exact = (
+                "equal to the asset's skinning in every pose"
+                if spread <= 0.1
+                else f"equal to the asset at rest, up to {spread:.3g} % of the bbox diagonal from its skinning "
+                "away from rest"
+            )
+            lines.append(f"  converted re-bound at the rest pose: {exact}")
         if e["clips"]:
             lines.append("  clips:")
             for c in e["clips"]:
