@@ -33,6 +33,7 @@ from torchrig.rundir import Checkpoints as _Checkpoints
 from torchrig.rundir import load_checkpoint, open_run, resolve_run_dir
 from torchrig.runtime import RuntimeRig
 from torchrig.sampling.rom import apply_rom
+from torchrig.sanity import check_lbs_refit, check_rest_pose
 from torchrig.stages import Converted, PoseSets, runtime_metrics
 
 __all__ = [
@@ -59,7 +60,7 @@ def load_source(cfg: TrainConfig) -> Deformer:
 
 def build_pose_sets(cfg: TrainConfig, source: Deformer) -> dict:
     """The sampling stage's pose sets as the checkpoint's dict (:meth:`torchrig.stages.PoseSets.to_state`)."""
-    return stages.sample(source, cfg.sampling, cfg.run.seed).to_state()
+    return stages.sample(source, cfg.sampling, cfg.run.seed, controller=cfg.controller).to_state()
 
 
 def evaluation_sets(source: Deformer, sets: dict) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
@@ -170,6 +171,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
         diag = source.bbox_diagonal()
         log.info("source %s: %d vertices, %d joints, bbox diagonal %.4g",
                  source.name, source.num_vertices, source.num_joints, diag)  # fmt: skip
+        check_rest_pose(source)  # a bind mesh that is not the source's rest mesh fails here (torchrig.sanity)
         apply_rom(cfg.sampling, source, work, tb)  # sampling.rom / sampling.limits -> limits.json, TensorBoard
 
         # 2. sampling: training poses (two-step) and held-out poses
@@ -177,7 +179,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
             if "sets" in ckpt.state:
                 sets = PoseSets.from_state(ckpt.state["sets"])
             else:
-                sets = stages.sample(source, cfg.sampling, cfg.run.seed)
+                sets = stages.sample(source, cfg.sampling, cfg.run.seed, controller=cfg.controller)
                 ckpt.save(sets=sets.to_state(), seconds=seconds)
         train = sets.train
         stages.check_enough_poses(train, source, cfg.controller, cfg.fit.helper_budget())
@@ -196,6 +198,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
                 fit = stages.fit(source, train, cfg.fit_config(), [checkpoint, monitor.on_round], ckpt.state.get("fit"))
                 ckpt.save(fit=fit.fitter.state_dict(), fit_done=True, seconds=seconds)
         monitor.close()
+        check_lbs_refit(fit.history, source, train.vertices)  # targets the skeleton cannot explain fail here
         log.info("fit: %d helpers, training RMSE %.3f%% of bbox", fit.rig.num_helpers, fit.history[-1]["rmse_pct_bbox"])
 
         # 4. controller: LASSO from pose features to each helper's local TRS

@@ -3,7 +3,8 @@
 ::
 
     load_source(SourceConfig)                 -> Deformer
-    sample(source, SamplingConfig, seed)      -> PoseSets        (TrainingPoses + held-out poses)
+    sample(source, SamplingConfig, seed)      -> PoseSets        (TrainingPoses + held-out poses; budget sized by
+                                                                  the controller's features under budget: auto)
     fit(source, TrainingPoses, SSDSConfig)    -> FitResult       (rig + per-pose helper motion)
     fit_controller(poses, skeleton, FitResult's rig and motion, ControllerConfig) -> ControllerModule
     refine(Converted, TrainingPoses, RefineConfig)               -> Converted (rig + controller)
@@ -54,6 +55,7 @@ __all__ = [
     "FitResult",
     "Converted",
     "load_source",
+    "training_budget",
     "sample_training",
     "sample_test",
     "sample",
@@ -182,13 +184,29 @@ def load_source(cfg: SourceConfig, device: str = "cpu", dtype: str = "float32") 
     return src.to(device)
 
 
-def sample_training(source: Deformer, cfg: SamplingConfig, seed: int, method: str | None = None) -> TrainingPoses:
-    """``cfg.budget`` training poses of an evaluable source by ``method`` (default ``cfg.method``): two-step
-    selection (:func:`torchrig.sampling.select_poses`) or random (:func:`torchrig.sampling.random_sampling`)."""
+def training_budget(source: Deformer, cfg: SamplingConfig, controller: ControllerConfig | None = None) -> int:
+    """The number of training poses: ``cfg.budget``, or under ``"auto"`` enough for the pose features of
+    ``controller`` (default settings if None) on the source's skeleton (:meth:`SamplingConfig.resolve_budget`)."""
+    c = ControllerConfig() if controller is None else controller
+    return cfg.resolve_budget(num_features(source.num_joints, c.degree, c.interactions, source.skeleton.parents))
+
+
+def sample_training(
+    source: Deformer,
+    cfg: SamplingConfig,
+    seed: int,
+    method: str | None = None,
+    *,
+    controller: ControllerConfig | None = None,
+) -> TrainingPoses:
+    """:func:`training_budget` training poses of an evaluable source by ``method`` (default ``cfg.method``): two-step
+    selection (:func:`torchrig.sampling.select_poses`) or random (:func:`torchrig.sampling.random_sampling`);
+    ``controller`` sizes ``sampling.budget: auto``."""
+    budget = training_budget(source, cfg, controller)
     if (method or cfg.method) == "two_step":
-        res = sampling.select_poses(source, cfg.budget, seed=seed, n_per_joint=cfg.per_joint)
+        res = sampling.select_poses(source, budget, seed=seed, n_per_joint=cfg.per_joint)
     else:
-        res = sampling.random_sampling(source, cfg.budget, seed=seed)
+        res = sampling.random_sampling(source, budget, seed=seed)
     return TrainingPoses(res.poses, res.vertices, res.dependency, res.kind)
 
 
@@ -200,8 +218,9 @@ def sample_test(source: Deformer, cfg: SamplingConfig, n: int | None = None) -> 
         return poses, source.deform(poses)
 
 
-def sample(source: Deformer, cfg: SamplingConfig, seed: int) -> PoseSets:
-    """The sampling stage: training poses and held-out poses (a baked source's stored poses, split)."""
+def sample(source: Deformer, cfg: SamplingConfig, seed: int, *, controller: ControllerConfig | None = None) -> PoseSets:
+    """The sampling stage: training poses and held-out poses (a baked source's stored poses, split); ``controller``
+    sizes ``sampling.budget: auto`` (:func:`training_budget`)."""
     if not source.evaluable:  # baked: split the stored poses, every k-th one held out
         Q = source.poses.shape[0]
         step = max(2, round(1.0 / cfg.baked_test_fraction))
@@ -210,7 +229,7 @@ def sample(source: Deformer, cfg: SamplingConfig, seed: int) -> PoseSets:
             raise RunError(f"source {source.name!r}: {Q} baked poses are too few to split into train and test")
         train = TrainingPoses(source.poses[~test], source.vertices[~test], None, "baked")
         return PoseSets(train, source.poses[test], source.vertices[test])
-    train = sample_training(source, cfg, seed)
+    train = sample_training(source, cfg, seed, controller=controller)
     return PoseSets(train, *sample_test(source, cfg))
 
 

@@ -129,7 +129,7 @@ def prepare_sets(case: Case, cfg, work: Path, test_poses: int | None = None) -> 
     info = {"vertices": source.num_vertices, "joints": source.num_joints, "bbox_diagonal": diag}
     for kind in ("two_step", "random"):
         t0 = time.perf_counter()
-        train = stages.sample_training(source, cfg.sampling, cfg.run.seed, method=kind)
+        train = stages.sample_training(source, cfg.sampling, cfg.run.seed, method=kind, controller=cfg.controller)
         info[f"{kind}_seconds"] = time.perf_counter() - t0
         torch.save({f.name: getattr(train, f.name) for f in fields(train)}, set_path(work, case.name, kind))
     sets = {"test": stages.sample_test(source, cfg.sampling, test_poses), **stages.clip_sets(source)}
