@@ -57,8 +57,55 @@ def _append(g: pygltflib.GLTF2, blob: bytearray, array: np.ndarray, kind: str) -
     return len(g.accessors) - 1
 
 
-def bind_not_rest(out: Path, source: Path = CESIUM_MAN) -> Path:
-    """Write the bind ≠ rest copy of ``source`` (module docstring) to ``out``; returns ``out``."""
+def _append_array(g: pygltflib.GLTF2, blob: bytearray, array: np.ndarray, ctype: int, kind: str) -> int:
+    while len(blob) % 4:
+        blob.append(0)
+    data = np.ascontiguousarray(array).tobytes()
+    g.bufferViews.append(pygltflib.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data)))
+    blob += data
+    g.accessors.append(pygltflib.Accessor(bufferView=len(g.bufferViews) - 1, componentType=ctype, count=len(array),
+                                          type=kind))  # fmt: skip
+    return len(g.accessors) - 1
+
+
+def _second_skin(g: pygltflib.GLTF2, blob: bytearray, positions: np.ndarray, ibm_skin: np.ndarray) -> None:
+    """A second mesh node ``Cesium_Man.copy`` (a copy of the mesh) on a second skin listing the same joints in
+    reversed order with bind matrices ``IBM_ref @ D``, its ``POSITION`` ``inv(D) p``: Blender's one skin per mesh."""
+    D = np.eye(4)
+    D[:3, :3] = _rotation((0.0, 1.0, 0.0), 40.0)
+    D[:3, 3] = [0.001, -0.002, 0.0005]
+    skin = g.skins[0]
+    J = len(skin.joints)
+    reverse = np.arange(J)[::-1]  # second skin index k = reference skin index J - 1 - k
+    own = (ibm_skin.astype(np.float64) @ D)[reverse]
+    own[:, 3] = [0.0, 0.0, 0.0, 1.0]
+    ibm_acc = _append(g, blob, own.astype(np.float32).transpose(0, 2, 1).reshape(-1, 16), "MAT4")
+    g.skins.append(pygltflib.Skin(name="skin.copy", joints=[skin.joints[k] for k in reverse],
+                                  inverseBindMatrices=ibm_acc))  # fmt: skip
+    (prim,) = g.meshes[0].primitives
+    acc = g.accessors[prim.attributes.JOINTS_0]
+    view = g.bufferViews[acc.bufferView]
+    dt = {5121: np.uint8, 5123: np.uint16}[acc.componentType]
+    start = (view.byteOffset or 0) + (acc.byteOffset or 0)
+    stride = view.byteStride or 4 * np.dtype(dt).itemsize
+    raw = np.frombuffer(bytes(blob), dtype=np.uint8)[start : start + stride * acc.count].reshape(acc.count, stride)
+    joints = np.ascontiguousarray(raw[:, : 4 * np.dtype(dt).itemsize]).view(dt).reshape(acc.count, 4)
+    copy_pos = positions @ np.linalg.inv(D)[:3, :3].T + np.linalg.inv(D)[:3, 3]
+    attrs = pygltflib.Attributes(**{k: v for k, v in vars(prim.attributes).items() if v is not None})
+    attrs.POSITION = _append(g, blob, copy_pos, "VEC3")
+    attrs.JOINTS_0 = _append_array(g, blob, (J - 1 - joints.astype(np.int64)).astype(np.uint16), 5123, "VEC4")
+    new = pygltflib.Primitive(attributes=attrs, indices=prim.indices, material=prim.material, mode=prim.mode)
+    g.meshes.append(pygltflib.Mesh(name="Cesium_Man.copy", primitives=[new]))
+    g.nodes.append(pygltflib.Node(name="Cesium_Man.copy", mesh=len(g.meshes) - 1, skin=len(g.skins) - 1))
+    g.scenes[0].nodes.append(len(g.nodes) - 1)
+
+
+def bind_not_rest(out: Path, source: Path = CESIUM_MAN, second_skin: bool = False) -> Path:
+    """Write the bind ≠ rest copy of ``source`` (module docstring) to ``out``; returns ``out``.
+
+    With ``second_skin``, also a second mesh node (a copy of the mesh, a scene root with no transform) on a second
+    skin of the same joints in reversed order, bound ``IBM_ref @ D`` with ``POSITION`` ``inv(D) p``: it renders
+    where the first mesh does."""
     src = read_gltf(source, dtype=torch.float64, fps=None)
     assert not src.rebind.rebound, "the original must have its bind pose at its rest pose"
     sk = src.skeleton
@@ -101,6 +148,8 @@ def bind_not_rest(out: Path, source: Path = CESIUM_MAN) -> Path:
     q = [-math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4)]  # -90 degrees about x, xyzw
     g.nodes.append(pygltflib.Node(name="Character", rotation=q, scale=[SCALE] * 3, children=list(g.scenes[0].nodes)))
     g.scenes[0].nodes = [len(g.nodes) - 1]
+    if second_skin:
+        _second_skin(g, blob, positions, ibm_skin)
     g.buffers[0].byteLength = len(blob)
     g.set_binary_blob(bytes(blob))
     g.save_binary(str(out))

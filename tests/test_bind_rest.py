@@ -95,6 +95,32 @@ def test_rebound_asset_is_the_original_rest_binding(asset):
         assert db.bbox_diagonal() == pytest.approx(da.bbox_diagonal(), rel=1e-6)
 
 
+def test_two_skins_on_one_joint_list_read_as_the_original_twice(tmp_path):
+    """A second mesh node on a second skin (the same joints reversed, bound ``IBM_ref @ D``), beside the scaled,
+    rotated ``Character`` node: both meshes re-bound at rest are the original rest mesh, deformed like it."""
+    a = _read(CESIUM_MAN)
+    b = _read(bind_not_rest(tmp_path / "two_skins.glb", second_skin=True))
+    assert [p.name for p in b.meshes] == ["Cesium_Man", "Cesium_Man.copy"] and b.skeleton.names == a.skeleton.names
+    V, diag = a.bind_vertices.shape[0], a.rebind.diagonal
+    for part in (b.bind_vertices[:V], b.bind_vertices[V:]):
+        torch.testing.assert_close(part, a.bind_vertices, atol=1e-6 * diag, rtol=0)
+    torch.testing.assert_close(b.weight_indices[V:], b.weight_indices[:V], atol=0, rtol=0)  # remapped to one order
+    clip = a.animations["animation_0"][::6]
+    want = a.to_deformer("dqs")(clip)
+    got = b.to_deformer("dqs")(clip)
+    torch.testing.assert_close(got[:, :V], want, atol=1e-6 * diag, rtol=0)
+    torch.testing.assert_close(got[:, V:], want, atol=1e-6 * diag, rtol=0)
+
+
+def test_inspect_says_bind_is_not_rest_and_what_converts(asset, capsys):
+    assert main(["inspect", str(asset)]) == 0
+    text = capsys.readouterr().out
+    assert "bind pose equals rest pose: no" in text
+    assert "converted re-bound at the rest pose: equal to the asset at rest, up to" in text
+    assert main(["inspect", str(ROOT / "tests" / "assets" / "RiggedSimple.glb")]) == 0
+    assert "converted re-bound at the rest pose: equal to the asset's skinning in every pose" in capsys.readouterr().out
+
+
 # ---------------------------------------------------------------------------------------------- conversion
 @pytest.fixture(scope="module")
 def runs(asset, tmp_path_factory):
