@@ -22,7 +22,7 @@ bound for every pose whose joint motions are rigid): :attr:`Rebind.spread_max`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -49,8 +49,8 @@ class Rebind:
         diagonal: the rest mesh's bounding-box diagonal.
     """
 
-    bind_vertices: np.ndarray
-    inverse_bind: np.ndarray
+    bind_vertices: np.ndarray = field(repr=False)
+    inverse_bind: np.ndarray = field(repr=False)
     rebound: bool
     bind_distance_max: float
     spread_max: float
