@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import torch
 from bind_rest_asset import CESIUM_MAN, FRAME_SCALE, OFF_REST, bind_not_rest
-from torchrig.features import num_features
+from torchrig.controller.features import num_features
 
 import torchrig.io.gltf as gltf_reader
 from torchrig import stages
