@@ -120,7 +120,7 @@ def test_the_benchmark_composes_the_stages_instead_of_reimplementing_them():
     for private in ("SSDSFitter(", "LassoController(", "select_poses(", "random_sampling(", "write_export(",
                     "inspect.signature", "test_seed ==", "test_seed !=", ".test_seed == "):  # fmt: skip
         assert private not in src, private
-    for stage in ("stages.fit(", "stages.fit_controller(", "stages.refine(", "stages.sample_training(",
+    for stage in ("convert_in_memory(", "stages.fit_controller(", "stages.sample_training(",
                   "stages.sample_test(", "stages.clip_sets(", "stages.export(", "stages.error_table("):  # fmt: skip
         assert stage in src, stage
     assert not hasattr(methods, "controller_kwargs")

@@ -22,6 +22,7 @@ from typing import Any
 import torch
 
 from torchrig import stages
+from torchrig.chain import ChainCallbacks, Resume, convert_in_memory
 from torchrig.config import TrainConfig, load_config
 from torchrig.deformers.base import Deformer
 from torchrig.errors import RunError
@@ -32,8 +33,8 @@ from torchrig.report.posesets import load_pose_sets
 from torchrig.rundir import Checkpoints as _Checkpoints
 from torchrig.rundir import load_checkpoint, open_run, resolve_run_dir
 from torchrig.runtime import RuntimeRig
-from torchrig.sampling.rom import apply_rom
-from torchrig.stages import Converted, PoseSets, runtime_metrics
+from torchrig.sampling.rom import record_rom
+from torchrig.stages import PoseSets, runtime_metrics
 
 __all__ = [
     "RunError",
@@ -71,21 +72,42 @@ def evaluation_sets(source: Deformer, sets: dict) -> dict[str, tuple[torch.Tenso
 class FinishedRun:
     """A finished run's files, loaded: its ``cfg``, the ``source`` rig, the checkpoint's pose ``sets`` (dict),
     the evaluation ``pose_sets`` ``{name: (poses (Q, J, 4), vertices (Q, V, 3))}`` (those of the checkpoint plus
-    ``evaluate.poses``) and the exported ``runtime`` rig (``export/rig.glb`` + ``export/controller.onnx``)."""
+    ``evaluate.poses``), the exported ``runtime`` rig (``export/rig.glb`` + ``export/controller.onnx``) and the
+    checkpoint's ``fit_state`` (the SSDS fitter's ``state_dict()``; None when the checkpoint holds no fit)."""
 
     cfg: TrainConfig
     source: Deformer
     sets: dict
     pose_sets: dict[str, tuple[torch.Tensor, torch.Tensor]]
     runtime: Any
+    fit_state: dict | None = None
+
+    @property
+    def pose_set_values(self) -> PoseSets:
+        """The checkpoint's pose sets as :class:`torchrig.stages.PoseSets`."""
+        return PoseSets.from_state(self.sets)
+
+    def fit(self) -> stages.FitResult:
+        """The run's SSDS fit, restored from the checkpoint without fitting again.
+
+        Raises:
+            RunError: the checkpoint holds no fit.
+        """
+        if self.fit_state is None:
+            raise RunError("this run's checkpoints/state.pt holds no fit ('fit')")
+        return stages.restore_fit(self.cfg.fit_config(), self.fit_state)
+
+    def resume(self) -> Resume:
+        """The run's pose sets and fit as a :class:`torchrig.chain.Resume`: the chain continues after the fit."""
+        return Resume(self.pose_set_values, self.fit_state, self.fit_state is not None)
 
 
 def load_finished_run(
     run_dir: str | Path, also_required: tuple[str, ...] = (), overrides: Sequence[str] = ()
 ) -> FinishedRun:
     """Load a finished run from its files: the source rig named by ``config.yaml`` (with ``overrides``, ``key=value``
-    config overrides, applied), the pose sets saved in ``checkpoints/state.pt``, and the exported ``rig.glb`` +
-    ``controller.onnx``.
+    config overrides, applied), the pose sets and the fit saved in ``checkpoints/state.pt``, and the exported
+    ``rig.glb`` + ``controller.onnx``.
 
     Raises:
         RunError: a required file (those above, then ``also_required``) is missing, or the checkpoint has no sets.
@@ -102,7 +124,7 @@ def load_finished_run(
         raise RunError(f"{run_dir / 'checkpoints' / 'state.pt'}: no 'sets' (pose sets) in this checkpoint")
     pose_sets = evaluation_sets(source, state["sets"])
     pose_sets.update(load_pose_sets(cfg.evaluate.poses, source))
-    return FinishedRun(cfg, source, state["sets"], pose_sets, RuntimeRig(run_dir / "export"))
+    return FinishedRun(cfg, source, state["sets"], pose_sets, RuntimeRig(run_dir / "export"), state.get("fit"))
 
 
 def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
@@ -170,45 +192,16 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
         diag = source.bbox_diagonal()
         log.info("source %s: %d vertices, %d joints, bbox diagonal %.4g",
                  source.name, source.num_vertices, source.num_joints, diag)  # fmt: skip
-        apply_rom(cfg.sampling, source, work, tb)  # sampling.rom / sampling.limits -> limits.json, TensorBoard
-
-        # 2. sampling: training poses (two-step) and held-out poses
-        with _stage("sampling", seconds, tb, 0):
-            if "sets" in ckpt.state:
-                sets = PoseSets.from_state(ckpt.state["sets"])
-            else:
-                sets = stages.sample(source, cfg.sampling, cfg.run.seed)
-                ckpt.save(sets=sets.to_state(), seconds=seconds)
-        train = sets.train
-        stages.check_enough_poses(train, source, cfg.controller, cfg.fit.helper_budget())
-
-        # 3. SSDS fit: weights + per-pose helper transforms, helpers inserted one by one
+        # 2-5. sample (range of motion included), SSDS fit, controller, refine: the chain, checkpointed between stages
         monitor = TrainMonitor(tb, diag, source.faces, progress=cfg.run.progress, on_round=on_round)
-
-        def checkpoint(fitter, info):
-            if info["round"] % cfg.run.checkpoint_every == 0:
-                ckpt.save(fit=fitter.state_dict(), seconds=seconds)
-
-        with _stage("fit", seconds, tb, 0):
-            if ckpt.state.get("fit_done"):
-                fit = stages.restore_fit(cfg.fit_config(), ckpt.state["fit"])
-            else:
-                fit = stages.fit(source, train, cfg.fit_config(), [checkpoint, monitor.on_round], ckpt.state.get("fit"))
-                ckpt.save(fit=fit.fitter.state_dict(), fit_done=True, seconds=seconds)
-        monitor.close()
-        log.info("fit: %d helpers, training RMSE %.3f%% of bbox", fit.rig.num_helpers, fit.history[-1]["rmse_pct_bbox"])
-
-        # 4. controller: LASSO from pose features to each helper's local TRS
-        with _stage("controller", seconds, tb, 0):
-            module = stages.fit_controller(train.poses, source.skeleton, fit.rig, fit.motion, cfg.controller)
-        converted = Converted(fit.rig, module)
+        resume = Resume(PoseSets.from_state(ckpt.state["sets"]) if "sets" in ckpt.state else None,
+                        ckpt.state.get("fit"), bool(ckpt.state.get("fit_done")))  # fmt: skip
+        callbacks = _RunCallbacks(cfg, work, tb, ckpt, seconds, monitor)
+        chain = convert_in_memory(source, cfg, callbacks, resume, tb=tb)
+        sets, converted = chain.sets, chain.converted
+        train = sets.train
         held_out = {"train": (train.poses, train.vertices), "test": (sets.test_poses, sets.test_vertices)}
-        before = stages.error_table(converted, held_out, diag)
-
-        # 5. refine: weights and controller end to end, through the controller
-        if cfg.refine.enabled and converted.rig.num_helpers > 0:
-            with _stage("refine", seconds, tb, 0):
-                converted = stages.refine(converted, train, cfg.refine, tb=tb, bbox_diagonal=diag)
+        before = stages.error_table(chain.controlled, held_out, diag)
         # refine selects its best iterate on held-back *training* poses; the test poses are only reported
         after_test = stages.error_table(converted, {"test": held_out["test"]}, diag)["test"]
         if after_test["rmse"] > before["test"]["rmse"] * (1 + 1e-6):
@@ -222,7 +215,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
         with _stage("evaluate", seconds, tb, 0):
             ev = stages.evaluate(work, source, sets, converted, cfg.evaluate, cfg.fit_config())
         report = {"source": source_info, "units": cfg.source.units, **ev.report, "before_refine": before,
-                  "fit_history": fit.history, "fit_seconds": dict(seconds)}  # fmt: skip
+                  "fit_history": chain.fit_history, "fit_seconds": dict(seconds)}  # fmt: skip
         (work / "metrics.json").write_text(json.dumps(report, indent=2))
         # 8. report/: per-clip error plots, the HTML page and the viewer (torchrig.report)
         baseline = ev.baseline.deform if ev.baseline is not None else None
@@ -230,6 +223,33 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
         _print_report(source.name, report)
     finally:
         tb.close()
+
+
+class _RunCallbacks(ChainCallbacks):
+    """The pipeline between the chain's stages: stage timing, ``limits.json``, checkpoints, the fit's monitor."""
+
+    def __init__(self, cfg: TrainConfig, work: Path, tb, ckpt: _Checkpoints, seconds: dict, monitor: TrainMonitor):
+        self.cfg, self.work, self.tb, self.ckpt, self.seconds, self.monitor = cfg, work, tb, ckpt, seconds, monitor
+
+    def stage(self, name: str):
+        return _stage(name, self.seconds, self.tb, 0)
+
+    def on_rom(self, table: dict) -> None:
+        record_rom(table, self.work, self.tb)  # sampling.rom / sampling.limits -> limits.json, TensorBoard
+
+    def on_sampled(self, sets: PoseSets) -> None:
+        self.ckpt.save(sets=sets.to_state(), seconds=self.seconds)
+
+    def on_fit_round(self, fitter, info: dict) -> None:
+        if info["round"] % self.cfg.run.checkpoint_every == 0:
+            self.ckpt.save(fit=fitter.state_dict(), seconds=self.seconds)
+        self.monitor.on_round(fitter, info)
+
+    def on_fitted(self, fit, restored: bool) -> None:
+        if not restored:
+            self.ckpt.save(fit=fit.fitter.state_dict(), fit_done=True, seconds=self.seconds)
+        self.monitor.close()
+        log.info("fit: %d helpers, training RMSE %.3f%% of bbox", fit.rig.num_helpers, fit.history[-1]["rmse_pct_bbox"])
 
 
 def _print_report(name: str, report: dict) -> None:

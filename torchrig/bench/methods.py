@@ -30,13 +30,15 @@ The methods compose the conversion's own stages (:mod:`torchrig.stages`: ``fit``
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
 import torch
 from torch import Tensor
 
 from torchrig import stages
-from torchrig.stages import Converted, HelperMotion, TrainingPoses, predict
+from torchrig.chain import ChainCallbacks, Resume, convert_in_memory
+from torchrig.stages import Converted, HelperMotion, PoseSets, TrainingPoses, predict
 
 __all__ = [
     "METHODS",
@@ -74,7 +76,7 @@ class Result:
     Attributes:
         row: row key (see :data:`ROW_LABELS`).
         rig: the :class:`torchrig.rig.ConvertedRig`.
-        module: its :class:`torchrig.controller.ControllerModule` (None without helpers).
+        module: its :class:`torchrig.controller.ControllerModule` (None for Dem Bones without helpers).
         seconds: wall seconds per stage that produced this row (``fit``, ``controller``, ``refine``, ...).
         detail: extra numbers (fit sub-stages, training RMSE of the per-pose fit, rounds, ...).
     """
@@ -106,45 +108,54 @@ def _noop(stage: str) -> None:
     pass
 
 
+class _Timed(ChainCallbacks):
+    """Wall seconds of each chain stage that runs, and ``probe(stage)`` at its end (the peak memory so far)."""
+
+    def __init__(self, probe):
+        self.seconds: dict[str, float] = {}
+        self.probe = probe
+
+    @contextmanager
+    def stage(self, name: str):
+        t0 = time.perf_counter()
+        yield
+        if name != "sampling":  # the case's pose sets are given (prepared once per case): nothing to time
+            self.seconds[name] = time.perf_counter() - t0
+            self.probe(name)
+
+
 def _torchrig(source, train: dict, cfg, helpers: int, rigid: bool, names: tuple[str, ...], probe) -> list[Result]:
-    """SSDS fit (+ controller, + refine when ``names`` has a second row): one Result per name."""
-    train = TrainingPoses(**train)
-    fit_cfg = replace(cfg.fit_config(), max_helpers=int(helpers), rigid_helpers=bool(rigid))
-    t0 = time.perf_counter()
-    fit = stages.fit(source, train, fit_cfg)
-    fit_s = time.perf_counter() - t0
-    probe("fit")
-    rig, history = fit.rig, fit.history
+    """The conversion's chain (:func:`torchrig.chain.convert_in_memory`) on the case's pose sets with ``H = helpers``
+    (refine when ``names`` has a second row): one Result per name."""
+    cfg = replace(cfg, fit=replace(cfg.fit, max_helpers=int(helpers), rigid_helpers=bool(rigid)))
+    train = TrainingPoses(**train)  # the held-out sets are the case's, evaluated apart (evaluate_rows)
+    sets = PoseSets(train, train.poses[:0], train.vertices[:0])
+    timed = _Timed(probe)
+    chain = convert_in_memory(source, cfg, timed, Resume(sets=sets), refine=len(names) > 1)
+    history = chain.fit_history
     last = history[-1] if history else {}
     detail = {
-        "fit_stages": dict(fit.stage_seconds),
+        "fit_stages": chain.fit_stage_seconds,
         "rounds": len(history),
         "fit_train_rmse_pct": last.get("rmse_pct_bbox", float("nan")),
         "rmse_per_helper_count": _rmse_per_count(history),
     }
-    if rig.num_helpers == 0:  # nothing to control or refine (the pipeline skips refine too)
-        return [Result(n, rig, None, {"fit": fit_s}, detail) for n in names]
-    m = fit.motion
-    module, ctrl_s = fit_controller(cfg, train.poses, source.skeleton, m.translation, m.rotation, m.scale, rig)
-    probe("controller")
-    del fit, m  # the fitter's state is not needed any more (peak memory of refine)
-    rows = [Result(names[0], rig, module, {"fit": fit_s, "controller": ctrl_s}, detail)]
-    if len(names) > 1:
-        t0 = time.perf_counter()
-        refined = stages.refine(Converted(rig, module), train, cfg.refine, bbox_diagonal=float(source.bbox_diagonal()))
-        ref_s = time.perf_counter() - t0
-        probe("refine")
-        r_rig, r_module = refined.rig, refined.module
+    rig, module = chain.controlled.rig, chain.controlled.module
+    before = {k: v for k, v in timed.seconds.items() if k != "refine"}
+    if rig.num_helpers == 0:  # nothing to refine (the pipeline skips refine too)
+        return [Result(n, rig, module, before, detail) for n in names]
+    rows = [Result(names[0], rig, module, before, detail)]
+    if chain.refined:
+        r_rig, r_module = chain.converted.rig, chain.converted.module
         r_detail = dict(detail)
         if rigid:  # a rigid rig must stay rigid: refine may train the scale intercepts of a centred controller
             with torch.no_grad():
-                dev = float((r_module(train.poses.to(r_rig.bind_vertices))[2] - 1.0).abs().max())
+                dev = float((r_module(sets.train.poses.to(r_rig.bind_vertices))[2] - 1.0).abs().max())
             r_detail["max_scale_deviation"] = dev
             if dev > 1e-5:
                 detail["rigid_refine_skipped"] = f"refine moved a helper scale by {dev:.3g} (not rigid any more)"
                 return rows
-        rows.append(Result(names[1], r_rig, r_module, {"fit": fit_s, "controller": ctrl_s, "refine": ref_s},
-                           r_detail))  # fmt: skip
+        rows.append(Result(names[1], r_rig, r_module, dict(timed.seconds), r_detail))
     return rows
 
 

@@ -33,7 +33,18 @@ from torchrig.configtools import ConfigError
 from torchrig.rotations import swing_twist
 from torchrig.skeleton import JointLimits, Skeleton
 
-__all__ = ["JointRom", "RomConfig", "RomMode", "clip_ranges", "resolve_limits", "limits_table", "write_limits"]
+__all__ = [
+    "JointRom",
+    "RomConfig",
+    "RomMode",
+    "clip_ranges",
+    "resolve_limits",
+    "limits_table",
+    "write_limits",
+    "set_rom",
+    "record_rom",
+    "apply_rom",
+]
 
 #: ``sampling.rom``: ``"skeleton"`` (the source's limits, default) or ``"clips"`` (the animation clips' range)
 RomMode = Literal["skeleton", "clips"]
@@ -197,9 +208,9 @@ def write_limits(path: str | Path, table: dict) -> None:
     Path(path).write_text(json.dumps(table, indent=2, allow_nan=False) + "\n")
 
 
-def apply_rom(cfg_sampling, source, work: Path, tb=None) -> dict:
-    """Resolve the config's range of motion, set it on ``source.skeleton.limits`` (so training and held-out
-    poses follow it), write ``work/limits.json`` and log it to TensorBoard as text. Returns the table.
+def set_rom(cfg_sampling, source) -> dict:
+    """Resolve the config's range of motion and set it on ``source.skeleton.limits`` (so training and held-out
+    poses follow it); returns its table (:func:`limits_table`). The sample stage's first step.
 
     ``cfg_sampling`` is the config's ``sampling`` section (fields ``rom`` and ``limits``).
     """
@@ -208,10 +219,20 @@ def apply_rom(cfg_sampling, source, work: Path, tb=None) -> dict:
     clips = dict(getattr(source, "animations", {}) or {})
     limits = resolve_limits(mode, rom, source.skeleton, clips)
     source.skeleton.limits = limits.map(lambda t: t.to(source.skeleton.rest_rotations))
-    table = limits_table(source.skeleton, source.skeleton.limits, clips, mode, rom)
+    return limits_table(source.skeleton, source.skeleton.limits, clips, mode, rom)
+
+
+def record_rom(table: dict, work: Path, tb=None) -> None:
+    """Write the range of motion ``table`` as ``work/limits.json`` and, with ``tb``, to TensorBoard as text."""
     write_limits(work / "limits.json", table)
     if tb is not None:
         tb.add_text("sampling/limits", _markdown(table), 0)
+
+
+def apply_rom(cfg_sampling, source, work: Path, tb=None) -> dict:
+    """:func:`set_rom`, then :func:`record_rom` into ``work`` (and ``tb``). Returns the table."""
+    table = set_rom(cfg_sampling, source)
+    record_rom(table, work, tb)
     return table
 
 
