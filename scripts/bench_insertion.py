@@ -4,9 +4,10 @@
     python scripts/bench_insertion.py --cases muscle_leg branched_dm --helpers 2 4 6 8 --candidates 1 6 \
         --out docs/insertion_error_vs_h.png [key=value overrides, e.g. refine.method=joint]
 
-Per case, H and ``fit.insertion_candidates``: the pipeline's stages in process (sampling, SSDS fit,
-LASSO controller, refine) and the RMSE through the controller (``rig.deform(q, *controller(q))``, the
-runtime path before float32 export) on the held-out random poses, in % of the bbox diagonal. Cases:
+Per case, H and ``fit.insertion_candidates``: the conversion's chain in process
+(:func:`torchrig.chain.convert_in_memory`: range of motion and sampling, SSDS fit, LASSO controller, refine)
+and the RMSE through the controller (:func:`torchrig.stages.error_table`, the in-memory rig before export)
+on the held-out random poses, in % of the bbox diagonal. Cases:
 a config name under configs/, or ``branched_dm``: the branched demo's Y-shaped tube as a Delta Mush
 source (a synthetic multi-limb case with non-rigid deformation). Prints a table, writes the rows as
 JSON next to the PNG, and plots held-out RMSE vs H.
@@ -23,13 +24,12 @@ from pathlib import Path
 
 import torch
 
+from torchrig.chain import convert_in_memory
 from torchrig.config import load_config
 from torchrig.deformers.delta_mush import DeltaMushDeformer
 from torchrig.demos import make_demo
-from torchrig.fit.ssds import SSDSFitter
-from torchrig.pipeline import build_pose_sets, load_source
-from torchrig.refine import refine
-from torchrig.stages import FitResult, fit_controller
+from torchrig.pipeline import load_source
+from torchrig.stages import error_table
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,11 +38,7 @@ def _source(case: str, cfg):
     if case != "branched_dm":
         return load_source(cfg)
     b = make_demo("branched", dtype=getattr(torch, cfg.run.dtype))
-    src = DeltaMushDeformer(
-        b.skeleton, b.bind_vertices, b.faces, b.inverse_bind, b.mesh_transform, b.weight_indices, b.weight_values,
-        name="branched_dm", iterations=10, step=0.5,
-    )  # fmt: skip
-    return src
+    return DeltaMushDeformer(b.mesh, name="branched_dm", iterations=10, step=0.5)
 
 
 def run_case(case: str, helpers: int, candidates: int, overrides: list[str]) -> dict:
@@ -51,30 +47,20 @@ def run_case(case: str, helpers: int, candidates: int, overrides: list[str]) -> 
     cfg.fit = replace(cfg.fit, max_helpers=helpers, insertion_candidates=candidates)
     torch.manual_seed(cfg.run.seed)
     src = _source(case, cfg)
-    diag = src.bbox_diagonal()
-    sets = build_pose_sets(cfg, src)
-    poses, y = sets["train_poses"], sets["train_vertices"]
     t0 = time.perf_counter()
-    fitter = SSDSFitter(cfg.fit_config(), callbacks=[]).fit(src, poses, y, dependency=sets["dependency"])
-    fitted = FitResult.of(fitter)
-    rig = fitted.rig
-    module = fit_controller(poses, src.skeleton, rig, fitted.motion, cfg.controller)
-    if cfg.refine.enabled and rig.num_helpers:
-        rig, module = refine(rig, module, poses, y, cfg.refine, bbox_diagonal=diag)
-
-    def rmse(p, t):
-        with torch.no_grad():
-            return 100 * float(((rig.deform(p, *module(p)) - t) ** 2).sum(-1).mean()) ** 0.5 / diag
-
+    chain = convert_in_memory(src, cfg)
+    sets, rig = chain.sets, chain.converted.rig
+    held_out = {"train": (sets.train.poses, sets.train.vertices), "test": (sets.test_poses, sets.test_vertices)}
+    errors = error_table(chain.converted, held_out, src.bbox_diagonal())
     names = src.skeleton.names
     return {
         "case": case,
         "H": rig.num_helpers,
         "candidates": candidates,
         "parents": [names[int(p)] for p in rig.helper_parents],
-        "fit_rmse_pct": fitter.history_[-1]["rmse_pct_bbox"],
-        "train_rmse_pct": rmse(poses, y),
-        "test_rmse_pct": rmse(sets["test_poses"], sets["test_vertices"]),
+        "fit_rmse_pct": chain.fit_history[-1]["rmse_pct_bbox"],
+        "train_rmse_pct": errors["train"]["rmse_pct"],
+        "test_rmse_pct": errors["test"]["rmse_pct"],
         "seconds": time.perf_counter() - t0,
     }
 

@@ -1,12 +1,13 @@
 #!/usr/bin/env python
 """Measure the default ``sampling.limits.margin`` of ``sampling.rom=clips`` (docs/design.md, "Range of motion").
 
-    python scripts/measure_rom_margin.py [--margins 0 5 10 20 30] [--out runs/rom_margin]
+    python scripts/measure_rom_margin.py [--margins 0 5 10 20 30] [--assets NAME ...] [key=value ...]
 
 For each shared asset and margin it converts with ``sampling.rom=clips`` and evaluates, through the
 runtime path, (a) the clips themselves and (b) "nearby" poses: every clip frame with each joint turned
 by a seeded random rotation of up to ``--jitter`` degrees (a new animation like the given ones), handed
-over as ``evaluate.poses``. Prints RMSE and max error in % of the bbox diagonal per margin.
+over as ``evaluate.poses``. Prints RMSE and max error in % of the bbox diagonal per margin. Trailing
+``key=value`` overrides apply after the script's own settings (the smoke test makes the runs tiny).
 """
 
 from __future__ import annotations
@@ -46,10 +47,12 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--margins", type=float, nargs="+", default=[0, 5, 10, 20, 30])
     p.add_argument("--jitter", type=float, default=10.0, help="max extra rotation of the nearby poses (degrees)")
+    p.add_argument("--assets", nargs="+", default=ASSETS, help=f"assets of tests/assets (default {' '.join(ASSETS)})")
+    p.add_argument("overrides", nargs="*", help="section.key=value config overrides")
     args = p.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="rom_margin_"))
     print(f"{'asset':<18}{'margin':>7}{'clip RMSE %':>13}{'clip max %':>12}{'nearby RMSE %':>15}{'nearby max %':>14}")
-    for asset in ASSETS:
+    for asset in args.assets:
         path = ROOT / "tests" / "assets" / asset
         src = load_gltf(path, "dqs", dtype=torch.float64)
         poses = jittered(src, args.jitter)
@@ -60,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         for m in args.margins:
             cfg = load_config(None, ["source.kind=gltf", f"source.path={path}", "sampling.rom=clips",
                                      f"sampling.limits.margin={m}", f"evaluate.poses={near}",
-                                     f"run.dir={tmp / f'{path.stem}_{m:g}'}", *SMALL])  # fmt: skip
+                                     f"run.dir={tmp / f'{path.stem}_{m:g}'}", *SMALL, *args.overrides])  # fmt: skip
             sets = json.loads((convert(cfg) / "metrics.json").read_text())["sets"]
             clip = next(v for k, v in sets.items() if k.startswith("clip:"))
             n = sets["poses:near"]

@@ -4,11 +4,11 @@
     OMP_NUM_THREADS=1 python scripts/profile_controller.py runs/quadruped_dqs [controller.KEY=VALUE ...]
         [--top 14] [--baseline-commit REV]
 
-Rebuilds the run's fit from ``checkpoints/state.pt`` (plain data, ``weights_only=True``) and its training poses,
+Loads the run (:func:`torchrig.pipeline.load_finished_run`: its fit and training poses from ``checkpoints/state.pt``),
 then runs :func:`torchrig.stages.fit_controller` with the run's ``controller`` config (and the given overrides),
 timed, and prints the held-out RMSE through that controller before refine (% of the bbox diagonal); then once
 more under cProfile (``--top`` rows; 0: no profile). With ``--baseline-commit`` the stage also runs, in the same
-process and first, with the LASSO solver (``torchrig/lasso.py``, ``torchrig/lasso_newton.py``) of that git
+process and first, with the LASSO solver (``torchrig/controller/lasso.py``, ``lasso_newton.py``) of that git
 revision, and the two controllers are compared (largest coefficient difference, same zero pattern).
 """
 
@@ -25,8 +25,8 @@ import torch
 
 from torchrig import controller as controller_mod
 from torchrig import stages
-from torchrig.config import load_config
-from torchrig.rundir import load_checkpoint
+from torchrig.errors import TorchrigError
+from torchrig.pipeline import load_finished_run
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,11 +36,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--baseline-commit", default=None, help="also time the LASSO solver of this git revision")
     parser.add_argument("overrides", nargs="*", help="controller.KEY=VALUE overrides of the run's config")
     args = parser.parse_args(argv)
-    cfg = load_config(args.run_dir / "config.yaml", args.overrides)
-    state = load_checkpoint(args.run_dir / "checkpoints" / "state.pt")
-    fit = stages.restore_fit(cfg.fit_config(), state["fit"])
-    sets = stages.PoseSets.from_state(state["sets"])
-    source = stages.load_source(cfg.source, dtype=cfg.run.dtype)
+    try:
+        run = load_finished_run(args.run_dir, overrides=args.overrides)
+        fit = run.fit()
+    except TorchrigError as e:  # not a finished run directory, a bad override: one clear line
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    cfg, sets, source = run.cfg, run.pose_set_values, run.source
     torch.set_num_threads(1)
     Q, J, H = sets.train.poses.shape[0], source.num_joints, fit.rig.num_helpers
     test = {"test": (sets.test_poses, sets.test_vertices)}

@@ -15,6 +15,7 @@ import cProfile
 import io
 import json
 import pstats
+import sys
 import time
 
 import numpy as np
@@ -27,6 +28,7 @@ from torchrig.demo_meshes import segment_weights, tube
 from torchrig.demos import _line, _skeleton
 from torchrig.fit import SSDSConfig, SSDSFitter
 from torchrig.sampling import random_poses
+from torchrig.skinned_mesh import SkinnedMesh
 
 
 def snake24(dtype: torch.dtype = torch.float64):
@@ -38,11 +40,8 @@ def snake24(dtype: torch.dtype = torch.float64):
     names = [f"j{i:02d}" for i in range(J)]
     sk = _skeleton(names, [-1] + list(range(J - 1)), pos, {n: (40.0, -20.0, 20.0) for n in names})
     idx, val = segment_weights(v, pos, ends, sigma=0.05)
-    d = DeltaMushDeformer(
-        sk, torch.from_numpy(v), torch.from_numpy(f), weight_indices=torch.from_numpy(idx),
-        weight_values=torch.from_numpy(val), name="snake24", iterations=10, step=0.5,
-    )  # fmt: skip
-    return d.to(dtype)
+    mesh = SkinnedMesh(sk, v, f, weight_indices=idx, weight_values=val)
+    return DeltaMushDeformer(mesh, name="snake24", iterations=10, step=0.5).to(dtype)
 
 
 def make_case(name: str, poses: int, seed: int = 0):
@@ -98,7 +97,7 @@ def run_dembones(src, P, Y, helpers: int) -> dict:
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", nargs="+", default=["muscle_leg", "snake24"])
     ap.add_argument("--helpers", nargs="+", type=int, default=[4, 8])
@@ -108,7 +107,7 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true", help="cProfile the SSDS fit (top 18 by own time)")
     ap.add_argument("--label", default="")
     ap.add_argument("--helper-optimizers", nargs="+", default=[], help="fit.helper_optimizer values to compare")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     torch.set_num_threads(1)
     for name in a.cases:
         src, P, Y = make_case(name, a.poses)
@@ -120,7 +119,8 @@ def main() -> None:
                 rows.append(run_dembones(src, P, Y, H))
             for r in rows:
                 print(json.dumps({**info, "H": H, **r}), flush=True)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -262,7 +262,7 @@ def test_cli_catches_only_the_package_errors(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(torchrig.pipeline, "convert", refused)
     assert load_script("train").main(args) == 2 and "error: cannot go on" in capsys.readouterr().err
-    monkeypatch.setattr(torchrig.pipeline, "evaluate_run", bug)
+    monkeypatch.setattr(torchrig.pipeline, "report_from_run", bug)
     with pytest.raises(ValueError, match="a real bug"):
         load_script("evaluate").main([str(tmp_path)])
 

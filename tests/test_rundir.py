@@ -180,6 +180,7 @@ def test_evaluate_refuses_a_crafted_checkpoint(tmp_path, capsys):
     (run / "export" / "rig.glb").write_bytes(b"")
     (run / "export" / "controller.onnx").write_bytes(b"")
     (run / "config.yaml").write_text(f"source:\n  kind: gltf\n  path: {ASSET}\n")
+    (run / "metrics.json").write_text("{}")  # scripts/evaluate.py is `torchrig evaluate`: it rebuilds the report
     flag = tmp_path / "pwned"
     _write_evil(run / "checkpoints" / "state.pt", flag)
     with pytest.raises(RunError, match="refused to load"):

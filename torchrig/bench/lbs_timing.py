@@ -1,4 +1,4 @@
-"""LBS kernel timing: the gather kernel against one GEMM, in torch and in the numpy runtime, one process.
+"""LBS kernel timing: the gather kernel against one GEMM (:mod:`torchrig.skinning`), one process, one thread.
 
     python -m torchrig.bench.lbs_timing [--quick]
 
@@ -7,9 +7,9 @@
    (Q V <= 2000 x 400), float32 and float64; ms per call (median, round-robin) and the ratio.
 2. Evaluation: :meth:`torchrig.rig.ConvertedRig.deform` of 400 poses of a 24-joint biped
    (:mod:`torchrig.bench.controller_timing`'s skeleton) with 8 helpers, 2000 vertices, K = 4, float32,
-   with ``lbs`` forced to the gather kernel (before) and as dispatched (after).
-3. Runtime reference (numpy, float64): the blend loop :meth:`torchrig.runtime.RuntimeRig.deform` used
-   before (a copy below) vs its GEMM, on the same skinning matrices: 1728 vertices, 28 bones, batch 200.
+   with ``lbs`` forced to the gather kernel and as dispatched (``skinning.GEMM_MIN_POSES``: the GEMM here).
+
+Prints Markdown tables; ``--quick`` is the smoke test's size (fewer sizes, shorter timings).
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-import numpy as np
 import torch
 
 import torchrig.skinning as skinning
@@ -35,23 +34,6 @@ def _skin(V: int, B: int, K: int, dtype, seed: int = 0):
     v = torch.randn(V, 3, generator=g, dtype=torch.float64).to(dtype)
     idx, val = top_k_weights(torch.rand(V, B, generator=g, dtype=torch.float64) ** 4, K)
     return v, idx, val.to(dtype)
-
-
-def _numpy_blend_loop(m: np.ndarray, idx: np.ndarray, val: np.ndarray, verts: np.ndarray) -> np.ndarray:
-    """The runtime's LBS before the GEMM (commit 982a1f5): ``m (N, B, 3, 4)`` -> ``(N, V, 3)``."""
-    blended = np.zeros((m.shape[0], verts.shape[0], 3, 4))
-    for k in range(idx.shape[1]):
-        blended += val[:, k, None, None] * m[:, idx[:, k]]
-    return np.einsum("nvij,vj->nvi", blended[..., :3], verts) + blended[..., 3]
-
-
-def _numpy_gemm(m: np.ndarray, idx: np.ndarray, val: np.ndarray, verts: np.ndarray) -> np.ndarray:
-    """The runtime's LBS now (:meth:`torchrig.runtime.RuntimeRig.deform`)."""
-    V, B, n = verts.shape[0], m.shape[1], m.shape[0]
-    dense = np.zeros((V, B))
-    np.add.at(dense, (np.arange(V)[:, None], idx), val)
-    U = (dense[:, :, None] * np.concatenate([verts, np.ones((V, 1))], 1)[:, None, :]).reshape(V, 4 * B)
-    return (U @ m.transpose(1, 3, 0, 2).reshape(4 * B, 3 * n)).reshape(V, n, 3).transpose(1, 0, 2)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -105,22 +87,10 @@ def main(argv: list[str] | None = None) -> int:
             skinning.GEMM_MIN_POSES = keep
 
     rel = float((deform(True) - deform(False)).abs().max() / deform(True).abs().max())
-    t = round_robin({"before": lambda: deform(True), "after": lambda: deform(False)}, min_rounds=3, min_seconds=secs)
-    tb, ta = t["before"]["median"], t["after"]["median"]
+    t = round_robin({"gather": lambda: deform(True), "gemm": lambda: deform(False)}, min_rounds=3, min_seconds=secs)
+    tb, ta = t["gather"]["median"], t["gemm"]["median"]
     print(f"\nConvertedRig.deform, {Q} poses, J={J} + H={H} bones, V={V}, K=4, float32: gather {1e3 * tb:.1f} ms, "
           f"GEMM {1e3 * ta:.1f} ms ({tb / ta:.1f}x); max rel. diff {rel:.1e}")  # fmt: skip
-    # 3. the numpy runtime kernel
-    n, V, B = 200, 1728, 28
-    v, idx, val = (x.numpy() for x in _skin(V, B, 4, torch.float64, seed=4))
-    m = np.random.default_rng(5).standard_normal((n, B, 3, 4))
-    rel = float(np.abs(_numpy_blend_loop(m, idx, val, v) - _numpy_gemm(m, idx, val, v)).max())
-    t = round_robin(
-        {"loop": lambda: _numpy_blend_loop(m, idx, val, v), "gemm": lambda: _numpy_gemm(m, idx, val, v)},
-        min_rounds=3, min_seconds=secs,
-    )  # fmt: skip
-    tl, tg = t["loop"]["median"], t["gemm"]["median"]
-    print(f"RuntimeRig LBS (numpy float64), batch {n}, V={V}, B={B}, K=4: blend loop {1e3 * tl / n:.3f} ms/frame, "
-          f"GEMM {1e3 * tg / n:.3f} ms/frame ({tl / tg:.1f}x); max abs diff {rel:.1e}")  # fmt: skip
     return 0
 
 
