@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from torchrig.bench import scaling
+from torchrig.bench.report import splice
 
 QUICK_AXES = {"V": [500, 1000, 2000], "Q": [50, 100, 200], "J": [4, 8], "H": [1, 2]}
 QUICK_MID = {"V": 1000, "Q": 100, "J": 8, "H": 2}
@@ -47,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     section = scaling.render_markdown(result, command.strip())
     if args.out:
         out = Path(args.out)
-        out.write_text(scaling.splice(out.read_text() if out.is_file() else "", section))
+        out.write_text(splice(out.read_text() if out.is_file() else "", section, scaling.SECTION))
     print(section)
     print("slopes (fit):", {k: round(v, 2) for k, v in result["slopes"].items()})
     return 0

@@ -1,27 +1,33 @@
-"""Smoke test of the benchmark machinery on the smallest case, and the report's logic on a synthetic summary."""
+"""The benchmark (scripts/bench.py, torchrig.bench): the machinery on the smallest case, the plan, the report's logic
+on synthetic summaries, and the side-by-side comparison end to end."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import pytest
+import torch
 from script_loader import load_script
 
+from torchrig.bench.cases import load_sets
 from torchrig.bench.report import (
-    BEGIN,
-    END,
     MAIN_ROWS,
     case_rows,
+    criteria_lines,
+    fidelity_rows,
+    markers,
     render_markdown,
-    splice_report,
+    splice,
     sweep_table,
+    timing_rows,
     verdicts,
 )
-from torchrig.bench.runner import BenchOptions, job_key, plan_jobs, run_benchmark, run_jobs
+from torchrig.bench.runner import BenchOptions, job_key, plan_jobs, plan_units, run_benchmark, run_units
 from torchrig.bench.timing import round_robin
+from torchrig.rundir import load_checkpoint
 
 # 10 vertices, 2 joints; few poses and iterations: the machinery, not the numbers, is under test
 SMALL = ["sampling.budget=40", "refine.iterations=20", "controller.alpha=0.01"]
@@ -103,23 +109,26 @@ def test_sweep_and_report(summary, tmp_path):
     for label in ("LBS only", "rigid helpers", "non-rigid helpers + refine", "Dem Bones", "random poses"):
         assert label in md
     assert "Failed jobs" not in md
-    from torchrig.bench.report import plot_error_vs_helpers
+    from torchrig.bench.plots import plot_error_vs_helpers
 
     png = plot_error_vs_helpers(summary, tmp_path / "plot.png")
     assert png is not None and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_render_keeps_the_hand_written_text(summary, tmp_path):
-    script = load_script("bench")
-    stored = tmp_path / "summary.json"
-    stored.write_text(json.dumps(dict(summary, command="python scripts/bench.py --smoke")))
+    work = Path(summary["options"]["work"])
+    (work / "summary.json").write_text(json.dumps(dict(summary, command="python scripts/bench.py --smoke")))
+    begin, end = markers()
     doc = tmp_path / "doc.md"
-    doc.write_text(f"# intro\n\n{BEGIN}\nold numbers\n{END}\n\n## analysis\n")
-    assert script.main(["--render", str(stored), "--out", str(doc), "--plot", str(tmp_path / "p.png")]) == 0
+    doc.write_text(f"# intro\n\n{begin}\nold numbers\n{end}\n\n## analysis\n")
+    args = ["--cases", "simpleskin_dqs", "--sweep-cases", "simpleskin_dqs", "--sweep-helpers", "0", "1", "--work",
+            str(work), "--render", "--out", str(doc), "--plot", str(tmp_path / "p.png"), *SMALL]  # fmt: skip
+    assert load_script("bench").main(args) == 0
     text = doc.read_text()
     assert text.startswith("# intro") and text.rstrip().endswith("## analysis") and "old numbers" not in text
     assert "`python scripts/bench.py --smoke`" in text and "![held-out error vs helpers](p.png)" in text
-    assert splice_report("", "x") == f"{BEGIN}\nx\n{END}\n"
+    assert splice("", "x") == f"{begin}\nx\n{end}\n"
+    assert splice("# doc\n", "x", "other") == "# doc\n\n<!-- other:begin -->\nx\n<!-- other:end -->\n"
 
 
 def test_plan_deduplicates_and_reuses(tmp_path):
@@ -142,14 +151,14 @@ def test_isolated_job_reports_its_own_peak_memory(summary, tmp_path):
     opts = BenchOptions(work=str(work), isolate=True, overrides=SMALL, threads=1)
     job = {"kind": "method", "case": "simpleskin_dqs", "method": "lbs", "sampling": "two_step", "helpers": 0,
            "work": str(work.resolve()), "threads": 1, "overrides": SMALL, "case_helpers": 1}  # fmt: skip
-    res = run_jobs([job], opts, log=lambda s: None)["simpleskin_dqs.lbs.two_step.H0"]
+    res = run_units([[job]], opts, log=lambda s: None)["simpleskin_dqs.lbs.two_step.H0"]
     assert "error" not in res, res.get("error")
     assert res["process"]["max_rss_mb"] >= res["rss_mb"]["fit"] > 50  # torch alone is resident
     assert res["pid"] != __import__("os").getpid()
     stored = json.loads((work / "results" / "simpleskin_dqs.lbs.two_step.H0.json").read_text())
     assert stored["rows"][0]["errors"]["test"]["rmse"] == res["rows"][0]["errors"]["test"]["rmse"]
     assert stored["process"]["max_rss_mb"] == res["process"]["max_rss_mb"]
-    reused = run_jobs([job], BenchOptions(work=str(work), reuse=True, overrides=SMALL), log=lambda s: None)
+    reused = run_units([[job]], BenchOptions(work=str(work), reuse=True, overrides=SMALL), log=lambda s: None)
     assert reused["simpleskin_dqs.lbs.two_step.H0"]["pid"] == res["pid"]
 
 
@@ -189,10 +198,6 @@ def test_verdicts_on_a_synthetic_summary():
     assert v["final_time_ratio_vs_dembones"] == pytest.approx(5.0 / 2.0)
 
 
-if __name__ == "__main__":
-    sys.exit(pytest.main([__file__, "-q"]))
-
-
 @pytest.mark.filterwarnings("ignore:LassoController.fit. .* training poses for .* features:UserWarning")  # parent d3
 def test_controller_features_script_runs(tmp_path, capsys):
     """``python -m torchrig.bench.controller_features`` on the smallest case: one table row per feature set."""
@@ -204,3 +209,96 @@ def test_controller_features_script_runs(tmp_path, capsys):
     for line in table:
         held, train = (float(x) for x in line.split(" | ")[4:6])
         assert math.isfinite(held) and math.isfinite(train) and held > 0
+
+
+def test_plan_puts_the_timed_comparison_first(tmp_path):
+    opts = BenchOptions(cases=[], sweep_cases=[], versus_cases=["biped_dqs", "quadruped_dqs"], versus_helpers=[4, 8],
+                        curve_helpers=[8, 16], work=str(tmp_path))  # fmt: skip
+    keys = [[job_key(j) for j in u] for u in plan_units(opts)]
+    assert keys[0] == ["biped_dqs.convert.two_step.H4", "biped_dqs.dembones.two_step.H4",
+                       "biped_dqs.convert.two_step.H8", "biped_dqs.dembones.two_step.H8"]  # fmt: skip
+    assert keys[1][0] == "quadruped_dqs.convert.two_step.H4"  # no prepare job: the first run's poses are the sets
+    assert keys[2:] == [["biped_dqs.convert.two_step.H16", "biped_dqs.dembones.two_step.H16"],
+                        ["quadruped_dqs.convert.two_step.H16", "quadruped_dqs.dembones.two_step.H16"]]  # fmt: skip
+    units = plan_units(opts)
+    assert all(j["timed"] for u in units[:2] for j in u) and not any(j["timed"] for u in units[2:] for j in u)
+    mixed = BenchOptions(cases=["cylinder"], sweep_cases=[], versus_cases=["cylinder"], versus_helpers=[2],
+                         curve_helpers=[], work=str(tmp_path))  # fmt: skip
+    both = [job_key(j) for j in plan_jobs(mixed)]
+    assert both[0] == "cylinder.prepare" and both.count("cylinder.dembones.two_step.H2") == 1  # the main table's job
+    with pytest.raises(KeyError, match="unknown benchmark case"):
+        plan_units(BenchOptions(cases=[], versus_cases=["nope"], work=str(tmp_path)))
+
+
+def _versus_summary() -> dict:
+    def tr(h, cpu, test, walk):
+        return {"job": {"case": "biped_dqs", "method": "convert", "helpers": h, "timed": h < 16},
+                "convert": {"wall_seconds": 2 * cpu, "cpu_seconds": cpu, "max_rss_mb": 100.0},
+                "stage_seconds": {"sampling": 1.0, "fit": 2.0}, "helpers": h, "rounds": 3, "fit_train_rmse_pct": 0.1,
+                "errors": {"test": {"rmse_pct": test}, "clip:walk": {"rmse_pct": walk}},
+                "sets": {"same_train_poses": True, "max_abs_diff": 0.0}}  # fmt: skip
+
+    def peer(h, cpu, test, walk):
+        cpu_s = {"fit": cpu, "controller": 1.0}
+        row = {"seconds": {"fit": 2 * cpu, "controller": 1.0}, "detail": {"cpu_seconds": cpu_s},
+               "errors": {"test": {"rmse_pct": test}, "clip:walk": {"rmse_pct": walk}}}  # fmt: skip
+        return {"job": {"case": "biped_dqs", "method": "dembones", "helpers": h, "timed": h < 16},
+                "process": {"wall_seconds": 9.0, "cpu_seconds": cpu + 5, "max_rss_mb": 90.0},
+                "rows": [dict(row, row="dembones"), dict(row, row="dembones_resolved")]}  # fmt: skip
+
+    k = "biped_dqs.{}.two_step.H{}".format
+    res = {k("convert", 4): tr(4, 50.0, 0.2, 0.1), k("dembones", 4): peer(4, 99.0, 0.25, 0.05),
+           k("convert", 16): tr(16, 80.0, 0.1, 0.02), k("dembones", 16): peer(16, 300.0, 0.3, 0.05),
+           k("convert", 8): {"job": {"case": "biped_dqs", "method": "convert", "helpers": 8, "timed": True},
+                             "error": "exit code 1; log x"}}  # fmt: skip
+    opts = {"versus_cases": ["biped_dqs"], "versus_helpers": [4, 8], "curve_helpers": [16]}
+    return {"results": res, "options": opts, "machine": {}, "load_samples": [[0, 1.0], [30, 3.0]]}
+
+
+def test_the_comparison_report_ratios_and_targets():
+    s = _versus_summary()
+    t = {(r["case"], r["H"]): r for r in timing_rows(s)}
+    assert set(t) == {("biped_dqs", 4), ("biped_dqs", 8)}  # H = 16 is not timed
+    assert t["biped_dqs", 4]["ratio_cpu"] == pytest.approx(50.0 / 100.0)  # peer CPU = its stages, not the process
+    assert t["biped_dqs", 4]["ratio_wall"] == pytest.approx(100.0 / 199.0)
+    assert t["biped_dqs", 8]["failed"] == ["torchrig"] and t["biped_dqs", 8]["ratio_cpu"] is None
+    f = {(r["H"], r["set"]): r["ratio"] for r in fidelity_rows(s)}
+    assert f[4, "test"] == pytest.approx(0.8) and f[4, "clip:walk"] == pytest.approx(2.0)
+    assert f[16, "test"] == pytest.approx(1 / 3)
+    crit = "\n".join(criteria_lines(s))
+    assert "| biped_dqs | 4 | yes (0.50x) | no (0.80x) | no (2.00x) |" in crit
+    md = render_markdown(s, "cmd")
+    assert "`biped_dqs.convert.two_step.H8`" in md and "min 1.00" in md and "### Targets of the comparison" in md
+
+
+@pytest.mark.skipif(importlib.util.find_spec("py_dem_bones") is None, reason="the peer needs py-dem-bones")
+def test_the_comparison_end_to_end(tmp_path, capsys):
+    work, out = tmp_path / "work", tmp_path / "doc.md"
+    out.write_text("# doc\n\nkept\n")
+    args = ["--versus", "simpleskin_dqs", "--versus-helpers", "1", "--curve-helpers", "--cases", "--no-sweep",
+            "--work", str(work), "--out", str(out), "--section", "cmp", "sampling.budget=30", "fit.max_rounds=2",
+            "refine.iterations=2", "evaluate.image=false"]  # fmt: skip
+    assert load_script("bench").main(args) == 0
+    res = {p.stem: json.loads(p.read_text()) for p in (work / "results").glob("*.json")}
+    t, p = res["simpleskin_dqs.convert.two_step.H1"], res["simpleskin_dqs.dembones.two_step.H1"]
+    assert t["convert"]["cpu_seconds"] > 0 and set(t["stage_seconds"]) >= {"sampling", "fit", "evaluate"}
+    assert t["process"]["max_rss_mb"] > 50 and t["command"].startswith("torchrig convert --config ")
+    # the peer trained on the very poses the conversion selected, and is evaluated on its held-out poses
+    ck = load_checkpoint(Path(t["run_dir"]) / "checkpoints" / "state.pt")["sets"]
+    assert torch.equal(load_sets(work, "simpleskin_dqs", "two_step")["poses"], ck["train_poses"])
+    assert torch.equal(load_sets(work, "simpleskin_dqs", "eval")["sets"]["test"][0], ck["test_poses"])
+    assert p["train_poses"] == ck["train_poses"].shape[0] == 30
+    row = next(r for r in p["rows"] if r["row"] == "dembones_resolved")
+    assert set(row["detail"]["cpu_seconds"]) == {"fit", "convert", "controller", "resolve"}
+    assert set(row["errors"]) - {"train"} == set(t["errors"]) - {"train"}
+    doc = out.read_text()
+    assert doc.startswith("# doc\n\nkept") and "<!-- cmp:begin -->" in doc and "| simpleskin_dqs | 1 | random" in doc
+    assert (work / "bench_characters.png").stat().st_size > 0
+    capsys.readouterr()
+    mtime = (work / "results" / "simpleskin_dqs.dembones.two_step.H1.json").stat().st_mtime_ns
+    assert load_script("bench").main([*args, "--render"]) == 0  # render only: no job runs, the same tables
+    assert load_script("bench").main([*args, "--reuse"]) == 0  # resumed: both jobs reused
+    assert capsys.readouterr().out.count(": reused") == 2
+    assert (work / "results" / "simpleskin_dqs.dembones.two_step.H1.json").stat().st_mtime_ns == mtime
+    rows = [line for line in out.read_text().splitlines() if line.startswith("| simpleskin_dqs |")]
+    assert rows == [line for line in doc.splitlines() if line.startswith("| simpleskin_dqs |")] and len(rows) >= 4

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from torchrig.bench import scaling
+from torchrig.bench.report import markers, splice
 
 
 def test_synthetic_case_has_the_asked_size():
@@ -35,16 +36,17 @@ def test_a_small_run_reports_tables_slopes_and_a_plot(tmp_path):
     assert res["points"]["J"][0] is not h[0]  # each axis times its own mid point
     assert math.isfinite(res["slopes"]["H"]) and "J" not in res["slopes"]
     md = scaling.render_markdown(res, "python scripts/bench_scaling.py --x")
-    assert md.startswith(scaling.BEGIN) and md.endswith(scaling.END)
+    assert md.startswith("Command: `python scripts/bench_scaling.py --x`")
     assert "`python scripts/bench_scaling.py --x`" in md and "| H | 2 |" not in md
     assert md.count("\n| H |") == 3  # the slope row and two points
     assert res["measure"] == "cpu_seconds" and all(p["cpu_seconds"] > 0 for p in h)
     png = scaling.plot_scaling(res, tmp_path / "s.png")
     assert png.stat().st_size > 1000
-    doc = "# Benchmarks\n\nbefore\n" + scaling.BEGIN + "\nold\n" + scaling.END + "\nafter\n"
-    new = scaling.splice(doc, md)
+    begin, end = markers(scaling.SECTION)
+    doc = "# Benchmarks\n\nbefore\n" + begin + "\nold\n" + end + "\nafter\n"
+    new = splice(doc, md, scaling.SECTION)
     assert "old" not in new and new.startswith("# Benchmarks\n\nbefore\n") and new.endswith("\nafter\n")
-    assert scaling.splice("x\n", md).endswith(scaling.END + "\n")
+    assert splice("x\n", md, scaling.SECTION).endswith(end + "\n")
 
 
 def test_cuda_is_refused_without_a_gpu():

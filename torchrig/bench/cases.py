@@ -12,6 +12,9 @@ benchmark's work directory:
 - ``eval``: held-out random in-limit poses (:func:`torchrig.stages.sample_test`, ``sampling.test_seed``,
   different from the training seed) and every animation clip of the source (:func:`torchrig.stages.clip_sets`),
   with the source's deformations.
+
+A ``convert`` job's run stores its own pose sets in the same format instead (:func:`store_run_sets`), so
+that the peer of the side-by-side comparison trains on the very poses the conversion selected.
 """
 
 from __future__ import annotations
@@ -27,7 +30,18 @@ from torchrig import stages
 from torchrig.config import load_config
 from torchrig.pipeline import load_source
 
-__all__ = ["Case", "CASES", "get_case", "configs_dir", "case_config", "prepare_sets", "load_sets", "set_path"]
+__all__ = [
+    "Case",
+    "CASES",
+    "CHARACTER_CASES",
+    "get_case",
+    "configs_dir",
+    "case_config",
+    "prepare_sets",
+    "store_run_sets",
+    "load_sets",
+    "set_path",
+]
 
 
 @dataclass(frozen=True)
@@ -80,6 +94,10 @@ CASES: dict[str, Case] = {
         Case("quadruped_deltamush", "quadruped_deltamush.yaml", description="the quadruped, Delta Mush"),
     ]  # fmt: skip
 }
+
+
+#: the multi-joint character cases (the side-by-side comparison's default)
+CHARACTER_CASES = ("biped_dqs", "biped_deltamush", "quadruped_dqs", "quadruped_deltamush")
 
 
 def get_case(name: str) -> Case:
@@ -136,6 +154,30 @@ def prepare_sets(case: Case, cfg, work: Path, test_poses: int | None = None) -> 
     torch.save({"sets": sets, "bbox_diagonal": diag}, set_path(work, case.name, "eval"))
     info.update(train_poses=int(train.poses.shape[0]), test_poses=int(sets["test"][0].shape[0]), clips=len(sets) - 1)
     return info
+
+
+def store_run_sets(work: Path, case: Case, cfg, sets: dict) -> dict:
+    """Store a finished run's pose sets (its checkpoint's ``sets``) as the case's ``two_step`` and ``eval`` sets
+    (the first run of a case), or compare them with the stored ones (later runs).
+
+    Returns:
+        ``{"same_train_poses", "max_abs_diff", "train_poses"}`` (and ``"wrote_sets": True`` when stored).
+    """
+    p_train = set_path(work, case.name, "two_step")
+    n = int(sets["train_poses"].shape[0])
+    if p_train.is_file():
+        a, b = load_sets(work, case.name, "two_step")["poses"], sets["train_poses"]
+        same = a.shape == b.shape and bool(torch.equal(a, b))
+        diff = float((a - b).abs().max()) if a.shape == b.shape else float("inf")
+        return {"same_train_poses": same, "max_abs_diff": diff, "train_poses": n}
+    p_train.parent.mkdir(parents=True, exist_ok=True)
+    source = load_source(cfg)
+    ev = {"test": (sets["test_poses"], sets["test_vertices"]), **stages.clip_sets(source)}
+    torch.save({"sets": ev, "bbox_diagonal": float(source.bbox_diagonal())}, set_path(work, case.name, "eval"))
+    train = {"poses": sets["train_poses"], "vertices": sets["train_vertices"], "dependency": sets["dependency"],
+             "kind": sets["kind"]}  # fmt: skip
+    torch.save(train, p_train)
+    return {"same_train_poses": True, "max_abs_diff": 0.0, "train_poses": n, "wrote_sets": True}
 
 
 def load_sets(work: Path, case: str, kind: str) -> dict:

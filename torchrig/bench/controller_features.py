@@ -1,10 +1,11 @@
-"""Controller feature sets on the held-out error through the controller (issue 11, item 5).
+"""Controller feature sets: the held-out error through the controller of each.
 
     python -m torchrig.bench.controller_features [--cases muscle_leg psd_arm cylinder] [--work runs/bench]
 
 Per case: the case's pose sets (:func:`torchrig.bench.cases.prepare_sets`, computed into ``--work`` if
-missing), one SSDS fit with the case's config (non-rigid helpers, no refine), then the LASSO
-controller with each feature set, its alpha chosen per target by 5-fold CV on the training poses
+missing), one SSDS fit with the case's config (:func:`torchrig.stages.fit`: non-rigid helpers, no refine), then the
+LASSO controller stage (:func:`torchrig.stages.fit_controller`)
+with each feature set, its alpha chosen per target by 5-fold CV on the training poses
 (the held-back poses; the pipeline's 1-SE rule), and the converted rig evaluated through each
 controller on the held-out random poses. Feature sets (:mod:`torchrig.controller.features`):
 
@@ -21,16 +22,15 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
+from torchrig import stages
 from torchrig.bench.cases import case_config, get_case, load_sets, prepare_sets, set_path
-from torchrig.controller import LassoController
-from torchrig.evaluate import error_metrics
-from torchrig.fit.ssds import SSDSFitter
 from torchrig.pipeline import load_source
-from torchrig.stages import predict
+from torchrig.stages import Converted, TrainingPoses
 
 __all__ = ["FEATURE_SETS", "main"]
 
@@ -60,24 +60,22 @@ def main(argv: list[str] | None = None) -> int:
         train, ev = load_sets(args.work, name, "two_step"), load_sets(args.work, name, "eval")
         tp, ty = ev["sets"]["test"]
         t0 = time.perf_counter()
-        fit = SSDSFitter(cfg.fit_config()).fit(src, train["poses"], train["vertices"], dependency=train["dependency"])
+        train_poses = TrainingPoses(**train)
+        fit = stages.fit(src, train_poses, cfg.fit_config())
         fit_s = time.perf_counter() - t0
-        rig = fit.rig_
-        trs = (fit.helper_translation_, fit.helper_rotation_, fit.helper_scale_)
+        rig = fit.rig
         print(f"{name}: J={src.skeleton.num_joints} H={rig.num_helpers} Q={train['poses'].shape[0]} fit {fit_s:.1f} s")
         for label, opts in FEATURE_SETS.items():
             t0 = time.perf_counter()
-            c = LassoController(cfg.controller, **opts).fit(
-                train["poses"], src.skeleton, *trs, rig.helper_rest_translation, rig.helper_rest_rotation,
-                rig.helper_rest_scale, helper_names=rig.helper_names,
-            )  # fmt: skip
+            controller = replace(cfg.controller, **opts)
+            module = stages.fit_controller(train_poses.poses, src.skeleton, rig, fit.motion, controller)
             secs = time.perf_counter() - t0
-            module = c.to_module()
-            held = error_metrics(predict(rig, module, tp), ty, ev["bbox_diagonal"])["rmse_pct"]
-            tr = error_metrics(predict(rig, module, train["poses"]), train["vertices"], ev["bbox_diagonal"])["rmse_pct"]
-            rows.append((name, label, c.coef_.shape[1], int(c.mask_.sum()), held, tr, secs))
-            print(f"  {label}: P={c.coef_.shape[1]} nonzero={int(c.mask_.sum())} held-out {held:.4f}% "
-                  f"train {tr:.4f}% ({secs:.2f} s)", flush=True)  # fmt: skip
+            errors = stages.error_table(Converted(rig, module), {"test": (tp, ty), "train": (train_poses.poses,
+                                        train_poses.vertices)}, ev["bbox_diagonal"])  # fmt: skip
+            held, tr = errors["test"]["rmse_pct"], errors["train"]["rmse_pct"]
+            P, nonzero = module.num_features, int(module.mask.sum())
+            rows.append((name, label, P, nonzero, held, tr, secs))
+            print(f"  {label}: P={P} nonzero={nonzero} held-out {held:.4f}% train {tr:.4f}% ({secs:.2f} s)", flush=True)
     print("\n| case | features | P | nonzero coef | held-out RMSE % | train RMSE % | controller s |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:

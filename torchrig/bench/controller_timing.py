@@ -117,7 +117,6 @@ def load_baseline(commit: str):
     return mod
 
 
-_load_baseline = load_baseline  # the older name (docs/benchmarks.md's snippets import it)
 
 
 def main(argv: list[str] | None = None) -> int:

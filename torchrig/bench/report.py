@@ -1,47 +1,52 @@
-"""The benchmark report: machine description, Markdown tables, verdicts and the error-vs-helpers plot.
+"""The benchmark report: Markdown tables and verdicts of a benchmark summary, and the splice into a document.
 
-Everything here reads the summary dict of :func:`torchrig.bench.runner.run_benchmark` (plain JSON);
-nothing is measured here. Numbers are printed as measured; a cell is ``-`` where a job did not run and
-``FAILED`` where it failed (the error is listed under the tables).
+Everything here reads the summary dict of :func:`torchrig.bench.runner.run_benchmark` (plain JSON); nothing is
+measured here. Numbers are printed as measured; a cell is ``-`` where a job did not run and ``FAILED`` where it
+failed (the errors are listed under the tables). Sections, each present when its jobs ran: the main table
+(held-out RMSE of every method per case, then per case), the verdicts, fit time per stage, runtime cost, export
+parity, the error-vs-helpers sweep, and the side-by-side comparison (the whole ``torchrig convert`` command
+against the peer: time, fidelity, targets, details). The plots are :mod:`torchrig.bench.plots`.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import platform
-import subprocess
-import sys
-from importlib.metadata import version
-from pathlib import Path
+import statistics
 
 from torchrig.bench.cases import CASES
 from torchrig.bench.methods import ROW_LABELS
 
 __all__ = [
-    "machine_info",
     "case_rows",
     "render_markdown",
-    "plot_error_vs_helpers",
     "verdicts",
     "sweep_table",
-    "splice_report",
-    "BEGIN",
-    "END",
+    "versus_pairs",
+    "set_label",
+    "timing_rows",
+    "fidelity_rows",
+    "criteria_lines",
+    "markers",
+    "splice",
+    "MAIN_ROWS",
+    "PEER_ROW",
 ]
 
-#: markers of the generated section of a hand-written report
-BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
+
+def markers(name: str = "bench") -> tuple[str, str]:
+    """The comments around a generated section called ``name`` in a Markdown document."""
+    return f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
 
 
-def splice_report(existing: str, generated: str) -> str:
-    """``existing`` with the text between :data:`BEGIN` and :data:`END` replaced by ``generated``
-    (``generated`` alone, between the markers, when ``existing`` has no such section)."""
-    block = f"{BEGIN}\n{generated.rstrip()}\n{END}"
-    a, b = existing.find(BEGIN), existing.find(END)
+def splice(existing: str, generated: str, name: str = "bench") -> str:
+    """``existing`` with the text between the :func:`markers` of ``name`` replaced by ``generated`` (the section
+    appended, between its markers, when ``existing`` has none); everything else is kept."""
+    begin, end = markers(name)
+    block = f"{begin}\n{generated.rstrip()}\n{end}"
+    a, b = existing.find(begin), existing.find(end)
     if a < 0 or b < a:
-        return block + "\n"
-    return existing[:a] + block + existing[b + len(END) :]
+        return (existing.rstrip() + "\n\n" if existing.strip() else "") + block + "\n"
+    return existing[:a] + block + existing[b + len(end) :]
 
 
 #: main-table rows in display order (``@random``: the same method on random training poses)
@@ -65,56 +70,6 @@ def _label(row: str) -> str:
     return f"{label}, random poses" if sampling else label
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def _version(module: str) -> str:
-    try:
-        return version(module)
-    except Exception:  # noqa: BLE001 - a missing package is reported as such
-        return "not installed"
-
-
-def machine_info(threads: int) -> dict:
-    """CPU, memory, versions, thread setting, load averages and the checkout's commit."""
-    mem = "unknown"
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemTotal"):
-                mem = f"{int(line.split()[1]) / 2**20:.1f} GiB"
-    except OSError:
-        pass
-    try:
-        root = Path(__file__).resolve().parents[2]
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, timeout=10).stdout.strip() or "unknown"  # fmt: skip
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()  # fmt: skip
-        commit += " (with uncommitted changes)" if dirty else ""
-    except (OSError, subprocess.SubprocessError):
-        commit = "unknown"
-    return {
-        "cpu": _cpu_model(),
-        "cores": os.cpu_count(),
-        "memory": mem,
-        "platform": platform.platform(),
-        "python": sys.version.split()[0],
-        "torch": _version("torch"),
-        "onnxruntime": _version("onnxruntime"),
-        "py-dem-bones": _version("py-dem-bones"),
-        "threads": threads,
-        "load_before": list(os.getloadavg()),
-        "commit": commit,
-    }
-
-
 # ------------------------------------------------------------------------------------------ collection
 def _ok(res: dict | None) -> bool:
     return res is not None and "error" not in res
@@ -126,7 +81,7 @@ def _main_key(case: str, method: str, sampling: str, helpers: int) -> str:
 
 def _case_helpers(summary: dict, case: str) -> int | None:
     for res in summary["results"].values():
-        if res["job"]["case"] == case and "case_helpers" in res["job"]:
+        if res["job"]["case"] == case and res["job"].get("case_helpers") is not None:
             return int(res["job"]["case_helpers"])
     return None
 
@@ -176,10 +131,10 @@ def _total(seconds: dict) -> float:
     return float(sum(seconds.values()))
 
 
-def _f(x, fmt: str = ".3f") -> str:
+def _f(x, fmt: str = ".3f", unit: str = "") -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "-"
-    return format(x, fmt)
+    return format(x, fmt) + unit
 
 
 # ------------------------------------------------------------------------------------------ verdicts
@@ -188,7 +143,7 @@ def _test(row) -> float:
 
 
 def verdicts(summary: dict) -> list[dict]:
-    """Per case, the issue's criteria: ``{"case", "lbs_source", checks...}`` (None where not measured)."""
+    """Per case, the comparisons of the main table: ``{"case", "lbs_source", checks...}`` (None where not measured)."""
     out = []
     for case in _cases(summary):
         rows = case_rows(summary, case)
@@ -251,47 +206,187 @@ def sweep_table(summary: dict) -> dict[str, dict[str, dict[int, float]]]:
     return out
 
 
-def save_figure(fig, path: str | Path, **savefig_kwargs) -> Path:
-    """Write a matplotlib figure to ``path`` (its folder created) and close it; returns the path."""
-    import matplotlib.pyplot as plt  # lazy: matplotlib (~1 s) only when a plot is written
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, **savefig_kwargs)
-    plt.close(fig)
-    return path
+# ------------------------------------------------------------------------------------------ side by side
+#: the peer's row of the ``dembones`` method
+PEER_ROW = "dembones_resolved"
+#: torchrig's stages as ``metrics.json`` ``fit_seconds`` names them
+STAGES = ("sampling", "fit", "controller", "refine", "export", "evaluate")
+#: the peer's stages (``detail.cpu_seconds`` / ``seconds`` of its rows)
+PEER_STAGES = ("fit", "convert", "controller", "resolve")
 
 
-def plot_error_vs_helpers(summary: dict, path: str | Path) -> Path | None:
-    """PNG: held-out RMSE (% of bbox diagonal) vs number of helpers, one panel per sweep case."""
-    table = sweep_table(summary)
-    table = {c: t for c, t in table.items() if t}
-    if not table:
+def versus_pairs(summary: dict):
+    """``(case, H, convert result or None, peer result or None)`` of the side-by-side comparison, in order."""
+    opts, res = summary.get("options", {}), summary["results"]
+    hs = sorted({int(h) for h in [*opts.get("versus_helpers", []), *opts.get("curve_helpers", [])]})
+    for c in opts.get("versus_cases", []):
+        for h in hs:
+            t, p = res.get(_main_key(c, "convert", "two_step", h)), res.get(_main_key(c, "dembones", "two_step", h))
+            if t is not None or p is not None:
+                yield c, h, t, p
+
+
+def _peer_row(res: dict | None, row: str = PEER_ROW) -> dict | None:
+    if not _ok(res):
         return None
-    import matplotlib  # lazy: matplotlib (~1 s) only where the plot is drawn
+    return next((r for r in res.get("rows", []) if r["row"] == row), None)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    styles = {"nonrigid": ("C0", "o", "--"), "nonrigid_refined": ("C0", "o", "-"), "rigid": ("C1", "s", "--"),
-              "rigid_refined": ("C1", "s", "-"), "dembones": ("C2", "^", "--"),
-              "dembones_resolved": ("C2", "^", "-")}  # fmt: skip
-    fig, axes = plt.subplots(1, len(table), figsize=(5.2 * len(table), 4.2), dpi=110, squeeze=False)
-    for ax, (case, rows) in zip(axes[0], table.items(), strict=True):
-        for row, pts in rows.items():
-            hs = sorted(pts)
-            color, marker, ls = styles.get(row, ("k", "x", "-"))
-            ax.plot(hs, [pts[h] for h in hs], color=color, marker=marker, linestyle=ls, label=_label(row))
-        ax.set_title(case)
-        ax.set_xlabel("helper bones H")
-        ax.set_ylabel("held-out RMSE (% of bbox diagonal)")
-        ax.set_yscale("log")
-        ax.set_xticks(sorted({h for pts in rows.values() for h in pts}))
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle("Held-out error vs number of helpers (through each method's controller)")
-    fig.tight_layout()
-    return save_figure(fig, path)
+def timing_rows(summary: dict) -> list[dict]:
+    """Per timed (case, H): torchrig's whole command and its stages, the peer's stages, and the ratios.
+
+    Returns:
+        ``[{"case", "H", "torchrig_wall", "torchrig_cpu", "stages": {..}, "peer_wall", "peer_cpu",
+        "peer_stage_cpu": {..}, "ratio_cpu", "ratio_wall", "failed": [..]}]`` (None where missing).
+    """
+    out = []
+    for c, h, t, p in versus_pairs(summary):
+        if not ((t and t["job"].get("timed")) or (p and p["job"].get("timed"))):
+            continue
+        row = {"case": c, "H": h, "torchrig_wall": None, "torchrig_cpu": None, "stages": {}, "peer_wall": None,
+               "peer_cpu": None, "peer_stage_cpu": {}, "ratio_cpu": None, "ratio_wall": None, "failed": []}  # fmt: skip
+        if _ok(t):
+            row.update(torchrig_wall=t["convert"]["wall_seconds"], torchrig_cpu=t["convert"]["cpu_seconds"],
+                       stages=t["stage_seconds"])  # fmt: skip
+        elif t:
+            row["failed"].append("torchrig")
+        pr = _peer_row(p)
+        if pr is not None:
+            cpu = pr["detail"].get("cpu_seconds", {})
+            row.update(peer_wall=sum(pr["seconds"].get(s, 0.0) for s in PEER_STAGES),
+                       peer_cpu=sum(cpu.get(s, 0.0) for s in PEER_STAGES), peer_stage_cpu=cpu)  # fmt: skip
+        elif p:
+            row["failed"].append("peer")
+        if row["torchrig_cpu"] is not None and row["peer_cpu"]:
+            row["ratio_cpu"] = row["torchrig_cpu"] / row["peer_cpu"]
+            row["ratio_wall"] = row["torchrig_wall"] / row["peer_wall"]
+        out.append(row)
+    return out
+
+
+def fidelity_rows(summary: dict) -> list[dict]:
+    """Per (case, H, pose set): torchrig's RMSE % (runtime path), the peer's (through its controller), ratio."""
+    out = []
+    for c, h, t, p in versus_pairs(summary):
+        te = t["errors"] if _ok(t) else {}
+        pr, pd = _peer_row(p), _peer_row(p, "dembones")
+        pe = pr["errors"] if pr else {}
+        for s in dict.fromkeys([*te, *pe]):
+            if s == "train" and not (te.get(s) and pe.get(s)):
+                continue
+            a = te.get(s, {}).get("rmse_pct")
+            b = pe.get(s, {}).get("rmse_pct")
+            d = pd["errors"].get(s, {}).get("rmse_pct") if pd else None
+            n = te.get(s, {}).get("poses") or pe.get(s, {}).get("poses")
+            out.append({"case": c, "H": h, "set": s, "poses": n, "torchrig": a, "peer": b, "peer_no_resolve": d,
+                        "ratio": a / b if a is not None and b else None})  # fmt: skip
+    return out
+
+
+def set_label(s: str, poses: int | None = None) -> str:
+    """A pose set's name in the tables: ``test`` -> ``random (N held-out)``, ``clip:walk`` -> ``clip walk``."""
+    n = f"{poses} " if poses else ""
+    return {"test": f"random ({n}held-out)", "train": f"training ({n}poses)"}.get(s, s.replace("clip:", "clip "))
+
+
+def _load_text(summary: dict) -> str:
+    loads = [x[1] for x in summary.get("load_samples", [])]
+    if not loads:
+        return "no load samples"
+    return (f"1-minute load average sampled every 30 s: min {min(loads):.2f}, median {statistics.median(loads):.2f}, "
+            f"max {max(loads):.2f} ({len(loads)} samples)")  # fmt: skip
+
+
+def criteria_lines(summary: dict) -> list[str]:
+    """Per timed (case, H), the comparison's targets: time ratio <= 1.0x, held-out random ratio <= 0.5x, no pose
+    set worse than the peer (ratio <= 1.0x)."""
+    fid = fidelity_rows(summary)
+    out = ["| case | H | time ratio (CPU) <= 1.0x | random ratio <= 0.5x | every set <= 1.0x (worst) |",
+           "|---|---:|---|---|---|"]  # fmt: skip
+    for r in timing_rows(summary):
+        sets = [f for f in fid if f["case"] == r["case"] and f["H"] == r["H"] and f["set"] != "train"]
+        rnd = next((f["ratio"] for f in sets if f["set"] == "test"), None)
+        ratios = [f["ratio"] for f in sets if f["ratio"] is not None]
+        worst = max(ratios) if ratios else None
+        t = "-" if r["ratio_cpu"] is None else ("yes" if r["ratio_cpu"] <= 1.0 else "no") + f" ({r['ratio_cpu']:.2f}x)"
+        rr = "-" if rnd is None else ("yes" if rnd <= 0.5 else "no") + f" ({rnd:.2f}x)"
+        w = "-" if worst is None else ("yes" if worst <= 1.0 else "no") + f" ({worst:.2f}x)"
+        out.append(f"| {r['case']} | {r['H']} | {t} | {rr} | {w} |")
+    return out
+
+
+def _detail_lines(summary: dict) -> list[str]:
+    """Helpers inserted, fit rounds, per-pose training RMSE of both fits, the pose-set check, peak memory."""
+    out = ["| case | H | torchrig helpers | rounds | torchrig per-pose fit, train % | peer per-pose fit, train % | "
+           "peer re-solve: train % before -> after | same training poses | torchrig / peer peak RSS MB |",
+           "|---|---:|---:|---:|---:|---:|---|---|---|"]  # fmt: skip
+    for c, h, t, p in versus_pairs(summary):
+        tk = t if _ok(t) else {}
+        d = (_peer_row(p) or {"detail": {}})["detail"]
+        same = tk.get("sets", {})
+        same_s = "-" if not same else "yes" if same.get("same_train_poses") else f"NO ({same['max_abs_diff']:.3g})"
+        rss_t = tk.get("process", tk.get("convert", {})).get("max_rss_mb")
+        rss_p = p.get("process", {}).get("max_rss_mb") if _ok(p) else None
+        out.append(
+            f"| {c} | {h} | {tk.get('helpers', '-')} | {tk.get('rounds', '-')} | "
+            f"{_f(tk.get('fit_train_rmse_pct'), '.4f')} | {_f(d.get('fit_train_rmse_pct'), '.4f')} | "
+            f"{_f(d.get('resolve_train_rmse_pct_before'), '.4f')} -> "
+            f"{_f(d.get('resolve_train_rmse_pct_after'), '.4f')} | {same_s} | {_f(rss_t, '.0f')} / {_f(rss_p, '.0f')} |"
+        )
+    return out
+
+
+def _versus_section(summary: dict) -> list[str]:
+    """The side-by-side comparison: time, fidelity, targets, details (empty without its jobs)."""
+    timing, fid = timing_rows(summary), fidelity_rows(summary)
+    if not timing and not fid:
+        return []
+    lines = [
+        "",
+        "### Time: the whole `torchrig convert` command vs the peer (Dem Bones + LASSO + NNLS re-solve)",
+        "",
+        f"{summary.get('options', {}).get('parallel', 1)} case(s) at a time; {_load_text(summary)}.",
+        "",
+        "CPU = user + system seconds of the `torchrig convert` call (`time.process_time`, every thread), the work",
+        "done whatever the machine's load; the peer's is the sum of its stages (Dem Bones, conversion, controller,",
+        "re-solve), without loading and evaluation. torchrig's stage seconds are wall seconds from its `metrics.json`",
+        "(`fit_seconds`). Ratio = torchrig / peer.",
+        "",
+        "| case | H | torchrig wall s | torchrig CPU s | "
+        + " | ".join(f"{s} s" for s in STAGES)
+        + " | peer wall s | peer CPU s ("
+        + " + ".join(PEER_STAGES)
+        + ") | ratio CPU | ratio wall |",
+        "|---|---:|---:|---:|" + "---:|" * len(STAGES) + "---:|---|---:|---:|",
+    ]
+    for r in timing:
+        pc = r["peer_stage_cpu"]
+        parts = " + ".join(_f(pc.get(s), ".1f") for s in PEER_STAGES) if pc else ""
+        lines.append(
+            f"| {r['case']} | {r['H']} | {_f(r['torchrig_wall'], '.1f')} | {_f(r['torchrig_cpu'], '.1f')} | "
+            + " | ".join(_f(r["stages"].get(s), ".1f") for s in STAGES)
+            + f" | {_f(r['peer_wall'], '.1f')} | {_f(r['peer_cpu'], '.1f')}{f' ({parts})' if parts else ''} | "
+            f"{_f(r['ratio_cpu'], '.2f', 'x')} | {_f(r['ratio_wall'], '.2f', 'x')} |"
+        )
+    lines += [
+        "",
+        "### Fidelity: held-out RMSE, % of the bounding-box diagonal, through each method's controller",
+        "",
+        "torchrig: the run's `metrics.json` (runtime path, `rig.glb` + `controller.onnx`); peer: `dembones_resolved`",
+        "through its LASSO controller (torch); in brackets the peer without the re-solve. Both trained on the same",
+        "poses (those the conversion selected); ratio = torchrig / peer.",
+        "",
+        "| case | H | pose set | torchrig % | peer % (no re-solve) | ratio |",
+        "|---|---:|---|---:|---:|---:|",
+    ]
+    for r in fid:
+        peer = f"{_f(r['peer'], '.4f')} ({_f(r['peer_no_resolve'], '.4f')})"
+        name = set_label(r["set"], r["poses"])
+        lines.append(f"| {r['case']} | {r['H']} | {name} | {_f(r['torchrig'], '.4f')} | {peer} | "
+                     f"{_f(r['ratio'], '.2f', 'x')} |")  # fmt: skip
+    lines += ["", "### Targets of the comparison", "", *criteria_lines(summary)]
+    lines += ["", "### Details of the comparison", "", *_detail_lines(summary)]
+    return lines
 
 
 # ------------------------------------------------------------------------------------------ markdown
@@ -346,7 +441,8 @@ def _yes(x) -> str:
 
 def render_markdown(summary: dict, command: str) -> str:
     """The whole report (Markdown) of a benchmark summary, headed by the command that produced it."""
-    m = summary["machine"]
+    m = {k: "?" for k in ("cpu", "cores", "memory", "platform", "python", "torch", "onnxruntime", "py-dem-bones",
+                          "threads", "commit")} | summary.get("machine", {})  # fmt: skip
     lb, la = m.get("load_before", []), m.get("load_after", [])
     parts = [
         f"Command: `{command}`",
@@ -355,7 +451,7 @@ def render_markdown(summary: dict, command: str) -> str:
         f"torch {m['torch']}, onnxruntime {m['onnxruntime']}, py-dem-bones {m['py-dem-bones']}; "
         f"{m['threads']} thread(s) per job (torch and OpenMP); commit {m['commit']}.",
         f"Load average (1, 5, 15 min) before: {', '.join(f'{x:.2f}' for x in lb)}; after: "
-        f"{', '.join(f'{x:.2f}' for x in la)}. Total wall time {summary['wall_seconds'] / 60:.1f} min.",
+        f"{', '.join(f'{x:.2f}' for x in la)}. Total wall time {summary.get('wall_seconds', 0.0) / 60:.1f} min.",
     ]
     cases = _cases(summary)
     # --- summary of held-out RMSE
@@ -424,7 +520,7 @@ def render_markdown(summary: dict, command: str) -> str:
             "`final` = non-rigid helpers + refine; errors are held-out RMSE; time ratios are torchrig / Dem "
             "Bones at equal H on the same training poses (fit + controller; `final` adds refine)."
         )
-        parts += ["", "### The issue's criteria, per case", "", note, ""]
+        parts += ["", "### Verdicts, per case", "", note, ""]
         head = ["case", "final < LBS", "final < rigid", "final < rigid + refine", "unrefined < rigid",
                 "two-step < random (final)",
                 "two-step < random (unrefined)", "fit+ctrl time / Dem Bones", "unrefined err <= Dem Bones",
@@ -491,6 +587,7 @@ def render_markdown(summary: dict, command: str) -> str:
                 body.append([c, _label(r)] + [_f(pts.get(h), ".4f") for h in hs])
         parts += ["", "### Held-out RMSE % vs number of helpers", "",
                   _md_table(["case", "method"] + [f"H={h}" for h in hs], body)]  # fmt: skip
+    parts += _versus_section(summary)
     # --- failures
     failed = [(k, r["error"]) for k, r in summary["results"].items() if "error" in r]
     if failed:

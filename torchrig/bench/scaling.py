@@ -15,7 +15,7 @@ slope of ``log(seconds)`` on ``log(value)``.
 
 Run: ``python scripts/bench_scaling.py [--device cuda] [--threads 1] [--quick]`` (writes a JSON file,
 a PNG plot and, with ``--out``, a Markdown section between ``<!-- scaling:begin -->`` and
-``<!-- scaling:end -->`` markers).
+``<!-- scaling:end -->`` markers, :func:`torchrig.bench.report.splice`).
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchrig.bench.report import machine_info, save_figure
+from torchrig.bench.machine import machine_info
+from torchrig.bench.plots import save_figure
 from torchrig.deformers import DQSDeformer
 from torchrig.demo_meshes import segment_weights, tube
 from torchrig.fit.ssds import SSDSFitter
@@ -49,7 +50,8 @@ AXES = {
     "J": [5, 10, 20, 40, 60],
     "H": [1, 2, 4, 8, 16],
 }
-BEGIN, END = "<!-- scaling:begin -->", "<!-- scaling:end -->"
+#: the name of the generated section in a document (:func:`torchrig.bench.report.splice`)
+SECTION = "scaling"
 
 
 def synthetic_case(V: int, J: int, seed: int = 0):
@@ -189,8 +191,6 @@ def render_markdown(result: dict, command: str) -> str:
     m = result["machine"]
     mid = ", ".join(f"{k} = {v}" for k, v in result["mid"].items())
     lines = [
-        BEGIN,
-        "",
         f"Command: `{command}` ({result['wall_seconds']:.0f} s in all). Device: {result['device']}, "
         f"{result['threads']} thread(s); GPU: {m.get('gpu') or 'none'}; "
         f"CPU: {m.get('cpu', '?')} ({m.get('cores', '?')} cores); load average "
@@ -222,7 +222,7 @@ def render_markdown(result: dict, command: str) -> str:
                 f"| {p.get('cpu_seconds', float('nan')):.2f} | {p['seconds']:.2f} | {p['prepare_seconds']:.2f} "
                 f"| {p.get('measure_per_round', p['seconds_per_round']):.3f} |"
             )
-    lines += ["", "![fit time against V, Q, J, H](bench_scaling.png)", "", END]
+    lines += ["", "![fit time against V, Q, J, H](bench_scaling.png)"]
     return "\n".join(lines)
 
 
@@ -250,11 +250,3 @@ def plot_scaling(result: dict, path: str | Path) -> Path:
     fig.suptitle(f"SSDS fit time, {result['device']}, {result['threads']} thread(s)", fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
-
-
-def splice(existing: str, section: str) -> str:
-    """``existing`` with the text between the scaling markers replaced by ``section`` (appended if absent)."""
-    a, b = existing.find(BEGIN), existing.find(END)
-    if a < 0 or b < a:
-        return existing.rstrip("\n") + "\n\n" + section + "\n"
-    return existing[:a] + section + existing[b + len(END) :]

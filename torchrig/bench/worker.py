@@ -7,7 +7,11 @@ A job is a JSON dict:
 - ``{"kind": "method", "case", "method", "sampling", "helpers", "work", "out", "threads", "overrides",
   "runtime"}``: fit one method on the stored training set, evaluate its rows on the held-out sets
   through their controllers; with ``runtime`` also export the last row, check the standalone runtime
-  against it (parity) and time the source against the converted rig (:mod:`torchrig.bench.timing`).
+  against it (parity) and time the source against the converted rig (:mod:`torchrig.bench.timing`);
+- ``{"kind": "convert", "case", "helpers", "work", "out", "threads", "overrides"}``: the whole conversion
+  command, ``torchrig convert --config configs/<case>.yaml fit.max_helpers=H ...`` (:func:`torchrig.cli.main`),
+  timed (wall and CPU seconds of the call); its ``metrics.json`` errors and stage seconds, and its pose sets
+  stored as the case's (:func:`torchrig.bench.cases.store_run_sets`).
 
 The result is written, atomically, as JSON to ``out``.
 
@@ -27,6 +31,7 @@ from __future__ import annotations
 import json
 import os
 import resource
+import shutil
 import sys
 import tempfile
 import time
@@ -37,15 +42,18 @@ import numpy as np
 import torch
 
 from torchrig import stages
-from torchrig.bench.cases import case_config, get_case, load_sets, prepare_sets
+from torchrig.bench.cases import case_config, configs_dir, get_case, load_sets, prepare_sets, store_run_sets
 from torchrig.bench.methods import evaluate_rows, run_method
 from torchrig.bench.timing import runtime_cost
+from torchrig.cli import main as torchrig_command
+from torchrig.errors import RunError
 from torchrig.evaluate import error_metrics
 from torchrig.pipeline import load_source
+from torchrig.rundir import load_checkpoint
 from torchrig.runtime import RuntimeRig
 from torchrig.sampling import random_poses
 
-__all__ = ["run_job", "max_rss_mb", "main"]
+__all__ = ["run_job", "convert_args", "max_rss_mb", "main"]
 
 
 def max_rss_mb() -> float:
@@ -161,6 +169,47 @@ def _method(job: dict, case, cfg) -> dict:
     return out
 
 
+def convert_args(job: dict, run_dir: Path) -> list[str]:
+    """The ``torchrig`` command line of a ``convert`` job (without the program name)."""
+    case = get_case(job["case"])
+    config = str(configs_dir() / case.config)
+    return ["convert", "--config", config, *case.overrides, f"fit.max_helpers={job['helpers']}", f"run.dir={run_dir}",
+            "run.overwrite=true", "run.progress=false", *job["overrides"]]  # fmt: skip
+
+
+def _convert(job: dict, case, cfg) -> dict:
+    run_dir = Path(job["work"]) / "runs" / f"{case.name}.H{job['helpers']}"
+    shutil.rmtree(run_dir.with_name(run_dir.name + ".partial"), ignore_errors=True)  # a killed earlier try
+    args = convert_args(job, run_dir)
+    t0, c0 = time.perf_counter(), time.process_time()
+    code = torchrig_command(args)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    if code != 0:
+        raise RunError(f"torchrig {' '.join(args)} exited with status {code}")
+    m = json.loads((run_dir / "metrics.json").read_text())
+    short = {"rmse_pct", "max_pct", "poses"}
+
+    def errors(sets: dict) -> dict:
+        return {k: {f: v[f] for f in short if f in v} for k, v in sets.items()}
+
+    hist = m.get("fit_history") or [{}]
+    sets = load_checkpoint(run_dir / "checkpoints" / "state.pt")["sets"]
+    return {
+        "command": "torchrig " + " ".join(args),
+        "run_dir": str(run_dir),
+        "convert": {"wall_seconds": wall, "cpu_seconds": cpu, "max_rss_mb": max_rss_mb()},
+        "stage_seconds": m["fit_seconds"],
+        "errors": errors(m["sets"]),
+        "baseline_lbs": errors(m.get("baseline_lbs", {})),
+        "before_refine": errors(m.get("before_refine", {})),
+        "helpers": m["helpers"],
+        "influences": m["influences"],
+        "rounds": len(m.get("fit_history", [])),
+        "fit_train_rmse_pct": hist[-1].get("rmse_pct_bbox"),
+        "sets": store_run_sets(Path(job["work"]), case, cfg, sets),
+    }
+
+
 def run_job(job: dict) -> dict:
     """Run one job (module docstring) in this process and return its result dict (``job`` included)."""
     if job.get("threads"):
@@ -172,8 +221,10 @@ def run_job(job: dict) -> dict:
         res = _prepare(job, case, cfg)
     elif job["kind"] == "method":
         res = _method(job, case, cfg)
+    elif job["kind"] == "convert":
+        res = _convert(job, case, cfg)
     else:
-        raise ValueError(f"unknown job kind {job['kind']!r}: expected 'prepare' or 'method'")
+        raise KeyError(f"unknown job kind {job['kind']!r}: expected 'prepare', 'method' or 'convert'")
     res.update(job=job, wall_seconds=time.perf_counter() - t0, pid=os.getpid())
     return res
 
