@@ -26,7 +26,7 @@ import torch
 
 from torchrig.errors import TorchrigError
 from torchrig.pipeline import load_finished_run
-from torchrig.stages import TrainingPoses, fit
+from torchrig.stages import fit
 
 
 def main(argv: list[str]) -> int:
@@ -39,10 +39,10 @@ def main(argv: list[str]) -> int:
     except TorchrigError as e:  # not a finished run directory, a bad override: one clear line
         print(f"error: {e}", file=sys.stderr)
         return 2
-    cfg, src, sets, overrides = run.cfg, run.source, run.sets, argv[1:]
-    poses, targets = sets["train_poses"], sets["train_vertices"]
+    cfg, src, overrides = run.cfg, run.source, argv[1:]
+    train = run.pose_set_values.train
+    targets = train.vertices
     t0 = time.process_time()
-    train = TrainingPoses(poses, targets, sets.get("dependency"), sets.get("kind", "two_step"))
     res = fit(src, train, cfg.fit_config())
     cpu = time.process_time() - t0
     with torch.no_grad():

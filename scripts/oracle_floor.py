@@ -17,7 +17,7 @@ through the controller (``metrics.json``). SSDS is a local (block-coordinate) me
 fitter reaches, an upper bound of the model class's true floor, not the floor itself: with helpers that start local
 and grow (``fit.helper_growth``) the same H = 8 biped DQS fit reached 0.073 % per pose on its training poses where
 the fixed reach had stopped at 0.136 %, and refine and the re-solves can take a pipeline's held-out RMSE below this
-number (docs/benchmarks.md, "Helpers that start local and grow").
+number (docs/benchmarks.md, "Measurements behind the defaults").
 """
 
 from __future__ import annotations
@@ -43,9 +43,9 @@ def main(argv: list[str]) -> int:
     except TorchrigError as e:  # not a finished run directory, a bad override: one clear line
         print(f"error: {e}", file=sys.stderr)
         return 2
-    cfg, src, sets = finished.cfg, finished.source, finished.sets
+    cfg, src, sets = finished.cfg, finished.source, finished.pose_set_values
     diag = src.bbox_diagonal()
-    tp, ty = sets["test_poses"], sets["test_vertices"]
+    tp, ty = sets.test_poses, sets.test_vertices
     fit_cfg = cfg.fit_config()
     metrics = json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").is_file() else {}
     if "sets" in metrics:
@@ -54,7 +54,7 @@ def main(argv: list[str]) -> int:
     print(f"fit: H={fit_cfg.max_helpers} K={fit_cfg.max_influences} overrides {overrides}", flush=True)
     for name, poses, verts in [
         ("test", tp, ty),
-        ("train+test", torch.cat([sets["train_poses"], tp]), torch.cat([sets["train_vertices"], ty])),
+        ("train+test", torch.cat([sets.train.poses, tp]), torch.cat([sets.train.vertices, ty])),
     ]:
         t0 = time.process_time()
         res = fit(src, TrainingPoses(poses, verts, None, "random"), replace(fit_cfg, init_weights="auto"))
