@@ -13,6 +13,7 @@ the run's evaluation sets (those of ``metrics.json``), the controller's non-zero
 
 from __future__ import annotations
 
+import argparse
 import ast
 import sys
 import time
@@ -31,17 +32,18 @@ def _fields(text: str) -> dict:
     return {k.arg: ast.literal_eval(k.value) for k in call.keywords}
 
 
-def main(argv: list[str]) -> int:
-    if not argv or argv[0].startswith("-"):
-        print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
-        return 2
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_dir", help="a finished run directory")
+    parser.add_argument("variants", nargs="*", help="RefineConfig fields in Python keyword syntax, one row each")
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
-        run = load_finished_run(argv[0])
-    except TorchrigError as e:  # not a finished run directory: one clear line
+        run = load_finished_run(args.run_dir)
+        variants = [_fields(a) for a in args.variants]
+    except (TorchrigError, SyntaxError, ValueError) as e:  # not a finished run, a variant that is not keywords
         print(f"error: {e}", file=sys.stderr)
         return 2
-    variants = [_fields(a) for a in argv[1:]]
     diag = run.source.bbox_diagonal()
     chain = convert_in_memory(run.source, run.cfg, resume=run.resume(), refine=False)
     controlled, train = chain.controlled, chain.sets.train
@@ -53,7 +55,7 @@ def main(argv: list[str]) -> int:
         print(f"{name}: {cols} nnz {nnz} {seconds:.1f}s", flush=True)
 
     fit_rmse = chain.fit_history[-1]["rmse_pct_bbox"]
-    print(argv[0], "H", controlled.rig.num_helpers, "SSDS train %", f"{fit_rmse:.4f}", flush=True)
+    print(args.run_dir, "H", controlled.rig.num_helpers, "SSDS train %", f"{fit_rmse:.4f}", flush=True)
     report("no refine", controlled, 0.0)
     for v in variants:
         t0 = time.process_time()
@@ -63,4 +65,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(main())

@@ -3,7 +3,6 @@ on synthetic summaries, and the side-by-side comparison end to end."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -13,20 +12,10 @@ import torch
 from script_loader import load_script
 
 from torchrig.bench.cases import load_sets
-from torchrig.bench.report import (
-    MAIN_ROWS,
-    case_rows,
-    criteria_lines,
-    fidelity_rows,
-    markers,
-    render_markdown,
-    splice,
-    sweep_table,
-    timing_rows,
-    verdicts,
-)
+from torchrig.bench.report import MAIN_ROWS, case_rows, markers, render_markdown, splice, sweep_table, verdicts
 from torchrig.bench.runner import BenchOptions, job_key, plan_jobs, plan_units, run_benchmark, run_units
 from torchrig.bench.timing import round_robin
+from torchrig.bench.versus import criteria_lines, fidelity_rows, timing_rows
 from torchrig.rundir import load_checkpoint
 
 # 10 vertices, 2 joints; few poses and iterations: the machinery, not the numbers, is under test
@@ -211,7 +200,7 @@ def test_controller_features_script_runs(tmp_path, capsys):
         assert math.isfinite(held) and math.isfinite(train) and held > 0
 
 
-def test_plan_puts_the_timed_comparison_first(tmp_path):
+def test_the_timed_comparison_runs_first(tmp_path):
     opts = BenchOptions(cases=[], sweep_cases=[], versus_cases=["biped_dqs", "quadruped_dqs"], versus_helpers=[4, 8],
                         curve_helpers=[8, 16], work=str(tmp_path))  # fmt: skip
     keys = [[job_key(j) for j in u] for u in plan_units(opts)]
@@ -271,8 +260,8 @@ def test_the_comparison_report_ratios_and_targets():
     assert "`biped_dqs.convert.two_step.H8`" in md and "min 1.00" in md and "### Targets of the comparison" in md
 
 
-@pytest.mark.skipif(importlib.util.find_spec("py_dem_bones") is None, reason="the peer needs py-dem-bones")
 def test_the_comparison_end_to_end(tmp_path, capsys):
+    pytest.importorskip("py_dem_bones")  # the peer
     work, out = tmp_path / "work", tmp_path / "doc.md"
     out.write_text("# doc\n\nkept\n")
     args = ["--versus", "simpleskin_dqs", "--versus-helpers", "1", "--curve-helpers", "--cases", "--no-sweep",

@@ -1,5 +1,6 @@
 """Scaling curves of the fit (torchrig.bench.scaling, scripts/bench_scaling.py)."""
 
+import json
 import math
 
 import pytest
@@ -60,3 +61,22 @@ def test_cuda_is_refused_without_a_gpu():
 def test_cuda_point_runs():
     p = scaling.time_fit(V=500, Q=30, J=4, H=1, device="cuda")
     assert p["rounds"] == 2 and p["seconds"] > 0
+
+
+def test_the_script_writes_json_plot_and_section(tmp_path, capsys):
+    """scripts/bench_scaling.py --quick on one axis: the raw JSON, the PNG and the section spliced into --out."""
+    from script_loader import load_script
+
+    from torchrig.bench.report import markers
+
+    out = tmp_path / "doc.md"
+    out.write_text("# doc\n")
+    args = ["--quick", "--axes", "H", "--json", str(tmp_path / "s.json"), "--plot", str(tmp_path / "s.png"),
+            "--out", str(out)]  # fmt: skip
+    assert load_script("bench_scaling").main(args) == 0
+    res = json.loads((tmp_path / "s.json").read_text())
+    assert list(res["points"]) == ["H"] and [p["H"] for p in res["points"]["H"]] == [1, 2]
+    assert (tmp_path / "s.png").stat().st_size > 1000
+    begin, end = markers(scaling.SECTION)
+    text = out.read_text()
+    assert text.startswith("# doc\n") and begin in text and end in text and text.count("\n| H |") == 3

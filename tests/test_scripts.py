@@ -3,7 +3,6 @@ test_bench.py, test_bench_scaling.py; train, evaluate and fit_sweep: test_pipeli
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 from pathlib import Path
@@ -18,7 +17,12 @@ ROOT = SCRIPTS.parent
 ASSET = ROOT / "tests" / "assets" / "SimpleSkin.gltf"  # 10 vertices, 2 joints, one clip
 TINY = ["sampling.budget=30", "sampling.per_joint=6", "sampling.test_poses=8", "fit.max_helpers=1", "fit.max_rounds=4",
         "refine.iterations=5", "run.progress=false", "evaluate.image=false", "evaluate.baseline=false"]  # fmt: skip
-HAS_DEM_BONES = importlib.util.find_spec("py_dem_bones") is not None
+try:
+    import py_dem_bones  # noqa: F401
+except ImportError:
+    HAS_DEM_BONES = False
+else:
+    HAS_DEM_BONES = True
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,10 @@ One module per concern:
   method, or the whole ``torchrig convert`` command.
 - :mod:`torchrig.bench.runner`: the job list, the scheduler (one job at a time per case, a few cases at a
   time), the collected results.
-- :mod:`torchrig.bench.report`: the Markdown tables and the splice into a document; :mod:`torchrig.bench.plots`:
-  the error-vs-helpers plots; :mod:`torchrig.bench.machine`: the machine, the commit, the load.
+- :mod:`torchrig.bench.report`: the report (the main tables, the splice into a document), with
+  :mod:`torchrig.bench.versus` (the side-by-side comparison's tables) and :mod:`torchrig.bench.common`;
+  :mod:`torchrig.bench.plots`: the error-vs-helpers plots; :mod:`torchrig.bench.machine`: the machine, the commit,
+  the load.
 - :mod:`torchrig.bench.timing`: runtime cost per frame (source rig vs converted rig, torch and onnxruntime
   paths), medians of repeats.
 - Single measurements, each a ``python -m`` command or a script: :mod:`~torchrig.bench.scaling` (fit time

@@ -117,8 +117,6 @@ def load_baseline(commit: str):
     return mod
 
 
-
-
 def main(argv: list[str] | None = None) -> int:
     from sklearn.linear_model import LassoCV  # lazy: scikit-learn is heavy; only the reference this command times
 

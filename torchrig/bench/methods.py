@@ -23,8 +23,9 @@ A *method* (``lbs``, ``rigid``, ``nonrigid``, ``dembones``) is one fit; ``rigid`
 two rows (before and after refine). Every row is evaluated on held-out poses **through its controller**
 (never with per-pose fitted helper transforms): :func:`torchrig.stages.predict`.
 
-The methods compose the conversion's own stages (:mod:`torchrig.stages`: ``fit``, ``fit_controller``,
-``refine``) with the case's config sections; only Dem Bones replaces the fit stage.
+torchrig's methods run the conversion's own chain (:func:`torchrig.chain.convert_in_memory`) on the case's
+stored pose sets with the case's config (``fit.max_helpers``, ``fit.rigid_helpers`` set per method); Dem Bones
+replaces the fit stage and reuses the controller stage (:func:`torchrig.stages.fit_controller`).
 """
 
 from __future__ import annotations

@@ -11,7 +11,8 @@ import math
 from pathlib import Path
 
 from torchrig.bench.methods import ROW_LABELS
-from torchrig.bench.report import fidelity_rows, set_label, sweep_table
+from torchrig.bench.report import sweep_table
+from torchrig.bench.versus import fidelity_rows, set_label
 
 __all__ = ["save_figure", "plot_error_vs_helpers", "plot_versus"]
 

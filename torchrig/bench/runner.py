@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from torchrig.bench.cases import CASES, case_config, get_case, set_path
+from torchrig.bench.common import result_key
 from torchrig.bench.machine import LoadSampler, machine_info
 from torchrig.bench.methods import METHODS
 from torchrig.bench.worker import run_job, write_json
@@ -95,7 +96,7 @@ def job_key(job: dict) -> str:
     for the whole conversion command)."""
     if job["kind"] == "prepare":
         return f"{job['case']}.prepare"
-    return f"{job['case']}.{job['method']}.{job['sampling']}.H{job['helpers']}"
+    return result_key(job["case"], job["method"], job["sampling"], job["helpers"])
 
 
 def _helpers(case: str, opts: BenchOptions) -> int:
