@@ -23,13 +23,13 @@ import numpy as np
 import pytest
 import torch
 from bind_rest_asset import CESIUM_MAN, FRAME_SCALE, OFF_REST, bind_not_rest
-from torchrig.controller.features import num_features
 
 import torchrig.io.gltf as gltf_reader
 from torchrig import stages
 from torchrig.cli import main
 from torchrig.config import load_config
 from torchrig.controller import ControllerConfig
+from torchrig.controller.features import num_features
 from torchrig.io._gltf_rebind import Rebind
 from torchrig.io.gltf import load_gltf, read_gltf
 from torchrig.rig_glb import read_rig_glb

@@ -1,47 +1,47 @@
-"""The benchmark report: machine description, Markdown tables, verdicts and the error-vs-helpers plot.
+"""The benchmark report: Markdown tables and verdicts of a benchmark summary, and the splice into a document.
 
-Everything here reads the summary dict of :func:`torchrig.bench.runner.run_benchmark` (plain JSON);
-nothing is measured here. Numbers are printed as measured; a cell is ``-`` where a job did not run and
-``FAILED`` where it failed (the error is listed under the tables).
+Everything here reads the summary dict of :func:`torchrig.bench.runner.run_benchmark` (plain JSON); nothing is
+measured here. Numbers are printed as measured; a cell is ``-`` where a job did not run and ``FAILED`` where it
+failed (the errors are listed under the tables). Sections, each present when its jobs ran: the main table
+(held-out RMSE of every method per case, then per case), the verdicts, fit time per stage, runtime cost, export
+parity, the error-vs-helpers sweep, and the side-by-side comparison (:mod:`torchrig.bench.versus`: the whole
+``torchrig convert`` command against the peer). The plots are :mod:`torchrig.bench.plots`.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import platform
-import subprocess
-import sys
-from importlib.metadata import version
-from pathlib import Path
 
 from torchrig.bench.cases import CASES
+from torchrig.bench.common import cell, md_table, ok, result_key
 from torchrig.bench.methods import ROW_LABELS
+from torchrig.bench.versus import versus_section
 
 __all__ = [
-    "machine_info",
     "case_rows",
     "render_markdown",
-    "plot_error_vs_helpers",
     "verdicts",
     "sweep_table",
-    "splice_report",
-    "BEGIN",
-    "END",
+    "markers",
+    "splice",
+    "MAIN_ROWS",
 ]
 
-#: markers of the generated section of a hand-written report
-BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
+
+def markers(name: str = "bench") -> tuple[str, str]:
+    """The comments around a generated section called ``name`` in a Markdown document."""
+    return f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
 
 
-def splice_report(existing: str, generated: str) -> str:
-    """``existing`` with the text between :data:`BEGIN` and :data:`END` replaced by ``generated``
-    (``generated`` alone, between the markers, when ``existing`` has no such section)."""
-    block = f"{BEGIN}\n{generated.rstrip()}\n{END}"
-    a, b = existing.find(BEGIN), existing.find(END)
+def splice(existing: str, generated: str, name: str = "bench") -> str:
+    """``existing`` with the text between the :func:`markers` of ``name`` replaced by ``generated`` (the section
+    appended, between its markers, when ``existing`` has none); everything else is kept."""
+    begin, end = markers(name)
+    block = f"{begin}\n{generated.rstrip()}\n{end}"
+    a, b = existing.find(begin), existing.find(end)
     if a < 0 or b < a:
-        return block + "\n"
-    return existing[:a] + block + existing[b + len(END) :]
+        return (existing.rstrip() + "\n\n" if existing.strip() else "") + block + "\n"
+    return existing[:a] + block + existing[b + len(end) :]
 
 
 #: main-table rows in display order (``@random``: the same method on random training poses)
@@ -65,68 +65,10 @@ def _label(row: str) -> str:
     return f"{label}, random poses" if sampling else label
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def _version(module: str) -> str:
-    try:
-        return version(module)
-    except Exception:  # noqa: BLE001 - a missing package is reported as such
-        return "not installed"
-
-
-def machine_info(threads: int) -> dict:
-    """CPU, memory, versions, thread setting, load averages and the checkout's commit."""
-    mem = "unknown"
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemTotal"):
-                mem = f"{int(line.split()[1]) / 2**20:.1f} GiB"
-    except OSError:
-        pass
-    try:
-        root = Path(__file__).resolve().parents[2]
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, timeout=10).stdout.strip() or "unknown"  # fmt: skip
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()  # fmt: skip
-        commit += " (with uncommitted changes)" if dirty else ""
-    except (OSError, subprocess.SubprocessError):
-        commit = "unknown"
-    return {
-        "cpu": _cpu_model(),
-        "cores": os.cpu_count(),
-        "memory": mem,
-        "platform": platform.platform(),
-        "python": sys.version.split()[0],
-        "torch": _version("torch"),
-        "onnxruntime": _version("onnxruntime"),
-        "py-dem-bones": _version("py-dem-bones"),
-        "threads": threads,
-        "load_before": list(os.getloadavg()),
-        "commit": commit,
-    }
-
-
 # ------------------------------------------------------------------------------------------ collection
-def _ok(res: dict | None) -> bool:
-    return res is not None and "error" not in res
-
-
-def _main_key(case: str, method: str, sampling: str, helpers: int) -> str:
-    return f"{case}.{method}.{sampling}.H{helpers}"
-
-
 def _case_helpers(summary: dict, case: str) -> int | None:
     for res in summary["results"].values():
-        if res["job"]["case"] == case and "case_helpers" in res["job"]:
+        if res["job"]["case"] == case and res["job"].get("case_helpers") is not None:
             return int(res["job"]["case_helpers"])
     return None
 
@@ -148,11 +90,11 @@ def case_rows(summary: dict, case: str) -> dict[str, dict | str]:
     results = summary["results"]
     for method, sampling, suffix in [("lbs", "two_step", ""), ("rigid", "two_step", ""), ("nonrigid", "two_step", ""),
                                      ("dembones", "two_step", ""), ("nonrigid", "random", "@random")]:  # fmt: skip
-        key = _main_key(case, method, sampling, 0 if method == "lbs" else H)
+        key = result_key(case, method, sampling, 0 if method == "lbs" else H)
         res = results.get(key)
         if res is None:
             continue
-        if not _ok(res):
+        if not ok(res):
             out[method + suffix] = "FAILED"
             continue
         for row in res["rows"]:
@@ -176,19 +118,13 @@ def _total(seconds: dict) -> float:
     return float(sum(seconds.values()))
 
 
-def _f(x, fmt: str = ".3f") -> str:
-    if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "-"
-    return format(x, fmt)
-
-
 # ------------------------------------------------------------------------------------------ verdicts
 def _test(row) -> float:
     return row["errors"]["test"]["rmse_pct"] if isinstance(row, dict) else float("nan")
 
 
 def verdicts(summary: dict) -> list[dict]:
-    """Per case, the issue's criteria: ``{"case", "lbs_source", checks...}`` (None where not measured)."""
+    """Per case, the comparisons of the main table: ``{"case", "lbs_source", checks...}`` (None where not measured)."""
     out = []
     for case in _cases(summary):
         rows = case_rows(summary, case)
@@ -241,57 +177,14 @@ def sweep_table(summary: dict) -> dict[str, dict[str, dict[int, float]]]:
                 if method not in opts.get("methods", []):
                     continue
                 job, name = ("lbs", "lbs") if h == 0 and method != "dembones" else (method, row)
-                res = results.get(_main_key(case, job, "two_step", int(h)))
-                if _ok(res):
+                res = results.get(result_key(case, job, "two_step", int(h)))
+                if ok(res):
                     for r in res["rows"]:
                         if r["row"] == name:
                             table.setdefault(row, {})[int(h)] = r["errors"]["test"]["rmse_pct"]
         if table:
             out[case] = table
     return out
-
-
-def save_figure(fig, path: str | Path, **savefig_kwargs) -> Path:
-    """Write a matplotlib figure to ``path`` (its folder created) and close it; returns the path."""
-    import matplotlib.pyplot as plt  # lazy: matplotlib (~1 s) only when a plot is written
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, **savefig_kwargs)
-    plt.close(fig)
-    return path
-
-
-def plot_error_vs_helpers(summary: dict, path: str | Path) -> Path | None:
-    """PNG: held-out RMSE (% of bbox diagonal) vs number of helpers, one panel per sweep case."""
-    table = sweep_table(summary)
-    table = {c: t for c, t in table.items() if t}
-    if not table:
-        return None
-    import matplotlib  # lazy: matplotlib (~1 s) only where the plot is drawn
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    styles = {"nonrigid": ("C0", "o", "--"), "nonrigid_refined": ("C0", "o", "-"), "rigid": ("C1", "s", "--"),
-              "rigid_refined": ("C1", "s", "-"), "dembones": ("C2", "^", "--"),
-              "dembones_resolved": ("C2", "^", "-")}  # fmt: skip
-    fig, axes = plt.subplots(1, len(table), figsize=(5.2 * len(table), 4.2), dpi=110, squeeze=False)
-    for ax, (case, rows) in zip(axes[0], table.items(), strict=True):
-        for row, pts in rows.items():
-            hs = sorted(pts)
-            color, marker, ls = styles.get(row, ("k", "x", "-"))
-            ax.plot(hs, [pts[h] for h in hs], color=color, marker=marker, linestyle=ls, label=_label(row))
-        ax.set_title(case)
-        ax.set_xlabel("helper bones H")
-        ax.set_ylabel("held-out RMSE (% of bbox diagonal)")
-        ax.set_yscale("log")
-        ax.set_xticks(sorted({h for pts in rows.values() for h in pts}))
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle("Held-out error vs number of helpers (through each method's controller)")
-    fig.tight_layout()
-    return save_figure(fig, path)
 
 
 # ------------------------------------------------------------------------------------------ markdown
@@ -306,9 +199,9 @@ def _stage_section(summary: dict, cases: list[str]) -> list[str]:
             continue
         st = nr["detail"].get("fit_stages", {})
         cells = [c, str(nr["helpers"]), str(nr["detail"].get("rounds", "-"))]
-        cells += [_f(st.get(k), ".2f") for k in stages] + [_f(nr["seconds"]["fit"], ".2f")]
+        cells += [cell(st.get(k), ".2f") for k in stages] + [cell(nr["seconds"]["fit"], ".2f")]
         if isinstance(db, dict):
-            cells += [_f(db["detail"].get("solver_seconds"), ".2f"), _f(db["seconds"]["fit"], ".2f")]
+            cells += [cell(db["detail"].get("solver_seconds"), ".2f"), cell(db["seconds"]["fit"], ".2f")]
         else:
             cells += ["-", "-"]
         body.append(cells)
@@ -330,14 +223,8 @@ def _stage_section(summary: dict, cases: list[str]) -> list[str]:
         return []
     head = ["case", "H", "rounds"] + [f"SSDS {k} s" for k in stages] + ["SSDS fit s", "Dem Bones solver s",
                                                                          "Dem Bones fit s"]  # fmt: skip
-    out = ["", "### Fit time per stage (non-rigid helpers; Dem Bones at the same H)", "", _md_table(head, body)]
+    out = ["", "### Fit time per stage (non-rigid helpers; Dem Bones at the same H)", "", md_table(head, body)]
     return out + (["", *goal] if goal else [])
-
-
-def _md_table(head: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 def _yes(x) -> str:
@@ -346,7 +233,8 @@ def _yes(x) -> str:
 
 def render_markdown(summary: dict, command: str) -> str:
     """The whole report (Markdown) of a benchmark summary, headed by the command that produced it."""
-    m = summary["machine"]
+    m = {k: "?" for k in ("cpu", "cores", "memory", "platform", "python", "torch", "onnxruntime", "py-dem-bones",
+                          "threads", "commit")} | summary.get("machine", {})  # fmt: skip
     lb, la = m.get("load_before", []), m.get("load_after", [])
     parts = [
         f"Command: `{command}`",
@@ -355,7 +243,7 @@ def render_markdown(summary: dict, command: str) -> str:
         f"torch {m['torch']}, onnxruntime {m['onnxruntime']}, py-dem-bones {m['py-dem-bones']}; "
         f"{m['threads']} thread(s) per job (torch and OpenMP); commit {m['commit']}.",
         f"Load average (1, 5, 15 min) before: {', '.join(f'{x:.2f}' for x in lb)}; after: "
-        f"{', '.join(f'{x:.2f}' for x in la)}. Total wall time {summary['wall_seconds'] / 60:.1f} min.",
+        f"{', '.join(f'{x:.2f}' for x in la)}. Total wall time {summary.get('wall_seconds', 0.0) / 60:.1f} min.",
     ]
     cases = _cases(summary)
     # --- summary of held-out RMSE
@@ -376,12 +264,12 @@ def render_markdown(summary: dict, command: str) -> str:
             elif not isinstance(x, dict):
                 cells.append(str(x))
             else:
-                s = _f(_test(x), ".4f")
+                s = cell(_test(x), ".4f")
                 cells.append(f"**{s}**" if best is not None and _test(x) == best else s)
         body.append([c, str(_case_helpers(summary, c))] + cells)
     if body:
         parts += ["", "### Held-out RMSE, % of the bounding-box diagonal (best in bold)", "",
-                  _md_table(head, body)]  # fmt: skip
+                  md_table(head, body)]  # fmt: skip
     # --- per-case tables
     for c in cases:
         rows = case_rows(summary, c)
@@ -408,15 +296,15 @@ def render_markdown(summary: dict, command: str) -> str:
             e, sec = x["errors"]["test"], x["seconds"]
             clip = _clip_metrics(x["errors"])
             body.append([
-                _label(r), str(x["helpers"]), str(x["influences"]), _f(e["rmse"], ".3g"), _f(e["rmse_pct"], ".4f"),
-                _f(e["max"], ".3g"), _f(e["max_pct"], ".3f"),
+                _label(r), str(x["helpers"]), str(x["influences"]), cell(e["rmse"], ".3g"), cell(e["rmse_pct"], ".4f"),
+                cell(e["max"], ".3g"), cell(e["max_pct"], ".3f"),
                 "-" if clip is None else f"{clip['rmse_pct']:.4f} / {clip['max_pct']:.3f}",
-                _f(x["errors"]["train"]["rmse_pct"], ".4f"), _f(x["detail"].get("fit_train_rmse_pct"), ".4f"),
-                _f(sec.get("fit"), ".2f"),
-                _f(sec.get("controller"), ".2f"), _f(sec.get("refine"), ".2f"), _f(_total(sec), ".2f"),
+                cell(x["errors"]["train"]["rmse_pct"], ".4f"), cell(x["detail"].get("fit_train_rmse_pct"), ".4f"),
+                cell(sec.get("fit"), ".2f"),
+                cell(sec.get("controller"), ".2f"), cell(sec.get("refine"), ".2f"), cell(_total(sec), ".2f"),
                 f"{x['rss_peak']:.0f} ({x['rss_start']:.0f})",
             ])  # fmt: skip
-        parts.append(_md_table(head, body))
+        parts.append(md_table(head, body))
     # --- criteria
     vs = verdicts(summary)
     if vs:
@@ -424,7 +312,7 @@ def render_markdown(summary: dict, command: str) -> str:
             "`final` = non-rigid helpers + refine; errors are held-out RMSE; time ratios are torchrig / Dem "
             "Bones at equal H on the same training poses (fit + controller; `final` adds refine)."
         )
-        parts += ["", "### The issue's criteria, per case", "", note, ""]
+        parts += ["", "### Verdicts, per case", "", note, ""]
         head = ["case", "final < LBS", "final < rigid", "final < rigid + refine", "unrefined < rigid",
                 "two-step < random (final)",
                 "two-step < random (unrefined)", "fit+ctrl time / Dem Bones", "unrefined err <= Dem Bones",
@@ -436,17 +324,17 @@ def render_markdown(summary: dict, command: str) -> str:
                 name, _yes(v["beats_lbs"]), _yes(v["beats_rigid"]), _yes(v["beats_rigid_refined"]),
                 _yes(v["unrefined_beats_rigid"]),
                 _yes(v["two_step_beats_random"]), _yes(v["two_step_beats_random_unrefined"]),
-                _f(v.get("time_ratio_vs_dembones"), ".2f"), _yes(v.get("error_le_dembones")),
-                _f(v.get("final_time_ratio_vs_dembones"), ".2f"), _yes(v.get("final_error_le_dembones")),
+                cell(v.get("time_ratio_vs_dembones"), ".2f"), _yes(v.get("error_le_dembones")),
+                cell(v.get("final_time_ratio_vs_dembones"), ".2f"), _yes(v.get("final_error_le_dembones")),
             ])  # fmt: skip
-        parts.append(_md_table(head, body))
+        parts.append(md_table(head, body))
     parts += _stage_section(summary, cases)
     # --- runtime cost and parity
     rt_body, par_body = [], []
     for c in cases:
         H = _case_helpers(summary, c)
-        res = summary["results"].get(_main_key(c, "nonrigid", "two_step", H if H is not None else -1))
-        if not _ok(res):
+        res = summary["results"].get(result_key(c, "nonrigid", "two_step", H if H is not None else -1))
+        if not ok(res):
             continue
         if "runtime" in res:
             cost = res["runtime"]["cost"]
@@ -456,15 +344,15 @@ def render_markdown(summary: dict, command: str) -> str:
                     cells += ["-"] * 5
                     continue
                 ms, ratio = cost[b]["ms_per_frame"], cost[b]["ratio"]
-                cells += [_f(ms["source"], ".3f"), _f(ms["converted_torch"], ".3f"),
-                          _f(ms.get("converted_runtime"), ".3f"), _f(ratio["converted_torch"], ".2f"),
-                          _f(ratio.get("converted_runtime"), ".2f")]  # fmt: skip
+                cells += [cell(ms["source"], ".3f"), cell(ms["converted_torch"], ".3f"),
+                          cell(ms.get("converted_runtime"), ".3f"), cell(ratio["converted_torch"], ".2f"),
+                          cell(ratio.get("converted_runtime"), ".2f")]  # fmt: skip
             rt_body.append(cells)
         if "parity" in res:
             p = res["parity"]
             torch_test = res["rows"][-1]["errors"]["test"]["rmse_pct"]
-            par_body.append([c, _f(p["max_abs_vs_torch"], ".2e"), _f(p["max_pct_vs_torch"], ".2e"),
-                             _f(torch_test, ".5f"), _f(p["errors"]["test"]["rmse_pct"], ".5f")])  # fmt: skip
+            par_body.append([c, cell(p["max_abs_vs_torch"], ".2e"), cell(p["max_pct_vs_torch"], ".2e"),
+                             cell(torch_test, ".5f"), cell(p["errors"]["test"]["rmse_pct"], ".5f")])  # fmt: skip
     if rt_body:
         note = (
             "ms per frame = median call time / batch; ratio = source / converted (> 1: the converted rig is "
@@ -476,10 +364,10 @@ def render_markdown(summary: dict, command: str) -> str:
         for b in ("1", "256"):
             head += [f"source ms (b{b})", f"torch ms (b{b})", f"runtime ms (b{b})", f"ratio torch (b{b})",
                      f"ratio runtime (b{b})"]  # fmt: skip
-        parts.append(_md_table(head, rt_body))
+        parts.append(md_table(head, rt_body))
     if par_body:
         parts += ["", "### Export parity: the exported files (RuntimeRig) vs the in-memory rig, held-out poses", ""]
-        parts.append(_md_table(["case", "max abs difference", "max difference %", "held-out RMSE % (torch)",
+        parts.append(md_table(["case", "max abs difference", "max difference %", "held-out RMSE % (torch)",
                                 "held-out RMSE % (files)"], par_body))  # fmt: skip
     # --- sweep
     sweep = sweep_table(summary)
@@ -488,9 +376,10 @@ def render_markdown(summary: dict, command: str) -> str:
         body = []
         for c, t in sweep.items():
             for r, pts in t.items():
-                body.append([c, _label(r)] + [_f(pts.get(h), ".4f") for h in hs])
+                body.append([c, _label(r)] + [cell(pts.get(h), ".4f") for h in hs])
         parts += ["", "### Held-out RMSE % vs number of helpers", "",
-                  _md_table(["case", "method"] + [f"H={h}" for h in hs], body)]  # fmt: skip
+                  md_table(["case", "method"] + [f"H={h}" for h in hs], body)]  # fmt: skip
+    parts += versus_section(summary)
     # --- failures
     failed = [(k, r["error"]) for k, r in summary["results"].items() if "error" in r]
     if failed:
