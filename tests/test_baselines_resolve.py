@@ -81,6 +81,23 @@ def test_resolve_never_raises_a_vertex_error_and_respects_k():
     assert (per_vertex(res.weight_indices, res.weight_values)[few] <= per_vertex(true_idx, true_val)[few] + 1e-9).all()
 
 
+def test_fewer_bones_than_slots_pads_with_bone_0_at_weight_0():
+    """K = 4 slots over B = 3 bones (a rig with J + H < K): K columns come back, the extra ones padding."""
+    src, m, y, true_idx, true_val = _case(noise=0.0)
+    m3 = m[:, :3]
+    dense = torch.zeros(src.num_vertices, 3, dtype=torch.float64)
+    dense[:, 0] = 1.0
+    idx = torch.zeros(src.num_vertices, 4, dtype=torch.long)
+    val = torch.zeros(src.num_vertices, 4, dtype=torch.float64)
+    val[:, 0] = 1.0
+    y3 = lbs(src.bind_vertices, m3, *top_k_weights(dense + 0.5 * (torch.arange(3) == 1).double(), 2))
+    res = resolve_weights(src.bind_vertices, src.faces, m3, y3, idx, val, max_influences=4)
+    assert res.weight_indices.shape == (src.num_vertices, 4) and res.weight_values.shape == (src.num_vertices, 4)
+    assert (res.weight_values[:, 3] == 0).all() and (res.weight_indices[:, 3] == 0).all()
+    torch.testing.assert_close(res.weight_values.sum(1), torch.ones(src.num_vertices, dtype=torch.float64))
+    assert res.rmse_after <= res.rmse_before
+
+
 def test_resolve_rejects_bad_shapes():
     src, m, y, idx, val = _case(noise=0.0)
     with pytest.raises(ValueError, match="targets"):

@@ -185,6 +185,9 @@ def resolve_weights(
     err = torch.where(better, err_new, err_old)
     val, idx = final.topk(min(K, B), dim=1)
     val = val / val.sum(1, keepdim=True)
+    if K > B:  # fewer bones than slots: the padding slots hold bone 0 at weight 0 (the rig's convention)
+        val = torch.cat([val, val.new_zeros(V, K - B)], dim=1)
+        idx = torch.cat([idx, idx.new_zeros(V, K - B)], dim=1)
     n = transforms.shape[0] * V
     return ResolveResult(
         weight_indices=idx.to(weight_indices.device),
