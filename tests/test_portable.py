@@ -12,6 +12,7 @@ import yaml
 
 from torchrig.config import load_config
 from torchrig.errors import TorchrigError
+from torchrig.gltf.reader import GltfError, GltfFile
 from torchrig.portable import (
     SourceMismatchError,
     _gltf_resources,
@@ -95,3 +96,20 @@ def test_portable_config_stages_the_source_and_the_extra_poses(tmp_path):
     assert doc["run"].get("dir") is None and str(tmp_path) not in text  # no path of this machine
     assert (run / "source" / "rig.glb").read_bytes() == b"glTF-bytes"
     assert cfg.source.path == str(tmp_path / "rig.glb")  # the config in memory is unchanged
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=GltfError,
+    reason="bug: _gltf_resources/_stage use the URI as a path without percent-decoding it, while the glTF reader "
+    "unquotes it (torchrig/gltf/reader.py _external); a buffer 'my%20bin/a.bin' (how exporters write a space) is "
+    "silently not copied, and the staged copy in the run directory no longer loads",
+)
+def test_percent_encoded_resource_uris_are_staged(tmp_path):
+    (tmp_path / "asset" / "my bin").mkdir(parents=True)
+    (tmp_path / "asset" / "my bin" / "a.bin").write_bytes(b"xy")
+    doc = {"asset": {"version": "2.0"}, "buffers": [{"uri": "my%20bin/a.bin", "byteLength": 2}]}
+    (tmp_path / "asset" / "m.gltf").write_text(json.dumps(doc))
+    assert GltfFile(tmp_path / "asset" / "m.gltf").buffer(0) == b"xy"  # the original loads
+    staged = _stage(tmp_path / "asset" / "m.gltf", tmp_path / "run" / "source")
+    assert GltfFile(staged).buffer(0) == b"xy"  # so must the copy
