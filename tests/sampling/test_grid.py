@@ -152,6 +152,21 @@ def test_bad_limits_are_refused_with_the_joint():
         _Limits.of(sk)
 
 
+@pytest.mark.xfail(
+    strict=True,
+    raises=(IndexError, RuntimeError),
+    reason="bug: _Limits.of checks the shapes of twist_axis, swing and twist_min but not twist_max: a (1,) "
+    "twist_max for 2 joints samples joint 0 silently and fails joint 1 with a raw IndexError, a (3,) one with a "
+    "raw broadcasting RuntimeError, instead of the ValueError naming skeleton.limits.twist_max",
+)
+@pytest.mark.parametrize("n", [1, 3])
+def test_a_twist_max_of_the_wrong_length_is_refused_like_the_other_limits(n):
+    sk = _skeleton()
+    sk.limits.twist_max = torch.full((n,), 0.5, dtype=D)
+    with pytest.raises(ValueError, match=rf"limits.twist_max: expected 2 joints, got shape \({n},\)"):
+        sample_joint_rotations(sk, 1, 2)
+
+
 def test_samplers_refuse_negative_counts_and_accept_a_generator():
     sk = _skeleton()
     for f in (lambda: sample_joint_rotations(sk, 0, -1), lambda: random_poses(sk, -1, 0),
