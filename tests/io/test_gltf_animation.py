@@ -35,6 +35,20 @@ def test_linear_interpolates_vectors_and_slerps_rotations():
     np.testing.assert_allclose(got, ref.numpy(), atol=1e-12)
 
 
+def test_linear_rotations_take_the_shortest_arc_across_the_sign_flip():
+    """Keys q and -q' (the same rotations as q, q'): the samples are those of the short arc from q to q'."""
+    axis = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64).expand(2, 3)
+    q = axis_angle_to_quat(axis, torch.tensor([0.1, 0.5], dtype=torch.float64)).numpy()
+    flipped = q.copy()
+    flipped[1] *= -1
+    t = np.array([0.0, 0.25, 0.5, 1.0])
+    a = sample_keyframes(np.array([0.0, 1.0]), q, "LINEAR", t, rotation=True)
+    b = sample_keyframes(np.array([0.0, 1.0]), flipped, "LINEAR", t, rotation=True)
+    np.testing.assert_allclose(np.abs((a * b).sum(1)), 1.0, atol=1e-12)  # the same rotations
+    angles = 2 * np.arctan2(np.linalg.norm(a[:, :3], axis=1), a[:, 3])
+    np.testing.assert_allclose(angles, [0.1, 0.2, 0.3, 0.5], atol=1e-12)
+
+
 def test_cubic_spline_reproduces_a_cubic_with_its_derivative_as_tangents():
     """The Hermite spline through p(t_k) with tangents p'(t_k) of a cubic p is p itself (spec Appendix C)."""
     kt = np.array([0.0, 0.5, 2.0, 2.25])
