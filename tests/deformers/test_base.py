@@ -123,12 +123,6 @@ def test_the_base_class_is_abstract_and_not_evaluable_is_a_torchrig_error():
     assert issubclass(NotEvaluableError, TorchrigError) and issubclass(NotEvaluableError, RuntimeError)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=(RuntimeError, ValueError),
-    reason="bug: Deformer.forward with zero poses: pose_chunks(0, V) is [], so it calls torch.cat([]) and raises "
-    "'torch.cat(): expected a non-empty list of Tensors' instead of returning a (0, V, 3) tensor",
-)
 def test_an_empty_pose_batch_gives_an_empty_result():
     out = _toy().deform(quat_identity(0, 2, dtype=D))
     assert out.shape == (0, 3, 3)

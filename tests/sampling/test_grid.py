@@ -152,13 +152,6 @@ def test_bad_limits_are_refused_with_the_joint():
         _Limits.of(sk)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=(IndexError, RuntimeError),
-    reason="bug: _Limits.of checks the shapes of twist_axis, swing and twist_min but not twist_max: a (1,) "
-    "twist_max for 2 joints samples joint 0 silently and fails joint 1 with a raw IndexError, a (3,) one with a "
-    "raw broadcasting RuntimeError, instead of the ValueError naming skeleton.limits.twist_max",
-)
 @pytest.mark.parametrize("n", [1, 3])
 def test_a_twist_max_of_the_wrong_length_is_refused_like_the_other_limits(n):
     sk = _skeleton()

@@ -123,6 +123,8 @@ class Deformer(nn.Module):
             raise ValueError(f"rotations: expected shape (Q, J, 4), got {tuple(rotations.shape)}")
         rotations = rotations.to(self.bind_vertices)
         chunks = pose_chunks(rotations.shape[0], self.num_vertices)
+        if not chunks:  # no poses
+            return self.bind_vertices.new_zeros(0, self.num_vertices, 3)
         if len(chunks) == 1:
             return self._deform(rotations)
         return torch.cat([self._deform(rotations[c]) for c in chunks], dim=0)

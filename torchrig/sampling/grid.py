@@ -226,7 +226,12 @@ class _Limits:
         lim = skeleton.limits
         a = lim.twist_axis.to(torch.float64)
         J = skeleton.num_joints
-        for name, t in [("twist_axis", a), ("swing", lim.swing), ("twist_min", lim.twist_min)]:
+        for name, t in [
+            ("twist_axis", a),
+            ("swing", lim.swing),
+            ("twist_min", lim.twist_min),
+            ("twist_max", lim.twist_max),
+        ]:
             if tuple(t.shape) != ((J, 3) if name == "twist_axis" else (J,)):
                 raise ValueError(f"skeleton.limits.{name}: expected {J} joints, got shape {tuple(t.shape)}")
         norm = torch.linalg.norm(a, dim=-1, keepdim=True)
