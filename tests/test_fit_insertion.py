@@ -58,6 +58,10 @@ def test_choose_insertion_prefers_the_region_a_helper_can_fix_over_the_worst_ver
 
 
 def test_ssds_with_candidate_regions_inserts_its_helpers(tmp_path):
+    """Two branches of the Y get a per-pose rigid shift no joint follows: one helper goes to each, the error falls.
+
+    (The plain LBS source alone leaves only rounding noise, where which vertex "wins" depends on the CPU.)
+    """
     from torchrig.demos import make_demo
     from torchrig.sampling import random_poses
 
@@ -65,6 +69,11 @@ def test_ssds_with_candidate_regions_inserts_its_helpers(tmp_path):
     poses = random_poses(src.skeleton, 60, seed=2)
     with torch.no_grad():
         y = src.deform(poses)
+    dominant = src.weight_indices.gather(1, src.weight_values.argmax(1, keepdim=True))[:, 0]
+    g = torch.Generator().manual_seed(0)
+    shifted = (3, 5)  # right_mid, left_mid: the far half of each branch
+    for j in shifted:
+        y[:, dominant == j] += 0.05 * torch.randn(60, 1, 3, generator=g, dtype=torch.float64)
     cfg = SSDSConfig(
         max_helpers=2,
         max_rounds=8,
@@ -77,8 +86,9 @@ def test_ssds_with_candidate_regions_inserts_its_helpers(tmp_path):
         helper_growth=0,
     )  # the helper step and fixed reach the candidate scoring was measured with
     fitter = SSDSFitter(cfg).fit(src, poses, y)
-    assert fitter.rig_.num_helpers == 2
-    assert len(set(fitter.rig_.helper_parents.tolist())) == 2  # two candidate regions of different joints won
+    assert sorted(fitter.rig_.helper_parents.tolist()) == list(shifted)  # one helper per shifted region
+    first, last = fitter.history_[0]["rmse"], fitter.history_[-1]["rmse"]
+    assert last < 0.2 * first  # measured: 0.050 -> 0.004 (the rest is the helpers' blend at each region's edge)
 
 
 def test_helper_weights_are_credited_to_their_parent_joint():

@@ -42,7 +42,12 @@ def test_the_resolve_never_raises_a_vertex_error_and_lowers_the_total(fitted):
     rig, module, poses, targets = fitted
     new = resolve_through_controller(rig, module, poses, targets)
     before, after = _per_vertex_sse(rig, module, poses, targets), _per_vertex_sse(new, module, poses, targets)
-    assert bool((after <= before * (1 + 1e-4) + 1e-12).all())
+    # the rig deforms in float32: a vertex's SSE over the poses is known only to about Q * 3 * (eps * size)^2
+    # (measured: vertices at ~4e-11 differ by 2e-11 between CPUs); above that floor no vertex may get worse
+    size = float((rig.bind_vertices.amax(0) - rig.bind_vertices.amin(0)).norm())
+    floor = poses.shape[0] * 3 * (4 * torch.finfo(torch.float32).eps * size) ** 2
+    assert int((before > 100 * floor).sum()) > 10  # the check below is about vertices with a real error
+    assert bool((after <= before * (1 + 1e-4) + floor).all())
     assert float(after.sum()) < 0.99 * float(before.sum())
     assert new.weight_indices.shape == rig.weight_indices.shape
     torch.testing.assert_close(new.weight_values.sum(1), torch.ones(rig.bind_vertices.shape[0]), atol=1e-5, rtol=0)
