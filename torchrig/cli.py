@@ -16,7 +16,9 @@ import functools
 import http.server
 import json
 import logging
+import os
 import sys
+import urllib.parse
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -93,32 +95,95 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     # lazy: `torchrig --help` must not import torch
     from torchrig.evaluate import format_table
     from torchrig.pipeline import report_from_run
+    from torchrig.safepath import printable_lines
 
     metrics, index = report_from_run(args.run_dir)
     if args.json:
         print(json.dumps(metrics, indent=2))
     else:
-        print(format_table(metrics, title=f"{args.run_dir} (runtime path: rig.glb + controller.onnx)"))
+        print(printable_lines(format_table(metrics, title=f"{args.run_dir} (runtime path: rig.glb + controller.onnx)")))
         print(f"report: {index}")
     return 0
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
-    from torchrig.report.inspect import format_inspection, inspect_asset  # lazy: `torchrig --help` needs no torch
+    from torchrig.report.inspect import (  # lazy: `torchrig --help` needs no torch
+        format_inspection,
+        inspect_asset,
+        unreadable_reason,
+    )
 
     info = inspect_asset(args.asset, fps=args.fps)
     print(json.dumps(info, indent=2) if args.json else format_inspection(info))
+    unreadable = unreadable_reason(info)
+    if unreadable:  # what could be read is printed above; the status says the asset cannot be converted as is
+        raise RunError(f"{args.asset}: {unreadable}")
     return 0
 
 
+#: files ``torchrig view`` serves from the installed package, never from the run: the viewer's code
+_PACKAGE_FILES = {
+    "/report/viewer.html": "viewer.html",
+    "/report/vendor/three-viewer.min.js": "vendor/three-viewer.min.js",
+    "/report/vendor/LICENSE-three.txt": "vendor/LICENSE-three.txt",
+}
+
+
+class _RunFileHandler(http.server.SimpleHTTPRequestHandler):
+    """Serves the regular files of one run directory (no listing, no symbolic link) and the package's viewer,
+    to requests whose ``Host`` is this server on the loopback (a page elsewhere cannot rebind a name to it)."""
+
+    hosts: frozenset[str] = frozenset()
+
+    def send_head(self):  # noqa: ANN201 - SimpleHTTPRequestHandler's signature
+        if self.headers.get("Host", "").lower() not in self.hosts:
+            self.send_error(403, "Host not allowed (open the address torchrig view printed)")
+            return None
+        url = urllib.parse.urlsplit(self.path).path
+        package = _PACKAGE_FILES.get(url)
+        if package is not None:
+            path = str(Path(__file__).resolve().parent / "report" / package)
+        else:
+            path = self.translate_path(self.path)  # percent-decoded, '..' and empty segments dropped
+            root = Path(self.directory)
+            rel = Path(path).relative_to(root) if Path(path).is_relative_to(root) else None
+            parts = rel.parts if rel is not None else ()
+            links = [root.joinpath(*parts[: i + 1]) for i in range(len(parts))]
+            if not parts or any(p.is_symlink() for p in links) or not Path(path).is_file():
+                self.send_error(404, "Not a file of this run")
+                return None
+        try:
+            f = open(path, "rb")  # noqa: SIM115 - SimpleHTTPRequestHandler closes it
+        except OSError:
+            self.send_error(404, "File not found")
+            return None
+        self.send_response(200)
+        self.send_header("Content-Type", self.guess_type(path))
+        self.send_header("Content-Length", str(os.fstat(f.fileno()).st_size))
+        self.send_header("X-Content-Type-Options", "nosniff")
+        self.send_header("Cache-Control", "no-store")
+        self.end_headers()
+        return f
+
+    def list_directory(self, path):  # noqa: ANN001, ANN201 - never reached (send_head refuses folders); no listing
+        self.send_error(404, "No listing")
+        return None
+
+
 def _cmd_view(args: argparse.Namespace) -> int:
+    from torchrig.safepath import refuse_links
+
     run_dir = Path(args.run_dir)
-    if not (run_dir / "report" / "viewer.html").is_file():
-        raise RunError(f"{run_dir}: no report/viewer.html (a run with animation clips has one; rebuild it with "
-                       f"torchrig evaluate {run_dir})")  # fmt: skip
-    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(run_dir))
+    if not (run_dir / "report" / "viewer" / "index.json").is_file():
+        raise RunError(f"{run_dir}: no report/viewer/index.json (a run with animation clips has one; rebuild it "
+                       f"with torchrig evaluate {run_dir})")  # fmt: skip
+    refuse_links(run_dir, "run directory", RunError)
+    handler = functools.partial(_RunFileHandler, directory=str(run_dir.resolve()))
     with http.server.ThreadingHTTPServer((args.host, args.port), handler) as httpd:
-        print(f"viewer: http://{args.host}:{httpd.server_address[1]}/report/viewer.html (Ctrl-C to stop)")
+        port = httpd.server_address[1]
+        names = {"localhost", "127.0.0.1", "[::1]", args.host.lower()}
+        _RunFileHandler.hosts = frozenset(f"{n}:{port}" for n in names)
+        print(f"viewer: http://{args.host}:{port}/report/viewer.html (Ctrl-C to stop)")
         try:
             httpd.serve_forever()
         except KeyboardInterrupt:
@@ -204,7 +269,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.fn(args) or 0)
     except TorchrigError as e:
-        print(f"error: {e}", file=sys.stderr)
+        from torchrig.safepath import printable
+
+        print(f"error: {printable(e, limit=4000)}", file=sys.stderr)  # names from a file: control characters escaped
         return 2
     except KeyboardInterrupt:
         return 130

@@ -27,6 +27,8 @@ __all__ = [
     "to_dict",
     "apply_overrides",
     "load_yaml",
+    "parse_yaml",
+    "MAX_CONFIG_BYTES",
     "check_fields",
     "check_device",
     "is_number",
@@ -36,6 +38,34 @@ __all__ = [
 
 class ConfigError(TorchrigError, ValueError):
     """A config file or override is invalid; the message names the key and the problem."""
+
+
+#: largest config file read (a config is a few KiB)
+MAX_CONFIG_BYTES = 1 << 20
+
+
+class _NoAliasLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` (no tags that build objects) that also refuses aliases (``*name``): an alias repeats a
+    whole subtree, so a few hundred bytes of nested aliases expand to gigabytes (a "billion laughs")."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            mark = self.peek_event().start_mark
+            raise yaml.composer.ComposerError(None, None, "YAML aliases (*name) are not allowed in a config", mark)
+        return super().compose_node(parent, index)
+
+
+def parse_yaml(text: str, where: str | Path, error: type[TorchrigError] = ConfigError) -> Any:
+    """``text`` parsed as YAML data (no object tags, no aliases); one-line ``error`` naming ``where`` if it is not."""
+    try:
+        return yaml.load(text, Loader=_NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
+    except RecursionError:
+        raise error(f"{where}: invalid YAML: nested too deeply") from None
+    except yaml.YAMLError as e:
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        mark = getattr(e, "problem_mark", None)
+        at = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        raise error(f"{where}: invalid YAML: {problem}{at}") from None
 
 
 def is_number(x: Any, lo: float = -math.inf, hi: float = math.inf, lo_open: bool = False) -> bool:
@@ -210,7 +240,7 @@ def apply_overrides(data: dict, overrides: typing.Sequence[str], cls: type) -> d
                     f"override: unknown key '{key}'; valid keys at '{'.'.join(parts[:i]) or '<root>'}': {valid}"
                 )
             tp = hints[part]
-        value = yaml.safe_load(raw) if raw.strip() else None
+        value = parse_yaml(raw, f"override {item!r}") if raw.strip() else None
         node = data
         for part in parts[:-1]:
             child = node.get(part)
@@ -223,13 +253,12 @@ def apply_overrides(data: dict, overrides: typing.Sequence[str], cls: type) -> d
 
 def load_yaml(path: str | Path) -> dict:
     """Read a YAML mapping, with a clear error for a missing file or bad syntax."""
+    from torchrig.safepath import read_text
+
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: invalid YAML: {e}") from None
+    data = parse_yaml(read_text(path, ConfigError, MAX_CONFIG_BYTES, follow=True), path) or {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
     return data

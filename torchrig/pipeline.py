@@ -30,8 +30,9 @@ from torchrig.monitor import TrainMonitor
 from torchrig.report import write_report
 from torchrig.report.posesets import load_pose_sets
 from torchrig.rundir import Checkpoints as _Checkpoints
-from torchrig.rundir import load_checkpoint, open_run, resolve_run_dir
+from torchrig.rundir import check_sets, load_checkpoint, open_run, resolve_run_dir
 from torchrig.runtime import RuntimeRig
+from torchrig.safepath import printable_lines, refuse_links
 from torchrig.sampling.rom import apply_rom
 from torchrig.stages import Converted, PoseSets, runtime_metrics
 
@@ -88,21 +89,25 @@ def load_finished_run(
     ``controller.onnx``.
 
     Raises:
-        RunError: a required file (those above, then ``also_required``) is missing, or the checkpoint has no sets.
+        RunError: a required file (those above, then ``also_required``) is missing, the checkpoint has no valid
+            sets, or the folder holds a symbolic link (a run directory holds none: :mod:`torchrig.safepath`).
     """
     run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunError(f"{run_dir} is not a finished run directory: no such folder")
+    refuse_links(run_dir, "run directory", RunError)
     required = ("config.yaml", *also_required, "checkpoints/state.pt", "export/rig.glb", "export/controller.onnx")
     for f in required:
         if not (run_dir / f).is_file():
             raise RunError(f"{run_dir} is not a finished run directory: {f} is missing")
     cfg = load_config(run_dir / "config.yaml", overrides)
     source = load_source(cfg)
-    state = load_checkpoint(run_dir / "checkpoints" / "state.pt")  # weights_only=True: plain data, never code
-    if "sets" not in state:
-        raise RunError(f"{run_dir / 'checkpoints' / 'state.pt'}: no 'sets' (pose sets) in this checkpoint")
-    pose_sets = evaluation_sets(source, state["sets"])
+    path = run_dir / "checkpoints" / "state.pt"
+    state = load_checkpoint(path)  # weights_only=True: plain data, never code
+    sets = check_sets(state, path, source.num_joints, source.num_vertices)
+    pose_sets = evaluation_sets(source, sets)
     pose_sets.update(load_pose_sets(cfg.evaluate.poses, source))
-    return FinishedRun(cfg, source, state["sets"], pose_sets, RuntimeRig(run_dir / "export"))
+    return FinishedRun(cfg, source, sets, pose_sets, RuntimeRig(run_dir / "export"))
 
 
 def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
@@ -175,7 +180,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
         # 2. sampling: training poses (two-step) and held-out poses
         with _stage("sampling", seconds, tb, 0):
             if "sets" in ckpt.state:
-                sets = PoseSets.from_state(ckpt.state["sets"])
+                sets = PoseSets.from_state(check_sets(ckpt.state, ckpt.path, source.num_joints, source.num_vertices))
             else:
                 sets = stages.sample(source, cfg.sampling, cfg.run.seed)
                 ckpt.save(sets=sets.to_state(), seconds=seconds)
@@ -234,6 +239,6 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
 
 def _print_report(name: str, report: dict) -> None:
     title = f"{name}: {report['helpers']} helpers, K={report['influences']} (runtime path: rig.glb + controller.onnx)"
-    print(format_table(report["sets"], title=title))
+    print(printable_lines(format_table(report["sets"], title=title)))  # clip names from the asset
     if "baseline_lbs" in report:
-        print(format_table(report["baseline_lbs"], title="LBS-only baseline (no helpers)"))
+        print(printable_lines(format_table(report["baseline_lbs"], title="LBS-only baseline (no helpers)")))

@@ -21,6 +21,7 @@ import copy
 import hashlib
 import json
 import shutil
+import urllib.parse
 from pathlib import Path
 
 from torchrig.config import dump_config
@@ -63,35 +64,59 @@ def check_sha256(path: str | Path, expected: str | None, key: str = "source.path
             raise SourceMismatchError(f"{key}: {path} has SHA-256 {got}, but the run recorded {expected}")
 
 
-def _gltf_resources(path: Path) -> list[str]:
-    """Relative file URIs (buffers, images) a ``.gltf`` names; data URIs and absolute ones are skipped."""
+def _gltf_resources(path: Path) -> list[tuple[str, Path, bool]]:
+    """``(relative name, resolved file, is a buffer)`` of each file URI (buffer or image) a ``.gltf`` names.
+
+    Data URIs are skipped. Raises :class:`~torchrig.gltf.reader.GltfError` (one line, naming the file) for a
+    file that is not a glTF JSON object, a ``buffers`` / ``images`` that is not an array, and a URI the reader
+    refuses (a scheme, an absolute path, ``..``) or that resolves through a link outside the asset's folder:
+    nothing outside the folder is copied into the run.
+    """
+    from torchrig.gltf.reader import GltfError, refuse_outside  # lazy: pygltflib only where a glTF is read
+    from torchrig.safepath import inside
+
     if path.suffix.lower() != ".gltf":
         return []
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return []  # the reader reports a broken file when the source is loaded
-    uris = [x.get("uri") for key in ("buffers", "images") for x in doc.get(key, []) if isinstance(x, dict)]
+        doc = json.loads(path.read_bytes())
+    except RecursionError:
+        raise GltfError(f"{path}: cannot parse as glTF JSON: nested too deeply") from None
+    except (OSError, ValueError) as e:
+        raise GltfError(f"{path}: cannot parse as glTF JSON: {e}") from None
+    if not isinstance(doc, dict):
+        raise GltfError(f"{path}: the JSON is not a glTF object (got {type(doc).__name__})")
     out = []
-    for uri in uris:
-        if isinstance(uri, str) and uri and not uri.startswith("data:") and "://" not in uri:
-            rel = Path(uri)
-            if not rel.is_absolute() and ".." not in rel.parts:
-                out.append(uri)
+    for key in ("buffers", "images"):
+        items = doc.get(key, [])
+        if not isinstance(items, list):
+            raise GltfError(f"{path}: {key!r} must be an array of objects, got {type(items).__name__}")
+        for i, x in enumerate(items):
+            uri = x.get("uri") if isinstance(x, dict) else None
+            if not isinstance(uri, str) or not uri or uri.startswith("data:"):
+                continue
+            what = f"{path}: {key[:-1]} {i}: URI"
+            why = refuse_outside(uri)
+            if why:
+                raise GltfError(f"{what} {uri!r} refused: it {why}")
+            rel = urllib.parse.unquote(uri)  # "my%20buf.bin" is the file "my buf.bin"
+            out.append((rel, inside(path.parent, rel, what, GltfError), key == "buffers"))
     return out
 
 
 def _stage(path: Path, folder: Path) -> Path:
     """Copy ``path`` (and a .gltf's relative resources) into ``folder``; returns the copy."""
+    from torchrig.safepath import inside
+
+    resources = _gltf_resources(path)  # checked before anything is copied
     folder.mkdir(parents=True, exist_ok=True)
     dest = folder / path.name
     if not dest.exists() or file_sha256(dest) != file_sha256(path):
         shutil.copyfile(path, dest)
-    for uri in _gltf_resources(path):
-        src = path.parent / uri
-        if src.is_file():
-            (folder / uri).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src, folder / uri)
+    for rel, src, _ in resources:
+        if src.is_file():  # a missing buffer is the reader's error; a missing image is not needed
+            target = inside(folder, rel, f"{path}: resource")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, target)
     return dest
 
 

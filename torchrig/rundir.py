@@ -11,7 +11,10 @@ A run writes into ``<run dir>.partial`` and renames it to ``<run dir>`` only whe
   same run directory is refused), and on ``resume=true`` refuses a config that differs from the one the run was
   created with (naming the keys). ``run.overwrite=true`` replaces only a directory that carries the marker;
   nothing else is ever deleted. A failing resume keeps the ``.partial`` directory and its checkpoint.
-- :class:`Checkpoints`: ``checkpoints/state.pt``, a plain dict saved atomically and loaded with
+  A ``.partial`` that is a symbolic link, or holds one, is refused (:mod:`torchrig.safepath`), as is a
+  symbolic link in place of the run directory under ``run.overwrite``.
+- :class:`Checkpoints`: ``checkpoints/state.pt``, a plain dict saved atomically (fsync'ed, then renamed) and
+  loaded with
   ``torch.load(..., weights_only=True)``: a checkpoint never executes code (:func:`load_checkpoint`).
 """
 
@@ -22,6 +25,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -31,8 +35,10 @@ import yaml
 
 import torchrig
 from torchrig.config import dump_config
+from torchrig.configtools import parse_yaml
 from torchrig.errors import RunError
 from torchrig.portable import portable_config
+from torchrig.safepath import UnsafePathError, open_nofollow, read_json, read_text, refuse_links
 
 try:  # POSIX; elsewhere runs are not locked
     import fcntl
@@ -49,6 +55,7 @@ __all__ = [
     "open_run",
     "Checkpoints",
     "load_checkpoint",
+    "check_sets",
 ]
 
 log = logging.getLogger("torchrig")
@@ -93,10 +100,9 @@ def resolve_run_dir(cfg) -> Path:
 
 def is_run_dir(path: str | Path) -> bool:
     """True when ``path`` is a directory torchrig created (it holds a readable ``.torchrig-run`` marker)."""
-    marker = Path(path) / MARKER
     try:
-        data = json.loads(marker.read_text())
-    except (OSError, ValueError):
+        data = read_json(Path(path) / MARKER)
+    except (OSError, UnsafePathError):
         return False
     return isinstance(data, dict) and "torchrig" in data
 
@@ -227,6 +233,8 @@ class RunDirectory:
             raise RunError(f"run directory {final} exists and is not a directory; choose another run.dir")
         if not self.cfg.run.overwrite:
             raise RunError(f"run directory {final} exists; choose another run.name or set run.overwrite=true")
+        if final.is_symlink():
+            raise RunError(f"run.overwrite=true refused: {final} is a symbolic link; it is not replaced")
         if not is_run_dir(final) and _entries(final):
             raise RunError(
                 f"run.overwrite=true refused: {final} is not a torchrig run directory (no {MARKER} marker), so it "
@@ -239,8 +247,11 @@ class RunDirectory:
             if self.resume:
                 raise RunError(f"resume=true but there is nothing to resume in {work}")
             return
+        if work.is_symlink():
+            raise RunError(f"{work} is a symbolic link, not a run's work folder; it is left untouched: remove it")
         if not work.is_dir():
             raise RunError(f"{work} exists and is not a directory; move it away (it is not a torchrig run)")
+        refuse_links(work, "run's work folder", RunError)
         if not is_run_dir(work) and not _entries(work) <= {LOCK}:
             raise RunError(
                 f"{work} exists and is not a torchrig run directory (no {MARKER} marker); it is left untouched: "
@@ -252,7 +263,9 @@ class RunDirectory:
             return
         path = self.work / LOCK
         try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            fd = open_nofollow(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except UnsafePathError as e:
+            raise RunError(str(e)) from None
         except OSError as e:
             raise RunError(f"run directory: cannot create the lock file {path}: {_os_reason(e)}") from None
         try:
@@ -283,10 +296,7 @@ class RunDirectory:
         if not is_run_dir(work):  # only a lock file: killed before the run was set up
             raise RunError(f"resume=true but there is nothing to resume in {work} (no {MARKER}); rerun without it")
         stored_path = work / "config.yaml"
-        try:
-            stored = yaml.safe_load(stored_path.read_text())
-        except (OSError, yaml.YAMLError) as e:
-            raise RunError(f"resume=true: cannot read the run's config {stored_path}: {e}") from None
+        stored = parse_yaml(read_text(stored_path, RunError), stored_path, RunError)
         if not isinstance(stored, dict):
             raise RunError(f"resume=true: {stored_path} is not a config mapping")
         diff = config_differences(stored, self.cfg)
@@ -296,7 +306,7 @@ class RunDirectory:
                 f"{', '.join(diff)} (see {stored_path}); resume with the same config, or start a new run "
                 "without resume=true"
             )
-        marker = json.loads((work / MARKER).read_text())
+        marker = read_json(work / MARKER, RunError)
         src = _source_sha256(self.cfg)
         if marker.get("source_sha256") != src:
             raise RunError(
@@ -364,28 +374,83 @@ def open_run(cfg) -> RunDirectory:
     return RunDirectory(cfg).open()
 
 
+def _load_failure(e: Exception) -> str:
+    """Why ``torch.load(weights_only=True)`` refused a file, without torch's advice (to load it unrestricted, or
+    to allowlist what it asks for): both would run the file's code."""
+    text = str(e)
+    found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", text)
+    if found:
+        return f"it asks for the Python object {found.group(1)}, which is not plain data"
+    if "weights_only" in text or "pickle" in text.lower():
+        return "it holds more than tensors, numbers, strings, lists and dicts"
+    first = text.strip().splitlines()[0] if text.strip() else ""
+    return f"{type(e).__name__}: {first}" if first else type(e).__name__
+
+
 def load_checkpoint(path: str | Path) -> dict:
     """``torch.load(path, weights_only=True)``: tensors, numbers, strings, lists and dicts only, never code.
 
+    The file is opened without following a symbolic link.
+
     Raises:
-        RunError: the file is not a plain-data checkpoint (a crafted pickle, a truncated or corrupt file).
+        RunError: the file is not a plain-data checkpoint (a crafted pickle, a truncated or corrupt file, a link).
     """
     path = Path(path)
     try:
-        state = torch.load(path, weights_only=True)
+        fd = open_nofollow(path)
+    except (OSError, UnsafePathError) as e:
+        raise RunError(f"{path}: cannot be read: {getattr(e, 'strerror', None) or e}") from None
+    try:
+        with os.fdopen(fd, "rb") as f:
+            state = torch.load(f, weights_only=True)
     except Exception as e:  # noqa: BLE001 - any failure to unpickle plain data means: not a checkpoint of ours
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise RunError(
-            f"{path}: refused to load: not a plain-data torchrig checkpoint ({type(e).__name__}: {first}); "
-            "checkpoints are loaded with weights_only=True and never execute code"
+            f"{path}: refused to load: not a plain-data torchrig checkpoint ({_load_failure(e)}); checkpoints are "
+            "loaded with weights_only=True (plain data only) and never execute code"
         ) from None
     if not isinstance(state, dict):
         raise RunError(f"{path}: not a torchrig checkpoint (expected a dict, got {type(state).__name__})")
     return state
 
 
+def check_sets(state: dict, path: str | Path, num_joints: int, num_vertices: int) -> dict:
+    """The checkpoint's ``sets`` (:meth:`torchrig.stages.PoseSets.to_state`) checked: every entry present, the
+    poses ``(Q, J, 4)`` and vertices ``(Q, V, 3)`` finite float tensors of this source; RunError naming the key."""
+    sets = state.get("sets")
+    if not isinstance(sets, dict):
+        raise RunError(f"{path}: no 'sets' (pose sets) in this checkpoint")
+    shapes = {"train_poses": (num_joints, 4), "train_vertices": (num_vertices, 3),
+              "test_poses": (num_joints, 4), "test_vertices": (num_vertices, 3)}  # fmt: skip
+    count = {}
+    for key, tail in shapes.items():
+        t = sets.get(key)
+        if not isinstance(t, torch.Tensor) or not t.is_floating_point() or t.dim() != 3 or tuple(t.shape[1:]) != tail:
+            got = tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__
+            raise RunError(f"{path}: sets.{key}: expected a float tensor (Q, {tail[0]}, {tail[1]}), got {got}")
+        if not bool(torch.isfinite(t).all()):
+            raise RunError(f"{path}: sets.{key}: non-finite values")
+        count.setdefault(key.split("_")[0], set()).add(t.shape[0])
+    if any(len(n) != 1 for n in count.values()):
+        raise RunError(f"{path}: sets: poses and vertices differ in their number of poses")
+    dep = sets.get("dependency")
+    if dep is not None and (not isinstance(dep, torch.Tensor) or tuple(dep.shape) != (num_vertices, num_joints)):
+        raise RunError(f"{path}: sets.dependency: expected None or a ({num_vertices}, {num_joints}) tensor")
+    if not isinstance(sets.get("kind"), str):
+        raise RunError(f"{path}: sets.kind: expected a string")
+    return sets
+
+
+def _fsync_dir(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 class Checkpoints:
-    """``checkpoints/state.pt``: a plain dict, written atomically, one key per finished stage."""
+    """``checkpoints/state.pt``: a plain dict, one key per finished stage, written to ``state.tmp``, fsync'ed and
+    renamed over ``state.pt`` (then the folder fsync'ed), so a crash leaves the old or the new file, whole."""
 
     def __init__(self, folder: Path) -> None:
         self.path = Path(folder) / "state.pt"
@@ -395,5 +460,10 @@ class Checkpoints:
     def save(self, **items) -> None:
         self.state.update(items)
         tmp = self.path.with_suffix(".tmp")
-        torch.save(self.state, tmp)
+        fd = open_nofollow(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+        with os.fdopen(fd, "wb") as f:
+            torch.save(self.state, f)
+            f.flush()
+            os.fsync(f.fileno())
         tmp.replace(self.path)
+        _fsync_dir(self.path.parent)

@@ -27,8 +27,9 @@ import pygltflib
 
 from torchrig.errors import TorchrigError
 from torchrig.gltf.components import COMPONENTS, FLOAT, NORMALIZED_DIVISOR, NUM_COMPONENTS, UBYTE, UINT, USHORT
+from torchrig.safepath import inside
 
-__all__ = ["GltfError", "GltfFile", "split_glb", "get", "attributes", "is_int", "MAX_ZERO_ACCESSOR"]
+__all__ = ["GltfError", "GltfFile", "split_glb", "get", "attributes", "is_int", "MAX_ZERO_ACCESSOR", "refuse_outside"]
 
 _DATA_URI_TYPES = ("application/octet-stream", "application/gltf-buffer")
 _GLB_MAGIC, _JSON, _BIN = b"glTF", 0x4E4F534A, 0x004E4942
@@ -93,7 +94,7 @@ def split_glb(data: bytes, error: type[TorchrigError] = GltfError, where: str = 
     return chunks[0][1], binary
 
 
-def _refuse_outside(uri: str) -> str | None:
+def refuse_outside(uri: str) -> str | None:
     """Why a buffer URI may not be read (None when it is a plain relative path inside the folder)."""
     if urllib.parse.urlparse(uri).scheme:
         return "has a scheme (only relative paths inside the asset's folder are read)"
@@ -196,13 +197,10 @@ class GltfFile:
 
     def _external(self, index: int, uri: str, declared: int) -> bytes:
         """At most ``declared`` bytes of the file named by a relative ``uri`` inside the asset's folder."""
-        why = _refuse_outside(uri)
+        why = refuse_outside(uri)
         if why:
             raise self.error(f"buffer {index}: URI {uri!r} refused: it {why}")
-        folder = self.path.parent.resolve()
-        file = (folder / urllib.parse.unquote(uri)).resolve()
-        if not file.is_relative_to(folder):
-            raise self.error(f"buffer {index}: URI {uri!r} refused: it resolves (through a link) outside the folder")
+        file = inside(self.path.parent, urllib.parse.unquote(uri), f"{self.path}: buffer {index}: URI", self._error)
         if not file.is_file():
             raise self.error(f"buffer {index}: external file {uri!r} not found next to the asset")
         with open(file, "rb") as fh:

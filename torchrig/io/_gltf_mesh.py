@@ -12,6 +12,8 @@ from torchrig.gltf.reader import GltfFile, attributes, get
 __all__ = ["read_primitives", "check_weights", "QUANTIZATION"]
 
 QUANTIZATION = "KHR_mesh_quantization"
+#: largest |coordinate| of a vertex: squared distances and sums of them stay far below float32's 3.4e38
+MAX_COORDINATE = 1e15
 _MODES = {
     0: "POINTS",
     1: "LINES",
@@ -53,6 +55,10 @@ def read_primitives(
             attrs["POSITION"], f"{what} POSITION", {"VEC3"}, pos_types, normalize=bool(get(acc, "normalized"))
         )
         V = p.shape[0]
+        if np.abs(p).max() > MAX_COORDINATE:
+            bad = int(np.nonzero(np.abs(p).max(1) > MAX_COORDINATE)[0][0])
+            raise f.error(f"{what} POSITION: vertex {bad} lies beyond +-{MAX_COORDINATE:g} (float32 distances and "
+                          "bounding boxes would overflow)")  # fmt: skip
         targets = get(prim, "targets", [])
         if targets and any(abs(w) > 0 for w in get(mesh, "weights", [])):
             raise f.error(f"{what}: morph targets with non-zero default weights are not supported")

@@ -191,6 +191,10 @@ def read_gltf(
             )
     trs = [node_trs(f, n) for n in joint_nodes]
     rest_t, rest_q, rest_s = (np.stack([x[i] for x in trs]) for i in range(3))
+    if (np.abs(rest_s) < 1e-12).any():
+        j = int(np.nonzero((np.abs(rest_s) < 1e-12).any(1))[0][0])
+        raise f.error(f"joint {names[j]!r} (node {joint_nodes[j]}): zero scale {rest_s[j].tolist()} (a joint's "
+                      "rest transform must be invertible)")  # fmt: skip
 
     ibm = read_ibm(f, skin_index, J)[order]
     check_ibm(f, skin_index, ibm, [f"[{order[j]}] of joint {names[j]!r} (node {joint_nodes[j]})" for j in range(J)])

@@ -75,7 +75,7 @@ class _Reader:
         """``arrays[key]`` checked for dtype kind and shape; letter dims are bound on first use."""
         a = self.arrays[key]
         if a.dtype.kind not in kinds:
-            raise self.error(key, f"expected a {'numeric' if 'f' in kinds else 'integer'} array, got dtype {a.dtype}")
+            raise self.error(key, f"expected a {_kinds(kinds)} array, got dtype {a.dtype}")
         want = tuple(self.dims.get(d, d) if isinstance(d, str) else d for d in dims)
         ok = a.ndim == len(dims) and all(isinstance(w, str) or a.shape[i] == w for i, w in enumerate(want))
         if not ok:
@@ -124,26 +124,69 @@ class _Reader:
         return parents
 
 
+#: the arrays of a file may inflate to at most this many times its size (float data compresses ~1-3x), or to
+#: MIN_INFLATED_CAP bytes, whichever is more; checked from the zip directory and each array header before inflating
+INFLATE_RATIO = 20
+MIN_INFLATED_CAP = 256 << 20
+
+
+def _kinds(kinds: str) -> str:
+    """What an array of these dtype kinds is, for messages."""
+    if "U" in kinds or "S" in kinds:
+        return "string"
+    return "numeric" if "f" in kinds else "integer"
+
+
+def _header(path: Path, z: zipfile.ZipFile, info: zipfile.ZipInfo, key: str) -> tuple[tuple[int, ...], np.dtype]:
+    """The shape and dtype an ``.npy`` member declares (read from its header only)."""
+    with z.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+        elif version in ((2, 0), (3, 0)):
+            shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+        else:
+            raise NpzError(f"{path}: {key}: unsupported .npy version {version}")
+    return shape, dtype
+
+
 def _open(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` (a zip of ``.npy`` members), their sizes checked before any is inflated."""
     if not path.is_file():
         raise NpzError(f"{path}: no such file")
-    try:
-        z = np.load(path, allow_pickle=False)
-    except _ZIP_ERRORS as e:
-        raise NpzError(f"{path}: cannot read as .npz: {e}") from None
-    if not isinstance(z, np.lib.npyio.NpzFile):
-        raise NpzError(f"{path}: expected an .npz archive of named arrays, got a single array")
+    if not zipfile.is_zipfile(path):
+        with open(path, "rb") as f:
+            single = f.read(6) == b"\x93NUMPY"
+        if single:
+            raise NpzError(f"{path}: expected an .npz archive of named arrays, got a single array (.npy)")
+        raise NpzError(f"{path}: cannot read as .npz: not a zip archive (an .npz is a zip file of .npy arrays)")
+    cap = max(INFLATE_RATIO * path.stat().st_size, MIN_INFLATED_CAP)
     arrays = {}
-    with z:
-        for key in z.files:
-            try:
-                arrays[key] = z[key]
-            except ValueError as e:  # object arrays need pickle: refuse them
+    try:
+        with zipfile.ZipFile(path) as z:
+            members = [i for i in z.infolist() if not i.is_dir()]
+            total = sum(i.file_size for i in members)
+            if total > cap:
                 raise NpzError(
-                    f"{path}: {key}: cannot load without pickle ({e}); store strings as np.array(names, dtype=str)"
-                ) from None
-            except _ZIP_ERRORS as e:
-                raise NpzError(f"{path}: {key}: corrupt entry: {e}") from None
+                    f"{path}: its arrays would inflate to {total} bytes, more than the limit of {cap} "
+                    f"({INFLATE_RATIO} x the file size, at least {MIN_INFLATED_CAP >> 20} MiB): refused"
+                )
+            for info in members:
+                key = info.filename.removesuffix(".npy")
+                shape, dtype = _header(path, z, info, key)
+                if dtype.hasobject:
+                    raise NpzError(f"{path}: {key}: cannot load without pickle (an object array is never "
+                                   "unpickled); store strings as np.array(names, dtype=str)")  # fmt: skip
+                if int(np.prod(shape, dtype=np.float64)) * dtype.itemsize > info.file_size:
+                    raise NpzError(f"{path}: {key}: its header declares shape {shape} of {dtype}, more than the "
+                                   f"{info.file_size} bytes the entry holds")  # fmt: skip
+                with z.open(info) as f:
+                    arrays[key] = np.lib.format.read_array(f, allow_pickle=False)
+    except NpzError:
+        raise
+    except _ZIP_ERRORS as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise NpzError(f"{path}: cannot read as .npz: corrupt archive: {first}") from None
     return arrays
 
 

@@ -22,10 +22,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchrig.errors import RunError
 from torchrig.evaluate import vertex_errors
 from torchrig.report.html import write_html
-from torchrig.report.plots import frame_errors, plot_clip_errors, plot_rom, safe_name
+from torchrig.report.plots import file_stems, frame_errors, plot_clip_errors, plot_rom
 from torchrig.report.viewer import write_viewer
+from torchrig.safepath import read_json
 from torchrig.sampling.rom import clip_ranges
 
 __all__ = ["write_report", "is_sequence_set"]
@@ -38,6 +40,22 @@ def is_sequence_set(name: str) -> bool:
 
 def _np(x) -> np.ndarray:
     return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def _recorded_curve(old: dict, name: str, frames: int, path: Path) -> dict | None:
+    """The LBS-only curve ``clip_errors.json`` recorded for ``name`` (None when there is none), checked."""
+    entry = old.get(name)
+    if entry is None or (isinstance(entry, dict) and "LBS-only" not in entry):
+        return None
+    curve = entry.get("LBS-only") if isinstance(entry, dict) else None
+    ok = isinstance(curve, dict) and all(
+        isinstance(curve.get(k), list) and len(curve[k]) == frames
+        and all(isinstance(x, int | float) and not isinstance(x, bool) for x in curve[k])
+        for k in ("rmse_pct", "max_pct")
+    )  # fmt: skip
+    if not ok:
+        raise RunError(f"{path}: {name}: LBS-only must hold rmse_pct and max_pct, {frames} numbers each")
+    return {k: curve[k] for k in ("rmse_pct", "max_pct")}
 
 
 def write_report(
@@ -65,10 +83,11 @@ def write_report(
     report.mkdir(parents=True, exist_ok=True)
     diag = source.bbox_diagonal()
     old_path = report / "clip_errors.json"
-    old = json.loads(old_path.read_text()) if old_path.is_file() else {}
+    old = read_json(old_path, RunError) if old_path.is_file() else {}
     curves, clips = {}, {}
     for f in report.glob("clip_*.png"):
         f.unlink()
+    stems = file_stems([name for name in pose_sets if is_sequence_set(name)])  # short, distinct file names
     for name, (poses, target) in pose_sets.items():
         if not is_sequence_set(name):
             continue
@@ -77,17 +96,21 @@ def write_report(
         if baseline is not None:
             with torch.no_grad():
                 c["LBS-only"] = frame_errors(baseline(poses), target, diag)
-        elif "LBS-only" in old.get(name, {}):
-            c["LBS-only"] = old[name]["LBS-only"]
+        elif (recorded := _recorded_curve(old, name, len(poses), old_path)) is not None:
+            c["LBS-only"] = recorded
         curves[name] = c
-        plot_clip_errors(report / f"clip_{safe_name(name)}.png", name, fps, {k: v for k, v in c.items() if k != "fps"})
+        plot_clip_errors(report / f"clip_{stems[name]}.png", name, fps, {k: v for k, v in c.items() if k != "fps"})
         if name.startswith("clip:"):
             clips[name.split(":", 1)[1]] = (_np(target), vertex_errors(converted, target))
     old_path.write_text(json.dumps(curves))
     lim_path = run_dir / "limits.json"
     if lim_path.is_file() and train_poses is not None:
         sampled = clip_ranges(source.skeleton, {"train": train_poses})
-        plot_rom(report / "rom.png", json.loads(lim_path.read_text()), {k: _np(v) for k, v in sampled.items()})
+        limits = read_json(lim_path, RunError)
+        try:
+            plot_rom(report / "rom.png", limits, {k: _np(v) for k, v in sampled.items()})
+        except (AttributeError, KeyError, TypeError, ValueError, IndexError) as e:
+            raise RunError(f"{lim_path}: not a torchrig limits file ({type(e).__name__}: {e})") from None
     if viewer:
         with torch.no_grad():
             rest = _np(source.rest_vertices())

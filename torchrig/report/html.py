@@ -8,8 +8,12 @@ from __future__ import annotations
 
 import base64
 import html
-import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
+
+from torchrig.errors import RunError
+from torchrig.safepath import read_json
 
 __all__ = ["render_html", "write_html"]
 
@@ -53,14 +57,50 @@ def _metrics_rows(sets: dict, baseline: dict) -> list[list]:
     return rows
 
 
+def _parts_of(path: Path, render: Callable[[Any], list[str]]) -> list[str]:
+    """``render`` of the JSON object in ``path``; one RunError naming the file when it is not what torchrig wrote."""
+    data = read_json(path, RunError)
+    try:
+        return render(data)
+    except (AttributeError, KeyError, TypeError, ValueError, IndexError) as e:
+        raise RunError(f"{path}: not a torchrig {path.stem} file ({type(e).__name__}: {e})") from None
+
+
 def render_html(run_dir: str | Path) -> str:
-    """The report page of a run directory (reads ``metrics.json``, ``limits.json``, ``report/*.png``)."""
+    """The report page of a run directory (reads ``metrics.json``, ``limits.json``, ``report/*.png``).
+
+    Raises:
+        RunError: ``metrics.json`` or ``limits.json`` is not JSON of the structure torchrig writes.
+    """
     run_dir = Path(run_dir)
-    m = json.loads((run_dir / "metrics.json").read_text())
-    src = m.get("source", {})
+    report = run_dir / "report"
     title = f"torchrig report: {run_dir.name.removesuffix('.partial')}"  # written just before the rename
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"]
     parts.append(f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>")
+    parts += _parts_of(run_dir / "metrics.json", _metrics_parts)
+    clips = sorted(report.glob("clip_*.png"))
+    if clips:
+        parts.append("<h2>Error over time, per clip</h2>")
+        parts += [_img(p, p.stem[len("clip_") :]) for p in clips]
+    lim_path = run_dir / "limits.json"
+    if lim_path.is_file():
+        parts += _parts_of(lim_path, _limits_parts)
+        if (report / "rom.png").is_file():
+            parts.append(_img(report / "rom.png", "each joint's limit, sampled range and clip range"))
+    if (run_dir / "worst_pose.png").is_file():
+        parts.append("<h2>Worst held-out pose</h2>" + _img(run_dir / "worst_pose.png", "worst held-out pose"))
+    if (report / "viewer.html").is_file():
+        parts.append("<h2>Viewer</h2><p><code>viewer.html</code> (next to this file) plays each clip, source and "
+                     "converted rig side by side. It loads files, so serve the run directory: "
+                     "<code>torchrig view RUN_DIR</code> or <code>python -m http.server</code> in it, then open "
+                     "<code>http://localhost:8000/report/viewer.html</code>.</p>")  # fmt: skip
+    parts.append("</body></html>\n")
+    return "\n".join(parts)
+
+
+def _metrics_parts(m: dict) -> list[str]:
+    src = m.get("source", {})
+    parts = []
     summary = [
         ["source", src.get("name")],
         ["source file", src.get("file", src.get("kind"))],
@@ -87,33 +127,19 @@ def render_html(run_dir: str | Path) -> str:
     if m.get("fit_seconds"):
         rows = [[k, v] for k, v in m["fit_seconds"].items()]
         parts.append("<h3>Seconds per stage</h3>" + _table(rows, ["stage", "seconds"]))
-    report = run_dir / "report"
-    clips = sorted(report.glob("clip_*.png"))
-    if clips:
-        parts.append("<h2>Error over time, per clip</h2>")
-        parts += [_img(p, p.stem[len("clip_") :]) for p in clips]
-    lim_path = run_dir / "limits.json"
-    if lim_path.is_file():
-        lim = json.loads(lim_path.read_text())
-        parts.append(f"<h2>Range of motion (rom: {html.escape(str(lim.get('rom')))})</h2>")
-        rows = [
-            [r["name"], r["parent"], r["swing_deg"], r["twist_min_deg"], r["twist_max_deg"],
-             r.get("clip_swing_deg"), r.get("clip_twist_min_deg"), r.get("clip_twist_max_deg")]
-            for r in lim["joints"]
-        ]  # fmt: skip
-        parts.append(_table(rows, ["joint", "parent", "swing", "twist min", "twist max", "clip swing",
-                                   "clip twist min", "clip twist max"]))  # fmt: skip
-        if (report / "rom.png").is_file():
-            parts.append(_img(report / "rom.png", "each joint's limit, sampled range and clip range"))
-    if (run_dir / "worst_pose.png").is_file():
-        parts.append("<h2>Worst held-out pose</h2>" + _img(run_dir / "worst_pose.png", "worst held-out pose"))
-    if (report / "viewer.html").is_file():
-        parts.append("<h2>Viewer</h2><p><code>viewer.html</code> (next to this file) plays each clip, source and "
-                     "converted rig side by side. It loads files, so serve the run directory: "
-                     "<code>torchrig view RUN_DIR</code> or <code>python -m http.server</code> in it, then open "
-                     "<code>http://localhost:8000/report/viewer.html</code>.</p>")  # fmt: skip
-    parts.append("</body></html>\n")
-    return "\n".join(parts)
+    return parts
+
+
+def _limits_parts(lim: dict) -> list[str]:
+    parts = [f"<h2>Range of motion (rom: {html.escape(str(lim.get('rom')))})</h2>"]
+    rows = [
+        [r["name"], r["parent"], r["swing_deg"], r["twist_min_deg"], r["twist_max_deg"],
+         r.get("clip_swing_deg"), r.get("clip_twist_min_deg"), r.get("clip_twist_max_deg")]
+        for r in lim["joints"]
+    ]  # fmt: skip
+    parts.append(_table(rows, ["joint", "parent", "swing", "twist min", "twist max", "clip swing",
+                               "clip twist min", "clip twist max"]))  # fmt: skip
+    return parts
 
 
 def write_html(run_dir: str | Path) -> Path:

@@ -15,16 +15,17 @@ import math
 from pathlib import Path
 
 import numpy as np
-import pygltflib
 import torch
 
 from torchrig.configtools import ConfigError
 from torchrig.errors import TorchrigError
+from torchrig.gltf.reader import GltfFile, attributes, get, is_int
 from torchrig.io.gltf import read_gltf
 from torchrig.io.npz import load_baked
+from torchrig.safepath import printable_lines
 from torchrig.sampling.rom import clip_ranges
 
-__all__ = ["inspect_asset", "format_inspection"]
+__all__ = ["inspect_asset", "format_inspection", "unreadable_reason"]
 
 _DEG = 180.0 / math.pi
 
@@ -69,33 +70,46 @@ def _deformer_info(src, clips: dict, durations: dict) -> dict:
     }
 
 
-def _inspect_gltf(path: Path, fps: float) -> dict:
-    doc = pygltflib.GLTF2().load(str(path))
-    nodes, meshes, skins = doc.nodes or [], doc.meshes or [], doc.skins or []
-    accessors = doc.accessors or []
+def _name(obj, default: str) -> str:
+    name = get(obj, "name")
+    return name if isinstance(name, str) and name else default
 
-    def count(prim) -> int | None:
-        a = getattr(prim.attributes, "POSITION", None)
-        return accessors[a].count if a is not None and a < len(accessors) else None
+
+def _inspect_gltf(path: Path, fps: float) -> dict:
+    doc = GltfFile(path)  # the checked reader: a malformed file is a GltfError naming it, never a traceback
+    nodes, meshes, skins, accessors = (doc.items(k) for k in ("nodes", "meshes", "skins", "accessors"))
+
+    def primitives(m) -> list:
+        prims = get(m, "primitives", [])
+        return prims if isinstance(prims, list) else []
+
+    def count(prim) -> int:
+        a = attributes(get(prim, "attributes")).get("POSITION")
+        n = get(accessors[a], "count") if is_int(a) and 0 <= a < len(accessors) else None
+        return n if is_int(n) else 0
 
     info = {
         "file": path.name,
         "meshes": [
             {
-                "name": m.name or f"mesh_{i}",
-                "primitives": len(m.primitives),
-                "vertices": sum(count(p) or 0 for p in m.primitives),
+                "name": _name(m, f"mesh_{i}"),
+                "primitives": len(primitives(m)),
+                "vertices": sum(count(p) for p in primitives(m)),
             }
             for i, m in enumerate(meshes)
         ],  # fmt: skip
-        "skins": [{"name": s.name or f"skin_{i}", "joints": len(s.joints or [])} for i, s in enumerate(skins)],
+        "skins": [
+            {"name": _name(s, f"skin_{i}"), "joints": len(get(s, "joints", []) or [])} for i, s in enumerate(skins)
+        ],
         "skinned_mesh_nodes": [],
     }
     for i, n in enumerate(nodes):
-        if n.mesh is None or n.skin is None:
+        mesh, skin = get(n, "mesh"), get(n, "skin")
+        if mesh is None or skin is None:
             continue
-        name = n.name or f"node_{i}"
-        entry = {"node": name, "mesh": meshes[n.mesh].name if n.mesh < len(meshes) else None, "skin": n.skin}
+        name = _name(n, f"node_{i}")
+        entry = {"node": name, "mesh": _name(meshes[mesh], f"mesh_{mesh}") if is_int(mesh) and 0 <= mesh < len(meshes)
+                 else None, "skin": skin}  # fmt: skip
         try:
             rig = read_gltf(path, mesh=name, fps=fps, dtype=torch.float64)
             durations = {k: float(t[-1] - t[0]) if len(t) else 0.0 for k, t in rig.clip_times.items()}
@@ -144,6 +158,16 @@ def inspect_asset(path: str | Path, fps: float = 30.0) -> dict:
     if suffix == ".npz":
         return _inspect_npz(path)
     raise ConfigError(f"ASSET {str(path)!r}: expected a .glb, .gltf or .npz file, got suffix {suffix!r}")
+
+
+def unreadable_reason(info: dict) -> str | None:
+    """Why ``torchrig convert`` cannot read the inspected asset at all (None when it can read a skinned mesh):
+    it has no skinned mesh node, or one of them cannot be read."""
+    nodes = info["skinned_mesh_nodes"]
+    if not nodes:
+        return "no skinned mesh node (a mesh with a skin) to convert"
+    bad = next((e for e in nodes if "error" in e), None)
+    return f"skinned mesh node {bad['node']!r} cannot be read: {bad['error']}" if bad else None
 
 
 def _tree(joints: list[dict]) -> list[str]:
@@ -206,4 +230,4 @@ def format_inspection(info: dict) -> str:
         what = " (range in the clips, degrees, about each joint's twist axis)" if e["clips"] else ""
         lines.append(f"  joints ({len(e['joints'])}){what}:")
         lines += _tree(e["joints"])
-    return "\n".join(lines)
+    return printable_lines("\n".join(lines))  # names from the file: no terminal escape reaches the terminal

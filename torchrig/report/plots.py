@@ -6,6 +6,7 @@ Per-frame errors (:func:`frame_errors`) are the per-vertex distances ``e_ti = |p
 
 from __future__ import annotations
 
+import hashlib
 import math
 from pathlib import Path
 
@@ -13,13 +14,37 @@ import numpy as np
 
 from torchrig.evaluate import vertex_errors
 
-__all__ = ["frame_errors", "plot_clip_errors", "plot_rom", "safe_name"]
+__all__ = ["frame_errors", "plot_clip_errors", "plot_rom", "safe_name", "file_stems", "MAX_STEM"]
+
+
+#: longest file-name stem made from an asset's name (file systems allow 255 bytes)
+MAX_STEM = 64
 
 
 def safe_name(name: str) -> str:
-    """A file-name-safe form of a set name (``clip:Walk 1`` -> ``Walk_1``)."""
+    """A file-name-safe form of a set name (``clip:Walk 1`` -> ``Walk_1``): ASCII letters, digits, ``-_.``,
+    at most :data:`MAX_STEM` characters."""
     base = name.split(":", 1)[-1]
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in base) or "clip"
+    out = "".join(c if (c.isascii() and c.isalnum()) or c in "-_." else "_" for c in base) or "clip"
+    return out[:MAX_STEM]
+
+
+def file_stems(names: list[str]) -> dict[str, str]:
+    """A distinct :func:`safe_name` per name (case-insensitively: macOS and Windows fold case): a name whose safe
+    form is already taken, or was cut, gets the first hex digits of its SHA-256 appended."""
+    out: dict[str, str] = {}
+    taken: set[str] = set()
+    for name in names:
+        stem = safe_name(name)
+        if stem.casefold() in taken or len(name.split(":", 1)[-1]) > MAX_STEM:
+            digest = hashlib.sha256(name.encode("utf-8", "surrogatepass")).hexdigest()
+            stem = f"{stem[: MAX_STEM - 9]}_{digest[:8]}"
+            k = 1
+            while stem.casefold() in taken:  # two names with the same 32-bit digest prefix
+                stem, k = f"{stem[: MAX_STEM - 9]}_{digest[k : k + 8]}", k + 1
+        taken.add(stem.casefold())
+        out[name] = stem
+    return out
 
 
 def frame_errors(predicted, target, bbox_diagonal: float) -> dict[str, list[float]]:
