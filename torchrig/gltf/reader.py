@@ -33,8 +33,10 @@ __all__ = ["GltfError", "GltfFile", "split_glb", "get", "attributes", "is_int", 
 
 _DATA_URI_TYPES = ("application/octet-stream", "application/gltf-buffer")
 _GLB_MAGIC, _JSON, _BIN = b"glTF", 0x4E4F534A, 0x004E4942
-#: largest element count of an accessor without a bufferView (all zeros): bounds memory on hostile input
+#: largest element count of an accessor without a bufferView (all zeros): bounds memory on hostile input; it is
+#: also held to ZERO_ACCESSOR_RATIO values per byte of the file (a real one shadows data the file stores)
 MAX_ZERO_ACCESSOR = 1 << 24
+ZERO_ACCESSOR_RATIO = 4
 
 
 class GltfError(TorchrigError, ValueError):
@@ -122,6 +124,7 @@ class GltfFile:
         if not self.path.is_file():
             raise self.error("no such file")
         data = self.path.read_bytes()
+        self.size = len(data)
         self.is_glb = data[:4] == _GLB_MAGIC
         self.binary: bytes | None = None
         if self.is_glb:
@@ -188,6 +191,12 @@ class GltfFile:
         mime = parts[0]
         if not sep or "base64" not in parts[1:]:
             raise self.error(f"buffer {index}: data URI is not base64-encoded (header {header!r})")
+        declared = get(self.items("buffers")[index], "byteLength")
+        if len(payload) > 4 * ((declared + 5) // 3):  # byteLength, up to 3 bytes of padding, base64-encoded
+            raise self.error(
+                f"buffer {index}: data URI holds {len(payload)} base64 characters, more than byteLength {declared} "
+                "needs: refused before decoding"
+            )
         if mime not in _DATA_URI_TYPES:
             raise self.error(f"buffer {index}: data URI MIME type {mime!r}, expected one of {_DATA_URI_TYPES}")
         try:
@@ -295,8 +304,12 @@ class GltfFile:
             raise self.error(f"{what}: non-float {atype} accessors (column padding) are not supported")
         view = get(acc, "bufferView")
         if view is None:
-            if n > MAX_ZERO_ACCESSOR:
-                raise self.error(f"{what}: count {n} without a bufferView exceeds {MAX_ZERO_ACCESSOR}")
+            cap = min(MAX_ZERO_ACCESSOR, max(1 << 16, ZERO_ACCESSOR_RATIO * self.size // ncomp))
+            if n > cap:
+                raise self.error(
+                    f"{what}: count {n} without a bufferView exceeds {cap} (at most {MAX_ZERO_ACCESSOR}, and "
+                    f"{ZERO_ACCESSOR_RATIO} values per byte of the file)"
+                )
             values = np.zeros((n, ncomp), dtype=COMPONENTS[ctype][0])
         else:
             values = self._read(what, view, get(acc, "byteOffset", 0), n, ctype, ncomp, strided=True)

@@ -4,7 +4,9 @@ Called once at the end of the pipeline's evaluate stage (:func:`write_report`) a
 RUN_DIR`` (:func:`torchrig.pipeline.report_from_run`). Files (in ``<run dir>/report/``):
 
 - ``clip_<name>.png``: RMSE and max vertex error per frame of each clip (and each ``poses:<name>`` set of
-  ``evaluate.poses``), converted rig and LBS-only refit against the source, % of the bbox diagonal;
+  ``evaluate.poses``; ``<name>`` made file-safe, at most 64 characters, distinct per set:
+  :func:`~torchrig.report.plots.file_stems`), converted rig and LBS-only refit against the source, % of the
+  bbox diagonal;
 - ``clip_errors.json``: those curves as numbers (``{set: {"fps", "converted": {"rmse_pct", "max_pct"},
   "LBS-only": {...}}}``); the LBS-only refit is not part of the export, so a re-evaluation from the run
   directory's files keeps the curves the conversion recorded;
@@ -24,7 +26,7 @@ import torch
 
 from torchrig.errors import RunError
 from torchrig.evaluate import vertex_errors
-from torchrig.report.html import write_html
+from torchrig.report.html import render_html, write_html
 from torchrig.report.plots import file_stems, frame_errors, plot_clip_errors, plot_rom
 from torchrig.report.viewer import write_viewer
 from torchrig.safepath import read_json
@@ -82,31 +84,36 @@ def write_report(
     report = run_dir / "report"
     report.mkdir(parents=True, exist_ok=True)
     diag = source.bbox_diagonal()
-    old_path = report / "clip_errors.json"
+    old_path, lim_path = report / "clip_errors.json", run_dir / "limits.json"
+    # every file read is checked before anything is rewritten: a broken one leaves the old report as it was
     old = read_json(old_path, RunError) if old_path.is_file() else {}
+    sequences = {name: sets for name, sets in pose_sets.items() if is_sequence_set(name)}
+    recorded = (
+        {}
+        if baseline is not None
+        else {n: _recorded_curve(old, n, len(p), old_path) for n, (p, _) in sequences.items()}
+    )
+    limits = read_json(lim_path, RunError) if lim_path.is_file() and train_poses is not None else None
+    render_html(run_dir)  # metrics.json and limits.json have the structure the page needs
     curves, clips = {}, {}
     for f in report.glob("clip_*.png"):
         f.unlink()
-    stems = file_stems([name for name in pose_sets if is_sequence_set(name)])  # short, distinct file names
-    for name, (poses, target) in pose_sets.items():
-        if not is_sequence_set(name):
-            continue
+    stems = file_stems(list(sequences))  # short, distinct file names
+    for name, (poses, target) in sequences.items():
         converted = runtime.deform(_np(poses).astype(np.float32))
         c = {"fps": fps, "converted": frame_errors(converted, target, diag)}
         if baseline is not None:
             with torch.no_grad():
                 c["LBS-only"] = frame_errors(baseline(poses), target, diag)
-        elif (recorded := _recorded_curve(old, name, len(poses), old_path)) is not None:
-            c["LBS-only"] = recorded
+        elif recorded[name] is not None:
+            c["LBS-only"] = recorded[name]
         curves[name] = c
         plot_clip_errors(report / f"clip_{stems[name]}.png", name, fps, {k: v for k, v in c.items() if k != "fps"})
         if name.startswith("clip:"):
             clips[name.split(":", 1)[1]] = (_np(target), vertex_errors(converted, target))
     old_path.write_text(json.dumps(curves))
-    lim_path = run_dir / "limits.json"
-    if lim_path.is_file() and train_poses is not None:
+    if limits is not None:
         sampled = clip_ranges(source.skeleton, {"train": train_poses})
-        limits = read_json(lim_path, RunError)
         try:
             plot_rom(report / "rom.png", limits, {k: _np(v) for k, v in sampled.items()})
         except (AttributeError, KeyError, TypeError, ValueError, IndexError) as e:
