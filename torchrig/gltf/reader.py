@@ -125,12 +125,15 @@ class GltfFile:
             raise self.error("no such file")
         data = self.path.read_bytes()
         self.size = len(data)
-        self.is_glb = data[:4] == _GLB_MAGIC
+        self.is_glb = data[:4] == _GLB_MAGIC or self.path.suffix.lower() == ".glb"  # a .glb must be one
         self.binary: bytes | None = None
         if self.is_glb:
             text, self.binary = split_glb(data, error, f"{self.path}: ")
         else:
             text = data
+        if not text.lstrip()[:1] == b"{":  # also spares the JSON parser a hostile nesting depth
+            kind = "binary glTF (.glb) JSON chunk" if self.is_glb else "glTF JSON"
+            raise self.error(f"the {kind} is not a JSON object (a glTF document is one)")
         try:
             self.doc = pygltflib.GLTF2.gltf_from_json(text.decode("utf-8"))
         except Exception as e:  # pygltflib raises JSON, unicode and dataclass errors of every kind

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from torchrig.evaluate import vertex_errors
+from torchrig.safepath import printable
 
 __all__ = ["frame_errors", "plot_clip_errors", "plot_rom", "safe_name", "file_stems", "MAX_STEM"]
 
@@ -70,7 +71,7 @@ def plot_clip_errors(path: str | Path, name: str, fps: float, curves: dict[str, 
         ax.plot(t, c["max_pct"], "--", color=color, label=f"{label} max")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("error vs source, % of bbox diagonal")
-    ax.set_title(f"{name}: error per frame")
+    ax.set_title(f"{printable(name, 80)}: error per frame")  # a name from the asset: escaped, cut
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, ncol=2)
