@@ -23,6 +23,8 @@ from torchrig.lasso import alpha_max, gram, lasso, lasso_cv
 from torchrig.rotations import quat_multiply, random_quat, rotvec_to_quat
 from torchrig.skeleton import Skeleton
 
+pytestmark = pytest.mark.numeric  # rerun under MKL_CBWR=COMPATIBLE by .ci/run
+
 F64 = torch.float64
 PARENTS = [-1, 0, 1, 2]
 DRIVER = [1, 2, 3]  # helper h is built to depend on joint DRIVER[h]

@@ -16,7 +16,7 @@ from torchrig.rotations import axis_angle_to_quat
 D = torch.float64
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.numeric]  # numeric: rerun under MKL_CBWR
 
 
 def _case(name, Q=50, angle=0.9, seed=0):

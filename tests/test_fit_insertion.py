@@ -1,10 +1,13 @@
 """Helper insertion: whole-body candidate regions scored by a one-step helper fit (fit/insertion.py)."""
 
+import pytest
 import torch
 
 from torchrig.fit.insertion import blend_gain, choose_insertion, dilate, grow_region
 from torchrig.fit.ssds import SSDSConfig, SSDSFitter
 from torchrig.weights import mesh_edges
+
+pytestmark = pytest.mark.numeric  # rerun under MKL_CBWR=COMPATIBLE by .ci/run
 
 
 def test_blend_gain_is_the_best_blend_weight_in_closed_form():

@@ -17,6 +17,8 @@ from torchrig.fit.ssds import SSDSConfig, SSDSFitter
 from torchrig.io.gltf import load_gltf
 from torchrig.sampling import random_poses
 
+pytestmark = pytest.mark.numeric  # rerun under MKL_CBWR=COMPATIBLE by .ci/run
+
 ASSET = Path(__file__).parent / "assets" / "RiggedSimple.glb"
 
 

@@ -14,6 +14,8 @@ from torchrig.fit.ssds import SSDSConfig, SSDSFitter
 from torchrig.io.gltf import load_gltf
 from torchrig.sampling import random_poses
 
+pytestmark = pytest.mark.numeric  # rerun under MKL_CBWR=COMPATIBLE by .ci/run
+
 ASSET = Path(__file__).parent / "assets" / "RiggedSimple.glb"  # 160 vertices, 96 distinct positions (seams)
 
 

@@ -47,7 +47,7 @@ from torchrig.weights import laplacian_smoothness, mesh_edges
 D = torch.float64
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.numeric]  # numeric: rerun under MKL_CBWR
 
 
 # ------------------------------------------------------------------------------------------ test rigs

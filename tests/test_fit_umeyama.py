@@ -6,6 +6,8 @@ import torch
 from torchrig.fit.umeyama import similarity_transform
 from torchrig.rotations import quat_to_matrix, random_quat
 
+pytestmark = pytest.mark.numeric  # rerun under MKL_CBWR=COMPATIBLE by .ci/run
+
 D = torch.float64
 
 

@@ -16,7 +16,7 @@ from torchrig.weights import mesh_edges
 D = torch.float64
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.numeric]  # numeric: rerun under MKL_CBWR
 
 
 class _Split(Deformer):

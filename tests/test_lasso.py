@@ -10,6 +10,8 @@ from sklearn.linear_model import Lasso, LassoCV
 from torchrig.lasso import _coordinate_descent, _solve, gram, lasso, lasso_cv
 from torchrig.lasso_newton import duality_gap, newton_solve
 
+pytestmark = pytest.mark.numeric  # rerun under MKL_CBWR=COMPATIBLE by .ci/run
+
 F64 = torch.float64
 
 

@@ -3,11 +3,14 @@ and path steps that finish the rows whose Newton steps cycle."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 from test_lasso import _data
 
 from torchrig.lasso import _coordinate_descent, alpha_max, gram
 from torchrig.lasso_newton import Grams, homotopy, newton_rows, path_step, solve_faces
+
+pytestmark = pytest.mark.numeric  # rerun under MKL_CBWR=COMPATIBLE by .ci/run
 
 F64 = torch.float64
 

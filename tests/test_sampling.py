@@ -23,6 +23,8 @@ from torchrig.skeleton import JointLimits, Skeleton
 from torchrig.skinned_mesh import SkinnedMesh
 from torchrig.skinning import sparse_to_dense, top_k_weights
 
+pytestmark = pytest.mark.numeric  # rerun under MKL_CBWR=COMPATIBLE by .ci/run
+
 F64 = torch.float64
 
 

@@ -16,6 +16,8 @@ from torchrig.sampling import random_poses, select_poses
 from torchrig.sampling.rom import JointRom, RomConfig, apply_rom, clip_ranges, resolve_limits
 from torchrig.skeleton import Skeleton
 
+pytestmark = pytest.mark.numeric  # rerun under MKL_CBWR=COMPATIBLE by .ci/run
+
 ROOT = Path(__file__).resolve().parent.parent
 RIGGED = ROOT / "tests" / "assets" / "RiggedSimple.glb"
 DEG = math.pi / 180

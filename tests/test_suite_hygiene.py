@@ -21,12 +21,24 @@ def _readme_test_command() -> str:
     return m.group(1).strip()
 
 
+#: after the README's command, CI reruns the `numeric` tests with MKL's CPU-independent rounding
+NUMERIC_RERUN = "MKL_CBWR=COMPATIBLE CI=true .venv/bin/python -m pytest -q -m numeric"
+
+
 def test_ci_runs_the_readme_test_command_with_ci_true():
     lines = [s.strip() for s in (ROOT / ".ci" / "run").read_text().splitlines()]
     commands = [s for s in lines if s and not s.startswith("#") and not s.startswith(("set ", "cd "))]
-    assert commands == [_readme_test_command()]
+    assert commands == [f"{_readme_test_command()} && {NUMERIC_RERUN}"]  # one chain: every failure is CI's status
     # the glTF Validator tests fail instead of skipping only under CI=true (tests/gltf_validator.py)
-    assert re.search(r"(^|&& )CI=true \S*python -m pytest$", commands[0]), commands[0]
+    assert re.search(r"(^|&& )CI=true \S*python -m pytest$", _readme_test_command()), commands[0]
+
+
+def test_the_numeric_marker_is_on_the_fit_refine_sampling_and_controller_tests():
+    """The files whose results depend on rounding carry ``pytestmark = ... pytest.mark.numeric``."""
+    marked = {p.name for p in TESTS.rglob("test_*.py") if "pytest.mark.numeric" in p.read_text()}
+    want = {p.name for p in TESTS.rglob("test_*.py")
+            if p.name.startswith(("test_fit_", "test_sampling", "test_controller", "test_lasso"))}  # fmt: skip
+    assert want and want <= marked, sorted(want - marked)
 
 
 def _importorskip_calls(tree: ast.AST) -> list[tuple[int, str]]:

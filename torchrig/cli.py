@@ -255,6 +255,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _EscapingFormatter(logging.Formatter):
+    """Log lines with control characters escaped: a log message may carry a name from an asset."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        from torchrig.safepath import printable_lines
+
+        return printable_lines(super().format(record))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``torchrig`` console script; returns the exit status."""
     parser = build_parser()
@@ -264,7 +273,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(rest)}")
     if rest:
         args.items = [*args.items, *rest]
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s", datefmt="%H:%M:%S")
+    handler = logging.StreamHandler()
+    handler.setFormatter(_EscapingFormatter("%(asctime)s %(levelname)s %(message)s", datefmt="%H:%M:%S"))
+    logging.basicConfig(level=logging.WARNING, handlers=[handler])
     logging.getLogger("torchrig").setLevel(logging.INFO)
     try:
         return int(args.fn(args) or 0)
