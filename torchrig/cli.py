@@ -24,6 +24,7 @@ from pathlib import Path
 
 from torchrig.configtools import ConfigError, load_yaml
 from torchrig.errors import RunError, TorchrigError
+from torchrig.safepath import printable, printable_lines, refuse_links
 
 __all__ = ["main", "convert_config"]
 
@@ -95,7 +96,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     # lazy: `torchrig --help` must not import torch
     from torchrig.evaluate import format_table
     from torchrig.pipeline import report_from_run
-    from torchrig.safepath import printable_lines
 
     metrics, index = report_from_run(args.run_dir)
     if args.json:
@@ -171,8 +171,6 @@ class _RunFileHandler(http.server.SimpleHTTPRequestHandler):
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
-    from torchrig.safepath import refuse_links
-
     run_dir = Path(args.run_dir)
     if not (run_dir / "report" / "viewer" / "index.json").is_file():
         raise RunError(f"{run_dir}: no report/viewer/index.json (a run with animation clips has one; rebuild it "
@@ -259,8 +257,6 @@ class _EscapingFormatter(logging.Formatter):
     """Log lines with control characters escaped: a log message may carry a name from an asset."""
 
     def format(self, record: logging.LogRecord) -> str:
-        from torchrig.safepath import printable_lines
-
         return printable_lines(super().format(record))
 
 
@@ -280,8 +276,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.fn(args) or 0)
     except TorchrigError as e:
-        from torchrig.safepath import printable
-
         print(f"error: {printable(e, limit=4000)}", file=sys.stderr)  # names from a file: control characters escaped
         return 2
     except KeyboardInterrupt:

@@ -20,6 +20,7 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 import yaml
 
 from torchrig.errors import TorchrigError
+from torchrig.safepath import read_text
 
 __all__ = [
     "ConfigError",
@@ -253,8 +254,6 @@ def apply_overrides(data: dict, overrides: typing.Sequence[str], cls: type) -> d
 
 def load_yaml(path: str | Path) -> dict:
     """Read a YAML mapping, with a clear error for a missing file or bad syntax."""
-    from torchrig.safepath import read_text
-
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")

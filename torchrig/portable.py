@@ -26,6 +26,7 @@ from pathlib import Path
 
 from torchrig.config import dump_config
 from torchrig.errors import TorchrigError
+from torchrig.safepath import inside
 
 __all__ = ["SourceMismatchError", "file_sha256", "portable_source_info", "check_sha256", "portable_config"]
 
@@ -73,7 +74,6 @@ def _gltf_resources(path: Path) -> list[tuple[str, Path, bool]]:
     nothing outside the folder is copied into the run.
     """
     from torchrig.gltf.reader import GltfError, refuse_outside  # lazy: pygltflib only where a glTF is read
-    from torchrig.safepath import inside
 
     if path.suffix.lower() != ".gltf":
         return []
@@ -105,8 +105,6 @@ def _gltf_resources(path: Path) -> list[tuple[str, Path, bool]]:
 
 def _stage(path: Path, folder: Path) -> Path:
     """Copy ``path`` (and a .gltf's relative resources) into ``folder``; returns the copy."""
-    from torchrig.safepath import inside
-
     resources = _gltf_resources(path)  # checked before anything is copied
     folder.mkdir(parents=True, exist_ok=True)
     dest = folder / path.name
