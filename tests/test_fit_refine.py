@@ -18,6 +18,8 @@ from torchrig.refine import refine
 from torchrig.refine.masked import _loss, _Skinner
 from torchrig.sampling import random_poses
 
+pytestmark = pytest.mark.numeric  # rerun under MKL_CBWR=COMPATIBLE by .ci/run
+
 ASSET = Path(__file__).parent / "assets" / "RiggedSimple.glb"
 
 

@@ -16,12 +16,15 @@ import functools
 import http.server
 import json
 import logging
+import os
 import sys
+import urllib.parse
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from torchrig.configtools import ConfigError, load_yaml
 from torchrig.errors import RunError, TorchrigError
+from torchrig.safepath import printable, printable_lines, refuse_links
 
 __all__ = ["main", "convert_config"]
 
@@ -98,27 +101,87 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(metrics, indent=2))
     else:
-        print(format_table(metrics, title=f"{args.run_dir} (runtime path: rig.glb + controller.onnx)"))
+        print(printable_lines(format_table(metrics, title=f"{args.run_dir} (runtime path: rig.glb + controller.onnx)")))
         print(f"report: {index}")
     return 0
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
-    from torchrig.report.inspect import format_inspection, inspect_asset  # lazy: `torchrig --help` needs no torch
+    from torchrig.report.inspect import (  # lazy: `torchrig --help` needs no torch
+        format_inspection,
+        inspect_asset,
+        unreadable_reason,
+    )
 
     info = inspect_asset(args.asset, fps=args.fps)
     print(json.dumps(info, indent=2) if args.json else format_inspection(info))
+    unreadable = unreadable_reason(info)
+    if unreadable:  # what could be read is printed above; the status says the asset cannot be converted as is
+        raise RunError(f"{args.asset}: {unreadable}")
     return 0
+
+
+#: files ``torchrig view`` serves from the installed package, never from the run: the viewer's code
+_PACKAGE_FILES = {
+    "/report/viewer.html": "viewer.html",
+    "/report/vendor/three-viewer.min.js": "vendor/three-viewer.min.js",
+    "/report/vendor/LICENSE-three.txt": "vendor/LICENSE-three.txt",
+}
+
+
+class _RunFileHandler(http.server.SimpleHTTPRequestHandler):
+    """Serves the regular files of one run directory (no listing, no symbolic link) and the package's viewer,
+    to requests whose ``Host`` is this server on the loopback (a page elsewhere cannot rebind a name to it)."""
+
+    hosts: frozenset[str] = frozenset()
+
+    def send_head(self):  # noqa: ANN201 - SimpleHTTPRequestHandler's signature
+        if self.headers.get("Host", "").lower() not in self.hosts:
+            self.send_error(403, "Host not allowed (open the address torchrig view printed)")
+            return None
+        url = urllib.parse.urlsplit(self.path).path
+        package = _PACKAGE_FILES.get(url)
+        if package is not None:
+            path = str(Path(__file__).resolve().parent / "report" / package)
+        else:
+            path = self.translate_path(self.path)  # percent-decoded, '..' and empty segments dropped
+            root = Path(self.directory)
+            rel = Path(path).relative_to(root) if Path(path).is_relative_to(root) else None
+            parts = rel.parts if rel is not None else ()
+            links = [root.joinpath(*parts[: i + 1]) for i in range(len(parts))]
+            if not parts or any(p.is_symlink() for p in links) or not Path(path).is_file():
+                self.send_error(404, "Not a file of this run")
+                return None
+        try:
+            f = open(path, "rb")  # noqa: SIM115 - SimpleHTTPRequestHandler closes it
+        except OSError:
+            self.send_error(404, "File not found")
+            return None
+        self.send_response(200)
+        self.send_header("Content-Type", self.guess_type(path))
+        self.send_header("Content-Length", str(os.fstat(f.fileno()).st_size))
+        self.send_header("X-Content-Type-Options", "nosniff")
+        self.send_header("Cache-Control", "no-store")
+        self.end_headers()
+        return f
+
+    def list_directory(self, path):  # noqa: ANN001, ANN201 - never reached (send_head refuses folders); no listing
+        self.send_error(404, "No listing")
+        return None
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir)
-    if not (run_dir / "report" / "viewer.html").is_file():
-        raise RunError(f"{run_dir}: no report/viewer.html (a run with animation clips has one; rebuild it with "
-                       f"torchrig evaluate {run_dir})")  # fmt: skip
-    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(run_dir))
+    if not (run_dir / "report" / "viewer" / "index.json").is_file():
+        raise RunError(f"{run_dir}: no report/viewer/index.json (a run with animation clips has one; rebuild it "
+                       f"with torchrig evaluate {run_dir})")  # fmt: skip
+    refuse_links(run_dir, "run directory", RunError)
+    handler = functools.partial(_RunFileHandler, directory=str(run_dir.resolve()))
     with http.server.ThreadingHTTPServer((args.host, args.port), handler) as httpd:
-        print(f"viewer: http://{args.host}:{httpd.server_address[1]}/report/viewer.html (Ctrl-C to stop)")
+        port = httpd.server_address[1]
+        names = {"localhost", "127.0.0.1", "[::1]", args.host.lower()}
+        _RunFileHandler.hosts = frozenset(f"{n}:{port}" for n in names)
+        print(f"viewer: http://{args.host}:{port}/report/viewer.html (Ctrl-C to stop)")
         try:
             httpd.serve_forever()
         except KeyboardInterrupt:
@@ -190,6 +253,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _EscapingFormatter(logging.Formatter):
+    """Log lines with control characters escaped: a log message may carry a name from an asset."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return printable_lines(super().format(record))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``torchrig`` console script; returns the exit status."""
     parser = build_parser()
@@ -199,12 +269,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(rest)}")
     if rest:
         args.items = [*args.items, *rest]
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s", datefmt="%H:%M:%S")
+    handler = logging.StreamHandler()
+    handler.setFormatter(_EscapingFormatter("%(asctime)s %(levelname)s %(message)s", datefmt="%H:%M:%S"))
+    logging.basicConfig(level=logging.WARNING, handlers=[handler])
     logging.getLogger("torchrig").setLevel(logging.INFO)
     try:
         return int(args.fn(args) or 0)
     except TorchrigError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {printable(e, limit=4000)}", file=sys.stderr)  # names from a file: control characters escaped
         return 2
     except KeyboardInterrupt:
         return 130

@@ -31,8 +31,9 @@ from torchrig.monitor import TrainMonitor
 from torchrig.report import write_report
 from torchrig.report.posesets import load_pose_sets
 from torchrig.rundir import Checkpoints as _Checkpoints
-from torchrig.rundir import load_checkpoint, open_run, resolve_run_dir
+from torchrig.rundir import check_sets, load_checkpoint, open_run, resolve_run_dir
 from torchrig.runtime import RuntimeRig
+from torchrig.safepath import printable_lines, refuse_links
 from torchrig.sampling.rom import record_rom
 from torchrig.stages import PoseSets, runtime_metrics
 
@@ -110,21 +111,25 @@ def load_finished_run(
     ``rig.glb`` + ``controller.onnx``.
 
     Raises:
-        RunError: a required file (those above, then ``also_required``) is missing, or the checkpoint has no sets.
+        RunError: a required file (those above, then ``also_required``) is missing, the checkpoint has no valid
+            sets, or the folder holds a symbolic link (a run directory holds none: :mod:`torchrig.safepath`).
     """
     run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunError(f"{run_dir} is not a finished run directory: no such folder")
+    refuse_links(run_dir, "run directory", RunError)
     required = ("config.yaml", *also_required, "checkpoints/state.pt", "export/rig.glb", "export/controller.onnx")
     for f in required:
         if not (run_dir / f).is_file():
             raise RunError(f"{run_dir} is not a finished run directory: {f} is missing")
     cfg = load_config(run_dir / "config.yaml", overrides)
     source = load_source(cfg)
-    state = load_checkpoint(run_dir / "checkpoints" / "state.pt")  # weights_only=True: plain data, never code
-    if "sets" not in state:
-        raise RunError(f"{run_dir / 'checkpoints' / 'state.pt'}: no 'sets' (pose sets) in this checkpoint")
-    pose_sets = evaluation_sets(source, state["sets"])
+    path = run_dir / "checkpoints" / "state.pt"
+    state = load_checkpoint(path)  # weights_only=True: plain data, never code
+    sets = check_sets(state, path, source.num_joints, source.num_vertices)
+    pose_sets = evaluation_sets(source, sets)
     pose_sets.update(load_pose_sets(cfg.evaluate.poses, source))
-    return FinishedRun(cfg, source, state["sets"], pose_sets, RuntimeRig(run_dir / "export"), state.get("fit"))
+    return FinishedRun(cfg, source, sets, pose_sets, RuntimeRig(run_dir / "export"), state.get("fit"))
 
 
 def evaluate_run(run_dir: str | Path) -> dict[str, dict]:
@@ -194,8 +199,10 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
                  source.name, source.num_vertices, source.num_joints, diag)  # fmt: skip
         # 2-5. sample (range of motion included), SSDS fit, controller, refine: the chain, checkpointed between stages
         monitor = TrainMonitor(tb, diag, source.faces, progress=cfg.run.progress, on_round=on_round)
-        resume = Resume(PoseSets.from_state(ckpt.state["sets"]) if "sets" in ckpt.state else None,
-                        ckpt.state.get("fit"), bool(ckpt.state.get("fit_done")))  # fmt: skip
+        sets = None
+        if "sets" in ckpt.state:  # a resumed run's pose sets, checked against the source
+            sets = PoseSets.from_state(check_sets(ckpt.state, ckpt.path, source.num_joints, source.num_vertices))
+        resume = Resume(sets, ckpt.state.get("fit"), bool(ckpt.state.get("fit_done")))
         callbacks = _RunCallbacks(cfg, work, tb, ckpt, seconds, monitor)
         chain = convert_in_memory(source, cfg, callbacks, resume, tb=tb)
         sets, converted = chain.sets, chain.converted
@@ -254,6 +261,6 @@ class _RunCallbacks(ChainCallbacks):
 
 def _print_report(name: str, report: dict) -> None:
     title = f"{name}: {report['helpers']} helpers, K={report['influences']} (runtime path: rig.glb + controller.onnx)"
-    print(format_table(report["sets"], title=title))
+    print(printable_lines(format_table(report["sets"], title=title)))  # clip names from the asset
     if "baseline_lbs" in report:
-        print(format_table(report["baseline_lbs"], title="LBS-only baseline (no helpers)"))
+        print(printable_lines(format_table(report["baseline_lbs"], title="LBS-only baseline (no helpers)")))

@@ -27,13 +27,16 @@ import pygltflib
 
 from torchrig.errors import TorchrigError
 from torchrig.gltf.components import COMPONENTS, FLOAT, NORMALIZED_DIVISOR, NUM_COMPONENTS, UBYTE, UINT, USHORT
+from torchrig.safepath import inside
 
-__all__ = ["GltfError", "GltfFile", "split_glb", "get", "attributes", "is_int", "MAX_ZERO_ACCESSOR"]
+__all__ = ["GltfError", "GltfFile", "split_glb", "get", "attributes", "is_int", "MAX_ZERO_ACCESSOR", "refuse_outside"]
 
 _DATA_URI_TYPES = ("application/octet-stream", "application/gltf-buffer")
 _GLB_MAGIC, _JSON, _BIN = b"glTF", 0x4E4F534A, 0x004E4942
-#: largest element count of an accessor without a bufferView (all zeros): bounds memory on hostile input
+#: largest element count of an accessor without a bufferView (all zeros): bounds memory on hostile input; it is
+#: also held to ZERO_ACCESSOR_RATIO values per byte of the file (a real one shadows data the file stores)
 MAX_ZERO_ACCESSOR = 1 << 24
+ZERO_ACCESSOR_RATIO = 4
 
 
 class GltfError(TorchrigError, ValueError):
@@ -93,7 +96,7 @@ def split_glb(data: bytes, error: type[TorchrigError] = GltfError, where: str = 
     return chunks[0][1], binary
 
 
-def _refuse_outside(uri: str) -> str | None:
+def refuse_outside(uri: str) -> str | None:
     """Why a buffer URI may not be read (None when it is a plain relative path inside the folder)."""
     if urllib.parse.urlparse(uri).scheme:
         return "has a scheme (only relative paths inside the asset's folder are read)"
@@ -121,12 +124,16 @@ class GltfFile:
         if not self.path.is_file():
             raise self.error("no such file")
         data = self.path.read_bytes()
-        self.is_glb = data[:4] == _GLB_MAGIC
+        self.size = len(data)
+        self.is_glb = data[:4] == _GLB_MAGIC or self.path.suffix.lower() == ".glb"  # a .glb must be one
         self.binary: bytes | None = None
         if self.is_glb:
             text, self.binary = split_glb(data, error, f"{self.path}: ")
         else:
             text = data
+        if not text.lstrip()[:1] == b"{":  # also spares the JSON parser a hostile nesting depth
+            kind = "binary glTF (.glb) JSON chunk" if self.is_glb else "glTF JSON"
+            raise self.error(f"the {kind} is not a JSON object (a glTF document is one)")
         try:
             self.doc = pygltflib.GLTF2.gltf_from_json(text.decode("utf-8"))
         except Exception as e:  # pygltflib raises JSON, unicode and dataclass errors of every kind
@@ -187,6 +194,12 @@ class GltfFile:
         mime = parts[0]
         if not sep or "base64" not in parts[1:]:
             raise self.error(f"buffer {index}: data URI is not base64-encoded (header {header!r})")
+        declared = get(self.items("buffers")[index], "byteLength")
+        if len(payload) > 4 * ((declared + 5) // 3):  # byteLength, up to 3 bytes of padding, base64-encoded
+            raise self.error(
+                f"buffer {index}: data URI holds {len(payload)} base64 characters, more than byteLength {declared} "
+                "needs: refused before decoding"
+            )
         if mime not in _DATA_URI_TYPES:
             raise self.error(f"buffer {index}: data URI MIME type {mime!r}, expected one of {_DATA_URI_TYPES}")
         try:
@@ -196,13 +209,10 @@ class GltfFile:
 
     def _external(self, index: int, uri: str, declared: int) -> bytes:
         """At most ``declared`` bytes of the file named by a relative ``uri`` inside the asset's folder."""
-        why = _refuse_outside(uri)
+        why = refuse_outside(uri)
         if why:
             raise self.error(f"buffer {index}: URI {uri!r} refused: it {why}")
-        folder = self.path.parent.resolve()
-        file = (folder / urllib.parse.unquote(uri)).resolve()
-        if not file.is_relative_to(folder):
-            raise self.error(f"buffer {index}: URI {uri!r} refused: it resolves (through a link) outside the folder")
+        file = inside(self.path.parent, urllib.parse.unquote(uri), f"{self.path}: buffer {index}: URI", self._error)
         if not file.is_file():
             raise self.error(f"buffer {index}: external file {uri!r} not found next to the asset")
         with open(file, "rb") as fh:
@@ -297,8 +307,12 @@ class GltfFile:
             raise self.error(f"{what}: non-float {atype} accessors (column padding) are not supported")
         view = get(acc, "bufferView")
         if view is None:
-            if n > MAX_ZERO_ACCESSOR:
-                raise self.error(f"{what}: count {n} without a bufferView exceeds {MAX_ZERO_ACCESSOR}")
+            cap = min(MAX_ZERO_ACCESSOR, max(1 << 16, ZERO_ACCESSOR_RATIO * self.size // ncomp))
+            if n > cap:
+                raise self.error(
+                    f"{what}: count {n} without a bufferView exceeds {cap} (at most {MAX_ZERO_ACCESSOR}, and "
+                    f"{ZERO_ACCESSOR_RATIO} values per byte of the file)"
+                )
             values = np.zeros((n, ncomp), dtype=COMPONENTS[ctype][0])
         else:
             values = self._read(what, view, get(acc, "byteOffset", 0), n, ctype, ncomp, strided=True)
