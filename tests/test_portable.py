@@ -60,12 +60,21 @@ def test_check_sha256(tmp_path):
 
 def test_only_relative_resources_inside_the_folder_travel(tmp_path):
     doc = {"buffers": [{"uri": "data:application/octet-stream;base64,AA=="}, {"uri": "bin/a.bin"},
-                       {"uri": "../up.bin"}, {"uri": "/abs.bin"}, {"uri": "http://x/y.bin"}, {"byteLength": 3}, 7],
+                       {"byteLength": 3}, 7],
            "images": [{"uri": "tex/c.png"}, {"uri": ""}, {"bufferView": 0}]}  # fmt: skip
     (tmp_path / "a.gltf").write_text(json.dumps(doc))
-    assert _gltf_resources(tmp_path / "a.gltf") == ["bin/a.bin", "tex/c.png"]
+    assert [name for name, _, _ in _gltf_resources(tmp_path / "a.gltf")] == ["bin/a.bin", "tex/c.png"]
+    for outside in (
+        "../up.bin",
+        "/abs.bin",
+        "http://x/y.bin",
+    ):  # a URI out of the asset's folder is refused, never copied
+        (tmp_path / "o.gltf").write_text(json.dumps({"buffers": [{"uri": outside}]}))
+        with pytest.raises(GltfError, match="refused"):
+            _gltf_resources(tmp_path / "o.gltf")
     (tmp_path / "b.gltf").write_text("{broken")
-    assert _gltf_resources(tmp_path / "b.gltf") == []
+    with pytest.raises(GltfError, match="b.gltf"):
+        _gltf_resources(tmp_path / "b.gltf")
     (tmp_path / "c.glb").write_text(json.dumps(doc))
     assert _gltf_resources(tmp_path / "c.glb") == []  # a .glb carries its own buffers
 
@@ -98,13 +107,6 @@ def test_portable_config_stages_the_source_and_the_extra_poses(tmp_path):
     assert cfg.source.path == str(tmp_path / "rig.glb")  # the config in memory is unchanged
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=GltfError,
-    reason="bug: _gltf_resources/_stage use the URI as a path without percent-decoding it, while the glTF reader "
-    "unquotes it (torchrig/gltf/reader.py _external); a buffer 'my%20bin/a.bin' (how exporters write a space) is "
-    "silently not copied, and the staged copy in the run directory no longer loads",
-)
 def test_percent_encoded_resource_uris_are_staged(tmp_path):
     (tmp_path / "asset" / "my bin").mkdir(parents=True)
     (tmp_path / "asset" / "my bin" / "a.bin").write_bytes(b"xy")

@@ -5,6 +5,8 @@ import pytest
 from torchrig.configtools import ConfigError
 from torchrig.controller.config import ControllerConfig
 
+pytestmark = pytest.mark.numeric  # numeric: rerun under MKL_CBWR=COMPATIBLE (.ci/run)
+
 
 def test_the_defaults_and_the_edges_are_valid():
     ControllerConfig().validate()

@@ -116,7 +116,7 @@ def test_accessor_checks_name_the_accessor_and_the_problem(tmp_path):
         (5, {"SCALAR"}, {FLOAT}, r"bufferView 9 does not exist \(3 bufferViews\)"),
         (6, {"SCALAR"}, {FLOAT}, "invalid count 0"),
         (7, {"SCALAR"}, {FLOAT}, "componentType 5124, expected FLOAT"),
-        (8, {"SCALAR"}, {FLOAT}, f"without a bufferView exceeds {MAX_ZERO_ACCESSOR}"),
+        (8, {"SCALAR"}, {FLOAT}, r"count \d+ without a bufferView exceeds"),
         (9, {"SCALAR"}, {FLOAT}, "invalid byteOffset -4"),
         (0, {"VEC3", "SCALAR"}, {FLOAT}, "type 'VEC4', expected SCALAR or VEC3"),
         (0, {"VEC4"}, {UBYTE, USHORT}, "componentType FLOAT, expected UNSIGNED_BYTE or UNSIGNED_SHORT"),
@@ -163,7 +163,7 @@ def test_documents_that_are_not_gltf_raise_the_callers_error(tmp_path):
     with pytest.raises(GltfError, match="cannot parse as glTF JSON"):
         GltfFile(tmp_path / "bad.gltf")
     (tmp_path / "bad.gltf").write_bytes(b"\xff\xfe")
-    with pytest.raises(RigFileError, match="cannot parse as glTF JSON: UnicodeDecodeError"):
+    with pytest.raises(RigFileError, match=r"bad\.gltf: .*glTF JSON"):
         GltfFile(tmp_path / "bad.gltf", error=RigFileError)
     f = _file(tmp_path, b"", [], [])
     f.doc.nodes = [1, 2]

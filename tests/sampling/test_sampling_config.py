@@ -6,6 +6,8 @@ from torchrig.configtools import ConfigError
 from torchrig.sampling.config import MAX_BUDGET, MAX_TEST_POSES, SamplingConfig
 from torchrig.sampling.rom import JointRom, RomConfig
 
+pytestmark = pytest.mark.numeric  # numeric: rerun under MKL_CBWR=COMPATIBLE (.ci/run)
+
 
 def test_the_defaults_and_the_bounds_are_valid():
     SamplingConfig().validate()
