@@ -1,6 +1,6 @@
 """The ``torchrig`` command: convert an asset, re-evaluate a run, inspect an asset, view a run.
 
-    torchrig convert ASSET [--config FILE] [key=value ...]   convert a .glb/.gltf/.npz (no config file needed)
+    torchrig convert ASSET [--config FILE] [key=value ...]   convert a .glb/.gltf/.npz/.blend/.fbx (no config needed)
     torchrig evaluate RUN_DIR [--json]                       re-evaluate a run from its files, rebuild report/
     torchrig inspect ASSET [--json]                          what an asset holds (meshes, skins, joints, clips)
     torchrig view RUN_DIR [--port N]                         serve the run directory for report/viewer.html
@@ -25,13 +25,14 @@ from torchrig.errors import RunError, TorchrigError
 
 __all__ = ["main", "convert_config"]
 
-_KINDS = {".glb": "gltf", ".gltf": "gltf", ".npz": "npz"}
+_KINDS = {".glb": "gltf", ".gltf": "gltf", ".npz": "npz", ".blend": "blender", ".fbx": "blender"}
 
 
 def convert_config(asset: str | None, config: str | None, overrides: Sequence[str]):
     """The :class:`~torchrig.config.TrainConfig` of ``torchrig convert``.
 
-    With an ``asset``: ``source.kind`` from its suffix (``.glb``/``.gltf`` -> gltf, ``.npz`` -> npz),
+    With an ``asset``: ``source.kind`` from its suffix (``.glb``/``.gltf`` -> gltf, ``.npz`` -> npz, ``.blend``/``.fbx``
+    -> blender; the override ``source.kind=blender`` imports a ``.glb`` into Blender instead),
     ``source.path`` the asset (relative to the working directory), ``run.name`` its stem (unless the config
     file or an override names the run). Precedence: the config file (if any) < the asset < the overrides.
     """
@@ -42,7 +43,9 @@ def convert_config(asset: str | None, config: str | None, overrides: Sequence[st
         path = Path(asset)
         kind = _KINDS.get(path.suffix.lower())
         if kind is None:
-            raise ConfigError(f"ASSET {asset!r}: expected a .glb, .gltf or .npz file, got suffix {path.suffix!r}")
+            raise ConfigError(
+                f"ASSET {asset!r}: expected a .glb, .gltf, .npz, .blend or .fbx file, got suffix {path.suffix!r}"
+            )
         if not path.is_file():
             raise ConfigError(f"ASSET {asset!r}: file not found")
         # quoted YAML scalars: a path or name is a string whatever it looks like
@@ -133,7 +136,8 @@ _COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str, str, list[t
     "convert": (
         _cmd_convert,
         "convert an asset into LBS + helper bones + an ONNX controller",
-        "Convert ASSET (.glb/.gltf: source.kind=gltf; .npz baked samples: source.kind=npz) into "
+        "Convert ASSET (.glb/.gltf: source.kind=gltf; .npz baked samples: source.kind=npz; .blend/.fbx evaluated "
+        "by Blender: source.kind=blender, the extra torchrig[blender]) into "
         "runs/<asset stem>/ (run.name=..., run.dir=... to choose). Overrides are section.key=value as in the "
         "config files, e.g. sampling.rom=clips fit.max_helpers=4 source.deformer=lbs; every key is documented "
         "in torchrig/config.py. --config FILE starts from a config file instead of the defaults.",

@@ -118,29 +118,34 @@ class RunConfig:
 class SourceConfig:
     """The source rig.
 
-    kind: ``"demo"`` (built in), ``"gltf"`` (a skinned .glb/.gltf) or ``"npz"`` (baked samples).
+    kind: ``"demo"`` (built in), ``"gltf"`` (a skinned .glb/.gltf), ``"npz"`` (baked samples) or ``"blender"``
+        (a .blend, or .fbx/.glb/.gltf through Blender's importers, evaluated live by Blender: the optional extra
+        ``torchrig[blender]``; :mod:`torchrig.io.blender`).
     demo: demo name for ``kind=demo`` (see ``torchrig.demos.DEMOS``), default ``"cylinder"``.
     path: asset path for gltf/npz; relative paths are resolved against the config file's folder.
     deformer: how a glTF asset deforms: ``"lbs"``, ``"dqs"`` (default) or ``"delta_mush"``.
     delta_mush_iterations, delta_mush_step: Delta Mush smoothing (defaults 10, 0.5; in [0, 1000], (0, 1]).
     mesh: the glTF's skinned mesh node(s) to convert, by node or mesh name: one name or a list (default None:
-        every skinned mesh node; they must share one skeleton).
+        every skinned mesh node; they must share one skeleton). For ``kind=blender``: mesh object name(s)
+        (default: every mesh with an Armature modifier on the armature).
+    armature: for ``kind=blender``, the armature object (default None: the only one in the scene).
     units: units of the asset, reported in rig.json (default ``"asset units"``).
     sha256: expected SHA-256 of the file at ``path``, checked on load when set (a run's ``config.yaml`` sets it).
     """
 
-    kind: Literal["demo", "gltf", "npz"] = "demo"
+    kind: Literal["demo", "gltf", "npz", "blender"] = "demo"
     demo: str = "cylinder"
     path: str | None = None
     deformer: Literal["lbs", "dqs", "delta_mush"] = "dqs"
     delta_mush_iterations: int = 10
     delta_mush_step: float = 0.5
     mesh: str | list[str] | None = None
+    armature: str | None = None
     units: str = "asset units"
     sha256: str | None = None
 
     def validate(self, key: str = "source") -> None:
-        if self.kind in ("gltf", "npz") and not self.path:
+        if self.kind in ("gltf", "npz", "blender") and not self.path:
             raise ConfigError(f"{key}.path is required for {key}.kind={self.kind!r}, got {self.path!r}")
         if self.kind == "demo":
             check_fields(key, self, [("demo", self.demo in DEMOS, f"one of {sorted(DEMOS)}")])

@@ -30,6 +30,7 @@ from torchrig.config import EvaluateConfig, ExportConfig, SamplingConfig, Source
 from torchrig.configtools import ConfigError
 from torchrig.controller import ControllerConfig, ControllerModule, LassoController
 from torchrig.deformers.base import Deformer
+from torchrig.deformers.blender import load_blender
 from torchrig.demos import make_demo
 from torchrig.errors import RunError
 from torchrig.evaluate import error_metrics, render_error_png
@@ -159,10 +160,11 @@ class Evaluation:
 
 
 def load_source(cfg: SourceConfig, device: str = "cpu", dtype: str = "float32") -> Deformer:
-    """Build the source rig ``cfg`` names (a demo, a glTF asset or baked samples) in ``dtype`` on ``device``.
+    """Build the source rig ``cfg`` names (a demo, a glTF asset, baked samples or a Blender file) in ``dtype`` on
+    ``device``.
 
     Raises:
-        RunError: ``source.path`` does not exist; GltfError / NpzError: the file is not a valid asset.
+        RunError: ``source.path`` does not exist; GltfError / NpzError / BlenderError: the file is not a valid asset.
     """
     dt = getattr(torch, dtype)
     if cfg.kind == "demo":
@@ -172,7 +174,9 @@ def load_source(cfg: SourceConfig, device: str = "cpu", dtype: str = "float32") 
         if not path.is_file():
             raise RunError(f"source.path: file not found: {path}")
         check_sha256(path, cfg.sha256)  # a run's config.yaml records the file's SHA-256
-        if cfg.kind == "gltf":
+        if cfg.kind == "blender":  # Blender evaluates the file's own rig (source.deformer does not apply)
+            src = load_blender(path, armature=cfg.armature, mesh=cfg.mesh, dtype=dt)
+        elif cfg.kind == "gltf":
             kwargs = {"mesh": cfg.mesh}
             if cfg.deformer == "delta_mush":
                 kwargs.update(iterations=cfg.delta_mush_iterations, step=cfg.delta_mush_step)

@@ -1,0 +1,149 @@
+"""Build a rig in Blender from arrays and save it as a ``.blend``: the test rigs and the benchmark's Blender cases.
+
+:func:`build_blend` makes one armature (bones from heads, tails and parents) and one mesh object with an
+Armature modifier (optionally *Preserve Volume*, Blender's dual-quaternion skinning), vertex groups from dense
+weights, optionally a Corrective Smooth modifier (Blender's Delta Mush) and a shape key driven by one bone's
+rotation (a pose-space corrective), and actions from per-frame bone rotations. It needs Blender's Python module
+(the extra ``torchrig[blender]``) and replaces the process's open Blender file.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from torchrig.io import blender as _blender
+from torchrig.io.blender import BlenderError, import_bpy, quiet
+
+__all__ = ["DrivenShapeKey", "build_blend"]
+
+
+@dataclass
+class DrivenShapeKey:
+    """A shape key whose value is ``max(0, angle) * gain``, ``angle`` the bone's local Euler rotation about
+    ``axis`` (``"X"``, ``"Y"`` or ``"Z"``, radians); ``offsets (V, 3)`` its displacement at value 1 (mesh space)."""
+
+    bone: str
+    offsets: np.ndarray
+    axis: str = "X"
+    gain: float = 1.0
+    name: str = "corrective"
+
+
+def build_blend(
+    path: str | Path,
+    *,
+    vertices: np.ndarray,
+    faces: Sequence[Sequence[int]],
+    bone_names: Sequence[str],
+    heads: np.ndarray,
+    tails: np.ndarray,
+    parents: Sequence[int],
+    weights: np.ndarray,
+    preserve_volume: bool = False,
+    corrective_smooth: int | None = None,
+    shape_key: DrivenShapeKey | None = None,
+    actions: dict[str, np.ndarray] | None = None,
+    name: str = "rig",
+    fps: int = 24,
+) -> Path:
+    """Build the rig and save it to ``path`` (a ``.blend``); returns the path.
+
+    Args:
+        vertices: ``(V, 3)`` mesh vertices (world = mesh object space); faces: polygons (triangles or quads).
+        bone_names, heads ``(J, 3)``, tails ``(J, 3)``, parents ``(J,)`` (-1 for a root): the armature's bones
+            (a child whose head is its parent's tail is connected).
+        weights: ``(V, J)`` dense vertex-group weights (zeros are left out of the groups).
+        preserve_volume: the Armature modifier's *Preserve Volume* (dual quaternions).
+        corrective_smooth: iterations of a Corrective Smooth modifier after the Armature one (None: none).
+        shape_key: a shape key driven by a bone's rotation (:class:`DrivenShapeKey`), before the modifiers.
+        actions: action name -> ``(T, J, 4)`` pose-bone rotations (xyzw, relative to each bone's rest), one
+            keyframe per frame from frame 1.
+        name: the armature object's name (the mesh object is ``<name>_mesh``); fps: the scene's frame rate.
+    """
+    bpy = import_bpy()
+    path = Path(path)
+    V, J = len(vertices), len(bone_names)
+    if weights.shape != (V, J):
+        raise BlenderError(f"build_blend: weights: expected shape ({V}, {J}), got {tuple(weights.shape)}")
+    with _blender._LOCK:
+        _blender._OPEN["key"] = None  # the process's Blender file is replaced
+        with quiet():
+            bpy.ops.wm.read_factory_settings(use_empty=True)
+        scene = bpy.context.scene
+        scene.render.fps = fps
+        me = bpy.data.meshes.new(f"{name}_mesh")
+        me.from_pydata([tuple(map(float, v)) for v in vertices], [], [tuple(map(int, f)) for f in faces])
+        me.update()
+        obj = bpy.data.objects.new(f"{name}_mesh", me)
+        scene.collection.objects.link(obj)
+        arm = bpy.data.armatures.new(name)
+        ao = bpy.data.objects.new(name, arm)
+        scene.collection.objects.link(ao)
+        bpy.context.view_layer.objects.active = ao
+        bpy.ops.object.mode_set(mode="EDIT")
+        edit = []
+        for j, bone in enumerate(bone_names):
+            b = arm.edit_bones.new(bone)
+            b.head, b.tail = tuple(map(float, heads[j])), tuple(map(float, tails[j]))
+            if parents[j] >= 0:
+                b.parent = edit[parents[j]]
+                b.use_connect = bool(np.allclose(heads[j], tails[parents[j]], atol=1e-6))
+            edit.append(b)
+        bpy.ops.object.mode_set(mode="OBJECT")
+        for j, bone in enumerate(bone_names):
+            g = obj.vertex_groups.new(name=bone)
+            for i in np.nonzero(weights[:, j] > 0)[0]:
+                g.add([int(i)], float(weights[i, j]), "REPLACE")
+        if shape_key is not None:
+            _add_driven_key(obj, ao, shape_key)
+        mod = obj.modifiers.new("Armature", "ARMATURE")
+        mod.object = ao
+        mod.use_deform_preserve_volume = preserve_volume
+        if corrective_smooth is not None:
+            cs = obj.modifiers.new("CorrectiveSmooth", "CORRECTIVE_SMOOTH")
+            cs.iterations = int(corrective_smooth)
+            cs.rest_source = "ORCO"
+        for clip, rotations in (actions or {}).items():
+            _add_action(ao, clip, np.asarray(rotations, dtype=np.float64), list(bone_names))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with quiet():
+            bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()))
+    return path
+
+
+def _add_driven_key(obj, armature, key: DrivenShapeKey) -> None:
+    obj.shape_key_add(name="Basis")
+    sk = obj.shape_key_add(name=key.name)
+    co = np.zeros(len(sk.data) * 3, dtype=np.float32)
+    sk.data.foreach_get("co", co)
+    sk.data.foreach_set("co", (co.reshape(-1, 3) + np.asarray(key.offsets, dtype=np.float32)).ravel())
+    sk.slider_min, sk.slider_max = 0.0, 10.0
+    fc = sk.driver_add("value")
+    drv = fc.driver
+    drv.type = "SCRIPTED"
+    var = drv.variables.new()
+    var.name, var.type = "angle", "TRANSFORMS"
+    t = var.targets[0]
+    t.id, t.bone_target = armature, key.bone
+    t.transform_type, t.transform_space = f"ROT_{key.axis.upper()}", "LOCAL_SPACE"
+    drv.expression = f"max(0.0, angle) * {float(key.gain)!r}"  # a simple expression: no Python needed
+
+
+def _add_action(armature, clip: str, rotations: np.ndarray, bones: list[str]) -> None:
+    anim = armature.animation_data or armature.animation_data_create()
+    for f in range(rotations.shape[0]):
+        for j, bone in enumerate(bones):
+            pb = armature.pose.bones[bone]
+            pb.rotation_mode = "QUATERNION"
+            x, y, z, w = rotations[f, j]
+            pb.rotation_quaternion = (w, x, y, z)
+            pb.keyframe_insert("rotation_quaternion", frame=f + 1)
+    anim.action.name = clip
+    anim.action.use_fake_user = True
+    anim.action = None
+    for pb in armature.pose.bones:
+        pb.rotation_quaternion = (1.0, 0.0, 0.0, 0.0)
