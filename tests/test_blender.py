@@ -1,0 +1,232 @@
+"""Blender as the source rig: rigs built in Blender in code, read back, evaluated by Blender, converted.
+
+Needs Blender's Python module (the extra ``torchrig[blender]``: ``bpy==5.0.1``). Without it the module is skipped,
+saying so, except under ``CI=true``, where a missing bpy is a failure.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchrig.io import blender as io_blender
+from torchrig.io.blender import BlenderError
+
+try:
+    bpy = io_blender.import_bpy()
+except BlenderError as e:
+    if os.environ.get("CI") == "true":
+        raise
+    pytest.skip(f"Blender tests skipped: {e}", allow_module_level=True)
+
+from torchrig.config import load_config  # noqa: E402
+from torchrig.deformers.blender import load_blender  # noqa: E402
+from torchrig.deformers.skinned import DQSDeformer, LBSDeformer  # noqa: E402
+from torchrig.io.blender_build import DrivenShapeKey, build_blend  # noqa: E402
+from torchrig.pipeline import convert  # noqa: E402
+from torchrig.sampling import random_poses  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+BONES = ["root", "upper", "lower"]
+
+
+def tube(rings: int = 12, levels: int = 25, length: float = 3.0, radius: float = 0.3):
+    """A closed-sided tube along +z: ``(V, 3)`` vertices, quads, three bones one unit long, dense weights."""
+    z = np.linspace(0, length, levels)
+    a = 2 * np.pi * np.arange(rings) / rings
+    v = np.stack(np.broadcast_arrays(radius * np.cos(a)[None], radius * np.sin(a)[None], z[:, None]), -1)
+    v = v.reshape(-1, 3)
+    faces = [(i * rings + k, i * rings + (k + 1) % rings, (i + 1) * rings + (k + 1) % rings, (i + 1) * rings + k)
+             for i in range(levels - 1) for k in range(rings)]  # fmt: skip
+    w = np.clip(1 - np.abs(v[:, 2:3] - (np.arange(3) + 0.5)), 0, None)
+    w /= w.sum(1, keepdims=True)
+    heads = np.array([[0.0, 0, 0], [0, 0, 1], [0, 0, 2]])
+    return v, faces, heads, heads + [0, 0, 1], w
+
+
+def bend_clip(frames: int = 12) -> np.ndarray:
+    """``(T, 3, 4)`` pose-bone rotations: the middle bone bends about x up to 1.2 rad."""
+    clip = np.tile([0.0, 0, 0, 1], (frames, 3, 1))
+    a = np.linspace(0, 1.2, frames)
+    clip[:, 1] = np.stack([np.sin(a / 2), 0 * a, 0 * a, np.cos(a / 2)], -1)
+    return clip
+
+
+def build(path: Path, **kwargs) -> Path:
+    v, faces, heads, tails, w = tube()
+    return build_blend(path, vertices=v, faces=faces, bone_names=BONES, heads=heads, tails=tails, parents=[-1, 0, 1],
+                       weights=w, actions={"bend": bend_clip()}, **kwargs)  # fmt: skip
+
+
+def bulge(v: np.ndarray) -> np.ndarray:
+    """Radial offsets around the elbow (z = 1): the driven corrective's shape."""
+    out = np.zeros_like(v)
+    out[:, :2] = v[:, :2] * 0.4 * np.exp(-(((v[:, 2] - 1.0) / 0.3) ** 2))[:, None]
+    return out
+
+
+@pytest.fixture(scope="module")
+def rigs(tmp_path_factory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("blender_rigs")
+    v = tube()[0]
+    return {
+        "dqs": build(d / "dqs.blend", preserve_volume=True),
+        "smooth": build(d / "smooth.blend", corrective_smooth=8),
+        "driven": build(d / "driven.blend", shape_key=DrivenShapeKey("upper", bulge(v), "X", 1.0)),
+    }
+
+
+def _edit(src: Path, dst: Path, fn) -> Path:
+    """Open ``src`` in Blender, apply ``fn(bpy)``, save as ``dst``."""
+    io_blender._OPEN["key"] = None
+    with io_blender.quiet():
+        bpy.ops.wm.open_mainfile(filepath=str(src))
+        fn(bpy)
+        bpy.ops.wm.save_as_mainfile(filepath=str(dst))
+    return dst
+
+
+# ---------------------------------------------------------------------------------------------- reading
+def test_skeleton_weights_faces_and_clips_come_from_the_file(rigs):
+    d = load_blender(rigs["dqs"], dtype=torch.float64)
+    v, faces, heads, _, w = tube()
+    sk = d.skeleton
+    assert sk.names == BONES and sk.parents.tolist() == [-1, 0, 1]
+    # rest TRS from the bones' rest matrices: each joint's rest global sits at its bone's head
+    g = sk.forward_kinematics(sk.rest_pose(1))[0]
+    assert torch.allclose(g[:, :3, 3], torch.as_tensor(heads), atol=1e-6)
+    # vertex order and positions as in the file; quads triangulated; weights as the vertex groups hold them
+    assert torch.allclose(d.bind_vertices, torch.as_tensor(v), atol=1e-6)
+    assert d.faces.shape == (2 * len(faces), 3)
+    dense = torch.zeros(len(v), 3, dtype=torch.float64).scatter_add_(1, d.weight_indices, d.weight_values)
+    assert torch.allclose(dense, torch.as_tensor(w), atol=1e-6)
+    # the action, sampled once a frame: local rotation = rest * pose-bone rotation
+    clip = d.animations["bend"]
+    want = torch.as_tensor(bend_clip())
+    assert clip.shape == want.shape
+    got_rel = sk.relative_rotations(clip)
+    assert torch.allclose(got_rel.abs(), want.abs(), atol=1e-6)
+    assert torch.allclose(d.clip_times["bend"][1], torch.tensor(1 / 24, dtype=torch.float64))
+    # rest pose: Blender's evaluation is the stored mesh
+    assert torch.allclose(d.rest_vertices(), d.bind_vertices, atol=1e-6)
+
+
+def test_blender_dqs_agrees_with_torchrig_dqs(rigs):
+    """Preserve Volume is dual-quaternion skinning: Blender's and torchrig's agree to float32 precision on the
+    same weights, while LBS is far off on the same poses."""
+    d = load_blender(rigs["dqs"])
+    poses = random_poses(d.skeleton, 24, seed=3)
+    ours, lbs = DQSDeformer(d.mesh)(poses), LBSDeformer(d.mesh)(poses)
+    theirs = d(poses)
+    diag = d.bbox_diagonal()
+    assert (theirs - ours).abs().max() < 1e-5 * diag
+    assert (theirs - lbs).abs().max() > 0.01 * diag
+
+
+def test_corrective_smooth_and_the_driven_shape_key_are_evaluated(rigs):
+    d = load_blender(rigs["driven"])
+    bent = d.skeleton.rest_pose(1)
+    bent[0, 1] = torch.tensor([math.sin(0.3), 0, 0, math.cos(0.3)])  # +0.6 rad about x: the key is on
+    lbs = LBSDeformer(d.mesh)
+    gap = (d(bent) - lbs(bent)).abs().max()
+    opposite = bent.clone()
+    opposite[0, 1, 0] *= -1  # -0.6 rad: max(0, angle) keeps the key off, so Blender is plain LBS
+    assert gap > 0.05 and (d(opposite) - lbs(opposite)).abs().max() < 1e-5
+    s = load_blender(rigs["smooth"])
+    assert (s(bent) - LBSDeformer(s.mesh)(bent)).abs().max() > 0.005
+
+
+def test_a_deformer_reopens_its_file_after_another_was_opened(rigs):
+    a = load_blender(rigs["dqs"])
+    poses = random_poses(a.skeleton, 4, seed=1)
+    first = a(poses)
+    b = load_blender(rigs["driven"])  # the process's Blender now holds another file
+    assert not torch.allclose(b(poses), first, atol=1e-4)
+    assert torch.equal(a(poses), first)
+
+
+def test_a_glb_enters_through_blenders_importer():
+    d = load_blender(ROOT / "tests" / "assets" / "RiggedSimple.glb")
+    assert d.num_joints == 2 and d.num_vertices > 0
+    poses = random_poses(d.skeleton, 3, seed=0)
+    out = d(poses)
+    assert out.shape == (3, d.num_vertices, 3) and torch.isfinite(out).all()
+    assert not torch.allclose(out[0], out[1])
+
+
+# ---------------------------------------------------------------------------------------------- errors
+def test_what_cannot_be_a_source_is_refused_clearly(rigs, tmp_path):
+    def no_armature(b):
+        b.data.objects.remove(b.data.objects["rig"])
+
+    with pytest.raises(BlenderError, match="no armature object"):
+        load_blender(_edit(rigs["dqs"], tmp_path / "no_arm.blend", no_armature))
+
+    def second_armature(b):
+        b.context.scene.collection.objects.link(b.data.objects.new("rig2", b.data.armatures.new("rig2")))
+
+    two = _edit(rigs["dqs"], tmp_path / "two.blend", second_armature)
+    with pytest.raises(BlenderError, match=r"several armature objects \['rig', 'rig2'\].*source.armature"):
+        load_blender(two)
+    assert load_blender(two, armature="rig").num_joints == 3
+
+    def subdivide(b):
+        b.data.objects["rig_mesh"].modifiers.new("Subdiv", "SUBSURF")
+
+    with pytest.raises(BlenderError, match=r"'rig_mesh'.*Subdiv \(SUBSURF\).*change the vertex count.*expected"):
+        load_blender(_edit(rigs["dqs"], tmp_path / "subdiv.blend", subdivide))
+
+    junk = tmp_path / "junk.blend"
+    junk.write_bytes(b"not a blend file at all")
+    with pytest.raises(BlenderError, match="junk.blend: Blender cannot read this file"):
+        load_blender(junk)
+    with pytest.raises(BlenderError, match="no mesh object"):
+        load_blender(rigs["dqs"], mesh="body")
+
+
+def test_without_bpy_the_error_says_how_to_install_it(monkeypatch):
+    monkeypatch.setitem(sys.modules, "bpy", None)  # import bpy raises ImportError
+    with pytest.raises(BlenderError, match=r"pip install 'torchrig\[blender\]'"):
+        io_blender.import_bpy()
+
+
+def test_the_cli_reports_a_bad_blend_in_one_line(tmp_path):
+    junk = tmp_path / "junk.blend"
+    junk.write_bytes(b"garbage")
+    r = subprocess.run([sys.executable, "-m", "torchrig.cli", "convert", str(junk), f"run.dir={tmp_path / 'r'}"],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=300)  # fmt: skip
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("error: ") and "Traceback" not in r.stderr
+    assert "cannot read this file" in r.stderr
+
+
+# ---------------------------------------------------------------------------------------------- conversion
+SMALL = ["sampling.budget=60", "sampling.per_joint=8", "sampling.test_poses=16", "fit.max_helpers=2",
+         "fit.max_rounds=8", "fit.max_rounds_per_helper=3", "refine.iterations=10", "run.progress=false",
+         "evaluate.image=false"]  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", ["dqs", "smooth", "driven"])
+def test_each_rig_converts_end_to_end_and_beats_lbs_only(rigs, kind, tmp_path, one_thread):
+    extra = ["sampling.rom=clips"] if kind == "driven" else []  # the clips' range comes from the file's actions
+    cfg = load_config(None, ["source.kind=blender", f"source.path={rigs[kind]}", *SMALL, *extra,
+                             f"run.dir={tmp_path / kind}"])  # fmt: skip
+    run = convert(cfg)
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["helpers"] >= 1
+    assert m["sets"]["test"]["rmse"] < m["baseline_lbs"]["test"]["rmse"]
+    assert m["source"]["file"] == f"{kind}.blend" and "clip:bend" in m["sets"]
+    rig = json.loads((run / "export" / "rig.json").read_text())
+    assert rig["joint_names"] == BONES
+    assert (run / "source" / f"{kind}.blend").is_file()
+    if kind == "driven":
+        limits = json.loads((run / "limits.json").read_text())
+        assert limits["rom"] == "clips" and limits["clips"] == ["bend"]
