@@ -227,6 +227,7 @@ def test_each_rig_converts_end_to_end_and_beats_lbs_only(rigs, kind, tmp_path, o
     rig = json.loads((run / "export" / "rig.json").read_text())
     assert rig["joint_names"] == BONES
     assert (run / "source" / f"{kind}.blend").is_file()
+    assert "stage fit done" in (run / "convert.log").read_text()  # the run's log file
     if kind == "driven":
         limits = json.loads((run / "limits.json").read_text())
         assert limits["rom"] == "clips" and limits["clips"] == ["bend"]

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from torchrig.configtools import ConfigError, load_yaml
 from torchrig.errors import RunError, TorchrigError
+from torchrig.messages import collect_warnings
 
 __all__ = ["main", "convert_config"]
 
@@ -185,6 +186,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="torchrig", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    p.add_argument("--log", metavar="FILE", help="append every warning, each in full, to FILE (the console shows "
+                   "one line per kind of warning, with a count and the worst value; a conversion also writes them "
+                   "to its run directory's convert.log)")  # fmt: skip
     sub = p.add_subparsers(dest="command", required=True, metavar="{" + ",".join(_COMMANDS) + "}")
     for name, (fn, help_, description, arguments) in _COMMANDS.items():
         c = sub.add_parser(name, help=help_, description=description)
@@ -206,7 +210,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("torchrig").setLevel(logging.INFO)
     try:
-        return int(args.fn(args) or 0)
+        with collect_warnings(args.log):  # one console line per kind of warning; each one in --log FILE
+            return int(args.fn(args) or 0)
     except TorchrigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

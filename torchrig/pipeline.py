@@ -26,6 +26,7 @@ from torchrig.config import TrainConfig, load_config
 from torchrig.deformers.base import Deformer
 from torchrig.errors import RunError
 from torchrig.evaluate import format_table
+from torchrig.messages import collect_warnings
 from torchrig.monitor import TrainMonitor
 from torchrig.report import write_report
 from torchrig.report.posesets import load_pose_sets
@@ -50,6 +51,8 @@ __all__ = [
 ]
 
 log = logging.getLogger("torchrig")
+#: the run's log in its directory: the torchrig log of the conversion and every warning raised, each in full
+LOG_FILE = "convert.log"
 
 
 def load_source(cfg: TrainConfig) -> Deformer:
@@ -136,6 +139,20 @@ def _stage(name: str, seconds: dict, tb, step: int):
     log.info("stage %s done in %.2f s", name, seconds[name])
 
 
+@contextmanager
+def _log_to(path: Path):
+    """The ``torchrig`` logger also writes to ``path`` (INFO and above) for the block."""
+    handler = logging.FileHandler(path, encoding="utf-8")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s", "%H:%M:%S"))
+    handler.setLevel(logging.INFO)
+    log.addHandler(handler)
+    try:
+        yield
+    finally:
+        log.removeHandler(handler)
+        handler.close()
+
+
 def convert(cfg: TrainConfig, on_round: Callable[[dict], None] | None = None) -> Path:
     """Run the whole conversion the config describes; returns the finished run directory.
 
@@ -146,7 +163,9 @@ def convert(cfg: TrainConfig, on_round: Callable[[dict], None] | None = None) ->
     cfg.validate()  # the whole config, before anything is created
     run = open_run(cfg)  # checks, locks and prepares <run dir>.partial (torchrig.rundir)
     try:
-        _run(cfg, run.work, on_round)
+        # the run's log and every warning in convert.log; the console gets one line per kind of warning
+        with _log_to(run.work / LOG_FILE), collect_warnings(run.work / LOG_FILE):
+            _run(cfg, run.work, on_round)
     except KeyboardInterrupt:
         log.error("interrupted: the run's state is kept in %s; rerun with resume=true to continue", run.work)
         run.release()
