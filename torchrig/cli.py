@@ -1,8 +1,9 @@
-"""The ``torchrig`` command: convert an asset, re-evaluate a run, inspect an asset, view a run.
+"""The ``torchrig`` command: convert an asset, re-evaluate a run, inspect an asset, convert a roster, view a run.
 
     torchrig convert ASSET [--config FILE] [key=value ...]   convert a .glb/.gltf/.npz/.blend/.fbx (no config needed)
     torchrig evaluate RUN_DIR [--json]                       re-evaluate a run from its files, rebuild report/
     torchrig inspect ASSET [--json]                          what an asset holds (meshes, skins, joints, clips)
+    torchrig batch ROSTER [--scheduler tcp://host:8786]      convert a roster of jobs in parallel (Dask)
     torchrig view RUN_DIR [--port N]                         serve the run directory for report/viewer.html
 
 Errors torchrig raises on purpose (:class:`torchrig.errors.TorchrigError`: bad config, bad file, a run that
@@ -115,6 +116,21 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_batch(args: argparse.Namespace) -> int:
+    from torchrig.batch import run_roster  # lazy: `torchrig --help` must not import torch (or dask)
+
+    summary = run_roster(args.roster, scheduler=args.scheduler, workers=args.workers, threads=args.threads)
+    jobs = summary["jobs"]
+    failed = [j for j in jobs if j["status"] == "failed"]
+    for j in jobs:
+        rmse = j.get("test_rmse_pct")
+        said = f"test RMSE {rmse:.3f}% of bbox, {j.get('helpers')} helpers" if rmse is not None else j.get("error")
+        print(f"{j['name']}: {j['status']}: {said}")
+    folder = Path(jobs[0]["run_dir"]).parent
+    print(f"summary: {folder / 'index.html'} ({len(jobs) - len(failed)} of {len(jobs)} jobs done)")
+    return 1 if failed else 0
+
+
 def _cmd_view(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir)
     if not (run_dir / "report" / "viewer.html").is_file():
@@ -165,6 +181,22 @@ _COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str, str, list[t
             (("asset",), {"metavar": "ASSET"}),
             (("--json",), {"action": "store_true", "help": "print JSON"}),
             (("--fps",), {"type": float, "default": 30.0, "help": "clip sampling rate for the range of motion (30)"}),
+        ],
+    ),
+    "batch": (
+        _cmd_batch,
+        "convert a roster of assets in parallel (Dask), one run directory each",
+        "Convert every job of ROSTER (a YAML list of assets or config files with overrides; format in "
+        "torchrig/batch.py) in parallel on Dask workers: a LocalCluster on this machine by default, or the "
+        "cluster of --scheduler. A failing job does not stop the others; running the roster again skips the "
+        "finished jobs and resumes the interrupted ones. Writes <dir>/index.html and <dir>/roster.json (every job's "
+        "status, error, helpers, errors, seconds, a link to its report). Exit status 1 when a job failed. Needs "
+        "the extra torchrig[batch].",
+        [
+            (("roster",), {"metavar": "ROSTER"}),
+            (("--scheduler",), {"help": "address of an existing Dask scheduler, e.g. tcp://host:8786"}),
+            (("--workers",), {"type": int, "help": "LocalCluster worker processes (default: one per job, <= CPUs)"}),
+            (("--threads",), {"type": int, "help": "torch threads per job (default: CPUs / workers)"}),
         ],
     ),
     "view": (
