@@ -231,3 +231,39 @@ def test_each_rig_converts_end_to_end_and_beats_lbs_only(rigs, kind, tmp_path, o
     if kind == "driven":
         limits = json.loads((run / "limits.json").read_text())
         assert limits["rom"] == "clips" and limits["clips"] == ["bend"]
+
+
+# ---------------------------------------------------------------------------------------------- the benchmark's rigs
+CESIUMMAN = Path("/work/shared/assets/CesiumMan.glb")
+
+
+def test_the_benchmark_rig_script_builds_a_character_and_cesiumman(tmp_path):
+    """scripts/build_blender_rigs.py on a small case: Blender's biped with Preserve Volume is the demo biped_dqs
+    (same mesh, weights and clips, to float32 precision), and CesiumMan comes in through Blender's importer."""
+    from script_loader import load_script
+
+    from torchrig.demos import make_demo
+
+    script = load_script("build_blender_rigs")
+    only = ["biped_dqs", "cesiumman_pv_cs"] if CESIUMMAN.is_file() else ["biped_dqs"]
+    cesium = CESIUMMAN if CESIUMMAN.is_file() else ROOT / "tests" / "assets" / "RiggedSimple.glb"
+    assert script.main(["--out", str(tmp_path), "--only", *only, "--cesiumman", str(cesium)]) == 0
+    biped, demo = load_blender(tmp_path / "biped_dqs.blend"), make_demo("biped_dqs")
+    assert sorted(biped.skeleton.names) == sorted(demo.skeleton.names)  # in Blender's bone order (depth first)
+    assert sorted(biped.animations) == sorted(demo.animations)
+    clip = biped.animations["walk"][::4]
+    assert (biped(clip) - demo(demo.animations["walk"][::4])).abs().max() < 1e-5 * demo.bbox_diagonal()
+    if "cesiumman_pv_cs" in only:
+        with pytest.warns(UserWarning, match="only their rotations are kept"):
+            cm = load_blender(tmp_path / "cesiumman_pv_cs.blend")
+        assert cm.num_joints == 19 and cm.num_vertices == 3273 and list(cm.animations) == ["Anim_0"]
+        mods = _modifier_types(tmp_path / "cesiumman_pv_cs.blend")
+        assert mods == ["ARMATURE", "CORRECTIVE_SMOOTH"]
+
+
+def _modifier_types(path: Path) -> list[str]:
+    out: list[str] = []
+    _edit(
+        path, path.with_name("copy.blend"), lambda b: out.extend(m.type for m in b.data.objects["Cesium_Man"].modifiers)
+    )
+    return out

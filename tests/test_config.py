@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from script_loader import load_script
 
 from torchrig.config import MAX_BUDGET, ConfigError, TrainConfig, dump_config, load_config
 from torchrig.controller import ControllerConfig, LassoController
@@ -24,7 +25,11 @@ def test_configs_exist_for_demos_and_assets():
 def test_shipped_config_loads_and_round_trips(path, tmp_path):
     cfg = load_config(path)
     assert isinstance(cfg, TrainConfig)
-    if cfg.source.path:
+    if cfg.source.path and cfg.source.kind == "blender":  # built by scripts/build_blender_rigs.py, not shipped
+        rigs = Path(__file__).parent.parent / "runs" / "blender_rigs"
+        built = {rigs / f"{n}.blend" for n in load_script("build_blender_rigs").RIGS}
+        assert Path(cfg.source.path) in built, f"{path.name}: source.path is no rig the script builds"
+    elif cfg.source.path:
         assert Path(cfg.source.path).is_file(), f"{path.name}: source.path does not exist"
     again = tmp_path / "again.yaml"
     again.write_text(dump_config(cfg))

@@ -18,7 +18,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 #: third-party packages no torchrig module may import at module top, except those of HEAVY_BY_DESIGN
-HEAVY = ["onnx", "onnxscript", "matplotlib", "tensorboard", "scipy", "sklearn", "py_dem_bones", "trimesh"]
+HEAVY = ["onnx", "onnxscript", "matplotlib", "tensorboard", "scipy", "sklearn", "py_dem_bones", "trimesh", "bpy",
+         "dask", "distributed"]  # fmt: skip
 #: modules whose whole job is one heavy package: importing them may load it
 HEAVY_BY_DESIGN = {
     "torchrig.export.onnx": "the ONNX exporter (onnx); export/bundle.py imports it lazily",

@@ -11,8 +11,8 @@ bpy is imported when a file is opened, never at module import.
   the scene with an Armature modifier on that armature, in name order). Their vertices are concatenated in
   that order, each mesh object's vertices in Blender's order, into the first mesh object's space; each keeps
   its range (:class:`~torchrig.contract.MeshPart`).
-- *Skeleton*: every bone of the armature, parents before children (Blender's bone order where it is already
-  topological). Names are the bone names.
+- *Skeleton*: every bone of the armature in Blender's bone order (depth first from each root: parents before
+  children). Names are the bone names.
 - *Convention*: a pose is the local rotation of each joint relative to its parent, as a glTF node rotation
   (docs/design.md section 2). A bone's rest TRS is its rest matrix relative to its parent's,
   ``inv(parent.matrix_local) @ bone.matrix_local`` (armature space, bone frame: +Y along the bone; a root's is

@@ -14,11 +14,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from torchrig.io import blender as _blender
 from torchrig.io.blender import BlenderError, import_bpy, quiet
+from torchrig.rotations import quat_conjugate, quat_multiply
 
-__all__ = ["DrivenShapeKey", "build_blend"]
+__all__ = ["DrivenShapeKey", "build_blend", "import_to_blend"]
 
 
 @dataclass
@@ -47,6 +49,7 @@ def build_blend(
     corrective_smooth: int | None = None,
     shape_key: DrivenShapeKey | None = None,
     actions: dict[str, np.ndarray] | None = None,
+    action_axes: str = "bone",
     name: str = "rig",
     fps: int = 24,
 ) -> Path:
@@ -60,8 +63,11 @@ def build_blend(
         preserve_volume: the Armature modifier's *Preserve Volume* (dual quaternions).
         corrective_smooth: iterations of a Corrective Smooth modifier after the Armature one (None: none).
         shape_key: a shape key driven by a bone's rotation (:class:`DrivenShapeKey`), before the modifiers.
-        actions: action name -> ``(T, J, 4)`` pose-bone rotations (xyzw, relative to each bone's rest), one
-            keyframe per frame from frame 1.
+        actions: action name -> ``(T, J, 4)`` rotations (xyzw), one keyframe per frame from frame 1.
+        action_axes: ``"bone"``: the rotations are pose-bone rotations (relative to each bone's rest, in the bone's
+            frame); ``"armature"``: local rotations of a skeleton whose rest rotations are the identity (the demo
+            characters), about the armature's axes; each becomes ``conj(b) * q * b`` with ``b`` the bone's rest
+            rotation in armature space.
         name: the armature object's name (the mesh object is ``<name>_mesh``); fps: the scene's frame rate.
     """
     bpy = import_bpy()
@@ -108,7 +114,7 @@ def build_blend(
             cs.iterations = int(corrective_smooth)
             cs.rest_source = "ORCO"
         for clip, rotations in (actions or {}).items():
-            _add_action(ao, clip, np.asarray(rotations, dtype=np.float64), list(bone_names))
+            _add_action(ao, clip, np.asarray(rotations, dtype=np.float64), list(bone_names), action_axes)
         path.parent.mkdir(parents=True, exist_ok=True)
         with quiet():
             bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()))
@@ -133,7 +139,16 @@ def _add_driven_key(obj, armature, key: DrivenShapeKey) -> None:
     drv.expression = f"max(0.0, angle) * {float(key.gain)!r}"  # a simple expression: no Python needed
 
 
-def _add_action(armature, clip: str, rotations: np.ndarray, bones: list[str]) -> None:
+def _add_action(armature, clip: str, rotations: np.ndarray, bones: list[str], axes: str) -> None:
+    if axes not in ("bone", "armature"):
+        raise BlenderError(f"build_blend: action_axes: expected 'bone' or 'armature', got {axes!r}")
+    if axes == "armature":
+        b = torch.tensor(
+            [list(armature.data.bones[n].matrix_local.to_quaternion()) for n in bones], dtype=torch.float64
+        )
+        b = b[:, [1, 2, 3, 0]]  # wxyz -> xyzw
+        q = torch.as_tensor(rotations, dtype=torch.float64)
+        rotations = quat_multiply(quat_conjugate(b), quat_multiply(q, b)).numpy()
     anim = armature.animation_data or armature.animation_data_create()
     for f in range(rotations.shape[0]):
         for j, bone in enumerate(bones):
@@ -147,3 +162,28 @@ def _add_action(armature, clip: str, rotations: np.ndarray, bones: list[str]) ->
     anim.action = None
     for pb in armature.pose.bones:
         pb.rotation_quaternion = (1.0, 0.0, 0.0, 0.0)
+
+
+def import_to_blend(
+    src: str | Path, dst: str | Path, *, preserve_volume: bool = False, corrective_smooth: int | None = None
+) -> Path:
+    """Import ``src`` (``.glb`` / ``.gltf`` / ``.fbx``) with Blender's importer and save it as the ``.blend``
+    ``dst``; every Armature modifier gets *Preserve Volume* when asked, and each mesh it deforms a Corrective
+    Smooth modifier of ``corrective_smooth`` iterations (None: none)."""
+    bpy = import_bpy()
+    src, dst = Path(src), Path(dst)
+    with _blender._LOCK:
+        _blender._open(bpy, src)
+        _blender._OPEN["key"] = None  # the scene is edited and saved elsewhere
+        for obj in bpy.context.scene.objects:
+            arm_mods = [m for m in obj.modifiers if m.type == "ARMATURE"]
+            for m in arm_mods:
+                m.use_deform_preserve_volume = preserve_volume
+            if arm_mods and corrective_smooth is not None:
+                cs = obj.modifiers.new("CorrectiveSmooth", "CORRECTIVE_SMOOTH")
+                cs.iterations = int(corrective_smooth)
+                cs.rest_source = "ORCO"
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        with quiet():
+            bpy.ops.wm.save_as_mainfile(filepath=str(dst.resolve()))
+    return dst
