@@ -97,3 +97,10 @@ def test_three_jobs_on_a_two_worker_local_cluster_one_broken_then_rerun(tmp_path
     again = {j["name"]: j["status"] for j in json.loads((out / "roster.json").read_text())["jobs"]}
     assert again == {"simple": "skipped", "branched": "skipped", "broken": "failed"}
     assert (out / "simple" / "metrics.json").stat().st_mtime_ns == before
+
+
+def test_the_example_roster_reads():
+    out, jobs = load_roster(ROOT / "configs" / "rosters" / "example.yaml")
+    assert out == Path("runs") / "example" and [j.name for j in jobs] == [
+        "riggedsimple_dqs", "riggedsimple_dqs_h1", "simpleskin_dqs"]  # fmt: skip
+    assert all(Path(j.config).is_file() for j in jobs) and "fit.max_helpers=1" in jobs[1].overrides

@@ -141,15 +141,20 @@ def _stage(name: str, seconds: dict, tb, step: int):
 
 @contextmanager
 def _log_to(path: Path):
-    """The ``torchrig`` logger also writes to ``path`` (INFO and above) for the block."""
+    """The ``torchrig`` logger also writes to ``path`` (INFO and above) for the block (its level lowered to INFO
+    meanwhile when it was higher; the console's handlers keep their own levels)."""
     handler = logging.FileHandler(path, encoding="utf-8")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s", "%H:%M:%S"))
     handler.setLevel(logging.INFO)
+    level = log.level
+    if log.getEffectiveLevel() > logging.INFO:
+        log.setLevel(logging.INFO)
     log.addHandler(handler)
     try:
         yield
     finally:
         log.removeHandler(handler)
+        log.setLevel(level)
         handler.close()
 
 
