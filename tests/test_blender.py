@@ -6,6 +6,7 @@ saying so, except under ``CI=true``, where a missing bpy is a failure.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -151,6 +152,7 @@ def test_a_deformer_reopens_its_file_after_another_was_opened(rigs):
     b = load_blender(rigs["driven"])  # the process's Blender now holds another file
     assert not torch.allclose(b(poses), first, atol=1e-4)
     assert torch.equal(a(poses), first)
+    assert torch.equal(copy.deepcopy(a)(poses), first)  # a source holds names, not Blender objects
 
 
 def test_a_glb_enters_through_blenders_importer():

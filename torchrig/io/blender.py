@@ -201,7 +201,7 @@ class BlenderScene:
         self.path = Path(path)
         if not self.path.is_file():
             raise BlenderError(f"source.path: file not found: {self.path}")
-        self.bpy = import_bpy()
+        import_bpy()  # a clear error now when bpy is missing
         with _LOCK:
             _open(self.bpy, self.path)
             self.armature, self.objects = self._select(armature, mesh)
@@ -241,6 +241,11 @@ class BlenderScene:
     @staticmethod
     def _deformed_by(obj, armature: str) -> bool:
         return any(m.type == "ARMATURE" and m.object is not None and m.object.name == armature for m in obj.modifiers)
+
+    @property
+    def bpy(self):
+        """Blender's module (not kept on the object, which stays picklable: names and counts only)."""
+        return import_bpy()
 
     def _arm(self):
         return self.bpy.data.objects[self.armature]
@@ -386,10 +391,8 @@ class BlenderScene:
 
     def _evaluate(self, basis: np.ndarray) -> np.ndarray:
         bpy, arm = self.bpy, self._arm()
-        scene = bpy.context.scene
         objs = [bpy.data.objects[n] for n in self.objects]
-        first_inv = np.linalg.inv(_m(objs[0].matrix_world))
-        maps = [first_inv @ _m(o.matrix_world) for o in objs]
+        first_inv = np.linalg.inv(_m(objs[0].matrix_world))  # the rig's space: the first mesh object's, at rest
         pbs = [arm.pose.bones[n] for n in self.bones]
         anim = arm.animation_data
         saved = (anim.action, anim.use_nla) if anim is not None else None
@@ -410,8 +413,9 @@ class BlenderScene:
                     pb.rotation_quaternion = (w, x, y, z)
                 depsgraph.update()
                 v0 = 0
-                for obj, m, n in zip(objs, maps, self.vertex_counts, strict=True):
+                for obj, n in zip(objs, self.vertex_counts, strict=True):
                     ev = obj.evaluated_get(depsgraph)
+                    m = first_inv @ _m(ev.matrix_world)  # the evaluated object's: a mesh may hang from a bone
                     me = ev.to_mesh()
                     try:
                         if len(me.vertices) != n:
@@ -429,7 +433,6 @@ class BlenderScene:
             if saved is not None:
                 anim.action, anim.use_nla = saved
             arm.data.pose_position = pose_position
-            del scene
         return out
 
     def _count_message(self, obj, expected: int, got: int) -> str:
