@@ -32,7 +32,8 @@ from torchrig.config import load_config  # noqa: E402
 from torchrig.deformers.blender import load_blender  # noqa: E402
 from torchrig.deformers.skinned import DQSDeformer, LBSDeformer  # noqa: E402
 from torchrig.io.blender_build import DrivenShapeKey, build_blend  # noqa: E402
-from torchrig.pipeline import convert  # noqa: E402
+from torchrig.pipeline import convert, report_from_run  # noqa: E402
+from torchrig.runtime import RuntimeRig  # noqa: E402
 from torchrig.sampling import random_poses  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -228,11 +229,16 @@ def test_each_rig_converts_end_to_end_and_beats_lbs_only(rigs, kind, tmp_path, o
     assert m["source"]["file"] == f"{kind}.blend" and "clip:bend" in m["sets"]
     rig = json.loads((run / "export" / "rig.json").read_text())
     assert rig["joint_names"] == BONES
+    runtime = RuntimeRig(run / "export")  # the file's vertex order and positions
+    assert np.allclose(runtime.bind_vertices, tube()[0], atol=1e-5)
     assert (run / "source" / f"{kind}.blend").is_file()
     assert "stage fit done" in (run / "convert.log").read_text()  # the run's log file
     if kind == "driven":
         limits = json.loads((run / "limits.json").read_text())
         assert limits["rom"] == "clips" and limits["clips"] == ["bend"]
+        # the run re-evaluates from its own copy of the .blend (torchrig evaluate RUN_DIR)
+        again, _ = report_from_run(run)
+        assert again["test"]["rmse"] == pytest.approx(m["sets"]["test"]["rmse"], rel=1e-4)
 
 
 # ---------------------------------------------------------------------------------------------- the benchmark's rigs
