@@ -80,7 +80,7 @@ def test_errors_exit_2_with_a_message(tmp_path, capsys):
     assert "error: ASSET" in capsys.readouterr().err
     (tmp_path / "mesh.obj").write_text("v 0 0 0\n")
     assert main(["convert", str(tmp_path / "mesh.obj")]) == 2
-    assert "expected a .glb, .gltf or .npz" in capsys.readouterr().err
+    assert "expected a .glb, .gltf, .npz, .blend or .fbx" in capsys.readouterr().err
     assert main(["convert", str(RIGGED), "fit.max_helperz=2", f"run.dir={tmp_path / 'r'}"]) == 2
     assert "unknown key 'fit.max_helperz'" in capsys.readouterr().err
     assert main(["convert"]) == 2

@@ -29,6 +29,8 @@ is a :class:`~torchrig.configtools.ConfigError` naming the roster file and the j
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import logging
 import os
@@ -189,7 +191,8 @@ def run_job(job: Job | dict, threads: int | None = None) -> dict:
         if state == "interrupted":
             extra.append("resume=true")
         cfg = convert_config(job.asset, job.config, [*job.overrides, *extra])
-        run_dir = convert(cfg)
+        with contextlib.redirect_stdout(io.StringIO()):  # the metrics tables: the job's report and summary row
+            run_dir = convert(cfg)
         result.update(status="resumed" if state == "interrupted" else "finished", **_summary_of_metrics(run_dir))
     except TorchrigError as e:
         result["error"] = str(e)
