@@ -90,6 +90,7 @@ def test_three_jobs_on_a_two_worker_local_cluster_one_broken_then_rerun(tmp_path
     assert page.count("<tr") == 4 and 'href="simple/report/index.html"' in page
     assert 'href="branched/report/index.html"' in page and "broken.glb" in page and 'class="failed"' in page
     assert json.loads((out / "roster.json").read_text())["jobs"] == summary["jobs"]
+    assert by["simple"]["run_dir"] == "simple" and summary["index"] == str(out / "index.html")
 
     # rerun from the command line: the finished jobs are skipped, the broken one fails again (exit status 1)
     before = (out / "simple" / "metrics.json").stat().st_mtime_ns

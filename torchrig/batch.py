@@ -225,14 +225,16 @@ def _client(distributed, scheduler: str | None, workers: int | None, n_jobs: int
         except (OSError, TimeoutError) as e:
             raise BatchError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({e})") from None
     n = workers or max(1, min(n_jobs, os.cpu_count() or 1))
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None)
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                           silence_logs=logging.WARNING)  # fmt: skip
     return Client(cluster), cluster
 
 
 def run_roster(
     roster: str | Path, scheduler: str | None = None, workers: int | None = None, threads: int | None = None
 ) -> dict:
-    """Run every job of ``roster`` on Dask (module docstring); returns the summary written to ``roster.json``.
+    """Run every job of ``roster`` on Dask (module docstring); returns the summary written to ``roster.json``
+    (each job's ``run_dir`` relative to the roster's folder), with ``index`` the path of its ``index.html``.
 
     Args:
         roster: the roster file.
@@ -247,6 +249,7 @@ def run_roster(
     roster = Path(roster)
     out_dir, jobs = load_roster(roster)
     distributed = import_distributed()
+    logging.getLogger("distributed").setLevel(logging.WARNING)  # Dask's connection chatter stays off the console
     out_dir.mkdir(parents=True, exist_ok=True)
     client, cluster = _client(distributed, scheduler, workers, len(jobs))
     if threads is None and cluster is not None:
@@ -272,7 +275,10 @@ def run_roster(
             log.info("job %s: %s%s", job.name, res["status"], f" ({res['error']})" if res.get("error") else "")
             write_summary(out_dir, roster, list(results.values()), time.perf_counter() - t0)
     finally:
+        logging.getLogger("distributed").setLevel(logging.ERROR)  # workers still in torch are killed on close
         client.close()
         if cluster is not None:
             cluster.close()
-    return json.loads((out_dir / "roster.json").read_text())
+    summary = json.loads((out_dir / "roster.json").read_text())
+    summary["index"] = str(out_dir / "index.html")  # not in the file: a path of this machine
+    return summary

@@ -126,8 +126,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
         rmse = j.get("test_rmse_pct")
         said = f"test RMSE {rmse:.3f}% of bbox, {j.get('helpers')} helpers" if rmse is not None else j.get("error")
         print(f"{j['name']}: {j['status']}: {said}")
-    folder = Path(jobs[0]["run_dir"]).parent
-    print(f"summary: {folder / 'index.html'} ({len(jobs) - len(failed)} of {len(jobs)} jobs done)")
+    print(f"summary: {summary['index']} ({len(jobs) - len(failed)} of {len(jobs)} jobs done)")
     return 1 if failed else 0
 
 

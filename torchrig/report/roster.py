@@ -63,9 +63,11 @@ def render_summary(folder: Path, roster: Path, results: list[dict], seconds: flo
 
 
 def write_summary(folder: Path, roster: Path, results: list[dict], seconds: float) -> None:
-    """``folder/roster.json`` (``roster``, ``seconds``, ``jobs``: the results) and ``folder/index.html``."""
+    """``folder/roster.json`` (``roster``: its file name, ``seconds``, ``jobs``: the results, each ``run_dir``
+    relative to ``folder``) and ``folder/index.html``."""
     folder = Path(folder)
-    data = {"roster": Path(roster).name, "seconds": seconds, "jobs": results}
+    jobs = [{**r, "run_dir": os.path.relpath(r["run_dir"], folder)} for r in results]
+    data = {"roster": Path(roster).name, "seconds": seconds, "jobs": jobs}
     page = render_summary(folder, Path(roster), results, seconds)
     for name, text in (("roster.json", json.dumps(data, indent=2)), ("index.html", page)):
         tmp = folder / f".{name}.tmp"
