@@ -41,9 +41,13 @@ def test_convert_returns_metrics_exports_and_a_runtime_rig(tmp_path, one_thread)
     assert rt.num_helpers == 1 and rt.joint_names == json.loads(run.exports["rig.json"].read_text())["joint_names"]
     q = np.tile(np.array([0, 0, 0, 1], dtype=np.float32), (2, rt.num_joints, 1))
     assert rt.deform(q).shape == (2, rt.num_vertices, 3)
-    # a bad key is the command line's error
+    # a bad key is the command line's error, for an asset and for a config file; a TrainConfig takes no overrides
     with pytest.raises(ConfigError, match="fit.max_helperz"):
         torchrig.convert(ASSET, **{"fit.max_helperz": 1})
+    with pytest.raises(ConfigError, match="unknown key .fit.max_helperz"):
+        torchrig.convert(ROOT / "configs" / "riggedsimple_dqs.yaml", fit={"max_helperz": 1})
+    with pytest.raises(ConfigError, match="not to a TrainConfig"):
+        torchrig.convert(run.config, fit={"max_helpers": 2})
 
 
 def test_import_torchrig_still_imports_nothing():
