@@ -92,9 +92,12 @@ def test_three_jobs_on_a_two_worker_local_cluster_one_broken_then_rerun(tmp_path
     assert json.loads((out / "roster.json").read_text())["jobs"] == summary["jobs"]
     assert by["simple"]["run_dir"] == "simple" and summary["index"] == str(out / "index.html")
 
-    # rerun from the command line: the finished jobs are skipped, the broken one fails again (exit status 1)
+    # rerun from the command line on an existing cluster (--scheduler): the finished jobs are skipped, the broken one
+    # fails again (exit status 1)
     before = (out / "simple" / "metrics.json").stat().st_mtime_ns
-    assert cli.main(["batch", str(roster), "--workers", "2", "--threads", "1"]) == 1
+    distributed = import_distributed()
+    with distributed.LocalCluster(n_workers=1, processes=False, dashboard_address=None) as existing:
+        assert cli.main(["batch", str(roster), "--scheduler", existing.scheduler_address]) == 1
     again = {j["name"]: j["status"] for j in json.loads((out / "roster.json").read_text())["jobs"]}
     assert again == {"simple": "skipped", "branched": "skipped", "broken": "failed"}
     assert (out / "simple" / "metrics.json").stat().st_mtime_ns == before
