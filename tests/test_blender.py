@@ -195,6 +195,20 @@ def test_what_cannot_be_a_source_is_refused_clearly(rigs, tmp_path):
         load_blender(rigs["dqs"], mesh="body")
 
 
+def test_the_files_own_scripts_never_run(rigs, tmp_path):
+    ran = tmp_path / "ran.txt"
+
+    def script(b):
+        t = b.data.texts.new("rig_ui.py")
+        t.write(f"import pathlib\npathlib.Path({str(ran)!r}).write_text('ran')\n")
+        t.use_module = True  # a registered script: Blender runs it on load when auto-run is on
+
+    scripted = _edit(rigs["dqs"], tmp_path / "scripted.blend", script)
+    with pytest.warns(UserWarning, match="Python scripts were not run"):
+        d = load_blender(scripted)
+    assert d.num_joints == 3 and not ran.exists()
+
+
 def test_without_bpy_the_error_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "bpy", None)  # import bpy raises ImportError
     with pytest.raises(BlenderError, match=r"pip install 'torchrig\[blender\]'"):

@@ -36,6 +36,8 @@ mesh object's evaluated mesh read with ``foreach_get``, poses looped inside the 
 armature's own animation (action, NLA) is switched off while evaluating so it does not overwrite the pose;
 drivers, shape keys and every modifier stay. A modifier stack that changes a mesh's vertex count is refused.
 
+Files are opened with Python auto-run off (``use_scripts=False``): the file's registered scripts never run
+(a warning says so when it has some); driver expressions run in Blender's own restricted namespace.
 Blender holds one open file per process; a :class:`BlenderScene` reopens its file when another was opened
 since, and evaluations are serialised by a lock. Anything that cannot be a source raises
 :class:`BlenderError` naming the file and the problem, never a Blender traceback.
@@ -121,8 +123,8 @@ def _open(bpy, path: Path) -> None:
     _OPEN["key"] = None
     try:
         with quiet():
-            if suffix == ".blend":
-                bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
+            if suffix == ".blend":  # never the file's own scripts (docs/security.md)
+                bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False, use_scripts=False)
             else:
                 bpy.ops.wm.read_factory_settings(use_empty=True)
                 importer = bpy.ops.import_scene.fbx if suffix == ".fbx" else bpy.ops.import_scene.gltf
@@ -131,6 +133,12 @@ def _open(bpy, path: Path) -> None:
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise BlenderError(f"{path}: Blender cannot read this file ({first})") from None
     _OPEN["key"] = key
+    if bpy.app.autoexec_fail:
+        warnings.warn(
+            f"{path}: the file's Python scripts were not run (torchrig opens files with auto-run off); a rig that "
+            "needs them (a registered rig script, a driver function it defines) evaluates without them",
+            stacklevel=4,
+        )
 
 
 def _m(matrix) -> np.ndarray:
