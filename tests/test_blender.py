@@ -215,6 +215,18 @@ def test_without_bpy_the_error_says_how_to_install_it(monkeypatch):
         io_blender.import_bpy()
 
 
+def test_inspect_shows_what_a_blend_holds(rigs, capsys):
+    from torchrig.cli import main
+
+    assert main(["inspect", str(rigs["dqs"]), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    entry = info["skinned_mesh_nodes"][0]
+    assert entry["node"] == "armature rig" and [j["name"] for j in entry["joints"]] == BONES
+    assert entry["clips"][0]["name"] == "bend" and entry["clips"][0]["frames"] == 12 and entry["bind_equals_rest"]
+    assert info["convert"] == {"meshes": [{"name": "rig_mesh", "vertices": 300, "faces": 576}], "vertices": 300,
+                               "joints": 3}  # fmt: skip
+
+
 def test_the_cli_reports_a_bad_blend_in_one_line(tmp_path):
     junk = tmp_path / "junk.blend"
     junk.write_bytes(b"garbage")

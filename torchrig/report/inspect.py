@@ -1,4 +1,4 @@
-"""``torchrig inspect ASSET``: what a skinned glTF (or a baked ``.npz``) holds, before converting it.
+"""``torchrig inspect ASSET``: what a skinned glTF (or a baked ``.npz``, or a Blender file) holds, before converting.
 
 Reported: the meshes (primitives, vertices), the skins (joint counts), the skinned mesh nodes, which of them
 ``torchrig convert`` reads together (one skeleton; or why they cannot be, naming the skins); per skinned mesh
@@ -19,6 +19,7 @@ import pygltflib
 import torch
 
 from torchrig.configtools import ConfigError
+from torchrig.deformers.blender import load_blender
 from torchrig.errors import TorchrigError
 from torchrig.io.gltf import read_gltf
 from torchrig.io.npz import load_baked
@@ -129,6 +130,25 @@ def _inspect_npz(path: Path) -> dict:
     }
 
 
+def _inspect_blender(path: Path) -> dict:
+    """A Blender file (``.blend``, ``.fbx``): the rig ``source.kind=blender`` converts, evaluated by Blender."""
+    src = load_blender(path, dtype=torch.float64)
+    durations = {k: float(t[-1] - t[0]) if len(t) else 0.0 for k, t in src.clip_times.items()}
+    entry = _deformer_info(src, src.animations, durations)
+    entry["node"] = f"armature {src.source_info['armature']}"
+    return {
+        "file": path.name,
+        "meshes": [{"name": p.name, "primitives": 1, "vertices": p.vertex_count} for p in src.meshes],
+        "skins": [],
+        "skinned_mesh_nodes": [entry],
+        "convert": {
+            "meshes": [{"name": p.name, "vertices": p.vertex_count, "faces": p.face_count} for p in src.meshes],
+            "vertices": src.num_vertices,
+            "joints": src.num_joints,
+        },
+    }
+
+
 def inspect_asset(path: str | Path, fps: float = 30.0) -> dict:
     """Everything ``torchrig inspect`` prints, as a JSON-able dict (module docstring).
 
@@ -143,7 +163,9 @@ def inspect_asset(path: str | Path, fps: float = 30.0) -> dict:
         return _inspect_gltf(path, fps)
     if suffix == ".npz":
         return _inspect_npz(path)
-    raise ConfigError(f"ASSET {str(path)!r}: expected a .glb, .gltf or .npz file, got suffix {suffix!r}")
+    if suffix in (".blend", ".fbx"):
+        return _inspect_blender(path)
+    raise ConfigError(f"ASSET {str(path)!r}: expected a .glb, .gltf, .npz, .blend or .fbx file, got suffix {suffix!r}")
 
 
 def _tree(joints: list[dict]) -> list[str]:
