@@ -156,6 +156,20 @@ def test_a_deformer_reopens_its_file_after_another_was_opened(rigs):
     assert torch.equal(copy.deepcopy(a)(poses), first)  # a source holds names, not Blender objects
 
 
+def test_an_fbx_enters_through_blenders_importer(rigs, tmp_path):
+    fbx = tmp_path / "tube.fbx"
+
+    def export(b):
+        b.ops.export_scene.fbx(filepath=str(fbx), bake_anim=False, add_leaf_bones=False)
+
+    _edit(rigs["dqs"], tmp_path / "copy.blend", export)
+    d = load_blender(fbx)
+    assert sorted(d.skeleton.names) == sorted(BONES) and d.num_vertices == 300
+    assert torch.allclose(d.rest_vertices(), d.bind_vertices, atol=1e-4)
+    bent = random_poses(d.skeleton, 2, seed=0)
+    assert (d(bent) - d.bind_vertices).abs().max() > 0.05  # the armature deforms it
+
+
 def test_a_glb_enters_through_blenders_importer():
     d = load_blender(ROOT / "tests" / "assets" / "RiggedSimple.glb")
     assert d.num_joints == 2 and d.num_vertices > 0
