@@ -1,8 +1,13 @@
-"""``torchrig batch``: a roster converted on a two-worker Dask LocalCluster, a broken job reported, reruns resume."""
+"""``torchrig batch``: a roster converted on a two-worker Dask LocalCluster, a broken job reported, reruns resume.
+
+The cluster test needs Dask (the extra ``torchrig[batch]``); without it it is skipped, saying so, except under
+``CI=true``.
+"""
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -13,6 +18,14 @@ from torchrig import cli
 from torchrig.batch import BatchError, import_distributed, job_state, load_roster, run_roster
 from torchrig.configtools import ConfigError
 from torchrig.pipeline import convert
+
+try:
+    import_distributed()
+    NO_DASK = ""
+except BatchError as e:
+    if os.environ.get("CI") == "true":  # CI installs the extra torchrig[batch]: a missing Dask is a failure there
+        raise
+    NO_DASK = f"the LocalCluster test is skipped: {e}"
 
 ROOT = Path(__file__).resolve().parent.parent
 ASSET = ROOT / "tests" / "assets" / "RiggedSimple.glb"
@@ -61,6 +74,7 @@ def test_without_dask_the_error_says_how_to_install_it(monkeypatch):
         import_distributed()
 
 
+@pytest.mark.skipif(bool(NO_DASK), reason=NO_DASK)
 def test_three_jobs_on_a_two_worker_local_cluster_one_broken_then_rerun(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     roster = _roster(tmp_path)
