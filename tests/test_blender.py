@@ -121,6 +121,17 @@ def test_skeleton_weights_faces_and_clips_come_from_the_file(rigs):
     assert torch.allclose(d.rest_vertices(), d.bind_vertices, atol=1e-6)
 
 
+def test_clips_of_an_action_made_for_another_object_name_still_move_the_armature(rigs, tmp_path):
+    def rename(b):
+        arm = b.data.objects["rig"]
+        arm.animation_data_clear()  # no memory of the slot it last used
+        arm.name = "skeleton"  # and the action's slot keeps the old object name
+
+    d = load_blender(_edit(rigs["dqs"], tmp_path / "renamed.blend", rename), dtype=torch.float64)
+    got_rel = d.skeleton.relative_rotations(d.animations["bend"])
+    assert torch.allclose(got_rel.abs(), torch.as_tensor(bend_clip()).abs(), atol=1e-6)
+
+
 def test_blender_dqs_agrees_with_torchrig_dqs(rigs):
     """Preserve Volume is dual-quaternion skinning: Blender's and torchrig's agree to float32 precision on the
     same weights, while LBS is far off on the same poses."""

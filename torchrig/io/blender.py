@@ -58,11 +58,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from torchrig.contract import MeshPart
 from torchrig.errors import TorchrigError
-from torchrig.rotations import matrix_to_quat, quat_conjugate, quat_multiply, quat_standardize
+from torchrig.io._blender_data import animates_bones, matrix, orthonormal, qconj, qmul, quat_of, vertex_weights
 
 __all__ = ["BlenderError", "BlenderScene", "BlenderRig", "read_blender", "import_bpy", "SUFFIXES"]
 
@@ -139,25 +138,6 @@ def _open(bpy, path: Path) -> None:
             "needs them (a registered rig script, a driver function it defines) evaluates without them",
             stacklevel=4,
         )
-
-
-def _m(matrix) -> np.ndarray:
-    """A Blender matrix as a float64 ``(4, 4)`` array."""
-    return np.array([list(row) for row in matrix], dtype=np.float64)
-
-
-def _quat_xyzw(matrix3: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``(..., 4)`` xyzw (w >= 0) of ``(..., 3, 3)`` rotation matrices."""
-    return quat_standardize(matrix_to_quat(torch.from_numpy(np.asarray(matrix3, dtype=np.float64)))).numpy()
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of xyzw quaternions ``(..., 4)`` (:func:`torchrig.rotations.quat_multiply`)."""
-    return quat_multiply(torch.as_tensor(a, dtype=torch.float64), torch.as_tensor(b, dtype=torch.float64)).numpy()
-
-
-def _conj(q: np.ndarray) -> np.ndarray:
-    return quat_conjugate(torch.as_tensor(q, dtype=torch.float64)).numpy()
 
 
 @dataclass
@@ -304,13 +284,13 @@ class BlenderScene:
         bones = [arm.data.bones[n] for n in self.bones]
         index = {n: j for j, n in enumerate(self.bones)}
         parents = [-1 if b.parent is None else index[b.parent.name] for b in bones]
-        local = [_m(b.matrix_local) for b in bones]  # armature space
+        local = [matrix(b.matrix_local) for b in bones]  # armature space
         rel = [loc if p < 0 else np.linalg.inv(local[p]) @ loc for loc, p in zip(local, parents, strict=True)]
         rest_t = np.stack([r[:3, 3] for r in rel])
-        rest_q = np.stack([_quat_xyzw(_orthonormal(r[:3, :3])) for r in rel])
-        arm_world = _m(arm.matrix_world)
+        rest_q = np.stack([quat_of(orthonormal(r[:3, :3])) for r in rel])
+        arm_world = matrix(arm.matrix_world)
         first = bpy.data.objects[self.objects[0]]
-        mesh_world = _m(first.matrix_world)
+        mesh_world = matrix(first.matrix_world)
         to_first = np.linalg.inv(mesh_world)
         ibm = np.stack([np.linalg.inv(arm_world @ loc) @ mesh_world for loc in local])
         deforming = {b.name for b in bones if b.use_deform}
@@ -323,16 +303,16 @@ class BlenderScene:
             V = len(me.vertices)
             co = np.zeros(V * 3, dtype=np.float32)
             me.vertices.foreach_get("co", co)
-            m = to_first @ _m(obj.matrix_world)
+            m = to_first @ matrix(obj.matrix_world)
             co = co.reshape(V, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
             me.calc_loop_triangles()
             tri = np.zeros(len(me.loop_triangles) * 3, dtype=np.int32)
             me.loop_triangles.foreach_get("vertices", tri)
             tri = tri.reshape(-1, 3).astype(np.int64)
             groups = {g.index: index[g.name] for g in obj.vertex_groups if g.name in deforming}
-            wj, wv = _vertex_weights(me, groups, self.path, name)
+            wj, wv = vertex_weights(me, groups, self.path, name)
             parts.append(MeshPart(name, me.name, v0, V, f0, tri.shape[0], [(V, tri.shape[0])],
-                                  _m(obj.matrix_world).tolist(), -1))  # fmt: skip
+                                  matrix(obj.matrix_world).tolist(), -1))  # fmt: skip
             pos.append(co)
             fcs.append(tri + v0)
             wjs.append(wj)
@@ -352,7 +332,7 @@ class BlenderScene:
     def _clips(self, rest_q: np.ndarray, fps: float | None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         bpy, arm, scene = self.bpy, self._arm(), self.bpy.context.scene
         names = set(self.bones)
-        actions = [a for a in bpy.data.actions if _animates_bones(a, names)]
+        actions = [a for a in bpy.data.actions if animates_bones(a, names)]
         if not actions:
             return {}, {}
         rate = float(fps) if fps else scene.render.fps / scene.render.fps_base
@@ -363,17 +343,18 @@ class BlenderScene:
         try:
             for action in actions:
                 anim.action = action
+                _assign_slot(anim, action)
                 f0, f1 = (int(round(x)) for x in action.frame_range)
                 frames = list(range(f0, max(f0, f1) + 1))
                 basis = np.zeros((len(frames), len(self.bones), 4, 4))
                 for t, frame in enumerate(frames):
                     scene.frame_set(frame)
                     ev = arm.evaluated_get(bpy.context.evaluated_depsgraph_get())
-                    basis[t] = [_m(ev.pose.bones[n].matrix_basis) for n in self.bones]
+                    basis[t] = [matrix(ev.pose.bones[n].matrix_basis) for n in self.bones]
                 scale = np.linalg.norm(basis[..., :3, :3], axis=-2)  # (T, J, 3) column norms
                 off = (np.abs(basis[..., :3, 3]).max(-1) > 1e-6) | (np.abs(scale - 1).max(-1) > 1e-5)
                 moved.update(self.bones[j] for j in np.nonzero(off.any(0))[0])
-                out = _qmul(rest_q[None], _quat_xyzw(basis[..., :3, :3] / scale[..., None, :]))
+                out = qmul(rest_q[None], quat_of(basis[..., :3, :3] / scale[..., None, :]))
                 clips[action.name] = out
                 times[action.name] = (np.array(frames, dtype=np.float64) - f0) / rate
         finally:
@@ -391,7 +372,7 @@ class BlenderScene:
     def evaluate(self, rotations: np.ndarray, rest_rotations: np.ndarray) -> np.ndarray:
         """Blender's deformed vertices ``(Q, V, 3)`` (float32, the first mesh object's space) for torchrig
         rotations ``(Q, J, 4)`` xyzw (local, rest included; ``rest_rotations (J, 4)``)."""
-        basis = _qmul(_conj(rest_rotations)[None], np.asarray(rotations, dtype=np.float64))
+        basis = qmul(qconj(rest_rotations)[None], np.asarray(rotations, dtype=np.float64))
         basis = basis / np.linalg.norm(basis, axis=-1, keepdims=True)
         with _LOCK:
             self.ensure_open()
@@ -400,7 +381,7 @@ class BlenderScene:
     def _evaluate(self, basis: np.ndarray) -> np.ndarray:
         bpy, arm = self.bpy, self._arm()
         objs = [bpy.data.objects[n] for n in self.objects]
-        first_inv = np.linalg.inv(_m(objs[0].matrix_world))  # the rig's space: the first mesh object's, at rest
+        first_inv = np.linalg.inv(matrix(objs[0].matrix_world))  # the rig's space: the first mesh object's, at rest
         pbs = [arm.pose.bones[n] for n in self.bones]
         anim = arm.animation_data
         saved = (anim.action, anim.use_nla) if anim is not None else None
@@ -423,7 +404,7 @@ class BlenderScene:
                 v0 = 0
                 for obj, n in zip(objs, self.vertex_counts, strict=True):
                     ev = obj.evaluated_get(depsgraph)
-                    m = first_inv @ _m(ev.matrix_world)  # the evaluated object's: a mesh may hang from a bone
+                    m = first_inv @ matrix(ev.matrix_world)  # the evaluated object's: a mesh may hang from a bone
                     me = ev.to_mesh()
                     try:
                         if len(me.vertices) != n:
@@ -459,50 +440,14 @@ class BlenderScene:
             self._evaluate(rest)
 
 
-def _orthonormal(m3: np.ndarray) -> np.ndarray:
-    """The rotation of ``(..., 3, 3)`` matrices (their scale divided out per column)."""
-    return m3 / np.linalg.norm(m3, axis=-2, keepdims=True)
-
-
-def _animates_bones(action, names: set[str]) -> bool:
-    """Whether an action has an F-curve on a pose bone of ``names`` (slotted actions and the older API)."""
-    paths: list[str] = []
-    if hasattr(action, "layers"):
-        for layer in action.layers:
-            for strip in layer.strips:
-                for bag in getattr(strip, "channelbags", []):
-                    paths.extend(fc.data_path for fc in bag.fcurves)
-    if not paths and hasattr(action, "fcurves"):
-        paths = [fc.data_path for fc in action.fcurves]
-    return any(p.startswith('pose.bones["') and p.split('"')[1] in names for p in paths)
-
-
-def _vertex_weights(me, groups: dict[int, int], path: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
-    """``(V, K)`` joint indices and weights from the vertex groups ``groups`` (group index -> joint), normalised."""
-    rows: list[list[tuple[int, float]]] = []
-    for v in me.vertices:
-        rows.append([(groups[g.group], g.weight) for g in v.groups if g.group in groups and g.weight > 0])
-    K = max(1, max(len(r) for r in rows))
-    V = len(rows)
-    wj = np.zeros((V, K), dtype=np.int64)
-    wv = np.zeros((V, K), dtype=np.float64)
-    unweighted = 0
-    for i, r in enumerate(rows):
-        if not r:
-            wv[i, 0] = 1.0  # joint 0, the (first) root
-            unweighted += 1
-            continue
-        r.sort(key=lambda x: -x[1])
-        total = sum(w for _, w in r)
-        for k, (j, w) in enumerate(r):
-            wj[i, k], wv[i, k] = j, w / total
-    if unweighted:
-        warnings.warn(
-            f"{path}: mesh object {name!r}: {unweighted} of {V} vertices are in no deforming bone's vertex group; "
-            "their starting weight is the root joint's",
-            stacklevel=4,
-        )
-    return wj, wv
+def _assign_slot(anim, action) -> None:
+    """Blender 4.4+ actions hold slots, one per animated object: when assigning ``action`` picked none (its slot
+    was made for an object of another name), take its first object slot, so the clip moves this armature."""
+    if getattr(anim, "action_slot", True) is not None:
+        return  # a slot was assigned, or the API has no slots
+    slots = [s for s in getattr(action, "slots", []) if getattr(s, "target_id_type", "OBJECT") == "OBJECT"]
+    if slots:
+        anim.action_slot = slots[0]
 
 
 def read_blender(
