@@ -252,6 +252,33 @@ def test_inspect_shows_what_a_blend_holds(rigs, capsys):
                                "joints": 3}  # fmt: skip
 
 
+def test_inspect_of_a_glb_with_moving_bones_prints_one_line_per_kind_of_warning(rigs, tmp_path):
+    """A Mixamo-like glTF (Blender's exporter, the bones' translations animated) through ``torchrig inspect``: one
+    console line for the repeated warning (inspect reads the file per mesh node and as a whole), with its count;
+    each one in ``--log FILE``."""
+    glb = tmp_path / "moving.glb"
+
+    def export(b):
+        arm = b.data.objects["rig"]
+        arm.animation_data.action = b.data.actions["bend"]
+        for f in (1, 12):
+            for k, pb in enumerate(arm.pose.bones):
+                pb.location = (0.0, 0.01 * f * (k + 1), 0.0)
+                pb.keyframe_insert("location", frame=f)
+        b.ops.export_scene.gltf(filepath=str(glb), export_animations=True)
+
+    _edit(rigs["dqs"], tmp_path / "copy.blend", export)
+    log = tmp_path / "inspect.log"
+    r = subprocess.run([sys.executable, "-m", "torchrig.cli", "--log", str(log), "inspect", str(glb)],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    lines = [x for x in r.stderr.splitlines() if "translation channel" in x]
+    assert len(lines) == 1 and "warning x" in lines[0] and "worst" in lines[0], r.stderr
+    count = int(lines[0].split("warning x")[1].split(" ")[0])
+    assert count >= 2 and "UserWarning: " not in r.stderr  # repeated, summarised, no echoed source lines
+    assert sum("translation channel" in x for x in log.read_text().splitlines()) == count
+
+
 def test_the_cli_reports_a_bad_blend_in_one_line(tmp_path):
     junk = tmp_path / "junk.blend"
     junk.write_bytes(b"garbage")
