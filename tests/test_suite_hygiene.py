@@ -21,16 +21,17 @@ def _readme_test_command() -> str:
     return m.group(1).strip()
 
 
-#: after the README's command, CI reruns the `numeric` tests with MKL's CPU-independent rounding
+#: the end of the README's test command: the `numeric` tests again, with MKL's CPU-independent rounding
 NUMERIC_RERUN = "MKL_CBWR=COMPATIBLE CI=true .venv/bin/python -m pytest -q -m numeric"
 
 
 def test_ci_runs_the_readme_test_command_with_ci_true():
     lines = [s.strip() for s in (ROOT / ".ci" / "run").read_text().splitlines()]
     commands = [s for s in lines if s and not s.startswith("#") and not s.startswith(("set ", "cd "))]
-    assert commands == [f"{_readme_test_command()} && {NUMERIC_RERUN}"]  # one chain: every failure is CI's status
-    # the glTF Validator tests fail instead of skipping only under CI=true (tests/gltf_validator.py)
-    assert re.search(r"(^|&& )CI=true \S*python -m pytest$", _readme_test_command()), commands[0]
+    assert commands == [_readme_test_command()]  # exactly the README's command, one chain: every failure counts
+    # the whole suite under CI=true (a missing glTF Validator or bpy fails instead of skipping),
+    # then the numeric tests again with MKL's CPU-independent rounding
+    assert re.search(r"&& CI=true \S*python -m pytest && " + re.escape(NUMERIC_RERUN) + "$", commands[0]), commands[0]
 
 
 def test_the_numeric_marker_is_on_the_fit_refine_sampling_and_controller_tests():

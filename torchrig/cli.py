@@ -1,8 +1,9 @@
-"""The ``torchrig`` command: convert an asset, re-evaluate a run, inspect an asset, view a run.
+"""The ``torchrig`` command: convert an asset, re-evaluate a run, inspect an asset, convert a roster, view a run.
 
-    torchrig convert ASSET [--config FILE] [key=value ...]   convert a .glb/.gltf/.npz (no config file needed)
+    torchrig convert ASSET [--config FILE] [key=value ...]   convert a .glb/.gltf/.npz/.blend/.fbx (no config needed)
     torchrig evaluate RUN_DIR [--json]                       re-evaluate a run from its files, rebuild report/
     torchrig inspect ASSET [--json]                          what an asset holds (meshes, skins, joints, clips)
+    torchrig batch ROSTER [--scheduler tcp://host:8786]      convert a roster of jobs in parallel (Dask)
     torchrig view RUN_DIR [--port N]                         serve the run directory for report/viewer.html
 
 Errors torchrig raises on purpose (:class:`torchrig.errors.TorchrigError`: bad config, bad file, a run that
@@ -24,17 +25,19 @@ from pathlib import Path
 
 from torchrig.configtools import ConfigError, load_yaml
 from torchrig.errors import RunError, TorchrigError
+from torchrig.messages import collect_warnings
 from torchrig.safepath import printable, printable_lines, refuse_links
 
 __all__ = ["main", "convert_config"]
 
-_KINDS = {".glb": "gltf", ".gltf": "gltf", ".npz": "npz"}
+_KINDS = {".glb": "gltf", ".gltf": "gltf", ".npz": "npz", ".blend": "blender", ".fbx": "blender"}
 
 
 def convert_config(asset: str | None, config: str | None, overrides: Sequence[str]):
     """The :class:`~torchrig.config.TrainConfig` of ``torchrig convert``.
 
-    With an ``asset``: ``source.kind`` from its suffix (``.glb``/``.gltf`` -> gltf, ``.npz`` -> npz),
+    With an ``asset``: ``source.kind`` from its suffix (``.glb``/``.gltf`` -> gltf, ``.npz`` -> npz, ``.blend``/``.fbx``
+    -> blender; the override ``source.kind=blender`` imports a ``.glb`` into Blender instead),
     ``source.path`` the asset (relative to the working directory), ``run.name`` its stem (unless the config
     file or an override names the run). Precedence: the config file (if any) < the asset < the overrides.
     """
@@ -45,7 +48,9 @@ def convert_config(asset: str | None, config: str | None, overrides: Sequence[st
         path = Path(asset)
         kind = _KINDS.get(path.suffix.lower())
         if kind is None:
-            raise ConfigError(f"ASSET {asset!r}: expected a .glb, .gltf or .npz file, got suffix {path.suffix!r}")
+            raise ConfigError(
+                f"ASSET {asset!r}: expected a .glb, .gltf, .npz, .blend or .fbx file, got suffix {path.suffix!r}"
+            )
         if not path.is_file():
             raise ConfigError(f"ASSET {asset!r}: file not found")
         # quoted YAML scalars: a path or name is a string whatever it looks like
@@ -170,6 +175,20 @@ class _RunFileHandler(http.server.SimpleHTTPRequestHandler):
         return None
 
 
+def _cmd_batch(args: argparse.Namespace) -> int:
+    from torchrig.batch import run_roster  # lazy: `torchrig --help` must not import torch (or dask)
+
+    summary = run_roster(args.roster, scheduler=args.scheduler, workers=args.workers, threads=args.threads)
+    jobs = summary["jobs"]
+    failed = [j for j in jobs if j["status"] == "failed"]
+    for j in jobs:
+        rmse = j.get("test_rmse_pct")
+        said = f"test RMSE {rmse:.3f}% of bbox, {j.get('helpers')} helpers" if rmse is not None else j.get("error")
+        print(f"{j['name']}: {j['status']}: {said}")
+    print(f"summary: {summary['index']} ({len(jobs) - len(failed)} of {len(jobs)} jobs done)")
+    return 1 if failed else 0
+
+
 def _cmd_view(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir)
     if not (run_dir / "report" / "viewer" / "index.json").is_file():
@@ -196,7 +215,8 @@ _COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str, str, list[t
     "convert": (
         _cmd_convert,
         "convert an asset into LBS + helper bones + an ONNX controller",
-        "Convert ASSET (.glb/.gltf: source.kind=gltf; .npz baked samples: source.kind=npz) into "
+        "Convert ASSET (.glb/.gltf: source.kind=gltf; .npz baked samples: source.kind=npz; .blend/.fbx evaluated "
+        "by Blender: source.kind=blender, the extra torchrig[blender]) into "
         "runs/<asset stem>/ (run.name=..., run.dir=... to choose). Overrides are section.key=value as in the "
         "config files, e.g. sampling.rom=clips fit.max_helpers=4 source.deformer=lbs; every key is documented "
         "in torchrig/config.py. --config FILE starts from a config file instead of the defaults.",
@@ -225,6 +245,22 @@ _COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str, str, list[t
             (("--fps",), {"type": float, "default": 30.0, "help": "clip sampling rate for the range of motion (30)"}),
         ],
     ),
+    "batch": (
+        _cmd_batch,
+        "convert a roster of assets in parallel (Dask), one run directory each",
+        "Convert every job of ROSTER (a YAML list of assets or config files with overrides; format in "
+        "torchrig/batch.py) in parallel on Dask workers: a LocalCluster on this machine by default, or the "
+        "cluster of --scheduler. A failing job does not stop the others; running the roster again skips the "
+        "finished jobs and resumes the interrupted ones. Writes <dir>/index.html and <dir>/roster.json (every job's "
+        "status, error, helpers, errors, seconds, a link to its report). Exit status 1 when a job failed. Needs "
+        "the extra torchrig[batch].",
+        [
+            (("roster",), {"metavar": "ROSTER"}),
+            (("--scheduler",), {"help": "address of an existing Dask scheduler, e.g. tcp://host:8786"}),
+            (("--workers",), {"type": int, "help": "LocalCluster worker processes (default: one per job, <= CPUs)"}),
+            (("--threads",), {"type": int, "help": "torch threads per job (default: CPUs / workers)"}),
+        ],
+    ),
     "view": (
         _cmd_view,
         "serve a run directory for its viewer",
@@ -244,6 +280,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="torchrig", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    p.add_argument("--log", metavar="FILE", help="append every warning, each in full, to FILE (the console shows "
+                   "one line per kind of warning, with a count and the worst value; a conversion also writes them "
+                   "to its run directory's convert.log)")  # fmt: skip
     sub = p.add_subparsers(dest="command", required=True, metavar="{" + ",".join(_COMMANDS) + "}")
     for name, (fn, help_, description, arguments) in _COMMANDS.items():
         c = sub.add_parser(name, help=help_, description=description)
@@ -274,7 +313,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, handlers=[handler])
     logging.getLogger("torchrig").setLevel(logging.INFO)
     try:
-        return int(args.fn(args) or 0)
+        with collect_warnings(args.log):  # one console line per kind of warning; each one in --log FILE
+            return int(args.fn(args) or 0)
     except TorchrigError as e:
         print(f"error: {printable(e, limit=4000)}", file=sys.stderr)  # names from a file: control characters escaped
         return 2
