@@ -139,7 +139,7 @@ def test_old_fit_device_and_dtype_keys_move_to_run(tmp_path):
     assert cfg.run.dtype == "float64" and cfg.fit.max_helpers == 1
     dumped = yaml.safe_load(dump_config(cfg))
     assert "dtype" not in dumped["fit"] and "device" not in dumped["fit"] and dumped["run"]["dtype"] == "float64"
-    with pytest.raises(ConfigError, match=r"fit\.dtype='float64' \(the old name of run\.dtype\) disagrees"):
+    with pytest.raises(ConfigError, match=r"fit\.dtype='float64' \(read as run\.dtype\) disagrees"):
         load_config(None, ["run.dtype=float32", "fit.dtype=float64"])
     cfg = TrainConfig()
     cfg.fit.dtype = "float64"  # a programmatic config setting the old field: refused, not silently ignored

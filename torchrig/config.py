@@ -18,8 +18,8 @@ component (``run``, ``source``, ``sampling``, ``export``, ``evaluate``):
 ``config.yaml`` in the run directory and is enough to rerun.
 
 Precision and device belong to the run (``run.dtype``, ``run.device``): they decide how the source is
-loaded and where every stage computes. ``fit.dtype`` / ``fit.device``, their names before, are still
-accepted in YAML files and overrides and are moved to ``run`` on loading (a disagreement with ``run`` is an
+loaded and where every stage computes. ``fit.dtype`` / ``fit.device`` in YAML files and overrides
+are read as them: moved to ``run`` on loading (a disagreement with ``run`` is an
 error); ``config.yaml`` writes them under ``run`` only.
 """
 
@@ -69,7 +69,7 @@ __all__ = [
 ]
 
 _SEED = (0, 2**63 - 1)
-_LEGACY = {"fit.device": "run.device", "fit.dtype": "run.dtype"}  # old key -> its owner now
+_LEGACY = {"fit.device": "run.device", "fit.dtype": "run.dtype"}  # read as the run's keys
 
 
 @dataclass
@@ -81,9 +81,9 @@ class RunConfig:
     overwrite: replace an existing run directory (default False: refuse).
     seed: global seed of sampling (default 0).
     device: ``"cpu"`` (default), ``"cuda"`` or ``"cuda:<index>"``: where the source is loaded and every stage
-        computes (formerly ``fit.device``, still accepted).
+        computes (``fit.device`` is read as this key).
     dtype: ``"float32"`` (default) or ``"float64"``: precision of the source and the fit's stored state
-        (formerly ``fit.dtype``, still accepted).
+        (``fit.dtype`` is read as this key).
     checkpoint_every: save a checkpoint every N fit rounds (default 1).
     progress: show progress bars (default True).
     """
@@ -172,10 +172,10 @@ class TrainConfig:
         for name in ("run", "source", "sampling", "fit", "controller", "refine", "export", "evaluate"):
             getattr(self, name).validate(name)
         default = SSDSConfig()
-        for k in ("device", "dtype"):  # fit.device / fit.dtype are owned by run now (module docstring)
+        for k in ("device", "dtype"):  # fit.device / fit.dtype are read as the run's (module docstring)
             v, run_v = getattr(self.fit, k), getattr(self.run, k)
             if v != getattr(default, k) and v != run_v:
-                raise ConfigError(f"fit.{k} is {v!r} but run.{k} is {run_v!r}: set run.{k} (fit.{k} is its old name)")
+                raise ConfigError(f"fit.{k} is {v!r} but run.{k} is {run_v!r}: set run.{k} (fit.{k} is read as it)")
         if self.sampling.test_seed == self.run.seed:
             raise ConfigError(
                 f"sampling.test_seed must differ from run.seed ({self.run.seed}) so the test poses are held out, "
@@ -208,7 +208,7 @@ def _move_legacy_keys(data: dict, where: str) -> dict[str, str]:
         if k in fit:
             v = fit.pop(k)
             if k in run and run[k] != v:
-                raise ConfigError(f"{where}: {old}={v!r} (the old name of {new}) disagrees with {new}={run[k]!r}")
+                raise ConfigError(f"{where}: {old}={v!r} (read as {new}) disagrees with {new}={run[k]!r}")
             run[k] = v
             moved[new] = old
     return moved
@@ -231,7 +231,7 @@ def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> Train
     try:
         cfg: TrainConfig = from_dict(TrainConfig, data, where=where)  # validates (TrainConfig.validate)
     except ConfigError as e:
-        notes = [f"{old} is the old name of {new}" for new, old in moved.items() if new in str(e)]
+        notes = [f"{old} is read as {new}" for new, old in moved.items() if new in str(e)]
         if notes:
             raise ConfigError(f"{e} ({'; '.join(notes)})") from None
         raise

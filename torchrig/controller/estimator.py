@@ -77,7 +77,7 @@ class LassoController:
     Why the CV defaults: on synthetic rigs (J=20, H=20, each helper driven by one joint, 300-500
     poses, noisy targets), one shared alpha at the least CV error kept 16-18 of the 20 joints as
     drivers of every helper; the shared 1-SE rule 8-11; per-target 1-SE 1.5-2.4, with held-out
-    errors of the same order (translation even lower, since noise-free and noisy targets no longer
+    errors of the same order (translation even lower, since noise-free and noisy targets then do not
     share one alpha). Few drivers is the point of the paper's controller, and the refine stage
     re-fits the coefficients inside the selected pattern, removing most of the L1 shrinkage.
 
