@@ -23,9 +23,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from torchrig.cli import convert_config
 from torchrig.config import TrainConfig, load_config
 from torchrig.configtools import ConfigError
+from torchrig.convert_args import convert_config
 from torchrig.pipeline import convert as convert_run
 from torchrig.runtime import RuntimeRig
 

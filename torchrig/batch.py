@@ -43,8 +43,8 @@ from typing import Any
 
 import torch
 
-from torchrig.cli import convert_config
 from torchrig.configtools import ConfigError, load_yaml
+from torchrig.convert_args import convert_config
 from torchrig.errors import TorchrigError
 from torchrig.pipeline import convert
 from torchrig.report.roster import write_summary
