@@ -22,6 +22,8 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+from torchrig.errors import InputError
+
 __all__ = [
     "ONNX_OPSET",
     "ONNX_INPUT",
@@ -102,10 +104,10 @@ def check_onnx_io(
     names_in = [d["name"] for d in inputs]
     names_out = [d["name"] for d in outputs]
     if names_in != [ONNX_INPUT]:
-        raise ValueError(f"expected exactly one input {ONNX_INPUT!r}, got {names_in}")
+        raise InputError(f"expected exactly one input {ONNX_INPUT!r}, got {names_in}")
     missing = [n for n in ONNX_OUTPUTS if n not in names_out]
     if missing:
-        raise ValueError(f"missing output(s) {missing}; expected {list(ONNX_OUTPUTS)}, got {names_out}")
+        raise InputError(f"missing output(s) {missing}; expected {list(ONNX_OUTPUTS)}, got {names_out}")
     table = {d["name"]: d for d in [*inputs, *outputs]}
     found: dict[str, set[int]] = {"J": set(), "H": set()}
     for name, (_, count, tail) in onnx_shapes(num_joints, num_helpers).items():
@@ -118,11 +120,11 @@ def check_onnx_io(
         if not ok:
             dims = f"({BATCH_DIM}, {letter if count is None else count}, {tail})"
             want = f"{ONNX_DTYPE} {dims} with a dynamic {BATCH_DIM}"
-            raise ValueError(f"{name!r} must be {want}, got {d['dtype']} {shape}")
+            raise InputError(f"{name!r} must be {want}, got {d['dtype']} {shape}")
         if isinstance(shape[1], int):
             found[letter].add(shape[1])
     if len(found["H"]) > 1:
-        raise ValueError(f"the outputs disagree on the helper count H: {sorted(found['H'])}")
+        raise InputError(f"the outputs disagree on the helper count H: {sorted(found['H'])}")
     J = num_joints if num_joints is not None else next(iter(found["J"]), None)
     H = num_helpers if num_helpers is not None else next(iter(found["H"]), None)
     return J, H
@@ -175,16 +177,16 @@ def check_mesh_parts(parts: Sequence[MeshPart], num_vertices: int, num_faces: in
     v = f = 0
     names = [p.name for p in parts]
     if not parts or len(set(names)) != len(names):
-        raise ValueError(f"mesh parts: expected at least one part with unique names, got {names}")
+        raise InputError(f"mesh parts: expected at least one part with unique names, got {names}")
     for p in parts:
         prim_v = sum(a for a, _ in p.primitives) if p.primitives else p.vertex_count
         prim_f = sum(b for _, b in p.primitives) if p.primitives else p.face_count
         if (p.vertex_offset, p.face_offset) != (v, f) or (prim_v, prim_f) != (p.vertex_count, p.face_count):
-            raise ValueError(
+            raise InputError(
                 f"mesh part {p.name!r}: expected vertices from {v} and faces from {f}, primitives summing to "
                 f"({p.vertex_count}, {p.face_count}); got offsets ({p.vertex_offset}, {p.face_offset}), "
                 f"primitives {p.primitives}"
             )
         v, f = v + p.vertex_count, f + p.face_count
     if (v, f) != (num_vertices, num_faces):
-        raise ValueError(f"mesh parts cover {v} vertices and {f} faces, the mesh has {num_vertices} and {num_faces}")
+        raise InputError(f"mesh parts cover {v} vertices and {f} faces, the mesh has {num_vertices} and {num_faces}")

@@ -36,6 +36,7 @@ from torchrig.deformers.delta_mush import DeltaMushDeformer
 from torchrig.deformers.skinned import DQSDeformer
 from torchrig.demo_meshes import segment_weights
 from torchrig.demo_sdf import marching_tetrahedra, sdf_capsule, sdf_ellipsoid, smooth_union
+from torchrig.errors import InputError
 from torchrig.rotations import axis_angle_to_quat, quat_multiply
 from torchrig.skeleton import JointLimits, Skeleton
 from torchrig.skinned_mesh import SkinnedMesh
@@ -352,7 +353,7 @@ def _quadruped_clips(body: Body) -> dict[str, torch.Tensor]:
 def character(body: Body, deformer: str, name: str, dtype: torch.dtype = torch.float32) -> Deformer:
     """``body`` as a source rig of ``deformer`` kind (``dqs`` or ``delta_mush``), with its clips, in ``dtype``."""
     if deformer not in CHARACTER_DEFORMERS:
-        raise ValueError(f"character: unknown deformer {deformer!r}; valid: {sorted(CHARACTER_DEFORMERS)}")
+        raise InputError(f"character: unknown deformer {deformer!r}; valid: {sorted(CHARACTER_DEFORMERS)}")
     mesh = SkinnedMesh(
         skeleton=body.skeleton(),
         bind_vertices=torch.from_numpy(body.vertices),

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchrig.errors import InputError
 from torchrig.skinning import top_k_weights
 
 __all__ = ["tube", "y_tube", "merge", "segment_distances", "segment_weights", "closed_mesh_volume"]
@@ -57,7 +58,7 @@ def _strips(rings: Sequence[np.ndarray]) -> list[np.ndarray]:
             faces.append(np.stack([a, np.roll(a, -1), np.full(len(a), b[0])], 1))
         else:
             if len(a) != len(b):
-                raise ValueError(f"rings must have the same length, got {len(a)} and {len(b)}")
+                raise InputError(f"rings must have the same length, got {len(a)} and {len(b)}")
             a1, b1 = np.roll(a, -1), np.roll(b, -1)
             faces += [np.stack([a, a1, b1], 1), np.stack([a, b1, b], 1)]
     return faces
@@ -80,7 +81,7 @@ def tube(
     """
     path = np.asarray(path, dtype=np.float64)
     if path.ndim != 2 or path.shape[1] != 3 or len(path) < 2:
-        raise ValueError(f"tube: path must have shape (R >= 2, 3), got {path.shape}")
+        raise InputError(f"tube: path must have shape (R >= 2, 3), got {path.shape}")
     radii = np.broadcast_to(np.asarray(radii, dtype=np.float64), (len(path),))
     t, n, b = _transport_frames(path, normal)
     theta = 2 * np.pi * np.arange(sections) / sections
@@ -137,7 +138,7 @@ def y_tube(
         ``branch_starts[i] + branch_length * (+-sin a, cos a, 0)``.
     """
     if sections % 2 or seam < 2:
-        raise ValueError(f"y_tube: sections must be even and seam >= 2, got {sections}, {seam}")
+        raise InputError(f"y_tube: sections must be even and seam >= 2, got {sections}, {seam}")
     N, m, r = sections, sections // 2, radius
     # trunk rings: right-handed about +y (vertex 0 at +z, then towards +x) so faces point outwards
     theta = 2 * np.pi * np.arange(N) / N

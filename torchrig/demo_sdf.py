@@ -17,6 +17,8 @@ from itertools import permutations
 
 import numpy as np
 
+from torchrig.errors import InputError
+
 __all__ = ["sdf_capsule", "sdf_ellipsoid", "smooth_min", "smooth_union", "marching_tetrahedra"]
 
 
@@ -99,10 +101,10 @@ def marching_tetrahedra(values: np.ndarray, origin, h: float, snap: float = 0.1)
     """
     f = np.asarray(values, dtype=np.float64)
     if f.ndim != 3 or min(f.shape) < 2:
-        raise ValueError(f"marching_tetrahedra: values must have shape (nx, ny, nz) with each >= 2, got {f.shape}")
+        raise InputError(f"marching_tetrahedra: values must have shape (nx, ny, nz) with each >= 2, got {f.shape}")
     border = np.concatenate([f[[0, -1]].ravel(), f[:, [0, -1]].ravel(), f[:, :, [0, -1]].ravel()])
     if (border <= 0).any():
-        raise ValueError("marching_tetrahedra: the surface reaches the grid's boundary; enlarge the grid")
+        raise InputError("marching_tetrahedra: the surface reaches the grid's boundary; enlarge the grid")
     eps = snap * h
     f = np.where(np.abs(f) < eps, np.where(f < 0, -eps, eps), f)
     nx, ny, nz = f.shape

@@ -40,6 +40,7 @@ from torchrig.deformers.rigid_helpers import HelperBone, RigidHelperDeformer, bl
 from torchrig.deformers.skinned import LBSDeformer
 from torchrig.demo_characters import biped_body, character, quadruped_body
 from torchrig.demo_meshes import merge, segment_weights, tube, y_tube
+from torchrig.errors import InputError
 from torchrig.rotations import axis_angle_to_quat
 from torchrig.skeleton import JointLimits, Skeleton
 from torchrig.skinned_mesh import SkinnedMesh
@@ -312,5 +313,5 @@ DEMOS: dict[str, Callable[..., Deformer]] = {
 def make_demo(name: str, dtype: torch.dtype = torch.float32) -> Deformer:
     """Build the demo rig ``name`` (one of :data:`DEMOS`) in ``dtype``."""
     if name not in DEMOS:
-        raise ValueError(f"unknown demo {name!r}; valid names are {sorted(DEMOS)}")
+        raise InputError(f"unknown demo {name!r}; valid names are {sorted(DEMOS)}")
     return DEMOS[name](dtype=dtype)

@@ -7,7 +7,7 @@ this class only, so a real bug still shows its traceback. This module imports no
 
 from __future__ import annotations
 
-__all__ = ["TorchrigError", "RunError"]
+__all__ = ["TorchrigError", "RunError", "InputError"]
 
 
 class TorchrigError(Exception):
@@ -16,3 +16,8 @@ class TorchrigError(Exception):
 
 class RunError(TorchrigError, RuntimeError):
     """The run cannot start or cannot go on; the message says why and what to do (``torchrig.pipeline.RunError``)."""
+
+
+class InputError(TorchrigError, ValueError):
+    """A function of the package got an argument of the wrong shape, type or range; the message
+    names the function, the argument, the expected and the actual value."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from torchrig.errors import InputError
 from torchrig.rotations import quat_identity, quat_normalize, trs_to_matrix
 from torchrig.skinning import skinning_transforms
 
@@ -26,7 +27,7 @@ def helper_local_transforms(translation: Tensor, rotation: Tensor, scale: Tensor
 def helper_inverse_bind(joint_inverse_bind: Tensor, parents: Tensor, rest_local: Tensor) -> Tensor:
     """``IBM_h = inv(R0_h) @ IBM_{p(h)}``: ``(H, 4, 4)`` from ``(J, 4, 4)``, ``(H,)``, ``(H, 4, 4)``."""
     if rest_local.shape != (parents.shape[0], 4, 4):
-        raise ValueError(
+        raise InputError(
             f"helper_inverse_bind: rest_local must have shape ({parents.shape[0]}, 4, 4), got {tuple(rest_local.shape)}"
         )
     return torch.linalg.inv(rest_local) @ joint_inverse_bind[parents]
@@ -35,7 +36,7 @@ def helper_inverse_bind(joint_inverse_bind: Tensor, parents: Tensor, rest_local:
 def helper_globals(joint_globals: Tensor, parents: Tensor, local: Tensor) -> Tensor:
     """``G_qh = G_{q,p(h)} @ L_qh``: ``(..., H, 4, 4)`` from ``(..., J, 4, 4)``, ``(H,)``, ``(..., H, 4, 4)``."""
     if local.shape[-3] != parents.shape[0]:
-        raise ValueError(f"helper_globals: {parents.shape[0]} parents but local has shape {tuple(local.shape)}")
+        raise InputError(f"helper_globals: {parents.shape[0]} parents but local has shape {tuple(local.shape)}")
     return joint_globals[..., parents, :, :] @ local
 
 
@@ -47,7 +48,7 @@ def _as_rows(x: Tensor | None, rows: int, n: int, default: Tensor, name: str) ->
     if x.dim() == 1:
         x = x.expand(rows, n)
     if tuple(x.shape) != (rows, n):
-        raise ValueError(f"HelperBones.add({name}): expected shape ({rows}, {n}) or ({n},), got {tuple(x.shape)}")
+        raise InputError(f"HelperBones.add({name}): expected shape ({rows}, {n}) or ({n},), got {tuple(x.shape)}")
     return x.clone()
 
 
@@ -84,7 +85,7 @@ class HelperBones(nn.Module):
         super().__init__()
         Q = int(num_poses)
         if Q < 1:
-            raise ValueError(f"HelperBones: num_poses must be >= 1, got {num_poses}")
+            raise InputError(f"HelperBones: num_poses must be >= 1, got {num_poses}")
         self.rigid = bool(rigid)
         kw = {"dtype": dtype, "device": device}
         self.register_buffer("parents", torch.zeros(0, dtype=torch.long, device=device))
@@ -128,7 +129,7 @@ class HelperBones(nn.Module):
         """
         Q, H = self.num_poses, self.num_helpers
         if joint_globals.dim() != 4 or joint_globals.shape[0] != Q or joint_globals.shape[-2:] != (4, 4):
-            raise ValueError(
+            raise InputError(
                 f"HelperBones.skin_transforms: joint_globals must be ({Q}, J, 4, 4), got {tuple(joint_globals.shape)}"
             )
         t, q, s = self.local()
@@ -166,7 +167,7 @@ class HelperBones(nn.Module):
         r_s = torch.ones(3, dtype=dt, device=dev) if rest_scale is None else torch.as_tensor(rest_scale).to(dt)
         for name, x, n in (("rest_translation", r_t, 3), ("rest_rotation", r_q, 4), ("rest_scale", r_s, 3)):
             if tuple(x.shape) != (n,):
-                raise ValueError(f"HelperBones.add({name}): expected shape ({n},), got {tuple(x.shape)}")
+                raise InputError(f"HelperBones.add({name}): expected shape ({n},), got {tuple(x.shape)}")
         if self.rigid:
             r_s = torch.ones(3, dtype=dt, device=dev)
         r_q, r_s = quat_normalize(r_q.to(dev)), r_s.to(dev)
@@ -174,7 +175,7 @@ class HelperBones(nn.Module):
         q = _as_rows(init_q, Q, 4, r_q, "init_q")
         s = _as_rows(init_s, Q, 3, r_s, "init_s")
         if bool((s <= 0).any()):
-            raise ValueError("HelperBones.add(init_s): scales must be positive")
+            raise InputError("HelperBones.add(init_s): scales must be positive")
         log_s = torch.zeros_like(s) if self.rigid else torch.log(s)
         self.parents = torch.cat([self.parents, torch.tensor([int(parent)], dtype=torch.long, device=dev)])
         self.rest_translation = torch.cat([self.rest_translation, r_t[None]])

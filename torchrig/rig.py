@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
+from torchrig.errors import InputError
 from torchrig.helper_bones import helper_globals, helper_inverse_bind, helper_local_transforms
 from torchrig.rotations import quat_identity, trs_to_matrix
 from torchrig.skeleton import JointLimits, Skeleton
@@ -86,13 +87,13 @@ class ConvertedRig(MeshFields):
         if mesh is None:
             mesh = SkinnedMesh(**mesh_fields)
         elif not isinstance(mesh, SkinnedMesh):
-            raise ValueError(f"ConvertedRig.mesh: expected a SkinnedMesh, got {type(mesh).__name__}")
+            raise InputError(f"ConvertedRig.mesh: expected a SkinnedMesh, got {type(mesh).__name__}")
         elif mesh_fields:  # e.g. dataclasses.replace(rig, bind_vertices=...): a copy of the mesh with those
             mesh = replace(mesh, **mesh_fields)
         if weight_indices is None and weight_values is None:
             weight_indices, weight_values = mesh.weight_indices, mesh.weight_values
         if weight_indices is None or weight_values is None:
-            raise ValueError("ConvertedRig: weight_indices and weight_values (V, K) are required (the mesh has none)")
+            raise InputError("ConvertedRig: weight_indices and weight_values (V, K) are required (the mesh has none)")
         self.mesh = mesh.with_weights(None, None) if mesh.has_weights else mesh
         self.weight_indices, self.weight_values = weight_indices, weight_values
         dt = mesh.dtype
@@ -112,15 +113,15 @@ class ConvertedRig(MeshFields):
             ("helper_rest_scale", (H, 3)),
         ]:
             if tuple(getattr(self, name).shape) != shape:
-                raise ValueError(f"ConvertedRig.{name}: expected {shape}, got {tuple(getattr(self, name).shape)}")
+                raise InputError(f"ConvertedRig.{name}: expected {shape}, got {tuple(getattr(self, name).shape)}")
         if len(self.helper_names) != H:
-            raise ValueError(f"ConvertedRig.helper_names: expected {H} names, got {len(self.helper_names)}")
+            raise InputError(f"ConvertedRig.helper_names: expected {H} names, got {len(self.helper_names)}")
         clash = set(self.helper_names) & set(self.skeleton.names)
         if clash:
-            raise ValueError(f"ConvertedRig.helper_names: names clash with joint names: {sorted(clash)}")
+            raise InputError(f"ConvertedRig.helper_names: names clash with joint names: {sorted(clash)}")
         J = self.skeleton.num_joints
         if H and (int(self.helper_parents.min()) < 0 or int(self.helper_parents.max()) >= J):
-            raise ValueError(f"ConvertedRig.helper_parents: must lie in [0, {J}), got {self.helper_parents.tolist()}")
+            raise InputError(f"ConvertedRig.helper_parents: must lie in [0, {J}), got {self.helper_parents.tolist()}")
         check_sparse_weights(self.bind_vertices, self.weight_indices, self.weight_values, J + H)
 
     @property

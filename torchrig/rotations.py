@@ -19,6 +19,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from torchrig.errors import InputError
+
 __all__ = [
     "quat_identity",
     "quat_normalize",
@@ -48,7 +50,7 @@ _SMALL = 1e-6
 
 def _check_last(x: Tensor, n: int, name: str) -> None:
     if x.shape[-1] != n:
-        raise ValueError(f"{name}: expected shape (..., {n}), got {tuple(x.shape)}")
+        raise InputError(f"{name}: expected shape (..., {n}), got {tuple(x.shape)}")
 
 
 def quat_identity(*shape: int, dtype: torch.dtype = torch.float32, device=None) -> Tensor:
@@ -130,7 +132,7 @@ def matrix_to_quat(m: Tensor) -> Tensor:
     whose divisor is largest, so the result and its gradient are finite for any rotation.
     """
     if m.shape[-2:] != (3, 3):
-        raise ValueError(f"matrix_to_quat: expected shape (..., 3, 3), got {tuple(m.shape)}")
+        raise InputError(f"matrix_to_quat: expected shape (..., 3, 3), got {tuple(m.shape)}")
     m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
     m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
     m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
@@ -267,7 +269,7 @@ def matrix_to_trs(m: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     ``R`` = the columns divided by them); a shear is not representable and is projected away.
     """
     if m.shape[-2:] != (4, 4):
-        raise ValueError(f"matrix_to_trs: expected shape (..., 4, 4), got {tuple(m.shape)}")
+        raise InputError(f"matrix_to_trs: expected shape (..., 4, 4), got {tuple(m.shape)}")
     a = m[..., :3, :3]
     s = torch.linalg.norm(a, dim=-2)
     return m[..., :3, 3], matrix_to_quat(a / s[..., None, :].clamp(min=1e-12)), s

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, fields, replace
 import torch
 from torch import Tensor
 
+from torchrig.errors import InputError
 from torchrig.rotations import (
     quat_conjugate,
     quat_multiply,
@@ -132,12 +133,12 @@ class Skeleton:
             ("root_transform", self.root_transform, (4, 4)),
         ]:
             if tuple(value.shape) != shape:
-                raise ValueError(f"Skeleton.{name}: expected shape {shape}, got {tuple(value.shape)}")
+                raise InputError(f"Skeleton.{name}: expected shape {shape}, got {tuple(value.shape)}")
         if len(set(self.names)) != J:
-            raise ValueError(f"Skeleton.names: joint names must be unique, got {self.names}")
+            raise InputError(f"Skeleton.names: joint names must be unique, got {self.names}")
         for j, p in enumerate(self.parents.tolist()):
             if not (-1 <= p < j):
-                raise ValueError(
+                raise InputError(
                     f"Skeleton.parents[{j}] ({self.names[j]!r}): expected -1 or a parent index < {j} "
                     f"(topological order, no cycles), got {p}"
                 )
@@ -205,7 +206,7 @@ class Skeleton:
     def check_pose(self, rotations: Tensor, what: str = "rotations") -> None:
         J = self.num_joints
         if rotations.dim() < 2 or tuple(rotations.shape[-2:]) != (J, 4):
-            raise ValueError(f"{what}: expected shape (..., {J}, 4) (J={J}), got {tuple(rotations.shape)}")
+            raise InputError(f"{what}: expected shape (..., {J}, 4) (J={J}), got {tuple(rotations.shape)}")
 
     def local_transforms(self, rotations: Tensor) -> Tensor:
         """Local TRS matrices ``(..., J, 4, 4)`` for local rotations ``(..., J, 4)``."""
@@ -242,7 +243,7 @@ def forward_kinematics(
     """
     J = local.shape[-3]
     if parents.shape != (J,):
-        raise ValueError(f"forward_kinematics: parents must have shape ({J},), got {tuple(parents.shape)}")
+        raise InputError(f"forward_kinematics: parents must have shape ({J},), got {tuple(parents.shape)}")
     if levels is None:
         depth: list[int] = []
         for p in parents.tolist():

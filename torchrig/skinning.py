@@ -20,6 +20,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from torchrig.errors import InputError
 from torchrig.rotations import matrix_to_dual_quat, quat_conjugate, quat_multiply, quat_rotate
 
 __all__ = [
@@ -47,7 +48,7 @@ def skinning_transforms(globals_: Tensor, inverse_bind: Tensor, mesh_inverse: Te
         ``(..., B, 4, 4)``: maps bind-space vertices to posed mesh-space vertices.
     """
     if inverse_bind.shape != globals_.shape[-3:]:
-        raise ValueError(
+        raise InputError(
             f"skinning_transforms: inverse_bind must have shape {tuple(globals_.shape[-3:])}, "
             f"got {tuple(inverse_bind.shape)}"
         )
@@ -59,14 +60,14 @@ def check_sparse_weights(vertices: Tensor, indices: Tensor, weights: Tensor, num
     """Raise a ValueError naming the problem unless ``indices``/``weights`` are valid ``(V, K)``."""
     V = vertices.shape[0]
     if vertices.dim() != 2 or vertices.shape[1] != 3:
-        raise ValueError(f"vertices: expected shape (V, 3), got {tuple(vertices.shape)}")
+        raise InputError(f"vertices: expected shape (V, 3), got {tuple(vertices.shape)}")
     if indices.shape != weights.shape or indices.dim() != 2 or indices.shape[0] != V:
-        raise ValueError(
+        raise InputError(
             f"skin weights: expected indices and weights of shape (V={V}, K), "
             f"got {tuple(indices.shape)} and {tuple(weights.shape)}"
         )
     if indices.numel() and (int(indices.min()) < 0 or int(indices.max()) >= num_bones):
-        raise ValueError(
+        raise InputError(
             f"skin weights: bone indices must lie in [0, {num_bones}), "
             f"got range [{int(indices.min())}, {int(indices.max())}]"
         )
@@ -74,7 +75,7 @@ def check_sparse_weights(vertices: Tensor, indices: Tensor, weights: Tensor, num
 
 def _check_transforms(transforms: Tensor) -> None:
     if transforms.dim() < 3 or transforms.shape[-2:] != (4, 4):
-        raise ValueError(f"transforms: expected shape (..., B, 4, 4), got {tuple(transforms.shape)}")
+        raise InputError(f"transforms: expected shape (..., B, 4, 4), got {tuple(transforms.shape)}")
 
 
 GEMM_MIN_POSES = 8  # poses from which lbs uses the GEMM kernel (module docstring)
@@ -128,7 +129,7 @@ def lbs_gather(vertices: Tensor, transforms: Tensor, indices: Tensor, weights: T
     """
     _check_transforms(transforms)
     if vertices.dim() < 2 or vertices.shape[-1] != 3:
-        raise ValueError(f"vertices: expected shape (V, 3) or (..., V, 3), got {tuple(vertices.shape)}")
+        raise InputError(f"vertices: expected shape (V, 3) or (..., V, 3), got {tuple(vertices.shape)}")
     bind = vertices if vertices.dim() == 2 else vertices.new_empty(vertices.shape[-2:])  # shape check only
     check_sparse_weights(bind, indices, weights, transforms.shape[-3])
     # 1. blend the top 3x4 rows of the K gathered matrices: A_i = sum_k w_ik M_idx_ik  (..., V, 3, 4)
@@ -179,7 +180,7 @@ def top_k_weights(dense: Tensor, k: int, eps: float = 0.0) -> tuple[Tensor, Tens
     Rows whose kept weights sum to zero get all weight on their largest entry.
     """
     if dense.dim() != 2:
-        raise ValueError(f"top_k_weights: expected shape (V, B), got {tuple(dense.shape)}")
+        raise InputError(f"top_k_weights: expected shape (V, B), got {tuple(dense.shape)}")
     k = min(k, dense.shape[1])
     values, indices = torch.topk(dense.clamp(min=0), k, dim=1)
     values = torch.where(values > eps, values, torch.zeros_like(values))

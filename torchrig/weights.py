@@ -31,6 +31,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from torchrig.errors import InputError
+
 __all__ = [
     "SparseWeights",
     "sparse_softmax",
@@ -47,7 +49,7 @@ _MASKED = -1e30
 
 def _check_vc(name: str, x: Tensor, V: int, C: int) -> None:
     if tuple(x.shape) != (V, C):
-        raise ValueError(f"{name}: expected shape ({V}, {C}) (V, C), got {tuple(x.shape)}")
+        raise InputError(f"{name}: expected shape ({V}, {C}) (V, C), got {tuple(x.shape)}")
 
 
 def sparse_softmax(
@@ -75,7 +77,7 @@ def sparse_softmax(
     _check_vc("sparse_softmax(candidates)", candidates, V, C)
     _check_vc("sparse_softmax(valid)", valid, V, C)
     if not 1 <= k <= C:
-        raise ValueError(f"sparse_softmax: need 1 <= k <= C={C}, got k={k}")
+        raise InputError(f"sparse_softmax: need 1 <= k <= C={C}, got k={k}")
     z = logits.masked_fill(~valid, _MASKED)
     if support is not None:
         _check_vc("sparse_softmax(support)", support, V, C)
@@ -93,7 +95,7 @@ def sparse_softmax(
 def mesh_edges(faces: Tensor, num_vertices: int | None = None) -> Tensor:
     """Unique undirected edges ``(E, 2)`` (``a < b``, sorted) of a triangle mesh ``faces (F, 3)``."""
     if faces.dim() != 2 or faces.shape[1] != 3:
-        raise ValueError(f"mesh_edges: faces must have shape (F, 3), got {tuple(faces.shape)}")
+        raise InputError(f"mesh_edges: faces must have shape (F, 3), got {tuple(faces.shape)}")
     f = faces.long()
     e = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], dim=0)
     e = torch.sort(e, dim=1).values
@@ -119,14 +121,14 @@ def laplacian_smoothness(indices: Tensor, values: Tensor, edges: Tensor) -> Tens
         A scalar (0 for an empty edge list).
     """
     if indices.shape != values.shape or indices.dim() != 2:
-        raise ValueError(
+        raise InputError(
             f"laplacian_smoothness: indices and values must both be (V, K), got "
             f"{tuple(indices.shape)} and {tuple(values.shape)}"
         )
     if edges.numel() == 0:
         return values.sum() * 0.0
     if edges.dim() != 2 or edges.shape[1] != 2:
-        raise ValueError(f"laplacian_smoothness: edges must have shape (E, 2), got {tuple(edges.shape)}")
+        raise InputError(f"laplacian_smoothness: edges must have shape (E, 2), got {tuple(edges.shape)}")
 
     def dot(ia: Tensor, wa: Tensor, ib: Tensor, wb: Tensor) -> Tensor:
         same = (ia[:, :, None] == ib[:, None, :]).to(wa.dtype)
@@ -165,9 +167,9 @@ def proximity_weights(vertices: Tensor, heads: Tensor, tails: Tensor, power: flo
     1e-6 of the mesh size.
     """
     if vertices.dim() != 2 or vertices.shape[1] != 3:
-        raise ValueError(f"proximity_weights: vertices must be (V, 3), got {tuple(vertices.shape)}")
+        raise InputError(f"proximity_weights: vertices must be (V, 3), got {tuple(vertices.shape)}")
     if heads.shape != tails.shape or heads.dim() != 2 or heads.shape[1] != 3:
-        raise ValueError(
+        raise InputError(
             f"proximity_weights: heads/tails must be (B, 3), got {tuple(heads.shape)}, {tuple(tails.shape)}"
         )
     seg = tails - heads  # (B, 3)
@@ -206,20 +208,20 @@ class SparseWeights(nn.Module):
     ) -> None:
         super().__init__()
         if candidates.dim() != 2:
-            raise ValueError(f"SparseWeights: candidates must be (V, C), got {tuple(candidates.shape)}")
+            raise InputError(f"SparseWeights: candidates must be (V, C), got {tuple(candidates.shape)}")
         V, C = candidates.shape
         _check_vc("SparseWeights(logits)", logits, V, C)
         if not 1 <= k <= C:
-            raise ValueError(f"SparseWeights: need 1 <= K <= C={C}, got K={k}")
+            raise InputError(f"SparseWeights: need 1 <= K <= C={C}, got K={k}")
         valid = torch.ones(V, C, dtype=torch.bool, device=candidates.device) if valid is None else valid.bool()
         _check_vc("SparseWeights(valid)", valid, V, C)
         if not bool(valid.any(1).all()):
-            raise ValueError("SparseWeights: every vertex needs at least one valid candidate")
+            raise InputError("SparseWeights: every vertex needs at least one valid candidate")
         lock = torch.zeros(V, dtype=torch.bool, device=candidates.device) if lock is None else lock.bool()
         if tuple(lock.shape) != (V,):
-            raise ValueError(f"SparseWeights(lock): expected shape ({V},), got {tuple(lock.shape)}")
+            raise InputError(f"SparseWeights(lock): expected shape ({V},), got {tuple(lock.shape)}")
         if candidates.numel() and (int(candidates[valid].min()) < 0 or int(candidates[valid].max()) >= num_bones):
-            raise ValueError(f"SparseWeights: candidate bone indices must lie in [0, {num_bones})")
+            raise InputError(f"SparseWeights: candidate bone indices must lie in [0, {num_bones})")
         self.k = int(k)
         self.num_bones = int(num_bones)
         self.register_buffer("candidates", candidates.long().clone())
@@ -253,14 +255,14 @@ class SparseWeights(nn.Module):
             lock: ``(V,)`` bool locked vertices.
         """
         if prior.dim() != 2:
-            raise ValueError(f"SparseWeights.from_dense: prior must be (V, B), got {tuple(prior.shape)}")
+            raise InputError(f"SparseWeights.from_dense: prior must be (V, B), got {tuple(prior.shape)}")
         V, B = prior.shape
         weights = prior if weights is None else weights
         if tuple(weights.shape) != (V, B):
-            raise ValueError(f"SparseWeights.from_dense: weights must be ({V}, {B}), got {tuple(weights.shape)}")
+            raise InputError(f"SparseWeights.from_dense: weights must be ({V}, {B}), got {tuple(weights.shape)}")
         C_total = int(num_candidates)
         if C_total < 1:
-            raise ValueError(f"SparseWeights.from_dense: num_candidates must be >= 1, got {C_total}")
+            raise InputError(f"SparseWeights.from_dense: num_candidates must be >= 1, got {C_total}")
         C = min(C_total, B)
         k_all = min(int(k), C_total)
         k = min(int(k), C)
@@ -346,7 +348,7 @@ class SparseWeights(nn.Module):
             _check_vc(f"SparseWeights.set_candidates({name})", x, V, C)
         ok = valid & ~self.lock[:, None]
         if ok.any() and (int(candidates[ok].min()) < 0 or int(candidates[ok].max()) >= self.num_bones):
-            raise ValueError(f"SparseWeights.set_candidates: bone indices must lie in [0, {self.num_bones})")
+            raise InputError(f"SparseWeights.set_candidates: bone indices must lie in [0, {self.num_bones})")
         keep = self.lock[:, None]
         self.candidates.copy_(torch.where(keep, self.candidates, candidates))
         self.valid.copy_(torch.where(keep, self.valid, valid.bool()))
@@ -362,9 +364,9 @@ class SparseWeights(nn.Module):
         (the smallest old support weight leaves the support if the bone pushes it out).
         """
         if not 0.0 < weight < 1.0:
-            raise ValueError(f"SparseWeights.insert_candidate: weight must lie in (0, 1), got {weight}")
+            raise InputError(f"SparseWeights.insert_candidate: weight must lie in (0, 1), got {weight}")
         if not 0 <= bone < self.num_bones:
-            raise ValueError(f"SparseWeights.insert_candidate: bone {bone} not in [0, {self.num_bones})")
+            raise InputError(f"SparseWeights.insert_candidate: bone {bone} not in [0, {self.num_bones})")
         rows = rows.to(self.candidates.device).long()
         rows = rows[~self.lock[rows]]
         if rows.numel() == 0:
@@ -409,7 +411,7 @@ def support_logits(weights: Tensor, floor: float = 1e-3, exact: Tensor | None = 
     give zero weights a logit ``1e4`` below, so they stay exactly 0 in any softmax.
     """
     if not 0.0 < floor < 1.0:
-        raise ValueError(f"support_logits: floor must lie in (0, 1), got {floor}")
+        raise InputError(f"support_logits: floor must lie in (0, 1), got {floor}")
     pos = weights > 0
     z = torch.log(weights.clamp(min=1e-300 if weights.dtype == torch.float64 else 1e-38))
     zmax = torch.where(pos, z, torch.full_like(z, -math.inf)).amax(1, keepdim=True)

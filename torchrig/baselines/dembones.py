@@ -55,6 +55,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import pose_chunks
+from torchrig.errors import InputError
 from torchrig.helper_bones import helper_inverse_bind
 from torchrig.refine.weight_solve import vertex_adjacency
 from torchrig.rig import ConvertedRig
@@ -139,9 +140,9 @@ class DemBonesResult:
 def _check_shape(x: Tensor, shape: tuple, name: str) -> None:
     if x.dim() != len(shape) or any(s is not None and x.shape[i] != s for i, s in enumerate(shape)):
         want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
-        raise ValueError(f"fit_dembones: {name} must have shape {want}, got {tuple(x.shape)}")
+        raise InputError(f"fit_dembones: {name} must have shape {want}, got {tuple(x.shape)}")
     if x.is_floating_point() and not torch.isfinite(x).all():
-        raise ValueError(f"fit_dembones: {name} contains non-finite values")
+        raise InputError(f"fit_dembones: {name} contains non-finite values")
 
 
 def _pack(m: Tensor) -> np.ndarray:
@@ -255,16 +256,16 @@ def fit_dembones(
     V = u.shape[0]
     _check_shape(faces, (None, 3), "faces")
     if faces.numel() == 0 or int(faces.min()) < 0 or int(faces.max()) >= V:
-        raise ValueError(f"fit_dembones: faces must be non-empty with vertex indices in [0, {V})")
+        raise InputError(f"fit_dembones: faces must be non-empty with vertex indices in [0, {V})")
     _check_shape(joints, (None, None, 4, 4), "joint_skin_transforms")
     Q, J = joints.shape[:2]
     _check_shape(targets, (Q, V, 3), "vertices")
     if not torch.equal(joints[..., 3, :], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64).expand(Q, J, 4)):
-        raise ValueError("fit_dembones: joint_skin_transforms must be affine (last row exactly 0 0 0 1)")
+        raise InputError("fit_dembones: joint_skin_transforms must be affine (last row exactly 0 0 0 1)")
     for name, value, low in [("num_helpers", num_helpers, 0), ("max_influences", max_influences, 1),
                              ("iterations", iterations, 0), ("seed_rings", seed_rings, 0)]:  # fmt: skip
         if int(value) != value or value < low:
-            raise ValueError(f"fit_dembones: {name} must be an integer >= {low}, got {value!r}")
+            raise InputError(f"fit_dembones: {name} must be an integer >= {low}, got {value!r}")
 
     u_np = np.ascontiguousarray(u.T.numpy())  # (3, V)
     v_np = np.ascontiguousarray(targets.permute(0, 2, 1).reshape(3 * Q, V).numpy())  # (3Q, V)
@@ -409,24 +410,24 @@ def to_converted_rig(
     mesh = source.mesh_transform.to(torch.float64)
     poses64 = torch.as_tensor(poses).to(torch.float64)
     if sk.num_joints != J:
-        raise ValueError(f"to_converted_rig: the skeleton has {sk.num_joints} joints, the result {J}")
+        raise InputError(f"to_converted_rig: the skeleton has {sk.num_joints} joints, the result {J}")
     if ibm.shape != (J, 4, 4) or mesh.shape != (4, 4):
-        raise ValueError(
+        raise InputError(
             f"to_converted_rig: inverse_bind must be ({J}, 4, 4) and mesh_transform (4, 4), "
             f"got {tuple(ibm.shape)} and {tuple(mesh.shape)}"
         )
     if poses64.shape != (Q, J, 4):
-        raise ValueError(f"to_converted_rig: poses must have shape ({Q}, {J}, 4), got {tuple(poses64.shape)}")
+        raise InputError(f"to_converted_rig: poses must have shape ({Q}, {J}, 4), got {tuple(poses64.shape)}")
     bind = source.bind_vertices
     if bind.shape != result.bind_vertices.shape or not torch.allclose(
         bind.double(), result.bind_vertices.double(), atol=1e-6
     ):
-        raise ValueError("to_converted_rig: bind_vertices differ from the vertices the result was fitted on")
+        raise InputError("to_converted_rig: bind_vertices differ from the vertices the result was fitted on")
     g = sk.forward_kinematics(poses64)  # (Q, J, 4, 4)
     fk = skinning_transforms(g, ibm, torch.linalg.inv(mesh))
     mismatch = float((fk - result.joint_transforms.double()).abs().max()) if Q and J else 0.0
     if mismatch > 1e-4 * max(1.0, float(fk.abs().max())):
-        raise ValueError(
+        raise InputError(
             f"to_converted_rig: the skeleton, inverse_bind, mesh_transform and poses do not give the result's "
             f"joint transforms (max difference {mismatch:.3g}); pass the poses the fit used, in order"
         )
@@ -437,7 +438,7 @@ def to_converted_rig(
     else:
         parents = torch.as_tensor(helper_parents, dtype=torch.long)
         if parents.shape != (H,):
-            raise ValueError(f"to_converted_rig: helper_parents must have shape ({H},), got {tuple(parents.shape)}")
+            raise InputError(f"to_converted_rig: helper_parents must have shape ({H},), got {tuple(parents.shape)}")
     centroid = moments[:, :3, 3] / moments[:, 3:, 3].clamp(min=1e-30)  # (H, 3) bind space
     rest_t = transform_points(ibm[parents], centroid)  # t0 = IBM_p c_h
     rest_q = quat_identity(H, dtype=torch.float64)

@@ -50,6 +50,7 @@ from torchrig.controller.features import (
 )
 from torchrig.controller.lasso import lasso, lasso_cv
 from torchrig.controller.module import ControllerModule
+from torchrig.errors import InputError
 from torchrig.skeleton import Skeleton
 
 __all__ = ["LassoController"]
@@ -131,10 +132,10 @@ class LassoController:
         """
         skeleton.check_pose(rotations, "LassoController.fit: rotations")
         if rotations.dim() != 3:
-            raise ValueError(f"LassoController.fit: rotations must have shape (Q, J, 4), got {tuple(rotations.shape)}")
+            raise InputError(f"LassoController.fit: rotations must have shape (Q, J, 4), got {tuple(rotations.shape)}")
         Q = rotations.shape[0]
         if Q < 2:
-            raise ValueError(f"LassoController.fit: need at least 2 training poses, got {Q}")
+            raise InputError(f"LassoController.fit: need at least 2 training poses, got {Q}")
         for name, x in [
             ("rotations", rotations),
             ("helper_translation", helper_translation),
@@ -145,23 +146,23 @@ class LassoController:
             ("rest_scale", rest_scale),
         ]:
             if not bool(torch.isfinite(x).all()):
-                raise ValueError(f"LassoController.fit: {name} has non-finite values")
+                raise InputError(f"LassoController.fit: {name} has non-finite values")
         f64 = torch.float64
         sk = skeleton.to(f64)
         rot = rotations.to(f64)
         rest = (rest_translation.to(f64), rest_rotation.to(f64), rest_scale.to(f64))
         Y = encode_targets(helper_translation.to(f64), helper_rotation.to(f64), helper_scale.to(f64), *rest)
         if Y.shape[0] != Q:
-            raise ValueError(f"LassoController.fit: {Q} poses but helper targets for {Y.shape[0]}")
+            raise InputError(f"LassoController.fit: {Q} poses but helper targets for {Y.shape[0]}")
         H = Y.shape[1]
         Y = Y.reshape(Q, TARGETS_PER_HELPER * H)
         if not bool(torch.isfinite(Y).all()):
-            raise ValueError("LassoController.fit: the helper targets are non-finite")
+            raise InputError("LassoController.fit: the helper targets are non-finite")
         self.joint_names_ = list(sk.names)
         self.parents_ = sk.parents.tolist()
         self.helper_names_ = list(helper_names) if helper_names is not None else [f"helper_{h}" for h in range(H)]
         if len(self.helper_names_) != H:
-            raise ValueError(f"LassoController.fit: expected {H} helper names, got {len(self.helper_names_)}")
+            raise InputError(f"LassoController.fit: expected {H} helper names, got {len(self.helper_names_)}")
         self.rest_rotations_ = sk.rest_rotations.clone()
         self.helper_rest_ = tuple(x.clone() for x in rest)
         self.monomials_ = monomials(sk.num_joints, self.degree, self.interactions, self.parents_)

@@ -46,6 +46,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from torchrig.errors import InputError
 from torchrig.rotations import (
     quat_conjugate,
     quat_multiply,
@@ -80,18 +81,18 @@ _AXES = "xyz"
 def _check_parents(parents: Sequence[int] | Tensor, J: int) -> tuple[int, ...]:
     p = tuple(int(x) for x in (parents.tolist() if isinstance(parents, Tensor) else parents))
     if len(p) != J:
-        raise ValueError(f"parents: expected {J} entries (one per joint), got {len(p)}")
+        raise InputError(f"parents: expected {J} entries (one per joint), got {len(p)}")
     for j, pj in enumerate(p):
         if not -1 <= pj < j:
-            raise ValueError(f"parents[{j}]: expected -1 or a parent index < {j}, got {pj}")
+            raise InputError(f"parents[{j}]: expected -1 or a parent index < {j}, got {pj}")
     return p
 
 
 def _check_options(degree: int, interactions: str) -> None:
     if not isinstance(degree, int) or degree < 1:
-        raise ValueError(f"degree: expected an integer >= 1, got {degree!r}")
+        raise InputError(f"degree: expected an integer >= 1, got {degree!r}")
     if interactions not in INTERACTIONS:
-        raise ValueError(f"interactions: expected one of {INTERACTIONS}, got {interactions!r}")
+        raise InputError(f"interactions: expected one of {INTERACTIONS}, got {interactions!r}")
 
 
 def relative_vector(rotations: Tensor, rest_rotations: Tensor) -> Tensor:
@@ -103,7 +104,7 @@ def relative_vector(rotations: Tensor, rest_rotations: Tensor) -> Tensor:
     """
     J = rest_rotations.shape[0]
     if rotations.dim() < 2 or tuple(rotations.shape[-2:]) != (J, 4):
-        raise ValueError(f"rotations: expected shape (..., {J}, 4) (J={J}), got {tuple(rotations.shape)}")
+        raise InputError(f"rotations: expected shape (..., {J}, 4) (J={J}), got {tuple(rotations.shape)}")
     rel = quat_multiply(quat_conjugate(rest_rotations.to(rotations)), quat_normalize(rotations))
     return quat_standardize(rel)[..., :3]
 
@@ -145,7 +146,7 @@ def monomials(
     _check_options(degree, interactions)
     if parents is None:
         if interactions == "parent":
-            raise ValueError('monomials: interactions="parent" needs the joint parents')
+            raise InputError('monomials: interactions="parent" needs the joint parents')
         parents = (-1,) * num_joints
     p = _check_parents(parents, num_joints)
     rows = [
@@ -164,7 +165,7 @@ def num_features(
 def evaluate_monomials(base: Tensor, monomial_index: Tensor) -> Tensor:
     """Evaluate monomials ``(P, d)`` (from :func:`monomials`) on base features ``(N, 3J)``: ``(N, P)``."""
     if base.dim() != 2:
-        raise ValueError(f"evaluate_monomials: base features must have shape (N, 3J), got {tuple(base.shape)}")
+        raise InputError(f"evaluate_monomials: base features must have shape (N, 3J), got {tuple(base.shape)}")
     padded = torch.cat([base, torch.ones_like(base[:, :1])], dim=1)  # (N, 3J + 1), last column = 1
     return padded[:, monomial_index].prod(dim=-1)
 
@@ -182,7 +183,7 @@ def pose_features(
         degree, interactions, parents: as in :func:`monomials`.
     """
     if relative.dim() != 3 or relative.shape[-1] != 4:
-        raise ValueError(f"pose_features: relative must have shape (N, J, 4), got {tuple(relative.shape)}")
+        raise InputError(f"pose_features: relative must have shape (N, J, 4), got {tuple(relative.shape)}")
     J = relative.shape[1]
     base = quat_standardize(quat_normalize(relative))[..., :3].reshape(relative.shape[0], 3 * J)
     return evaluate_monomials(base, monomials(J, degree, interactions, parents).to(relative.device))
@@ -212,7 +213,7 @@ def feature_joints(monomial_index: Tensor, num_joints: int) -> list[frozenset[in
 
 def _check_helper(name: str, x: Tensor, shape: tuple) -> None:
     if tuple(x.shape) != shape:
-        raise ValueError(f"{name}: expected shape {shape}, got {tuple(x.shape)}")
+        raise InputError(f"{name}: expected shape {shape}, got {tuple(x.shape)}")
 
 
 def encode_targets(
@@ -230,7 +231,7 @@ def encode_targets(
         rest_translation, rest_rotation, rest_scale: ``(H, 3)``, ``(H, 4)``, ``(H, 3)`` rest local TRS.
     """
     if translation.dim() != 3:
-        raise ValueError(f"helper_translation: expected shape (Q, H, 3), got {tuple(translation.shape)}")
+        raise InputError(f"helper_translation: expected shape (Q, H, 3), got {tuple(translation.shape)}")
     Q, H = translation.shape[:2]
     for name, x, shape in [
         ("helper_translation", translation, (Q, H, 3)),
@@ -242,7 +243,7 @@ def encode_targets(
     ]:
         _check_helper(name, x, shape)
     if bool((scale <= 0).any()) or bool((rest_scale <= 0).any()):
-        raise ValueError("helper scales must be positive (the scale target is log(s / s0))")
+        raise InputError("helper scales must be positive (the scale target is log(s / s0))")
     rel = quat_multiply(quat_conjugate(quat_normalize(rest_rotation)), quat_normalize(rotation))
     return torch.cat([translation - rest_translation, quat_to_rotvec(rel), torch.log(scale / rest_scale)], dim=-1)
 

@@ -49,6 +49,7 @@ from torch import Tensor
 
 from torchrig.controller.config import ControllerConfig
 from torchrig.controller.lasso_newton import Grams, duality_gap, newton_rows, path_step
+from torchrig.errors import InputError
 
 #: the solvers' defaults are the ``controller`` section's (one set of defaults: :class:`ControllerConfig`)
 _D = ControllerConfig()
@@ -68,11 +69,11 @@ class LassoConvergenceWarning(UserWarning):
 
 def _check_xy(X: Tensor, Y: Tensor) -> None:
     if X.dim() != 2:
-        raise ValueError(f"lasso: X must have shape (N, P), got {tuple(X.shape)}")
+        raise InputError(f"lasso: X must have shape (N, P), got {tuple(X.shape)}")
     if Y.dim() != 2 or Y.shape[0] != X.shape[0]:
-        raise ValueError(f"lasso: Y must have shape ({X.shape[0]}, T), got {tuple(Y.shape)}")
+        raise InputError(f"lasso: Y must have shape ({X.shape[0]}, T), got {tuple(Y.shape)}")
     if not (bool(torch.isfinite(X).all()) and bool(torch.isfinite(Y).all())):
-        raise ValueError("lasso: X and Y must be finite")
+        raise InputError("lasso: X and Y must be finite")
 
 
 def gram(X: Tensor, Y: Tensor, fit_intercept: bool = True) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -324,11 +325,11 @@ def _solve_cold(G: Tensor, c: Tensor, yy: Tensor, alpha: float, max_iter: int, t
 
 def _check_solver_args(alpha: float, max_iter: int, tol: float) -> None:
     if not (isinstance(alpha, (int, float)) and math.isfinite(alpha) and alpha >= 0):
-        raise ValueError(f"lasso: alpha must be a finite number >= 0, got {alpha!r}")
+        raise InputError(f"lasso: alpha must be a finite number >= 0, got {alpha!r}")
     if int(max_iter) < 1:
-        raise ValueError(f"lasso: max_iter must be >= 1, got {max_iter}")
+        raise InputError(f"lasso: max_iter must be >= 1, got {max_iter}")
     if not tol > 0:
-        raise ValueError(f"lasso: tol must be > 0, got {tol}")
+        raise InputError(f"lasso: tol must be > 0, got {tol}")
 
 
 def lasso(
@@ -359,7 +360,7 @@ def lasso(
     N, P = X.shape
     T = Y.shape[1]
     if coef_init is not None and tuple(coef_init.shape) != (T, P):
-        raise ValueError(f"lasso: coef_init must have shape ({T}, {P}), got {tuple(coef_init.shape)}")
+        raise InputError(f"lasso: coef_init must have shape ({T}, {P}), got {tuple(coef_init.shape)}")
     G, c, yy, x_mean, y_mean = gram(X, Y, fit_intercept)
     if coef_init is None:
         W = _solve_cold(G[None], c[None], yy[None], float(alpha), int(max_iter), float(tol))[0]  # (P, T)
@@ -439,13 +440,13 @@ def lasso_cv(
     _check_xy(X, Y)
     _check_solver_args(1.0, max_iter, tol)
     if rule not in ("min", "1se"):
-        raise ValueError(f'lasso_cv: rule must be "min" or "1se", got {rule!r}')
+        raise InputError(f'lasso_cv: rule must be "min" or "1se", got {rule!r}')
     N, P = X.shape
     T = Y.shape[1]
     if N < 2:
-        raise ValueError(f"lasso_cv: need at least 2 samples, got {N}")
+        raise InputError(f"lasso_cv: need at least 2 samples, got {N}")
     if int(folds) < 2:
-        raise ValueError(f"lasso_cv: folds must be >= 2, got {folds}")
+        raise InputError(f"lasso_cv: folds must be >= 2, got {folds}")
     K = min(int(folds), N)
     with _one_thread():
         G_all, c_all, yy_all, xm_all, ym_all = gram(X, Y, fit_intercept)
@@ -462,7 +463,7 @@ def lasso_cv(
         else:
             alphas = torch.as_tensor(alphas, dtype=torch.float64).flatten().sort(descending=True).values
             if alphas.numel() == 0 or bool((alphas < 0).any()):
-                raise ValueError(f"lasso_cv: alphas must be a non-empty list of values >= 0, got {alphas.tolist()}")
+                raise InputError(f"lasso_cv: alphas must be a non-empty list of values >= 0, got {alphas.tolist()}")
         perm = torch.randperm(N, generator=torch.Generator().manual_seed(int(seed)))
         val_sets = list(torch.tensor_split(perm, K))
         stats = []

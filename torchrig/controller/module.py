@@ -19,6 +19,7 @@ from torchrig.controller.features import (
     evaluate_monomials,
     relative_vector,
 )
+from torchrig.errors import InputError
 
 __all__ = ["ControllerModule"]
 
@@ -84,11 +85,11 @@ class ControllerModule(nn.Module):
                   (P,), (P,))  # fmt: skip
         for name, x, shape in zip(_BUFFERS, values, shapes, strict=True):
             if tuple(x.shape) != shape:
-                raise ValueError(f"ControllerModule.{name}: expected shape {shape}, got {tuple(x.shape)}")
+                raise InputError(f"ControllerModule.{name}: expected shape {shape}, got {tuple(x.shape)}")
             x = x.detach().long() if name == "monomials" else x.detach().to(dt)
             self.register_buffer(name, x.clone())
         if monomials.dim() != 2 or (P and not 0 <= int(monomials.min()) <= int(monomials.max()) <= 3 * J):
-            raise ValueError(f"ControllerModule.monomials: expected (P, d) indices in [0, {3 * J}], got {monomials}")
+            raise InputError(f"ControllerModule.monomials: expected (P, d) indices in [0, {3 * J}], got {monomials}")
         self.info = dict(info or {})
 
     @property
@@ -142,7 +143,7 @@ class ControllerModule(nn.Module):
         """
         J = self.num_joints
         if rotations.dim() != 3 or tuple(rotations.shape[1:]) != (J, 4):
-            raise ValueError(f"ControllerModule: rotations must have shape (N, {J}, 4), got {tuple(rotations.shape)}")
+            raise InputError(f"ControllerModule: rotations must have shape (N, {J}, 4), got {tuple(rotations.shape)}")
         rotations = rotations.to(self.rest_rotations.dtype)
         H = self.num_helpers
         if H == 0:  # (N, 0, .) outputs, still data-dependent in N (no reshape of an empty tensor)

@@ -10,6 +10,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer, NotEvaluableError
+from torchrig.errors import InputError
 from torchrig.rotations import quat_normalize
 from torchrig.skinned_mesh import SkinnedMesh, SkinnedMeshError
 from torchrig.skinning import top_k_weights
@@ -24,7 +25,7 @@ def sparse_from_dense(dense: Tensor, max_influences: int = 8) -> tuple[Tensor, T
     (rows with more keep their largest ones); rows are renormalised to sum 1.
     """
     if dense.dim() != 2:
-        raise ValueError(f"weights: expected shape (V, J), got {tuple(dense.shape)}")
+        raise InputError(f"weights: expected shape (V, J), got {tuple(dense.shape)}")
     k = int((dense > 0).sum(1).max()) if dense.numel() else 1
     return top_k_weights(dense, max(1, min(k, max_influences)))
 
@@ -82,7 +83,7 @@ class BakedDeformer(Deformer):
         """Index ``(Q',)`` of the stored pose equal to each of ``rotations (Q', J, 4)``, -1 if none."""
         self.skeleton.check_pose(rotations)
         if rotations.dim() != 3:
-            raise ValueError(f"rotations: expected shape (Q, J, 4), got {tuple(rotations.shape)}")
+            raise InputError(f"rotations: expected shape (Q, J, 4), got {tuple(rotations.shape)}")
         q = rotations.to(self.poses.device, torch.float64)
         p = self.poses.to(torch.float64)
         # exact float64 normalisation of both sides, so a float32 round trip still matches to ~1e-8

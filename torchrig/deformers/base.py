@@ -8,7 +8,7 @@ from typing import Generic, TypeVar
 import torch
 from torch import Tensor, nn
 
-from torchrig.errors import TorchrigError
+from torchrig.errors import InputError, TorchrigError
 from torchrig.skeleton import Skeleton
 from torchrig.skinned_mesh import SkinnedMesh
 from torchrig.skinning import lbs, skinning_transforms
@@ -72,7 +72,7 @@ class Deformer(nn.Module):
                 "deformer's own options by keyword"
             )
         if self.requires_weights and not mesh.has_weights:
-            raise ValueError(f"{type(self).__name__}: skin weights are required (SkinnedMesh.weight_indices/values)")
+            raise InputError(f"{type(self).__name__}: skin weights are required (SkinnedMesh.weight_indices/values)")
         self.mesh = mesh
         self.name = name
         #: animation clips sampled to poses: name -> ``(T, J, 4)`` local rotations
@@ -120,7 +120,7 @@ class Deformer(nn.Module):
         """Deformed vertices ``(Q, V, 3)`` for local joint rotations ``(Q, J, 4)`` (chunked over Q)."""
         self.skeleton.check_pose(rotations)
         if rotations.dim() != 3:
-            raise ValueError(f"rotations: expected shape (Q, J, 4), got {tuple(rotations.shape)}")
+            raise InputError(f"rotations: expected shape (Q, J, 4), got {tuple(rotations.shape)}")
         rotations = rotations.to(self.bind_vertices)
         chunks = pose_chunks(rotations.shape[0], self.num_vertices)
         if not chunks:  # no poses

@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer
+from torchrig.errors import InputError
 from torchrig.rotations import transform_points
 from torchrig.skinned_mesh import SkinnedMesh
 from torchrig.skinning import skinning_transforms
@@ -98,15 +99,15 @@ class MuscleDeformer(Deformer):
             label = f"muscle {k} ({m.name!r})"
             a, b = skeleton.index(m.origin_joint), skeleton.index(m.insertion_joint)
             if a == b:
-                raise ValueError(f"{label}: origin and insertion joints must differ, both are {m.origin_joint!r}")
+                raise InputError(f"{label}: origin and insertion joints must differ, both are {m.origin_joint!r}")
             o, i = torch.as_tensor(m.origin, dtype=dtype), torch.as_tensor(m.insertion, dtype=dtype)
             if o.shape != (3,) or i.shape != (3,):
-                raise ValueError(
+                raise InputError(
                     f"{label}: origin/insertion must have shape (3,), got {tuple(o.shape)}, {tuple(i.shape)}"
                 )
             falloff = 3.0 * m.radius if m.falloff is None else m.falloff
             if not (m.radius > 0 and falloff > 0):
-                raise ValueError(f"{label}: radius and falloff must be > 0, got {m.radius}, {falloff}")
+                raise InputError(f"{label}: radius and falloff must be > 0, got {m.radius}, {falloff}")
             joints.append([a, b])
             points.append(torch.stack([o, i]))
             radii.append(m.radius)

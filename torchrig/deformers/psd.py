@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer
+from torchrig.errors import InputError
 from torchrig.rotations import matrix_to_trs, quat_conjugate, quat_multiply, quat_rotate, quat_to_rotvec
 from torchrig.skinned_mesh import SkinnedMesh
 
@@ -113,11 +114,11 @@ class PSDDeformer(Deformer):
             key = torch.as_tensor(c.key, dtype=dtype)
             delta = torch.as_tensor(c.delta, dtype=dtype)
             if not drivers or len(set(drivers)) != len(drivers):
-                raise ValueError(f"{label}: drivers must be distinct joint names, got {list(c.drivers)}")
+                raise InputError(f"{label}: drivers must be distinct joint names, got {list(c.drivers)}")
             if key.shape != (len(drivers), 4):
-                raise ValueError(f"{label}: key must have shape ({len(drivers)}, 4), got {tuple(key.shape)}")
+                raise InputError(f"{label}: key must have shape ({len(drivers)}, 4), got {tuple(key.shape)}")
             if delta.shape != (V, 3):
-                raise ValueError(f"{label}: delta must have shape ({V}, 3), got {tuple(delta.shape)}")
+                raise InputError(f"{label}: delta must have shape ({V}, 3), got {tuple(delta.shape)}")
             order = sorted(range(len(drivers)), key=lambda i: drivers[i])
             group = groups.setdefault(tuple(drivers[i] for i in order), _Group(tuple(drivers[i] for i in order)))
             group.members.append(k)
@@ -135,7 +136,7 @@ class PSDDeformer(Deformer):
             dist = torch.sqrt(pose_distance_sq(everything, everything))  # (N_g + 1, N_g + 1)
             pairs = [float(dist[i, j]) for i, j in itertools.combinations(range(len(everything)), 2)]
             if min(pairs) < 1e-6:
-                raise ValueError(
+                raise InputError(
                     f"correctives {group.members}: two key poses of drivers "
                     f"{[skeleton.names[j] for j in group.drivers]} coincide (or equal the rest pose)"
                 )

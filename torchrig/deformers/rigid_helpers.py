@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer
+from torchrig.errors import InputError
 from torchrig.rotations import (
     axis_angle_to_quat,
     quat_conjugate,
@@ -161,21 +162,21 @@ class RigidHelperDeformer(Deformer):
         helpers = list(helpers)
         names = [h.name for h in helpers]
         if len(set(names)) != len(names) or set(names) & set(skeleton.names):
-            raise ValueError(f"helpers: names must be unique and differ from the joints', got {names}")
+            raise InputError(f"helpers: names must be unique and differ from the joints', got {names}")
         joints, parents = [], []
         for h in helpers:
             if h.kind not in HELPER_KINDS:
-                raise ValueError(f"helper {h.name!r}: kind must be one of {HELPER_KINDS}, got {h.kind!r}")
+                raise InputError(f"helper {h.name!r}: kind must be one of {HELPER_KINDS}, got {h.kind!r}")
             c = skeleton.index(h.joint)
             if int(skeleton.parents[c]) < 0:
-                raise ValueError(f"helper {h.name!r}: driving joint {h.joint!r} is a root (no parent)")
+                raise InputError(f"helper {h.name!r}: driving joint {h.joint!r} is a root (no parent)")
             joints.append(c)
             parents.append(int(skeleton.parents[c]))
         if (skin_indices is None) != (skin_values is None):
-            raise ValueError("skin_indices and skin_values must be given together")
+            raise InputError("skin_indices and skin_values must be given together")
         if skin_indices is None:
             if not mesh.has_weights:
-                raise ValueError("RigidHelperDeformer: skin weights are required (skin_* or the mesh's weight_*)")
+                raise InputError("RigidHelperDeformer: skin weights are required (skin_* or the mesh's weight_*)")
             skin_indices, skin_values = mesh.weight_indices, mesh.weight_values
         skin_indices = torch.as_tensor(skin_indices, dtype=torch.long)
         skin_values = torch.as_tensor(skin_values, dtype=dtype)

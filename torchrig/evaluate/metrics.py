@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from torchrig.errors import InputError
+
 __all__ = ["vertex_errors", "error_metrics", "format_table"]
 
 
@@ -17,7 +19,7 @@ def vertex_errors(predicted, target) -> np.ndarray:
     p = np.asarray(_numpy(predicted), dtype=np.float64)
     y = np.asarray(_numpy(target), dtype=np.float64)
     if p.shape != y.shape or p.ndim != 3 or p.shape[-1] != 3:
-        raise ValueError(f"vertex_errors: expected two (Q, V, 3) arrays of one shape, got {p.shape} and {y.shape}")
+        raise InputError(f"vertex_errors: expected two (Q, V, 3) arrays of one shape, got {p.shape} and {y.shape}")
     return np.linalg.norm(p - y, axis=-1)
 
 

@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from torchrig.contract import EXPORT_FILES, ONNX_OUTPUT_TAILS, ONNX_OUTPUTS, MeshPart, check_onnx_io
+from torchrig.errors import InputError
 from torchrig.export.gltf import write_rig_glb
 from torchrig.export.rig_json import read_onnx_io, write_rig_json
 from torchrig.rig import ConvertedRig
@@ -40,7 +41,7 @@ def check_onnx_contract(io: dict, num_joints: int, num_helpers: int, where: str 
     try:
         check_onnx_io(io["inputs"], io["outputs"], num_joints, num_helpers)
     except ValueError as e:
-        raise ValueError(f"{where}: {e}") from None
+        raise InputError(f"{where}: {e}") from None
 
 
 def probe_controller(onnx_path: Path, num_joints: int, num_helpers: int) -> None:
@@ -54,7 +55,7 @@ def probe_controller(onnx_path: Path, num_joints: int, num_helpers: int) -> None
         for name, out in zip(ONNX_OUTPUTS, controller(r), strict=True):
             c = ONNX_OUTPUT_TAILS[name]
             if out.shape != (n, num_helpers, c):
-                raise ValueError(
+                raise InputError(
                     f"{onnx_path}: {name!r} has shape {out.shape} for {n} poses, expected {(n, num_helpers, c)}"
                 )
 

@@ -38,6 +38,7 @@ from torch import Tensor
 
 import torchrig
 from torchrig.contract import EXTRAS_KEY, ROOT_NODE_NAME, SKIN_EXTRAS_KEYS, MeshPart, check_mesh_parts, node_layout
+from torchrig.errors import InputError
 from torchrig.gltf.components import ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER
 from torchrig.gltf.writer import BufferBuilder, glb_bytes
 from torchrig.helper_bones import helper_inverse_bind
@@ -84,17 +85,17 @@ def gltf_skin_weights(indices: Tensor | np.ndarray, values: Tensor | np.ndarray,
     idx = np.asarray(indices.detach().cpu() if isinstance(indices, Tensor) else indices).astype(np.int64)
     w = np.asarray(values.detach().cpu().double() if isinstance(values, Tensor) else values, dtype=np.float64)
     if idx.ndim != 2 or idx.shape != w.shape:
-        raise ValueError(f"skin weights: expected indices and weights of one shape (V, K), got {idx.shape}, {w.shape}")
+        raise InputError(f"skin weights: expected indices and weights of one shape (V, K), got {idx.shape}, {w.shape}")
     V, K = idx.shape
     if V and (idx.min() < 0 or idx.max() >= num_bones):
-        raise ValueError(f"skin weights: bone indices must lie in [0, {num_bones}), got [{idx.min()}, {idx.max()}]")
+        raise InputError(f"skin weights: bone indices must lie in [0, {num_bones}), got [{idx.min()}, {idx.max()}]")
     if num_bones > 65536:
-        raise ValueError(f"rig.glb: glTF joint indices are at most UNSIGNED_SHORT; {num_bones} bones do not fit")
+        raise InputError(f"rig.glb: glTF joint indices are at most UNSIGNED_SHORT; {num_bones} bones do not fit")
     if not np.isfinite(w).all():
-        raise ValueError("skin weights: non-finite values")
+        raise InputError("skin weights: non-finite values")
     if V and w.min() < -1e-6:
         v = int(np.argmin(w.min(1)))
-        raise ValueError(f"skin weights: negative weight {w.min():.3g} at vertex {v} (glTF requires weights >= 0)")
+        raise InputError(f"skin weights: negative weight {w.min():.3g} at vertex {v} (glTF requires weights >= 0)")
     w = np.clip(w, 0.0, None)
     # merge duplicates into their first occurrence
     for k in range(1, K):
@@ -107,7 +108,7 @@ def gltf_skin_weights(indices: Tensor | np.ndarray, values: Tensor | np.ndarray,
     s = w.sum(1)
     if V and s.min() <= 0:
         bad = np.nonzero(s <= 0)[0]
-        raise ValueError(f"skin weights: {bad.size} vertices have no positive weight (first: vertex {bad[0]})")
+        raise InputError(f"skin weights: {bad.size} vertices have no positive weight (first: vertex {bad[0]})")
     order = np.argsort(-w, axis=1, kind="stable")
     w = np.take_along_axis(w, order, 1) / s[:, None]
     idx = np.take_along_axis(idx, order, 1)
@@ -139,7 +140,7 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
 def _unit_quats(q: np.ndarray, what: str) -> np.ndarray:
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     if not np.isfinite(q).all() or (n < 1e-6).any():
-        raise ValueError(f"{what}: quaternions must be finite and non-zero")
+        raise InputError(f"{what}: quaternions must be finite and non-zero")
     return q / n
 
 
@@ -158,14 +159,14 @@ def _set_transform(node: pygltflib.Node, m: np.ndarray, what: str) -> None:
 
 def _check_animation(name: str, clip: dict, J: int, H: int) -> dict[str, np.ndarray]:
     if "times" not in clip or "rotations" not in clip:
-        raise ValueError(f"animations[{name!r}]: needs keys 'times' and 'rotations', got {sorted(clip)}")
+        raise InputError(f"animations[{name!r}]: needs keys 'times' and 'rotations', got {sorted(clip)}")
     times = np.asarray(clip["times"].detach().cpu() if isinstance(clip["times"], Tensor) else clip["times"])
     times = times.astype(np.float64)
     T = times.shape[0] if times.ndim == 1 else -1
     if times.ndim != 1 or T < 1 or not np.isfinite(times).all():
-        raise ValueError(f"animations[{name!r}].times: expected finite shape (T,), T >= 1, got {times.shape}")
+        raise InputError(f"animations[{name!r}].times: expected finite shape (T,), T >= 1, got {times.shape}")
     if (times < 0).any() or (np.diff(times.astype(np.float32)) <= 0).any():
-        raise ValueError(f"animations[{name!r}].times: must be >= 0 and strictly increasing (in float32)")
+        raise InputError(f"animations[{name!r}].times: must be >= 0 and strictly increasing (in float32)")
     out = {"times": times}
     shapes = {"rotations": (T, J, 4), "helper_translation": (T, H, 3), "helper_rotation": (T, H, 4),
               "helper_scale": (T, H, 3)}  # fmt: skip
@@ -173,13 +174,13 @@ def _check_animation(name: str, clip: dict, J: int, H: int) -> dict[str, np.ndar
         if key not in clip:
             if key != "rotations" and H == 0:
                 continue
-            raise ValueError(f"animations[{name!r}]: missing {key!r} (shape {shapes[key]})")
+            raise InputError(f"animations[{name!r}]: missing {key!r} (shape {shapes[key]})")
         a = clip[key]
         a = _np64(a) if isinstance(a, Tensor) else np.asarray(a, dtype=np.float64)
         if a.shape != shapes[key]:
-            raise ValueError(f"animations[{name!r}].{key}: expected shape {shapes[key]}, got {a.shape}")
+            raise InputError(f"animations[{name!r}].{key}: expected shape {shapes[key]}, got {a.shape}")
         if not np.isfinite(a).all():
-            raise ValueError(f"animations[{name!r}].{key}: non-finite values")
+            raise InputError(f"animations[{name!r}].{key}: non-finite values")
         if key in ("rotations", "helper_rotation"):
             a = _unit_quats(a, f"animations[{name!r}].{key}")
             # keep consecutive keys in one hemisphere so LINEAR (slerp) takes the short way everywhere
@@ -262,7 +263,7 @@ def _primitives(
         pos = pos_all[v0 : v0 + nv]
         faces = faces_all[f0 : f0 + nf] - v0
         if faces.size and (faces.min() < 0 or faces.max() >= nv):
-            raise ValueError(
+            raise InputError(
                 f"rig.glb: mesh {part.name!r}: a face of its primitive (vertices {v0}..{v0 + nv - 1}) uses a vertex "
                 "outside it"
             )
@@ -298,7 +299,7 @@ def _skin(b: BufferBuilder, rig: ConvertedRig, root_index: int) -> pygltflib.Ski
         hibm = helper_inverse_bind(torch.from_numpy(ibm), rig.helper_parents.cpu(), rest).numpy()
         ibm = np.concatenate([ibm, hibm], 0)
     if not np.isfinite(ibm).all() or np.abs(ibm[:, 3] - [0, 0, 0, 1]).max() > 1e-6:
-        raise ValueError("rig.inverse_bind: inverse bind matrices must be finite affine transforms (last row 0 0 0 1)")
+        raise InputError("rig.inverse_bind: inverse bind matrices must be finite affine transforms (last row 0 0 0 1)")
     ibm32 = ibm.astype(np.float32)
     ibm32[:, 3, :] = np.array([0, 0, 0, 1], dtype=np.float32)
     acc = b.accessor(np.ascontiguousarray(ibm32.transpose(0, 2, 1)).reshape(B, 16), "MAT4")  # column-major

@@ -48,6 +48,7 @@ from torchrig.contract import (
     check_onnx_io,
 )
 from torchrig.controller import ControllerModule
+from torchrig.errors import InputError
 from torchrig.export.rig_json import describe_onnx_io, read_onnx_io
 
 __all__ = ["OPSET", "INPUT_NAME", "OUTPUT_NAMES", "export_controller", "controller_graph", "onnx_io_names",
@@ -198,7 +199,7 @@ def export_controller(module: ControllerModule, path: str | os.PathLike, opset: 
     if not isinstance(module, ControllerModule):
         raise TypeError(f"export_controller: expected a ControllerModule, got {type(module).__name__}")
     if int(opset) != OPSET:
-        raise ValueError(f"export_controller: opset {opset} is not supported, only {OPSET}")
+        raise InputError(f"export_controller: opset {opset} is not supported, only {OPSET}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = controller_graph(module)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torchrig
 from torchrig.contract import RIG_JSON_KEYS
+from torchrig.errors import InputError
 from torchrig.export.gltf import influence_warning
 from torchrig.portable import portable_source_info
 from torchrig.rig import ConvertedRig
@@ -73,9 +74,9 @@ def write_rig_json(
     if not isinstance(onnx_io, dict):
         onnx_io = read_onnx_io(onnx_io)
     if set(onnx_io) != {"inputs", "outputs"}:
-        raise ValueError(f"write_rig_json: onnx_io must have keys inputs and outputs, got {sorted(onnx_io)}")
+        raise InputError(f"write_rig_json: onnx_io must have keys inputs and outputs, got {sorted(onnx_io)}")
     if int(max_influences) < 1:
-        raise ValueError(f"write_rig_json: max_influences must be >= 1, got {max_influences}")
+        raise InputError(f"write_rig_json: max_influences must be >= 1, got {max_influences}")
     notes = list(warnings or [])
     note = influence_warning(int(max_influences))
     if note and note not in notes:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from torchrig.errors import InputError
+
 __all__ = [
     "BYTE", "UBYTE", "SHORT", "USHORT", "UINT", "FLOAT", "COMPONENTS", "NUM_COMPONENTS", "NORMALIZED_DIVISOR",
     "ARRAY_BUFFER", "ELEMENT_ARRAY_BUFFER", "component_type_of", "component_name",
@@ -33,7 +35,7 @@ def component_type_of(dtype: np.dtype | type) -> int:
     for ctype, (name, _) in COMPONENTS.items():
         if np.dtype(name).str == kind:
             return ctype
-    raise ValueError(f"glTF has no componentType for dtype {np.dtype(dtype)}")
+    raise InputError(f"glTF has no componentType for dtype {np.dtype(dtype)}")
 
 
 def component_name(ctype: object) -> str:

@@ -21,6 +21,7 @@ from collections.abc import Collection, Sequence
 import numpy as np
 import torch
 
+from torchrig.errors import InputError
 from torchrig.gltf.components import BYTE, FLOAT, SHORT, UBYTE, USHORT
 from torchrig.gltf.reader import GltfFile, get
 from torchrig.rotations import quat_normalize, quat_slerp
@@ -96,7 +97,7 @@ def clip_sample_times(t0: float, t1: float, fps: float | None, key_times: Sequen
     if fps is None:
         return np.unique(np.concatenate([np.asarray(k, dtype=np.float64) for k in key_times]))
     if not (fps > 0 and math.isfinite(fps)):
-        raise ValueError(f"fps: expected a positive number or None, got {fps}")
+        raise InputError(f"fps: expected a positive number or None, got {fps}")
     n = int(math.floor((t1 - t0) * fps + 1e-6)) + 1
     times = t0 + np.arange(n, dtype=np.float64) / fps
     if t1 - times[-1] > 1e-6:

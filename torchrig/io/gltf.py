@@ -64,6 +64,7 @@ from torchrig.contract import MeshPart
 from torchrig.deformers.base import Deformer
 from torchrig.deformers.delta_mush import DeltaMushDeformer
 from torchrig.deformers.skinned import DQSDeformer, LBSDeformer
+from torchrig.errors import InputError
 from torchrig.gltf.reader import GltfError, GltfFile, get
 from torchrig.io._gltf_animation import read_clips
 from torchrig.io._gltf_mesh import QUANTIZATION, check_weights, read_primitives
@@ -329,13 +330,13 @@ def make_deformer(rig: GltfSource, deformer: str = "lbs", **deformer_kwargs: Any
     name = f"{rig.path.stem}_{deformer}"
     if deformer in ("lbs", "dqs"):
         if deformer_kwargs:
-            raise ValueError(f"deformer {deformer!r} takes no options, got {sorted(deformer_kwargs)}")
+            raise InputError(f"deformer {deformer!r} takes no options, got {sorted(deformer_kwargs)}")
         cls = LBSDeformer if deformer == "lbs" else DQSDeformer
         result: Deformer = cls(mesh, name=name)
     elif deformer == "delta_mush":
         result = DeltaMushDeformer(mesh, name=name, **deformer_kwargs)
     else:
-        raise ValueError(f"deformer: expected one of {DEFORMER_KINDS}, got {deformer!r}")
+        raise InputError(f"deformer: expected one of {DEFORMER_KINDS}, got {deformer!r}")
     result.animations = dict(rig.animations)
     result.meshes = list(rig.meshes)  # the mesh parts, for the export (one mesh node each) and per-mesh metrics
     result.source_info = {"path": str(rig.path), "kind": deformer}

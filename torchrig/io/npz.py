@@ -36,7 +36,7 @@ import torch
 
 from torchrig.deformers.baked import BakedDeformer, sparse_from_dense
 from torchrig.deformers.base import Deformer
-from torchrig.errors import TorchrigError
+from torchrig.errors import InputError, TorchrigError
 from torchrig.skeleton import Skeleton
 from torchrig.skinned_mesh import SkinnedMesh
 from torchrig.skinning import sparse_to_dense
@@ -304,7 +304,7 @@ def save_baked(path: str | Path, deformer: Deformer, poses: torch.Tensor, compre
     poses = torch.as_tensor(poses).to(dtype)
     sk.check_pose(poses, "poses")
     if poses.dim() != 3:
-        raise ValueError(f"poses: expected shape (Q, J, 4), got {tuple(poses.shape)}")
+        raise InputError(f"poses: expected shape (Q, J, 4), got {tuple(poses.shape)}")
     with torch.no_grad():
         vertices = deformer.deform(poses.to(deformer.bind_vertices.device))
         rest = deformer.rest_vertices()

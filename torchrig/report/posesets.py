@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchrig.errors import InputError
 from torchrig.io.npz import NpzError
 
 __all__ = ["load_pose_sets", "save_pose_sets"]
@@ -34,7 +35,7 @@ def save_pose_sets(path: str | Path, sets: dict[str, tuple[np.ndarray, np.ndarra
     arrays = {}
     for name, (p, v) in sets.items():
         if not _NAME.match(name):
-            raise ValueError(f"save_pose_sets: set name {name!r} must match {_NAME.pattern}")
+            raise InputError(f"save_pose_sets: set name {name!r} must match {_NAME.pattern}")
         arrays[f"poses_{name}"] = np.asarray(p, dtype=np.float32)
         arrays[f"vertices_{name}"] = np.asarray(v, dtype=np.float32)
     np.savez_compressed(path, **arrays)

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from torchrig.errors import InputError
+
 __all__ = ["write_viewer", "VENDOR_FILES"]
 
 _HERE = Path(__file__).resolve().parent
@@ -58,7 +60,7 @@ def write_viewer(
         verts = np.asarray(verts, dtype="<f4")
         err = np.asarray(err, dtype="<f4")
         if verts.ndim != 3 or verts.shape[1:] != (V, 3) or err.shape != verts.shape[:2]:
-            raise ValueError(
+            raise InputError(
                 f"write_viewer: clip {name!r}: expected (T, {V}, 3) and (T, {V}), got {verts.shape}, {err.shape}"
             )
         file = f"clip_{k}.bin"
