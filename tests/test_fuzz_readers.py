@@ -228,7 +228,7 @@ def test_fuzz_npz_reader(tmp_path):
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory) -> Path:
     """An export directory of a small rig (J = 4, H = 2) with a fitted controller and a baked clip."""
-    from test_export_gltf import TinyController, make_clip, make_rig
+    from rig_factory import TinyController, make_clip, make_rig
 
     from torchrig.controller import LassoController
     from torchrig.export.bundle import write_export

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from rig_factory import minimal
 
 from torchrig.deformers import BakedDeformer, NotEvaluableError
 from torchrig.io import NpzError, load_baked, load_gltf, save_baked
-from torchrig.rotations import axis_angle_to_quat
 from torchrig.skinning import lbs
 
 ASSETS = Path(__file__).parent / "assets"
@@ -51,20 +51,6 @@ def test_round_trip_float32_and_baked_to_baked(tmp_path):
     again = load_baked(save_baked(tmp_path / "b.npz", baked, poses, compress=True))
     torch.testing.assert_close(again.vertices, baked.vertices)
     torch.testing.assert_close(again.skeleton.root_transform, baked.skeleton.root_transform)
-
-
-def minimal(Q: int = 3, V: int = 4, J: int = 2) -> dict[str, np.ndarray]:
-    g = torch.Generator().manual_seed(0)
-    return {
-        "rest_vertices": np.random.default_rng(0).normal(size=(V, 3)),
-        "faces": np.array([[0, 1, 2], [0, 2, 3]]),
-        "joint_names": np.array(["a", "b"][:J]),
-        "parents": np.array([-1, 0][:J]),
-        "rest_translations": np.zeros((J, 3)),
-        "rest_rotations": np.tile([0.0, 0.0, 0.0, 1.0], (J, 1)),
-        "poses": axis_angle_to_quat(torch.randn(Q, J, 3, generator=g), torch.rand(Q, J, generator=g)).numpy(),
-        "vertices": np.random.default_rng(1).normal(size=(Q, V, 3)),
-    }
 
 
 def write(tmp_path: Path, arrays: dict) -> Path:

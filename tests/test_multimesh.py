@@ -323,7 +323,7 @@ def test_viewer_plays_the_two_mesh_rig(converted, tmp_path):
     import subprocess
     import threading
 
-    from test_viewer import CHROMIUM, PLAYWRIGHT, QuietHandler, _silhouette
+    from browser import CHROMIUM, PLAYWRIGHT, QuietHandler, _silhouette
 
     if not Path(CHROMIUM).is_file():
         pytest.skip(f"SKIPPED: Chromium is not installed ({CHROMIUM} missing)")

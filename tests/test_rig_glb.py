@@ -8,7 +8,7 @@ import logging
 
 import numpy as np
 import pytest
-from test_export_gltf import make_clip, make_rig
+from rig_factory import make_clip, make_rig
 
 from torchrig.export.gltf import write_rig_glb
 from torchrig.gltf.reader import split_glb

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from test_export_gltf import TinyController, bind_rotations, export_tiny, make_clip, make_rig
+from rig_factory import TinyController, bind_rotations, export_tiny, make_clip, make_rig
 
 from torchrig.export.bundle import write_export
 from torchrig.export.gltf import write_rig_glb

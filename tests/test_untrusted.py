@@ -434,7 +434,7 @@ def test_refusals_never_suggest_the_unsafe_option(tmp_path):
     with pytest.raises(NpzError) as e:
         load_baked(tmp_path / "junk.npz")
     assert "unsafe" not in str(e.value) and "allow_pickle" not in str(e.value)
-    from test_io_npz import minimal
+    from rig_factory import minimal
 
     a = minimal()
     a["joint_names"] = np.arange(len(a["joint_names"]))

@@ -16,19 +16,15 @@ import subprocess
 import threading
 from pathlib import Path
 
-import numpy as np
 import pytest
+from browser import CHROMIUM, PLAYWRIGHT, ROOT, QuietHandler, _silhouette
 
 from torchrig.cli import main
 
-ROOT = Path(__file__).resolve().parent.parent
 RIGGED = ROOT / "tests" / "assets" / "RiggedSimple.glb"
-CHROMIUM = os.environ.get("CHROMIUM", "/usr/bin/chromium")
-PLAYWRIGHT = ROOT / ".playwright" / "node_modules"
 SMALL = ["sampling.budget=40", "sampling.per_joint=6", "sampling.test_poses=12", "fit.max_helpers=1",
          "fit.max_rounds=3", "fit.max_rounds_per_helper=2", "refine.iterations=5", "run.progress=false",
          "evaluate.image=false", "evaluate.baseline=false"]  # fmt: skip
-BACKGROUND = np.array([0xD8, 0xDA, 0xDF])  # the viewer's clear colour
 
 
 @pytest.fixture(scope="module")
@@ -49,21 +45,6 @@ def served(tmp_path_factory):
     finally:
         httpd.shutdown()
         httpd.server_close()
-
-
-class QuietHandler(http.server.SimpleHTTPRequestHandler):
-    def log_message(self, *args) -> None:  # keep the test output clean
-        pass
-
-
-def _silhouette(png: Path) -> np.ndarray:
-    """Pixels of the right half (the converted rig) that are not background, labels and control bar cut off."""
-    import matplotlib.image
-
-    img = (matplotlib.image.imread(png)[..., :3] * 255).astype(int)
-    h, w = img.shape[:2]
-    right = img[int(0.1 * h) : int(0.85 * h), w // 2 :]
-    return np.abs(right - BACKGROUND).sum(-1) > 30
 
 
 def test_viewer_plays_the_clip_and_the_converted_mesh_moves(served, tmp_path):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 from onnx import TensorProto, helper, save
-from test_export_gltf import TinyController, export_tiny, make_clip, make_rig
+from rig_factory import TinyController, export_tiny, make_clip, make_rig
 
 from torchrig.export.bundle import _fill_helper_tracks, check_onnx_contract, probe_controller, verify_export
 from torchrig.export.gltf import write_rig_glb

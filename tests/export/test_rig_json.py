@@ -9,7 +9,7 @@ import json
 import onnx
 import pytest
 from onnx import TensorProto, helper
-from test_export_gltf import make_rig
+from rig_factory import make_rig
 
 from torchrig.export.rig_json import RIG_JSON_KEYS, describe_onnx_io, read_onnx_io, write_rig_json
 
