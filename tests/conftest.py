@@ -1,7 +1,21 @@
-"""Fixtures shared by several test modules."""
+"""Fixtures shared by several test modules, and the ``numeric`` marker of the numerically sensitive stages."""
+
+from pathlib import Path
 
 import pytest
 import torch
+
+TESTS = Path(__file__).resolve().parent
+#: test folders whose results depend on floating-point rounding: marked ``numeric``, which ``.ci/run`` runs a
+#: second time under ``MKL_CBWR=COMPATIBLE`` (the rounding another CPU gives)
+NUMERIC_FOLDERS = ("fit", "refine", "sampling", "controller")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        path = Path(str(item.fspath)).resolve()
+        if path.is_relative_to(TESTS) and path.relative_to(TESTS).parts[0] in NUMERIC_FOLDERS:
+            item.add_marker(pytest.mark.numeric)
 
 
 @pytest.fixture

@@ -1,5 +1,5 @@
 // Open tests/rest_pose.html in headless Chromium (playwright-core) and print its result: used by
-// tests/test_bind_rest.py.  usage: node rest_pose_check.js URL   (NODE_PATH must hold playwright-core)
+// tests/io/test_bind_rest.py.  usage: node rest_pose_check.js URL   (NODE_PATH must hold playwright-core)
 const { chromium } = require('playwright-core');
 const [url] = process.argv.slice(2);
 (async () => {

@@ -1,6 +1,6 @@
 """torchrig.rig_glb: what the runtime's reader of rig.glb refuses, its node globals, and baked clips it reads.
 
-(A written rig read back field by field: tests/test_export_gltf.py; truncated files: tests/test_runtime.py.)
+(A written rig read back field by field: tests/export/test_export_gltf.py; truncated files: tests/test_runtime.py.)
 """
 
 import json

@@ -117,4 +117,6 @@ def test_install_test_tools_is_valid_bash_and_installs_what_the_tests_use():
     text = script.read_text()
     validator = (ROOT / "tests" / "gltf_validator.py").read_text()
     assert "--prefix .validator" in text and ".validator" in validator
-    assert "--prefix .playwright" in text and ".playwright" in (ROOT / "tests" / "test_viewer.py").read_text()
+    assert (
+        "--prefix .playwright" in text and ".playwright" in (ROOT / "tests" / "report" / "test_viewer.py").read_text()
+    )

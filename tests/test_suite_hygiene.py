@@ -35,11 +35,18 @@ def test_ci_runs_the_readme_test_command_with_ci_true():
 
 
 def test_the_numeric_marker_is_on_the_fit_refine_sampling_and_controller_tests():
-    """The files whose results depend on rounding carry ``pytestmark = ... pytest.mark.numeric``."""
-    marked = {p.name for p in TESTS.rglob("test_*.py") if "pytest.mark.numeric" in p.read_text()}
-    want = {p.name for p in TESTS.rglob("test_*.py")
-            if p.name.startswith(("test_fit_", "test_sampling", "test_controller", "test_lasso"))}  # fmt: skip
-    assert want and want <= marked, sorted(want - marked)
+    """Every test of the numerically sensitive stages' folders is selected by ``-m numeric`` (tests/conftest.py)."""
+    folders = [str(TESTS / f) for f in ("fit", "refine", "sampling", "controller")]
+
+    def collected(*extra: str) -> int:
+        cmd = [sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider", *extra, *folders]
+        out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600).stdout
+        m = re.search(r"(\d+)(?:/\d+)? tests? (?:collected|selected)", out)
+        assert m, out[-2000:]
+        return int(m.group(1))
+
+    every = collected()
+    assert every > 100 and collected("-m", "numeric") == every
 
 
 def _importorskip_calls(tree: ast.AST) -> list[tuple[int, str]]:
@@ -61,10 +68,10 @@ def test_the_package_itself_is_never_import_skipped():
 
 
 def test_bench_tests_without_dem_bones_still_run(tmp_path):
-    """With py_dem_bones unimportable, tests/test_bench.py runs every test that does not need it."""
+    """With py_dem_bones unimportable, tests/bench/test_bench.py runs every test that does not need it."""
     code = (
         "import sys, pytest; sys.modules['py_dem_bones'] = None; "  # None in sys.modules: import raises ImportError
-        f"sys.exit(pytest.main([{str(TESTS / 'test_bench.py')!r}, '-q', '-rs', '-p', 'no:cacheprovider', "
+        f"sys.exit(pytest.main([{str(TESTS / 'bench' / 'test_bench.py')!r}, '-q', '-rs', '-p', 'no:cacheprovider', "
         "'-k', 'plan or round_robin or verdicts or finite']))"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=300,

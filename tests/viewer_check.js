@@ -1,4 +1,4 @@
-// Drive report/viewer.html in headless Chromium (playwright-core): used by tests/test_viewer.py.
+// Drive report/viewer.html in headless Chromium (playwright-core): used by tests/report/test_viewer.py.
 // usage: node viewer_check.js URL OUT_DIR   (NODE_PATH must hold playwright-core)
 const { chromium } = require('playwright-core');
 const [url, out] = process.argv.slice(2);

@@ -1,6 +1,6 @@
 """torchrig.controller.features: monomials against brute-force enumeration, base features, gradients, targets.
 
-(Feature counts, named values at degree 2 and the target round trip are in tests/test_controller.py.)
+(Feature counts, named values at degree 2 and the target round trip are in tests/controller/test_estimator.py.)
 """
 
 import itertools

@@ -1,6 +1,6 @@
 """torchrig.export.bundle: the controller probe, helper tracks from the controller, the runtime check.
 
-(The export directory's atomic replacement and its refusals: tests/test_export_gltf.py.)
+(The export directory's atomic replacement and its refusals: tests/export/test_export_gltf.py.)
 """
 
 import numpy as np

@@ -1,6 +1,6 @@
 """torchrig.export.rig_json: ONNX input/output descriptions and rig.json's content, errors and atomic write.
 
-(The keys of a real export and the K > 4 note: tests/test_export_gltf.py.)
+(The keys of a real export and the K > 4 note: tests/export/test_export_gltf.py.)
 """
 
 import hashlib

@@ -1,6 +1,6 @@
 """torchrig.fit.helper_lm: the analytic pieces of the Levenberg-Marquardt helper step and its guarantees.
 
-(The optimum, group splitting and the LBFGS hand-over are in tests/test_fit_ssds.py.)
+(The optimum, group splitting and the LBFGS hand-over are in tests/fit/test_ssds.py.)
 """
 
 import pytest

@@ -1,6 +1,6 @@
 """torchrig.gltf.reader: accessor decoding (strides, sparse, normalized, zero) and every check before it.
 
-(GLB containers and buffer URIs are in tests/test_gltf.py and tests/test_io_gltf.py.)
+(GLB containers and buffer URIs are in tests/gltf/test_gltf.py and tests/io/test_io_gltf.py.)
 """
 
 import base64

@@ -1,6 +1,6 @@
 """torchrig.report.viewer.write_viewer: the files it writes, the binary clip layout and the index.
 
-(The page playing a real run's clip in a browser: tests/test_viewer.py.)
+(The page playing a real run's clip in a browser: tests/report/test_viewer.py.)
 """
 
 import json

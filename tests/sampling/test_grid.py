@@ -1,6 +1,6 @@
 """torchrig.sampling.grid: the pieces of the SO(3) grid and of the limit map against closed forms.
 
-(Regularity, Haar uniformity, stratification and in-limit uniformity are in tests/test_sampling.py.)
+(Regularity, Haar uniformity, stratification and in-limit uniformity are in tests/sampling/test_selection.py.)
 """
 
 import math

@@ -1,6 +1,6 @@
 """torchrig.sampling.measures: displacement and dependency measures against closed forms, argmax ties, errors.
 
-(LBS weight recovery and the interaction counts are in tests/test_sampling.py.)
+(LBS weight recovery and the interaction counts are in tests/sampling/test_selection.py.)
 """
 
 import math

@@ -19,7 +19,7 @@ from torchrig.report.plots import frame_errors, safe_name
 from torchrig.report.posesets import load_pose_sets, save_pose_sets
 from torchrig.runtime import RuntimeRig
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[1].parent
 SIMPLE = ROOT / "tests" / "assets" / "SimpleSkin.gltf"
 SMALL = ["sampling.budget=40", "sampling.per_joint=6", "sampling.test_poses=12", "fit.max_helpers=1",
          "fit.max_rounds=3", "fit.max_rounds_per_helper=2", "refine.iterations=5", "run.progress=false"]  # fmt: skip

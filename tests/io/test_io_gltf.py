@@ -19,7 +19,7 @@ from torchrig.gltf.reader import GltfFile
 from torchrig.io import GltfError, load_gltf, read_gltf
 from torchrig.skinned_mesh import SkinnedMesh
 
-ASSETS = Path(__file__).parent / "assets"
+ASSETS = Path(__file__).parents[1] / "assets"
 SIMPLE = ASSETS / "SimpleSkin.gltf"
 RIGGED = ASSETS / "RiggedSimple.glb"
 FLOAT, UBYTE, USHORT, UINT = 5126, 5121, 5123, 5125

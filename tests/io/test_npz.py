@@ -14,7 +14,7 @@ from torchrig.deformers import BakedDeformer, NotEvaluableError
 from torchrig.io import NpzError, load_baked, load_gltf, save_baked
 from torchrig.skinning import lbs
 
-ASSETS = Path(__file__).parent / "assets"
+ASSETS = Path(__file__).parents[1] / "assets"
 
 
 def test_round_trip_from_gltf(tmp_path):

@@ -20,7 +20,7 @@ from torchrig.sampling import random_poses
 
 pytestmark = pytest.mark.numeric  # rerun under MKL_CBWR=COMPATIBLE by .ci/run
 
-ASSET = Path(__file__).parent / "assets" / "RiggedSimple.glb"
+ASSET = Path(__file__).parents[1] / "assets" / "RiggedSimple.glb"
 
 
 @pytest.fixture(scope="module")

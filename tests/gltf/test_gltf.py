@@ -15,7 +15,7 @@ from torchrig.gltf.nodes import node_levels, node_local, node_parents, quat_to_m
 from torchrig.gltf.reader import GltfError, GltfFile, split_glb
 from torchrig.gltf.writer import BufferBuilder, glb_bytes
 
-ASSETS = Path(__file__).parent / "assets"
+ASSETS = Path(__file__).parents[1] / "assets"
 
 
 def test_component_tables():

@@ -21,7 +21,7 @@ from torchrig.io import load_gltf
 from torchrig.skeleton import Skeleton
 from torchrig.skinned_mesh import SkinnedMesh
 
-ASSETS = Path(__file__).parent / "assets"
+ASSETS = Path(__file__).parents[1] / "assets"
 TOL = 1e-5
 
 

@@ -24,7 +24,7 @@ from torchrig.gltf.reader import GltfError
 from torchrig.io.gltf import read_gltf
 from torchrig.runtime import RuntimeRig, read_rig_glb
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[1].parent
 RIGGED = ROOT / "tests" / "assets" / "RiggedSimple.glb"
 SMALL = ["sampling.budget=40", "sampling.per_joint=6", "sampling.test_poses=12", "fit.max_helpers=1",
          "fit.max_rounds=3", "fit.max_rounds_per_helper=2", "refine.iterations=5", "run.progress=false",

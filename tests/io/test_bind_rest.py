@@ -36,7 +36,7 @@ from torchrig.rig_glb import read_rig_glb
 from torchrig.runtime import RuntimeRig
 from torchrig.sampling.config import AUTO_BUDGET_MIN, SamplingConfig
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[1].parent
 CHROMIUM = os.environ.get("CHROMIUM", "/usr/bin/chromium")
 PLAYWRIGHT = ROOT / ".playwright" / "node_modules"
 VENDOR = ROOT / "torchrig" / "report" / "vendor" / "three-viewer.min.js"

@@ -29,7 +29,7 @@ from torchrig.io.gltf import read_gltf
 from torchrig.io.npz import load_baked
 from torchrig.runtime import RuntimeRig
 
-ASSETS = Path(__file__).parent / "assets"
+ASSETS = Path(__file__).parents[1] / "assets"
 CASE_SECONDS = 10  # a case that runs longer is a hang
 
 #: replacement values of a JSON edit: other types, extreme and invalid numbers

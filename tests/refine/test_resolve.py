@@ -16,7 +16,7 @@ from torchrig.sampling import random_poses
 
 pytestmark = pytest.mark.numeric  # rerun under MKL_CBWR=COMPATIBLE by .ci/run
 
-ASSET = Path(__file__).parent / "assets" / "RiggedSimple.glb"  # 160 vertices, 96 distinct positions (seams)
+ASSET = Path(__file__).parents[1] / "assets" / "RiggedSimple.glb"  # 160 vertices, 96 distinct positions (seams)
 
 
 @pytest.fixture(scope="module")

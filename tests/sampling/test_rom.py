@@ -18,7 +18,7 @@ from torchrig.skeleton import Skeleton
 
 pytestmark = pytest.mark.numeric  # rerun under MKL_CBWR=COMPATIBLE by .ci/run
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[1].parent
 RIGGED = ROOT / "tests" / "assets" / "RiggedSimple.glb"
 DEG = math.pi / 180
 

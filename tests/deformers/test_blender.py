@@ -36,7 +36,7 @@ from torchrig.pipeline import convert, report_from_run  # noqa: E402
 from torchrig.runtime import RuntimeRig  # noqa: E402
 from torchrig.sampling import random_poses  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[1].parent
 BONES = ["root", "upper", "lower"]
 
 
