@@ -61,8 +61,15 @@ def _core_files() -> list[Path]:
     ]
 
 
+#: extras that add a feature to the core (imported lazily by the modules of that feature, ``torchrig/io/blender.py``,
+#: ``torchrig/batch.py``), unlike ``test`` and ``bench``
+FEATURE_EXTRAS = ("blender", "batch")
+
+
 def test_the_core_imports_only_runtime_dependencies():
-    deps = _requirement_names(_pyproject()["project"]["dependencies"])
+    project = _pyproject()["project"]
+    extras = [r for e in FEATURE_EXTRAS for r in project["optional-dependencies"][e]]
+    deps = _requirement_names(project["dependencies"] + extras) | {"distributed"}  # dask[distributed]
     found = _third_party_imports(_core_files())
     extra = {k: sorted(v) for k, v in found.items() if k not in deps}
     assert not extra, f"imported by the core but not a runtime dependency in pyproject.toml: {extra}"
