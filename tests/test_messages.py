@@ -62,6 +62,7 @@ def test_the_cli_prints_one_line_per_kind_and_writes_each_to_log(tmp_path, monke
 
     monkeypatch.setattr(inspect_mod, "inspect_asset", noisy)
     monkeypatch.setattr(inspect_mod, "format_inspection", lambda info: "inspected")
+    monkeypatch.setattr(inspect_mod, "unreadable_reason", lambda info: None)  # the stand-in asset reads
     log_file = tmp_path / "inspect.log"
     with caplog.at_level(logging.WARNING, logger="torchrig"):
         assert cli.main(["--log", str(log_file), "inspect", "whatever.glb"]) == 0
