@@ -55,14 +55,13 @@ def test_heldback_rmse_without_helpers_is_the_lbs_error_and_rest_helpers_change_
     idx, w = fit._current_weights()
     held = heldback_split(d.Q)
     targets = d.Y.reshape(d.V, d.Q, 3).transpose(0, 1)
-    args = (d.poses, d.skeleton.rest_rotations, d.v, targets, d.G, d.M, d.ibm, d.mesh_inv)
-    e = heldback_rmse(*args, hb, idx, w, held)
+    e = heldback_rmse(d, hb, idx, w, held)
     # helpers held at their rest TRS in every pose: the regression predicts rest exactly (targets 0)
     with torch.no_grad():
         hb.translation.copy_(hb.rest_translation.expand_as(hb.translation))
         hb.rotation.copy_(hb.rest_rotation.expand_as(hb.rotation))
         hb.log_scale.copy_(hb.rest_scale.log().expand_as(hb.log_scale))
-    rest = heldback_rmse(*args, hb, idx, w, held)
+    rest = heldback_rmse(d, hb, idx, w, held)
     bones = torch.cat([d.M, hb.skin_transforms(d.G, d.ibm, d.mesh_inv)], 1)[held]
     from torchrig.skinning import lbs
 

@@ -2,7 +2,15 @@
 
 import torch
 
-from torchrig.fit.insertion import blend_gain, choose_insertion, dilate, grow_region
+from torchrig.fit.insertion import (
+    InsertionScene,
+    Ownership,
+    RegionRule,
+    blend_gain,
+    choose_insertion,
+    dilate,
+    grow_region,
+)
 from torchrig.fit.ssds import SSDSConfig, SSDSFitter
 from torchrig.weights import mesh_edges
 
@@ -45,11 +53,11 @@ def test_choose_insertion_prefers_the_region_a_helper_can_fix_over_the_worst_ver
     current = v.expand(Q, -1, -1).clone()
     sse = ((targets - current) ** 2).sum((0, 2))
     assert int(sse.argmax()) in torch.nonzero(a)[:, 0].tolist()
-    args = (sse, edges, v, targets, current, 2)
-    kw = dict(min_size=6, error_ratio=0.2, max_size=20, dependency=dependency)
-    worst = choose_insertion(*args, num_candidates=1, **kw)
+    scene = InsertionScene(sse, edges, v, targets, current)
+    args = (scene, Ownership(2, dependency), RegionRule(min_size=6, error_ratio=0.2, max_size=20))
+    worst = choose_insertion(*args, num_candidates=1)
     assert worst["parent"] == 0 and bool(a[worst["seed"]])
-    best = choose_insertion(*args, num_candidates=4, **kw)
+    best = choose_insertion(*args, num_candidates=4)
     assert best["parent"] == 1 and bool(b[best["region"]].float().mean() > 0.5)
     parents = [c[1] for c in best["candidates"]]
     assert len(parents) == len(set(parents)) == 2  # one candidate per joint region
@@ -88,10 +96,11 @@ def test_helper_weights_are_credited_to_their_parent_joint():
     idx = torch.tensor([[0, 3], [1, 0], [3, 2]])
     w = torch.tensor([[0.4, 0.6], [0.6, 0.4], [0.5, 0.5]], dtype=torch.float64)
     hp = torch.tensor([2])
-    assert _dominant_joint(3, 3, None, idx, w, hp).tolist() == [2, 1, 2]
+    owner = Ownership(3, None, idx, w, hp)
+    assert _dominant_joint(owner, 3).tolist() == [2, 1, 2]
     # region {0, 1}: joint 0 gets 0.4 + 0.4, joint 1 0.6, joint 2 (via the helper) 0.6
-    assert region_parent(torch.tensor([0, 1]), 3, None, idx, w, hp) == 0
-    assert region_parent(torch.tensor([0, 2]), 3, None, idx, w, hp) == 2  # 0.4 vs 0 vs 0.6 + 0.5 + 0.5
+    assert region_parent(torch.tensor([0, 1]), owner) == 0
+    assert region_parent(torch.tensor([0, 2]), owner) == 2  # 0.4 vs 0 vs 0.6 + 0.5 + 0.5
 
 
 def test_dilate_grows_each_column_by_whole_rings():
@@ -114,4 +123,6 @@ def test_dilate_grows_each_column_by_whole_rings():
         assert torch.equal(got, want)
         assert not got[:, 2].any()
         # one seed's rings are grow_region's rings (no size or error rule at min_size = V)
-        assert torch.equal(torch.nonzero(got[:, 0])[:, 0], grow_region(0, edges, V, V, max_size=int(got[:, 0].sum())))
+        assert torch.equal(
+            torch.nonzero(got[:, 0])[:, 0], grow_region(0, edges, V, RegionRule(V, max_size=int(got[:, 0].sum())))
+        )

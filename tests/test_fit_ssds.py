@@ -17,6 +17,7 @@ from torchrig.fit.helper_lm import LM_MAX_GROUP, _coupled_groups, helper_step_lm
 from torchrig.fit.insertion import dilate
 from torchrig.fit.qp import simplex_qp
 from torchrig.fit.quadratic import (
+    BoneQuadratics,
     add_displacement_prior,
     bone_gram,
     helper_loss,
@@ -383,7 +384,8 @@ def test_quadratic_forms_equal_direct_skinning():
     vh, Ym = homogeneous(v), target_matrix(Y)
     S, T = bone_gram(X), vertex_bone_correlation(Ym, X)
     c = (Ym**2).sum(1)
-    torch.testing.assert_close(vertex_error(vh, S, T, c, idx, w), vertex_sse(v, Y, X, idx, w), atol=1e-9, rtol=1e-9)
+    quad = BoneQuadratics(vh, S, T, c)
+    torch.testing.assert_close(vertex_error(quad, idx, w), vertex_sse(v, Y, X, idx, w), atol=1e-9, rtol=1e-9)
     # both vertex_quadratic paths (GEMM for few bones, gather for many) agree
     A1, b1 = vertex_quadratic(vh, S, T, idx)
     big = torch.eye(4, dtype=D).repeat(7, 12, 1, 1)
@@ -397,7 +399,7 @@ def test_quadratic_forms_equal_direct_skinning():
     all_idx = torch.arange(5).expand(30, 5)
     loss = ((Y - lbs(v, X, all_idx, Wd)) ** 2).sum()
     loss.backward()
-    torch.testing.assert_close(pool_gradients(vh, S, T, idx, w, all_idx), Wd.grad, atol=1e-9, rtol=1e-9)
+    torch.testing.assert_close(pool_gradients(quad, idx, w, all_idx), Wd.grad, atol=1e-9, rtol=1e-9)
     # helper step: loss + skeleton-residual energy = the direct error of the affected vertices
     J = 3
     Wj, Wh = sparse_to_dense(idx, w, 5)[:, :J], sparse_to_dense(idx, w, 5)[:, J:]
@@ -407,11 +409,11 @@ def test_quadratic_forms_equal_direct_skinning():
     torch.testing.assert_close(helper_loss(X[:, J:], SH, R) + energy, direct, atol=1e-9, rtol=1e-9)
     # the displacement prior: + nu sum_{q, h, i: w_ih > 0} ||(X_qh - X0_qh) v~_i||^2, exactly
     nu, X0 = 0.3, X[:, torch.tensor([0, 2])]  # the helpers' "parents": joints 0 and 2
-    SHp, Rp, const = add_displacement_prior(SH, R, vh, Wh, X0, nu)
+    SHp, Rp, const = add_displacement_prior(SH, R, vh, Wh, X0, nu=nu)
     disp = torch.einsum("qhab,ib->qhia", (X[:, J:] - X0)[..., :3, :], vh)  # (Q, H, V, 3)
     prior = nu * ((disp**2).sum(-1) * (Wh > 0).T[None]).sum()
     torch.testing.assert_close(helper_loss(X[:, J:], SHp, Rp) + energy + const, direct + prior, atol=1e-9, rtol=1e-9)
-    assert float(prior) > 0 and add_displacement_prior(SH, R, vh, Wh, X0, 0.0) == (SH, R, 0.0)
+    assert float(prior) > 0 and add_displacement_prior(SH, R, vh, Wh, X0, nu=0.0) == (SH, R, 0.0)
 
 
 def _kkt_brute_force(A, b, mask):

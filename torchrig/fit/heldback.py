@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from torchrig.controller.features import decode_targets, encode_targets, pose_features
+from torchrig.fit.data import FitData
 from torchrig.helper_bones import HelperBones, helper_globals, helper_local_transforms
 from torchrig.rotations import quat_conjugate, quat_multiply, quat_normalize
 from torchrig.skinning import lbs, skinning_transforms
@@ -47,44 +48,32 @@ def heldback_split(num_poses: int, every: int = 10) -> Tensor:
 
 @torch.no_grad()
 def heldback_rmse(
-    poses: Tensor,
-    rest_rotations: Tensor,
-    vertices: Tensor,
-    targets: Tensor,
-    joint_globals: Tensor,
-    joint_skin: Tensor,
-    joint_inverse_bind: Tensor,
-    mesh_inverse: Tensor,
-    helpers: HelperBones,
-    indices: Tensor,
-    weights: Tensor,
-    held: Tensor,
-    ridge_grid: int = 25,
+    d: FitData, helpers: HelperBones, indices: Tensor, weights: Tensor, held: Tensor, ridge_grid: int = 25
 ) -> float:
     """RMSE (asset units) of the fit on the held-back poses, helpers driven by a ridge stand-in controller.
 
     Args:
-        poses: ``(Q, J, 4)`` local joint rotations of the training poses.
-        rest_rotations: ``(J, 4)`` the joints' rest rotations.
-        vertices: ``(V, 3)`` bind vertices.
-        targets: ``(Q, V, 3)`` the source's vertices (only the held-back rows are read).
-        joint_globals: ``(Q, J, 4, 4)`` joint global transforms; joint_skin ``(Q, J, 4, 4)`` joint skinning matrices.
-        joint_inverse_bind: ``(J, 4, 4)``; mesh_inverse ``(4, 4)``.
+        d: the fit's data: training poses ``(Q, J, 4)``, the skeleton's rest rotations, bind vertices, targets
+            (only the held-back poses' are read), joint globals and skinning matrices ``(Q, J, 4, 4)``.
         helpers: the fit's helpers (``H`` may be 0: then plain LBS of the joints, no regression).
         indices, weights: ``(V, K)`` sparse weights over ``J + H`` bones.
         held: ``(Q,)`` bool, the held-back poses (:func:`heldback_split`).
         ridge_grid: ridge strengths tried per target by :func:`ridge_loo`.
     """
+    poses, vertices, joint_globals, mesh_inverse = d.poses, d.v, d.G, d.mesh_inv
     held = held.to(poses.device)
     dt = torch.float64
-    bones = joint_skin[held].to(dt)
+    bones = d.M[held].to(dt)
     H = helpers.num_helpers
     if H > 0:
-        t, q, s = helpers.local()
-        y = encode_targets(
-            t.to(dt), q.to(dt), s.to(dt), helpers.rest_translation.to(dt), helpers.rest_rotation.to(dt),
-            helpers.rest_scale.to(dt),
-        ).reshape(poses.shape[0], 9 * H)  # fmt: skip
+        t, q, s = (x.to(dt) for x in helpers.local())
+        rest = {
+            "rest_translation": helpers.rest_translation.to(dt),
+            "rest_rotation": helpers.rest_rotation.to(dt),
+            "rest_scale": helpers.rest_scale.to(dt),
+        }
+        y = encode_targets(t, q, s, **rest).reshape(poses.shape[0], 9 * H)
+        rest_rotations = d.skeleton.rest_rotations
         rel = quat_multiply(quat_conjugate(quat_normalize(rest_rotations.to(dt))), quat_normalize(poses.to(dt)))
         F = pose_features(rel, degree=2, interactions="joint")  # (Q, P)
         pred = ridge_loo(F[~held], y[~held], F[held], ridge_grid).reshape(-1, H, 9)
@@ -92,10 +81,11 @@ def heldback_rmse(
             pred, helpers.rest_translation.to(dt), helpers.rest_rotation.to(dt), helpers.rest_scale.to(dt)
         )
         hg = helper_globals(joint_globals[held].to(dt), helpers.parents, helper_local_transforms(tp, qp, sp))
-        xh = skinning_transforms(hg, helpers.inverse_bind(joint_inverse_bind).to(dt), mesh_inverse.to(dt))
+        xh = skinning_transforms(hg, helpers.inverse_bind(d.ibm).to(dt), mesh_inverse.to(dt))
         bones = torch.cat([bones, xh], dim=1)
     predicted = lbs(vertices.to(dt), bones, indices, weights.to(dt))
-    return float(((predicted - targets[held].to(dt)) ** 2).sum(-1).mean().sqrt())
+    targets = d.Y.reshape(d.V, d.Q, 3)[:, held.to(d.Y.device)].transpose(0, 1)  # (Q_held, V, 3)
+    return float(((predicted - targets.to(dt)) ** 2).sum(-1).mean().sqrt())
 
 
 def ridge_loo(X: Tensor, Y: Tensor, X_new: Tensor, grid: int = 25) -> Tensor:
@@ -168,11 +158,7 @@ class AutoHelperBudget:
         helper since the last accepted count) in ``info``; True when the fit was restored to that count."""
         d, hb = fitter._d, fitter._helpers
         idx, w = fitter._current_weights()
-        targets = d.Y.reshape(d.V, d.Q, 3).transpose(0, 1)
-        held = heldback_split(d.Q, self.every)
-        e = heldback_rmse(
-            d.poses, d.skeleton.rest_rotations, d.v, targets, d.G, d.M, d.ibm, d.mesh_inv, hb, idx, w, held
-        )
+        e = heldback_rmse(d, hb, idx, w, heldback_split(d.Q, self.every))
         info["heldback_rmse_pct"] = 100.0 * e / d.diag
         H = hb.num_helpers
         gain = None
@@ -182,8 +168,8 @@ class AutoHelperBudget:
             gain = 0.0 if self.prev < self.exact * d.diag else helper_gain(self.prev, e) / max(added, 1)
             info["heldback_gain"] = gain
         last = "" if gain is None else f", gain per helper since the last accepted count {gain:.4f}"
-        log.info("SSDS fit (max_helpers: auto): %d helpers, held-back RMSE %.4f%% of bbox%s",
-                 H, info["heldback_rmse_pct"], last)  # fmt: skip
+        msg = "SSDS fit (max_helpers: auto): %d helpers, held-back RMSE %.4f%% of bbox%s"
+        log.info(msg, H, info["heldback_rmse_pct"], last)
         if gain is not None and gain < self.min_gain:
             if added >= self.patience:
                 self._restore(fitter, info)

@@ -9,31 +9,97 @@ TRS relative to its parent joint.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor
 
+from torchrig.fit.data import FitData
+from torchrig.fit.ssds_config import SSDSConfig
 from torchrig.fit.umeyama import similarity_transform
 from torchrig.rotations import matrix_to_trs, quat_identity
 
-__all__ = ["grow_region", "region_parent", "helper_initialisation", "blend_gain", "choose_insertion"]
+__all__ = [
+    "RegionRule",
+    "Ownership",
+    "InsertionScene",
+    "grow_region",
+    "region_parent",
+    "helper_initialisation",
+    "blend_gain",
+    "choose_insertion",
+]
 
 
-def grow_region(
-    seed: int,
-    edges: Tensor,
-    num_vertices: int,
-    min_size: int,
-    error: Tensor | None = None,
-    error_ratio: float = 0.5,
-    max_size: int | None = None,
-) -> Tensor:
+@dataclass(frozen=True)
+class RegionRule:
+    """How an insertion region grows around its seed vertex (:func:`grow_region`).
+
+    Attributes:
+        min_size: rings are added while the region has fewer vertices than this.
+        error_ratio: beyond ``min_size``, rings are added while their mean error is at least this fraction of
+            the seed's (default 0.5).
+        max_size: a region never exceeds this many vertices (default None: no limit).
+    """
+
+    min_size: int
+    error_ratio: float = 0.5
+    max_size: int | None = None
+
+    @classmethod
+    def from_config(cls, cfg: SSDSConfig, num_vertices: int) -> RegionRule:
+        """The fit's rule: ``region_vertices``, ``region_error_ratio``, ``region_max_fraction`` of ``num_vertices``."""
+        max_size = max(cfg.region_vertices, int(cfg.region_max_fraction * num_vertices))
+        return cls(cfg.region_vertices, cfg.region_error_ratio, max_size)
+
+
+@dataclass(frozen=True)
+class Ownership:
+    """Which joint a vertex depends on: the dependency matrix when given, else the current weights.
+
+    Attributes:
+        num_joints: ``J``.
+        dependency: ``(V, J)`` dependency matrix, or None.
+        indices, values: ``(V, K)`` the current sparse weights over ``J + H`` bones (used without a dependency
+            matrix; each helper's weight is credited to its parent joint).
+        helper_parents: ``(H,)`` the helpers' parent joints.
+    """
+
+    num_joints: int
+    dependency: Tensor | None = None
+    indices: Tensor | None = None
+    values: Tensor | None = None
+    helper_parents: Tensor | None = None
+
+
+@dataclass(frozen=True)
+class InsertionScene:
+    """What :func:`choose_insertion` looks at: the mesh, the targets and the current fit.
+
+    Attributes:
+        vertex_sse: ``(V,)`` current per-vertex squared error over the training poses.
+        edges: ``(E, 2)`` mesh edges.
+        bind_vertices: ``(V, 3)``.
+        targets: ``(Q, V, 3)``.
+        current: ``(Q, V, 3)`` the current predictions.
+        lock: ``(V,)`` vertices that cannot take a helper (never seeds), or None.
+    """
+
+    vertex_sse: Tensor
+    edges: Tensor
+    bind_vertices: Tensor
+    targets: Tensor
+    current: Tensor
+    lock: Tensor | None = None
+
+
+def grow_region(seed: int, edges: Tensor, num_vertices: int, rule: RegionRule, error: Tensor | None = None) -> Tensor:
     """Vertex indices ``(N,)`` of ``seed``'s 1-ring, grown by whole rings around it.
 
-    Rings are added while the region has fewer than ``min_size`` vertices, then, if per-vertex
-    ``error (V,)`` is given, while the newest ring's mean error is at least ``error_ratio`` times
+    Rings are added while the region has fewer than ``rule.min_size`` vertices, then, if per-vertex
+    ``error (V,)`` is given, while the newest ring's mean error is at least ``rule.error_ratio`` times
     the seed's (so the region covers the error blob whatever the mesh resolution). Growth also
-    stops when the connected component is exhausted or the region would exceed ``max_size``
-    (default: no limit).
+    stops when the connected component is exhausted or the region would exceed ``rule.max_size``.
 
     Args:
         seed: the seed vertex.
@@ -42,7 +108,8 @@ def grow_region(
     """
     if not 0 <= seed < num_vertices:
         raise ValueError(f"grow_region: seed {seed} not in [0, {num_vertices})")
-    max_size = num_vertices if max_size is None else max(int(max_size), 1)
+    min_size, error_ratio = rule.min_size, rule.error_ratio
+    max_size = num_vertices if rule.max_size is None else max(int(rule.max_size), 1)
     inside = torch.zeros(num_vertices, dtype=torch.bool, device=edges.device)
     inside[seed] = True
     a, b = edges[:, 0], edges[:, 1]
@@ -80,19 +147,14 @@ def _credit_helpers(idx: Tensor, num_joints: int, helper_parents: Tensor | None)
     return torch.where(idx >= num_joints, hp[(idx - num_joints).clamp(min=0, max=hp.numel() - 1)], idx)
 
 
-def region_parent(
-    region: Tensor,
-    num_joints: int,
-    dependency: Tensor | None = None,
-    weight_indices: Tensor | None = None,
-    weight_values: Tensor | None = None,
-    helper_parents: Tensor | None = None,
-) -> int:
-    """The joint the region depends on most: ``argmax_j sum_{i in region} dep_ij``.
+def region_parent(region: Tensor, owner: Ownership) -> int:
+    """The joint the region ``(N,)`` depends on most: ``argmax_j sum_{i in region} dep_ij``.
 
     ``dep`` is the dependency matrix ``(V, J)`` when given, else the current sparse weights
     ``(V, K)`` over ``J + H`` bones with each helper's weight credited to its parent joint.
     """
+    num_joints, dependency, helper_parents = owner.num_joints, owner.dependency, owner.helper_parents
+    weight_indices, weight_values = owner.indices, owner.values
     if dependency is not None:
         if dependency.dim() != 2 or dependency.shape[1] != num_joints:
             raise ValueError(f"region_parent: dependency must be (V, {num_joints}), got {tuple(dependency.shape)}")
@@ -105,15 +167,9 @@ def region_parent(
 
 
 def helper_initialisation(
-    region_vertices: Tensor,
-    targets: Tensor,
-    parent: int,
-    joint_globals: Tensor,
-    inverse_bind: Tensor,
-    mesh_transform: Tensor,
-    rigid: bool = False,
+    d: FitData, region: Tensor, parent: int, rigid: bool = False
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Rest translation and per-pose local TRS of a helper fitted to a region.
+    """Rest translation and per-pose local TRS of a helper fitted to the vertices ``region (N,)``.
 
     Per pose ``q``, ``X_q = [s R | t]`` is the similarity (rigid if ``rigid``) with
     ``X_q v_i ~= y_qi`` over the region. The helper has rest TRS ``R0 = T(c_p)``, ``c_p`` the
@@ -122,17 +178,17 @@ def helper_initialisation(
     ``L_q = inv(G_qp) mesh X_q inv(IBM_p) R0``, split into TRS.
 
     Args:
-        region_vertices: ``(N, 3)`` the region's bind vertices.
-        targets: ``(Q, N, 3)`` their targets.
+        d: the fit's data (bind vertices, targets, joint globals, inverse bind and mesh transforms).
+        region: the region's vertices.
         parent: parent joint index.
-        joint_globals: ``(Q, J, 4, 4)``.
-        inverse_bind: ``(J, 4, 4)``.
-        mesh_transform: ``(4, 4)`` global of the skinned mesh node.
         rigid: fit a rigid transform (scale 1).
 
     Returns:
         ``rest_translation (3,)``, ``t (Q, 3)``, ``q (Q, 4)``, ``s (Q, 3)``.
     """
+    region_vertices = d.v[region]
+    targets = d.Y[region].reshape(region.numel(), d.Q, 3).transpose(0, 1)  # (Q, N, 3)
+    joint_globals, inverse_bind, mesh_transform = d.G, d.ibm, d.mesh_transform
     dt = region_vertices.dtype
     src = region_vertices.to(torch.float64)
     dst = targets.to(torch.float64)
@@ -155,13 +211,14 @@ def helper_initialisation(
     return c_p.to(dt), lt.to(dt), lq.to(dt), ls.clamp(min=1e-6).to(dt)
 
 
-def _dominant_joint(num_joints: int, num_vertices: int, dependency, weight_indices, weight_values, helper_parents):
+def _dominant_joint(owner: Ownership, num_vertices: int) -> Tensor:
     """Per vertex, the joint it depends on most ``(V,)`` (helpers credited to their parents)."""
-    if dependency is not None:
-        return dependency.argmax(1)
-    idx = _credit_helpers(weight_indices, num_joints, helper_parents)
-    dense = torch.zeros(num_vertices, num_joints, dtype=weight_values.dtype, device=weight_values.device)
-    return dense.scatter_add_(1, idx, weight_values).argmax(1)
+    if owner.dependency is not None:
+        return owner.dependency.argmax(1)
+    idx = _credit_helpers(owner.indices, owner.num_joints, owner.helper_parents)
+    values = owner.values
+    dense = torch.zeros(num_vertices, owner.num_joints, dtype=values.dtype, device=values.device)
+    return dense.scatter_add_(1, idx, values).argmax(1)
 
 
 def blend_gain(current: Tensor, helper: Tensor, targets: Tensor) -> Tensor:
@@ -179,22 +236,7 @@ def blend_gain(current: Tensor, helper: Tensor, targets: Tensor) -> Tensor:
 
 
 def choose_insertion(
-    vertex_sse: Tensor,
-    edges: Tensor,
-    bind_vertices: Tensor,
-    targets: Tensor,
-    current: Tensor,
-    num_joints: int,
-    num_candidates: int,
-    min_size: int,
-    error_ratio: float,
-    max_size: int,
-    lock: Tensor | None = None,
-    dependency: Tensor | None = None,
-    weight_indices: Tensor | None = None,
-    weight_values: Tensor | None = None,
-    helper_parents: Tensor | None = None,
-    rigid: bool = False,
+    scene: InsertionScene, owner: Ownership, rule: RegionRule, num_candidates: int, rigid: bool = False
 ) -> dict:
     """Where the next helper goes, looking at the whole mesh: the best of several candidate regions.
 
@@ -208,33 +250,30 @@ def choose_insertion(
     The candidate with the largest gain wins (ties within 1e-9 relative go to the earlier one).
 
     Args:
-        vertex_sse: ``(V,)`` current per-vertex squared error over the training poses.
-        edges: ``(E, 2)`` mesh edges.
-        bind_vertices: ``(V, 3)``; targets: ``(Q, V, 3)``; current: ``(Q, V, 3)`` current predictions.
+        scene: the mesh, the targets and the current fit.
+        owner: which joint each vertex depends on (:func:`region_parent`).
+        rule: how each candidate's region grows (:func:`grow_region`).
         num_candidates: candidate regions tried (1: the worst vertex's region, the paper's rule).
-        min_size, error_ratio, max_size: as :func:`grow_region`.
-        lock: ``(V,)`` vertices that cannot take a helper (never seeds).
-        dependency, weight_indices, weight_values, helper_parents: as :func:`region_parent`.
+        rigid: score rigid helpers (no scale).
 
     Returns:
         ``{"seed": int, "region": (N,) long, "parent": int, "gain": float, "candidates": list of
         (seed, parent, gain)}``.
     """
+    bind_vertices, targets, current, vertex_sse = scene.bind_vertices, scene.targets, scene.current, scene.vertex_sse
     V = bind_vertices.shape[0]
     err = vertex_sse.to(torch.float64).clone()
-    if lock is not None:
-        err = err.masked_fill(lock, -1.0)
-    owner = None
-    if num_candidates > 1:
-        owner = _dominant_joint(num_joints, V, dependency, weight_indices, weight_values, helper_parents)
+    if scene.lock is not None:
+        err = err.masked_fill(scene.lock, -1.0)
+    dominant = _dominant_joint(owner, V) if num_candidates > 1 else None
     tried = []
     best = None
     for _ in range(max(1, int(num_candidates))):
         if float(err.max()) <= 0 and tried:
             break
         seed = int(err.argmax())
-        region = grow_region(seed, edges, V, min_size, vertex_sse, error_ratio, max_size)
-        parent = region_parent(region, num_joints, dependency, weight_indices, weight_values, helper_parents)
+        region = grow_region(seed, scene.edges, V, rule, vertex_sse)
+        parent = region_parent(region, owner)
         if num_candidates > 1:
             src = bind_vertices[region].to(torch.float64)
             dst = targets[:, region].to(torch.float64)
@@ -247,7 +286,7 @@ def choose_insertion(
         if best is None or gain > best["gain"] * (1 + 1e-9):
             best = {"seed": seed, "region": region, "parent": parent, "gain": gain}
         err[region] = -1.0
-        if owner is not None:
-            err[owner == parent] = -1.0
+        if dominant is not None:
+            err[dominant == parent] = -1.0
     best["candidates"] = tried
     return best

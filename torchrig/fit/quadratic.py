@@ -33,12 +33,15 @@ All accumulations are float64 (the quadratic forms subtract large, nearly equal 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor
 
 from torchrig.skinning import lbs
 
 __all__ = [
+    "BoneQuadratics",
     "pose_chunks",
     "vertex_chunks",
     "homogeneous",
@@ -58,6 +61,27 @@ __all__ = [
 ]
 
 _F64 = torch.float64
+
+
+@dataclass(frozen=True)
+class BoneQuadratics:
+    """The weights step's quadratic forms over ``B`` bones for ``V`` vertices (see the module docstring).
+
+    Attributes:
+        vh: ``(V, 4)`` homogeneous bind vertices.
+        S: ``(B, B, 4, 4)`` the bones' Gram.
+        T: ``(V, B, 4)`` the vertex-bone correlations.
+        c: ``(V,)`` ``sum_q |y_qi|^2``.
+    """
+
+    vh: Tensor
+    S: Tensor
+    T: Tensor
+    c: Tensor
+
+    def rows(self, rows: Tensor) -> BoneQuadratics:
+        """The same forms restricted to the vertices ``rows (N,)``."""
+        return BoneQuadratics(self.vh[rows], self.S, self.T[rows], self.c[rows])
 
 
 def pose_chunks(num_poses: int, num_vertices: int, budget: int = 1_000_000) -> list[slice]:
@@ -178,7 +202,7 @@ def slot_error(w: Tensor, A: Tensor, b: Tensor, c: Tensor) -> Tensor:
     return (torch.einsum("vc,vcd,vd->v", w, A, w) - 2.0 * (b * w).sum(1) + c).clamp(min=0.0)
 
 
-def pool_gradients(vh: Tensor, S: Tensor, T: Tensor, indices: Tensor, values: Tensor, bones: Tensor) -> Tensor:
+def pool_gradients(quad: BoneQuadratics, indices: Tensor, values: Tensor, bones: Tensor) -> Tensor:
     """Derivative of vertex ``i``'s loss w.r.t. the weight of each bone in its list ``bones (V, P)``: ``(V, P)``.
 
     ``g_ip = 2 (sum_k w_ik v~_i^T S_{b_ip, idx_ik} v~_i - v~_i . T_{i b_ip})`` for the current sparse
@@ -187,6 +211,7 @@ def pool_gradients(vh: Tensor, S: Tensor, T: Tensor, indices: Tensor, values: Te
     (Frank-Wolfe style: bones with ``g_ip`` below the weighted mean gradient would lower the loss if
     given weight).
     """
+    vh, S, T = quad.vh, quad.S, quad.T
     V = indices.shape[0]
     B = S.shape[0]
     w = values.to(_F64)
@@ -214,13 +239,14 @@ def vertex_sse(vertices: Tensor, targets: Tensor, X: Tensor, indices: Tensor, va
     return out
 
 
-def vertex_error(vh: Tensor, S: Tensor, T: Tensor, c: Tensor, indices: Tensor, values: Tensor) -> Tensor:
+def vertex_error(quad: BoneQuadratics, indices: Tensor, values: Tensor) -> Tensor:
     """Per-vertex ``sum_q ||y_qi - sum_k w_ik X_{q,idx_ik} v~_i||^2`` from the quadratic forms: ``(V,)`` float64.
 
-    Equals :func:`vertex_sse` (up to float64 rounding, clamped at 0) at ``O(V K^2)`` cost.
+    Equals :func:`vertex_sse` (up to float64 rounding, clamped at 0) at ``O(V K^2)`` cost, for weights
+    ``values (V, K)`` on ``indices (V, K)``.
     """
-    A, b = vertex_quadratic(vh, S, T, indices)
-    return slot_error(values, A, b, c)
+    A, b = vertex_quadratic(quad.vh, quad.S, quad.T, indices)
+    return slot_error(values, A, b, quad.c)
 
 
 def helper_quadratic(vh: Tensor, Y: Tensor, Wj: Tensor, Wh: Tensor, M: Tensor) -> tuple[Tensor, Tensor]:
@@ -249,7 +275,7 @@ def helper_quadratic(vh: Tensor, Y: Tensor, Wj: Tensor, Wh: Tensor, M: Tensor) -
 
 
 def add_displacement_prior(
-    SH: Tensor, R: Tensor, vh: Tensor, Wh: Tensor, X0: Tensor, nu: float
+    SH: Tensor, R: Tensor, vh: Tensor, Wh: Tensor, X0: Tensor, *, nu: float
 ) -> tuple[Tensor, Tensor, float]:
     """Add the helpers' displacement prior to the helper step's quadratic form ``(SH, R)``.
 

@@ -30,8 +30,18 @@ from torchrig.deformers.base import Deformer
 from torchrig.fit.data import FitData, fit_meshes, initial_weights, prepare_data
 from torchrig.fit.heldback import AutoHelperBudget
 from torchrig.fit.helper_lm import helper_step_lm
-from torchrig.fit.insertion import choose_insertion, dilate, grow_region, helper_initialisation, region_parent
+from torchrig.fit.insertion import (
+    InsertionScene,
+    Ownership,
+    RegionRule,
+    choose_insertion,
+    dilate,
+    grow_region,
+    helper_initialisation,
+    region_parent,
+)
 from torchrig.fit.quadratic import (
+    BoneQuadratics,
     add_displacement_prior,
     extend_quadratics,
     helper_quadratic,
@@ -44,6 +54,7 @@ from torchrig.fit.ssds_config import SSDSConfig
 from torchrig.fit.steps import (
     FitDivergedError,
     HelperProblem,
+    WeightsProblem,
     helper_step,
     reselect_candidates,
     safeguard_weights,
@@ -143,15 +154,14 @@ class SSDSFitter:
                 after its last completed round, to the result of an uninterrupted run.
         """
         with cpu_threads(self.config.num_threads, torch.device(self.config.device)):
-            return self._fit(source, poses, vertices, dependency, lock, resume_state)
+            return self._fit(source, poses, vertices, dependency=dependency, lock=lock, resume_state=resume_state)
 
-    def _fit(self, source, poses, vertices, dependency, lock, resume_state) -> SSDSFitter:
+    def _fit(self, source, poses, vertices, *, dependency, lock, resume_state) -> SSDSFitter:
         cfg = self.config
         torch.manual_seed(cfg.seed)
         t0 = time.perf_counter()
-        self._d = prepare_data(
-            source, poses, vertices, dependency, lock, torch.device(cfg.device), getattr(torch, cfg.dtype), cfg.weld
-        )
+        device, dtype = torch.device(cfg.device), getattr(torch, cfg.dtype)
+        self._d = prepare_data(source, poses, vertices, dependency, lock, device=device, dtype=dtype, welding=cfg.weld)
         self._has_data = True
         if resume_state is not None:
             self._check_resume(resume_state)
@@ -232,30 +242,28 @@ class SSDSFitter:
     def _weights_step(self, r: int) -> None:
         t0 = time.perf_counter()
         cfg, sw = self.config, self._sw
-        S, T = self._quadratics()
+        quad = self._quadratics()
         with torch.no_grad():
             idx, w = sw(support=sw.support())
         if cfg.helper_growth > 0 and self._helpers.num_helpers:
             self._grow_helper_reach(idx, w)
-        cand, valid, w0 = reselect_candidates(
-            self._d.vh, S, T, idx, w, self._allowed[:, : sw.num_bones], sw.num_candidates
-        )
+        cand, valid, w0 = reselect_candidates(quad, idx, w, self._allowed[:, : sw.num_bones], sw.num_candidates)
         # per vertex, sum_q ||y_qi - P_qi w||^2 = w^T A_i w - 2 b_i^T w + c_i with P_qi = [X_qc v~_i]_c, so
         # A_i[c, d] = v~_i^T S_cd v~_i and b_i[c] = v~_i . T_ic (S, T: quadratic.py): O(V C^2), not O(Q V C)
-        A, b = vertex_quadratic(self._d.vh, S, T, cand)
+        A, b = vertex_quadratic(quad.vh, quad.S, quad.T, cand)
         lam = cfg.smoothness * self._d.Q * self._d.diag**2
+        start = {"candidates": cand, "valid": valid, "w0": w0, "k": sw.k, "lock": sw.lock}
+        problem = WeightsProblem(A, b, **start, smoothness=lam, edges=self._d.edges)
         if cfg.weights_optimizer == "qp":
-            w = solve_weights_qp(A, b, cand, valid, w0, sw.k, sw.lock, lam, self._d.edges, cfg.smoothness_sweeps)
+            w = solve_weights_qp(problem, cfg.smoothness_sweeps)
         else:
             lr = cfg.learning_rates()["weights_lr"]
-            w = solve_weights_softmax(
-                A, b, self._d.c, cand, valid, w0, sw.k, sw.lock, self._d.norm, cfg.weights_optimizer,
-                cfg.weights_iterations, lr, lam, self._d.edges,
-            )  # fmt: skip
+            method, iterations = cfg.weights_optimizer, cfg.weights_iterations
+            w = solve_weights_softmax(problem, self._d.c, self._d.norm, method=method, iterations=iterations, lr=lr)
         self._check_finite(quadratic_loss(w, A, b, self._d.c), "weights", r)
         if cfg.smoothness == 0:  # per vertex: never worse than the step's start or the pre-insertion weights
             others = [self._current_weights()] + ([self._fallback] if self._fallback is not None else [])
-            cand, valid, w = safeguard_weights(self._d.vh, S, T, self._d.c, A, b, cand, valid, w, others)
+            cand, valid, w = safeguard_weights(quad, problem, w, others)
         self._fallback = None
         sw.set_candidates(cand, valid, _support_logits(w, exact=torch.ones_like(sw.lock)))
         self._tick("weights", t0)
@@ -289,19 +297,17 @@ class SSDSFitter:
         # the skeleton part of the prediction enters once per step, through Z_jh (see helper_quadratic)
         SH, R = helper_quadratic(self._d.vh[rows], self._d.Y[rows], Wj, Wh, self._d.M)
         # the helpers' displacement prior nu sum_i ||(X_qh - M_q,p(h)) v~_i||^2 (fixes the weight-amplitude trade)
-        SH, R, prior = add_displacement_prior(SH, R, self._d.vh[rows], Wh, self._d.M[:, hb.parents], cfg.helper_prior)
-        energy = vertex_error(  # the affected vertices' error with their helper weights set to 0
-            self._d.vh[rows], self._d.S_joints, self._d.T_joints[rows], self._d.c[rows],
-            torch.where(j_a, idx_a, 0), torch.where(j_a, w_a, 0.0),
-        ).sum()  # fmt: skip
+        X0 = self._d.M[:, hb.parents]
+        SH, R, prior = add_displacement_prior(SH, R, self._d.vh[rows], Wh, X0, nu=cfg.helper_prior)
+        joints = self._joint_quadratics().rows(rows)  # the affected vertices' error with their helper weights at 0
+        energy = vertex_error(joints, torch.where(j_a, idx_a, 0), torch.where(j_a, w_a, 0.0)).sum()
         left = self._d.mesh_inv @ self._d.G[:, hb.parents]
         right = hb.inverse_bind(self._d.ibm)
         lr = cfg.learning_rates()["helper_lr"]
         energy = max(float(energy), 1e-20 * self._d.norm)
-        problem = HelperProblem(
-            translation=hb.translation, rotation=hb.rotation, log_scale=hb.log_scale, left=left, right=right,
-            SH=SH, R=R, energy=energy, rigid=hb.rigid, unit=self._d.diag, constant=prior,
-        )  # fmt: skip
+        trs = {"translation": hb.translation, "rotation": hb.rotation, "log_scale": hb.log_scale}
+        form = {"left": left, "right": right, "SH": SH, "R": R, "energy": energy, "constant": prior}
+        problem = HelperProblem(**trs, **form, rigid=hb.rigid, unit=self._d.diag)
         if cfg.helper_optimizer == "lm":  # per-pose Gauss-Newton, analytic Jacobians (no autograd)
             t, q, ls, loss = helper_step_lm(problem, cfg.helper_iterations)
         else:
@@ -317,8 +323,7 @@ class SSDSFitter:
     def _evaluate(self, r: int) -> dict:
         t0 = time.perf_counter()
         idx, w = self._current_weights()
-        S, T = self._quadratics()
-        self._vertex_sse = vertex_error(self._d.vh, S, T, self._d.c, idx, w)
+        self._vertex_sse = vertex_error(self._quadratics(), idx, w)
         sse = float(self._vertex_sse.sum())
         lam = self.config.smoothness * self._d.Q * self._d.diag**2
         smooth = lam * float(laplacian_smoothness(idx, w, self._d.edges)) if lam > 0 else 0.0
@@ -335,8 +340,12 @@ class SSDSFitter:
             **self.config.learning_rates(),
         }
 
-    def _quadratics(self) -> tuple[Tensor, Tensor]:
-        """Bone Gram ``S (B, B, 4, 4)`` and correlations ``T (V, B, 4)`` for the current helpers (cached).
+    def _joint_quadratics(self) -> BoneQuadratics:
+        """The quadratic forms over the ``J`` joints alone (computed once, :func:`prepare_data`)."""
+        return BoneQuadratics(self._d.vh, self._d.S_joints, self._d.T_joints, self._d.c)
+
+    def _quadratics(self) -> BoneQuadratics:
+        """The forms over the ``J + H`` bones: Gram ``S (B, B, 4, 4)``, correlations ``T (V, B, 4)`` (cached).
 
         The joints' blocks never change and are computed once (:func:`prepare_data`); only the helper
         blocks are recomputed after each helper step or insertion (one GEMM ``(V, 3Q) @ (3Q, 4H)``).
@@ -345,12 +354,12 @@ class SSDSFitter:
             return self._cache
         H = self._helpers.num_helpers
         if H == 0:
-            self._cache = (self._d.S_joints, self._d.T_joints)
+            self._cache = self._joint_quadratics()
             return self._cache
         with torch.no_grad():
             Xh = self._helpers.skin_transforms(self._d.G, self._d.ibm, self._d.mesh_inv)
         S, T = extend_quadratics(self._d.S_joints, self._d.T_joints, self._d.M, Xh, self._d.Y)
-        self._cache = (S, T)
+        self._cache = BoneQuadratics(self._d.vh, S, T, self._d.c)
         return self._cache
 
     def _decide(self, r: int, info: dict) -> bool:
@@ -370,9 +379,9 @@ class SSDSFitter:
         if not converged:
             return False
         if self._auto is not None and self._auto.check(self, info):  # max_helpers: auto (heldback.py)
-            log.info("SSDS fit: the last %d helpers gained %.4f each < fit.auto_min_gain=%g on the held-back poses; "
-                     "%d helpers kept", info["auto_rejected"], info["heldback_gain"], cfg.auto_min_gain,
-                     info["helpers"])  # fmt: skip
+            msg = "SSDS fit: the last %d helpers gained %.4f each < fit.auto_min_gain=%g on the held-back poses; %s"
+            kept = f"{info['helpers']} helpers kept"
+            log.info(msg, info["auto_rejected"], info["heldback_gain"], cfg.auto_min_gain, kept)
             self._done = True
             return False
         if self._helpers.num_helpers >= cfg.helper_budget():
@@ -395,15 +404,10 @@ class SSDSFitter:
             err = self._vertex_sse.masked_fill(sw.lock, -1.0)
             # the worst vertex; near-ties (a symmetric mesh) to the lowest index, independent of float rounding
             seed = stable_argmax(err, 1e-6 * float(err.max()))
-            region = grow_region(
-                seed, self._d.edges, self._d.V, cfg.region_vertices, self._vertex_sse, cfg.region_error_ratio,
-                max(cfg.region_vertices, int(cfg.region_max_fraction * self._d.V)),
-            )  # fmt: skip
-            parent = region_parent(region, self._d.J, self._d.dependency, idx, w, hb.parents)
-        targets = self._d.Y[region].reshape(region.numel(), self._d.Q, 3).transpose(0, 1)  # (Q, N, 3)
-        rest_t, t, q, s = helper_initialisation(
-            self._d.v[region], targets, parent, self._d.G, self._d.ibm, self._d.mesh_transform, rigid=hb.rigid
-        )
+            rule = RegionRule.from_config(cfg, self._d.V)
+            region = grow_region(seed, self._d.edges, self._d.V, rule, self._vertex_sse)
+            parent = region_parent(region, self._ownership(idx, w))
+        rest_t, t, q, s = helper_initialisation(self._d, region, parent, rigid=hb.rigid)
         self._fallback = self._current_weights()
         hb.add(parent, rest_t, t, q, s)
         self._cache = None
@@ -421,13 +425,15 @@ class SSDSFitter:
         with torch.no_grad():
             bones = torch.cat([d.M, hb.skin_transforms(d.G, d.ibm, d.mesh_inv)], dim=1)
             current = lbs(d.v, bones, idx, w)  # (Q, V, 3)
-        pick = choose_insertion(
-            self._vertex_sse, d.edges, d.v, d.Y.reshape(d.V, d.Q, 3).transpose(0, 1), current, d.J,
-            cfg.insertion_candidates, cfg.region_vertices, cfg.region_error_ratio,
-            max(cfg.region_vertices, int(cfg.region_max_fraction * d.V)), self._sw.lock, d.dependency, idx, w,
-            hb.parents, hb.rigid,
-        )  # fmt: skip
+        targets = d.Y.reshape(d.V, d.Q, 3).transpose(0, 1)
+        scene = InsertionScene(self._vertex_sse, d.edges, d.v, targets, current, lock=self._sw.lock)
+        rule = RegionRule.from_config(cfg, d.V)
+        pick = choose_insertion(scene, self._ownership(idx, w), rule, cfg.insertion_candidates, rigid=hb.rigid)
         return pick["seed"], pick["region"], pick["parent"]
+
+    def _ownership(self, idx: Tensor, w: Tensor) -> Ownership:
+        """Which joint each vertex depends on, for the current weights ``(V, K)``."""
+        return Ownership(self._d.J, self._d.dependency, idx, w, self._helpers.parents)
 
     # ============================================================================== setup
     def _init_state(self) -> None:
@@ -556,10 +562,9 @@ class SSDSFitter:
             V0 = rig.bind_vertices.shape[0]
             wm = WeldMap.identity_map(V0, dev) if inv is None else WeldMap.from_inverse(inv.to(dev))
             mesh, rig_mesh = fit_meshes(rig, wm, dev, dt)
-            self._d = FitData(
-                Q=int(shape["poses"]), V=int(shape["vertices"]), J=int(shape["joints"]), device=dev, dtype=dt,
-                mesh=mesh, rig_mesh=rig_mesh, poses=d["poses"].to(dev, dt), weld=wm,
-            )  # fmt: skip
+            sizes = {"Q": int(shape["poses"]), "V": int(shape["vertices"]), "J": int(shape["joints"])}
+            meshes = {"mesh": mesh, "rig_mesh": rig_mesh, "weld": wm}
+            self._d = FitData(**sizes, device=dev, dtype=dt, **meshes, poses=d["poses"].to(dev, dt))
         self._round, self._done = int(d["round"]), bool(d["done"])
         self._stall, self._at_count = int(d["stall"]), int(d["rounds_at_count"])
         self._prev_loss = None if d["prev_loss"] is None else float(d["prev_loss"])

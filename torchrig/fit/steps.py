@@ -22,7 +22,14 @@ from torch import Tensor
 
 from torchrig.errors import TorchrigError
 from torchrig.fit.qp import simplex_qp
-from torchrig.fit.quadratic import helper_loss, pool_gradients, quadratic_loss, slot_error, vertex_error
+from torchrig.fit.quadratic import (
+    BoneQuadratics,
+    helper_loss,
+    pool_gradients,
+    quadratic_loss,
+    slot_error,
+    vertex_error,
+)
 from torchrig.helper_bones import helper_local_transforms
 from torchrig.rotations import quat_normalize
 from torchrig.threads import cpu_threads
@@ -31,6 +38,7 @@ from torchrig.weights import laplacian_smoothness, sparse_softmax, support_logit
 __all__ = [
     "FitDivergedError",
     "reselect_candidates",
+    "WeightsProblem",
     "top_k_mask",
     "safeguard_weights",
     "solve_weights_qp",
@@ -121,9 +129,7 @@ def top_k_mask(w: Tensor, valid: Tensor, k: int) -> Tensor:
 
 
 def reselect_candidates(
-    vh: Tensor,
-    S: Tensor,
-    T: Tensor,
+    quad: BoneQuadratics,
     indices: Tensor,
     values: Tensor,
     allowed: Tensor,
@@ -132,8 +138,7 @@ def reselect_candidates(
     """New candidate sets: the current support first, then the most promising admissible bones.
 
     Args:
-        vh: ``(V, 4)`` homogeneous bind vertices.
-        S, T: the weights-step Gram ``(B, B, 4, 4)`` and correlation ``(V, B, 4)``.
+        quad: the weights step's quadratic forms over the ``B`` bones.
         indices, values: ``(V, C0)`` current weights per slot (zeros off the support).
         allowed: ``(V, B)`` bool admissible bones per vertex.
         num_candidates: ``C``.
@@ -141,6 +146,7 @@ def reselect_candidates(
     Returns:
         ``candidates (V, C)``, ``valid (V, C)``, ``w0 (V, C)`` (current weights on the new slots).
     """
+    vh = quad.vh
     V, B = allowed.shape
     C = int(num_candidates)
     dense = torch.zeros(V, B, dtype=_F64, device=vh.device).scatter_add(1, indices, values.to(_F64))
@@ -154,7 +160,7 @@ def reselect_candidates(
     pkeep = keep.gather(1, pidx)
     score = torch.zeros(V, n_pool, dtype=_F64, device=vh.device)
     if n_pool > C:  # choice needed: rank by the loss derivative (Frank-Wolfe), for the pool bones only
-        g = pool_gradients(vh, S, T, indices, values, pidx)  # (V, P)
+        g = pool_gradients(quad, indices, values, pidx)  # (V, P)
         gbar = (dense.gather(1, pidx) * g).sum(1, keepdim=True)
         score = g - gbar
     score = torch.where(pvalid, score, torch.full_like(score, float("inf")))
@@ -172,16 +178,7 @@ def reselect_candidates(
 
 
 def safeguard_weights(
-    vh: Tensor,
-    S: Tensor,
-    T: Tensor,
-    c: Tensor,
-    A: Tensor,
-    b: Tensor,
-    candidates: Tensor,
-    valid: Tensor,
-    w: Tensor,
-    alternatives: list[tuple[Tensor, Tensor]],
+    quad: BoneQuadratics, problem: WeightsProblem, w: Tensor, alternatives: list[tuple[Tensor, Tensor]]
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Per vertex, keep the best of the new slot weights ``w (V, C)`` and sparse ``alternatives``.
 
@@ -192,20 +189,20 @@ def safeguard_weights(
     new weights by more than the rounding of the quadratic forms (``1e-12 c_i``).
 
     Args:
-        vh, S, T, c: homogeneous vertices ``(V, 4)``, Gram, correlations and ``c_i`` ``(V,)``.
-        A, b: the step's per-vertex quadratics over ``candidates (V, C)``.
-        valid: ``(V, C)``.
+        quad: the quadratic forms over all bones.
+        problem: the step's per-vertex quadratics over its candidates (``w (V, C)`` its solution).
         alternatives: ``(indices (V, K), values (V, K))`` pairs over the same bones.
 
     Returns:
         ``candidates``, ``valid``, ``w`` (rows taken from an alternative hold its ``K`` bones,
         valid where its weight is positive).
     """
-    e = slot_error(w, A, b, c)
+    candidates, valid, c = problem.candidates, problem.valid, quad.c
+    e = slot_error(w, problem.A, problem.b, c)
     noise = 1e-12 * c
     V, C = candidates.shape
     for ia, wa in alternatives:
-        ea = vertex_error(vh, S, T, c, ia, wa)
+        ea = vertex_error(quad, ia, wa)
         better = ea < e - noise
         if not bool(better.any()):
             continue
@@ -232,18 +229,33 @@ def _neighbour_sums(edges: Tensor, candidates: Tensor, w: Tensor) -> tuple[Tenso
     return n, deg
 
 
-def solve_weights_qp(
-    A: Tensor,
-    b: Tensor,
-    candidates: Tensor,
-    valid: Tensor,
-    w0: Tensor,
-    k: int,
-    lock: Tensor,
-    smoothness: float = 0.0,
-    edges: Tensor | None = None,
-    sweeps: int = 8,
-) -> Tensor:
+@dataclass(frozen=True)
+class WeightsProblem:
+    """One weights step's problem: per-vertex quadratics over ``C`` candidate bones and the constraints.
+
+    Attributes:
+        A, b: ``(V, C, C)`` and ``(V, C)``: vertex ``i``'s error is ``w^T A_i w - 2 b_i . w + c_i``
+            (:func:`torchrig.fit.quadratic.vertex_quadratic`).
+        candidates, valid: ``(V, C)`` the candidate bones and which slots are admissible.
+        w0: ``(V, C)`` the weights the step starts from (kept on locked rows).
+        k: at most ``k`` non-zeros per row.
+        lock: ``(V,)`` bool, rows that keep ``w0``.
+        smoothness: ``lambda'``, the Laplacian term's weight in the data term's units (0: off).
+        edges: ``(E, 2)`` mesh edges (the smoothness term's), or None.
+    """
+
+    A: Tensor
+    b: Tensor
+    candidates: Tensor
+    valid: Tensor
+    w0: Tensor
+    k: int
+    lock: Tensor
+    smoothness: float = 0.0
+    edges: Tensor | None = None
+
+
+def solve_weights_qp(problem: WeightsProblem, sweeps: int = 8) -> Tensor:
     """Exact weights step: per-vertex QP over the ``C`` candidates, keep the top ``k``, re-solve.
 
     With ``smoothness = lambda' > 0`` (already scaled to the data term's units) the coupled term
@@ -256,6 +268,8 @@ def solve_weights_qp(
     Returns:
         ``(V, C)`` slot weights (at most ``k`` non-zeros per row).
     """
+    A, b, candidates, valid, w0 = problem.A, problem.b, problem.candidates, problem.valid, problem.w0
+    k, lock, smoothness, edges = problem.k, problem.lock, problem.smoothness, problem.edges
 
     def two_stage(A_: Tensor, b_: Tensor, start: Tensor) -> Tensor:
         wc = simplex_qp(A_, b_, valid, start)
@@ -282,26 +296,16 @@ def solve_weights_qp(
 
 
 def solve_weights_softmax(
-    A: Tensor,
-    b: Tensor,
-    c: Tensor,
-    candidates: Tensor,
-    valid: Tensor,
-    w0: Tensor,
-    k: int,
-    lock: Tensor,
-    norm: float,
-    method: str,
-    iterations: int,
-    lr: float | None,
-    smoothness: float = 0.0,
-    edges: Tensor | None = None,
+    problem: WeightsProblem, c: Tensor, norm: float, *, method: str, iterations: int, lr: float | None
 ) -> Tensor:
     """Weights step by autograd on softmax logits: all ``C`` candidates, then the top ``k``.
 
-    Non-support candidates restart at relative weight 1e-3 so that they receive gradient.
-    Returns ``(V, C)`` slot weights (locked rows: ``w0``).
+    ``c (V,)`` the quadratics' constants, ``norm`` the loss normalisation (``Q V d^2``), ``method`` ``"lbfgs"``
+    or ``"adam"`` with ``iterations`` per stage at learning rate ``lr``. Non-support candidates restart at
+    relative weight 1e-3 so that they receive gradient. Returns ``(V, C)`` slot weights (locked rows: ``w0``).
     """
+    A, b, candidates, valid, w0 = problem.A, problem.b, problem.candidates, problem.valid, problem.w0
+    k, lock, smoothness, edges = problem.k, problem.lock, problem.smoothness, problem.edges
     z0 = support_logits(w0, 1e-3, exact=lock)
     z = z0.clone().to(_F64).requires_grad_(True)
 
@@ -364,11 +368,13 @@ class HelperProblem:
     def select(self, helpers: Sequence[int], energy: float) -> HelperProblem:
         """The sub-problem of ``helpers`` (a group sharing no vertex with the others): own ``energy``, constant 0."""
         i = torch.as_tensor(list(helpers), device=self.translation.device)
-        return replace(
-            self, translation=self.translation[:, i], rotation=self.rotation[:, i], log_scale=self.log_scale[:, i],
-            left=self.left[:, i], right=self.right[i], SH=self.SH[i][:, i], R=self.R[:, i], energy=float(energy),
-            constant=0.0,
-        )  # fmt: skip
+        trs = {
+            "translation": self.translation[:, i],
+            "rotation": self.rotation[:, i],
+            "log_scale": self.log_scale[:, i],
+        }
+        form = {"left": self.left[:, i], "right": self.right[i], "SH": self.SH[i][:, i], "R": self.R[:, i]}
+        return replace(self, **trs, **form, energy=float(energy), constant=0.0)
 
 
 def helper_step(

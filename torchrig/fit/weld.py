@@ -167,9 +167,9 @@ def weld(
     rank = torch.cumsum(is_rep.long(), 0) - 1
     inverse = rank[rep]
     if kept_apart:
-        log.warning(
-            "%s: %d vertices share a rest position with another vertex but their targets differ by up to "
-            "%.3g (%.3g %% of the bbox diagonal, tolerance %.3g %%); kept apart",
-            context, kept_apart, worst, 100.0 * worst / d, 100.0 * target_tolerance,
-        )  # fmt: skip
+        what = (
+            f"{kept_apart} vertices share a rest position with another vertex but their targets differ by up to "
+            f"{worst:.3g} ({100.0 * worst / d:.3g} % of the bbox diagonal, tolerance {100.0 * target_tolerance:.3g} %)"
+        )
+        log.warning("%s: %s; kept apart", context, what)
     return WeldMap(unique, inverse, kept_apart)
