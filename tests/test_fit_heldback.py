@@ -11,6 +11,7 @@ from torchrig.config import load_config
 from torchrig.configtools import ConfigError
 from torchrig.fit import SSDSConfig, SSDSFitter
 from torchrig.fit.heldback import heldback_rmse, heldback_split, helper_gain
+from torchrig.fit.summary import fit_summary
 from torchrig.rotations import axis_angle_to_quat
 
 D = torch.float64
@@ -107,12 +108,26 @@ def test_auto_keeps_inserting_while_the_heldback_gain_passes_the_threshold():
     assert strict.rig_.num_helpers < H
 
 
-def test_a_numeric_max_helpers_still_inserts_exactly_that_many_without_measuring():
+def test_a_numeric_max_helpers_inserts_exactly_that_many_and_measures_each_count():
     src, P, Y = _case("psd_arm", Q=30)
     fit = SSDSFitter(SSDSConfig(dtype="float64", max_helpers=2, max_rounds_per_helper=3)).fit(src, P, Y)
     assert fit.rig_.num_helpers == 2 and fit.stop_reason_ == "helper_budget"
-    assert not any("heldback_rmse_pct" in h for h in fit.history_)
+    measured = [
+        (h["helpers"], h["heldback_rmse_pct"], h.get("heldback_gain")) for h in fit.history_ if "heldback_rmse_pct" in h
+    ]
+    assert [m[0] for m in measured] == [0, 1, 2] and measured[0][2] is None
+    for (_, before, _), (_, after, gain) in zip(measured, measured[1:], strict=False):
+        assert gain == pytest.approx((before - after) / before, rel=1e-12)  # each helper's own gain
     assert fit.history_[-1]["helper_budget"] == 2 and "stop_detail" not in fit.history_[-1]
+    # the fit's report: each helper's parent, region and held-back gain; the fit -> controller loss
+    summary = fit_summary(fit, Y, float(src.bbox_diagonal()), controller_train_rmse_pct=1.0)
+    assert [h["parent"] for h in summary["helpers"]] == [src.skeleton.names[p] for p in fit.rig_.helper_parents]
+    assert summary["heldback_rmse_pct"] == [m[1] for m in measured]
+    assert [h["heldback_gain"] for h in summary["helpers"]] == pytest.approx([m[2] for m in measured[1:]])
+    assert all(h["region_size"] >= SSDSConfig().region_vertices for h in summary["helpers"])
+    direct = 100.0 * float(((fit.reconstruct() - Y) ** 2).sum(-1).mean().sqrt()) / float(src.bbox_diagonal())
+    assert summary["per_pose_train_rmse_pct"] == pytest.approx(direct, rel=1e-9)
+    assert summary["controller_loss_ratio"] == pytest.approx(1.0 / direct, rel=1e-9)
 
 
 def test_a_short_round_budget_is_said_in_the_history():

@@ -26,6 +26,7 @@ from torchrig.config import TrainConfig, load_config
 from torchrig.deformers.base import Deformer
 from torchrig.errors import RunError
 from torchrig.evaluate import format_table
+from torchrig.fit.summary import fit_summary
 from torchrig.monitor import TrainMonitor
 from torchrig.report import write_report
 from torchrig.report.posesets import load_pose_sets
@@ -221,8 +222,9 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
         # 7. evaluate through the runtime path (rig.glb + controller.onnx alone)
         with _stage("evaluate", seconds, tb, 0):
             ev = stages.evaluate(work, source, sets, converted, cfg.evaluate, cfg.fit_config())
+        summary = fit_summary(fit.fitter, train.vertices, diag, before["train"]["rmse_pct"])
         report = {"source": source_info, "units": cfg.source.units, **ev.report, "before_refine": before,
-                  "fit_history": fit.history, "fit_seconds": dict(seconds)}  # fmt: skip
+                  "fit": summary, "fit_history": fit.history, "fit_seconds": dict(seconds)}  # fmt: skip
         (work / "metrics.json").write_text(json.dumps(report, indent=2))
         # 8. report/: per-clip error plots, the HTML page and the viewer (torchrig.report)
         baseline = ev.baseline.deform if ev.baseline is not None else None

@@ -1,7 +1,7 @@
 """Benchmark cases and their pose sets.
 
 A case is a source rig plus the conversion settings of its config in ``configs/`` (sampling budget,
-helper budget, controller, refine): the five demo rigs, and the two shared assets and the two built-in
+helper budget, controller, refine): the five demo rigs, and the three shared assets and the two built-in
 characters (biped, quadruped), each as a DQS and as a Delta Mush source. Every method of a case is
 trained and evaluated on the *same* pose sets, computed once by :func:`prepare_sets` and stored in the
 benchmark's work directory:
@@ -78,6 +78,8 @@ CASES: dict[str, Case] = {
         Case("biped_deltamush", "biped_deltamush.yaml", description="the biped, Delta Mush"),
         Case("quadruped_dqs", "quadruped_dqs.yaml", description="built-in quadruped (6.4k vertices, 26 joints), DQS"),
         Case("quadruped_deltamush", "quadruped_deltamush.yaml", description="the quadruped, Delta Mush"),
+        Case("cesiumman_dqs", "cesiumman_dqs.yaml", description="CesiumMan.glb (3.3k vertices, 19 joints), DQS"),
+        Case("cesiumman_deltamush", "cesiumman_deltamush.yaml", description="CesiumMan.glb (Cesium), Delta Mush"),
     ]  # fmt: skip
 }
 

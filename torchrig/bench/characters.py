@@ -43,7 +43,14 @@ __all__ = ["METHODS", "CHARACTER_CASES", "plan", "job_key", "run_torchrig", "exp
 #: the two methods, in run order: torchrig's command (it writes the pose sets), then the peer
 METHODS = ("torchrig", "peer")
 #: the multi-joint character cases of issue 10 / 11
-CHARACTER_CASES = ("biped_dqs", "biped_deltamush", "quadruped_dqs", "quadruped_deltamush")
+CHARACTER_CASES = (
+    "biped_dqs",
+    "biped_deltamush",
+    "quadruped_dqs",
+    "quadruped_deltamush",
+    "cesiumman_dqs",
+    "cesiumman_deltamush",
+)
 
 
 def job_key(job: dict) -> str:

@@ -28,7 +28,7 @@ from torch import Tensor
 
 from torchrig.deformers.base import Deformer
 from torchrig.fit.data import FitData, fit_meshes, initial_weights, prepare_data
-from torchrig.fit.heldback import AutoHelperBudget
+from torchrig.fit.heldback import AutoHelperBudget, heldback_rmse, heldback_split, helper_gain
 from torchrig.fit.helper_lm import helper_step_lm
 from torchrig.fit.insertion import (
     InsertionScene,
@@ -130,6 +130,7 @@ class SSDSFitter:
         self._cache = None
         self._fallback: tuple[Tensor, Tensor] | None = None
         self._auto: AutoHelperBudget | None = None
+        self._heldback_prev: float | None = None
 
     # ============================================================================== public API
     def fit(
@@ -378,6 +379,8 @@ class SSDSFitter:
             return False
         if not converged:
             return False
+        if self._auto is None:  # what the helpers so far are worth through a stand-in controller (heldback.py)
+            self._measure_heldback(info)
         if self._auto is not None and self._auto.check(self, info):  # max_helpers: auto (heldback.py)
             msg = "SSDS fit: the last %d helpers gained %.4f each < fit.auto_min_gain=%g on the held-back poses; %s"
             kept = f"{info['helpers']} helpers kept"
@@ -394,6 +397,20 @@ class SSDSFitter:
         self._stall, self._at_count = 0, 0
         self._tick("insertion", t0)
         return True
+
+    def _measure_heldback(self, info: dict) -> None:
+        """Record the converged fit's ``heldback_rmse_pct`` and, after the first count, ``heldback_gain``: the
+        relative held-back gain of the helper inserted last (:func:`torchrig.fit.heldback.heldback_rmse`)."""
+        d = self._d
+        held = heldback_split(d.Q)
+        if int((~held).sum()) < 2:  # too few poses left to fit the stand-in controller on
+            return
+        idx, w = self._current_weights()
+        e = heldback_rmse(d, self._helpers, idx, w, held)
+        info["heldback_rmse_pct"] = 100.0 * e / d.diag
+        if self._heldback_prev is not None:
+            info["heldback_gain"] = helper_gain(self._heldback_prev, e)
+        self._heldback_prev = e
 
     def _insert_helper(self) -> dict:
         cfg, sw, hb = self.config, self._sw, self._helpers
@@ -452,6 +469,7 @@ class SSDSFitter:
         self._round, self._done, self._stall, self._at_count, self._prev_loss = -1, False, 0, 0, None
         self._fallback = None
         self._auto = AutoHelperBudget(cfg.auto_min_gain) if cfg.max_helpers == "auto" else None
+        self._heldback_prev = None
         self.history_, self.stage_seconds_ = [], {}
         self._publish()
 
@@ -545,6 +563,7 @@ class SSDSFitter:
             "weld_inverse": self._d.weld.inverse.cpu(),
             "fallback": None if self._fallback is None else [x.cpu() for x in self._fallback],
             "auto": None if self._auto is None else self._auto.state(),
+            "heldback_prev": self._heldback_prev,
             "poses": self._d.poses.cpu(),
             "rig": {k: (v.cpu() if isinstance(v, Tensor) else v) for k, v in self.rig_.state_dict().items()},
         }
@@ -585,6 +604,7 @@ class SSDSFitter:
         self._auto = AutoHelperBudget(cfg.auto_min_gain) if cfg.max_helpers == "auto" else None
         if self._auto is not None:
             self._auto.load(d.get("auto"))
+        self._heldback_prev = d.get("heldback_prev")
         self._publish()
 
     def _check_resume(self, d: dict) -> None:

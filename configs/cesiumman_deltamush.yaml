@@ -1,0 +1,13 @@
+# CesiumMan.glb ((c) 2017 Cesium, CC BY 4.0; tests/assets/ATTRIBUTION.md) as a Delta Mush source: ~700 training
+# poses, H = 8, K = 4.
+run:
+  name: cesiumman_deltamush
+source:
+  kind: gltf
+  path: ../tests/assets/CesiumMan.glb
+  deformer: delta_mush
+sampling:
+  budget: 700
+fit:
+  max_helpers: 8
+  max_influences: 4
