@@ -10,6 +10,7 @@ from torchrig.fit.insertion import (
     choose_insertion,
     dilate,
     grow_region,
+    mirror_map,
 )
 from torchrig.fit.ssds import SSDSConfig, SSDSFitter
 from torchrig.weights import mesh_edges
@@ -126,3 +127,70 @@ def test_dilate_grows_each_column_by_whole_rings():
         assert torch.equal(
             torch.nonzero(got[:, 0])[:, 0], grow_region(0, edges, V, RegionRule(V, max_size=int(got[:, 0].sum())))
         )
+
+
+def test_mirror_map_pairs_the_two_sides_of_a_symmetric_mesh_and_refuses_an_asymmetric_one():
+    g = torch.Generator().manual_seed(0)
+    half = torch.rand(50, 3, generator=g, dtype=torch.float64) + torch.tensor([0.1, 0.0, 0.0], dtype=torch.float64)
+    v = torch.cat([half, half * torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)])  # mirrored across x = 0
+    m = mirror_map(v)
+    assert m is not None and torch.equal(m[:50], torch.arange(50, 100)) and torch.equal(m[m], torch.arange(100))
+    assert mirror_map(torch.rand(100, 3, generator=g, dtype=torch.float64) ** 3) is None
+
+
+def test_choose_insertion_tries_each_candidates_mirror_image():
+    n, Q = 40, 10
+    v, faces = _strip(n)
+    edges = mesh_edges(faces, 2 * n)
+    left = v[:, 0] < n / 2
+    dependency = torch.stack([left, ~left], 1).double()
+    targets = v.expand(Q, -1, -1).clone()
+    g = torch.Generator().manual_seed(0)
+    targets[:, v[:, 0] < 4] += torch.randn(Q, 1, 3, generator=g, dtype=torch.float64)  # one end moves
+    current = v.expand(Q, -1, -1).clone()
+    sse = ((targets - current) ** 2).sum((0, 2))
+    mirror = torch.cat([torch.arange(n - 1, -1, -1), torch.arange(2 * n - 1, n - 1, -1)])  # x -> n - 1 - x
+    scene = InsertionScene(sse, edges, v, targets, current)
+    args = (scene, Ownership(2, dependency), RegionRule(min_size=6, error_ratio=0.2, max_size=20))
+    seeds = [c[0] for c in choose_insertion(*args, num_candidates=2, mirror=mirror)["candidates"]]
+    assert int(mirror[seeds[0]]) in seeds  # the error-free other end is tried as the first one's counterpart
+    assert [c[0] for c in choose_insertion(*args, num_candidates=2)["candidates"]] == seeds[:1] + seeds[2:3]
+
+
+def test_heldback_score_sees_that_a_controller_cannot_follow_per_pose_noise():
+    from dataclasses import replace
+
+    from torchrig.demos import make_demo
+    from torchrig.fit.heldback import candidate_heldback_gain, heldback_predictions, heldback_split
+    from torchrig.fit.insertion import region_parent
+    from torchrig.fit.umeyama import similarity_transform
+    from torchrig.sampling import random_poses
+    from torchrig.skinning import lbs
+
+    src = make_demo("psd_arm", dtype=torch.float64)
+    poses = random_poses(src.skeleton, 80, seed=3)
+    with torch.no_grad():
+        y = src.deform(poses)
+    fitter = SSDSFitter(SSDSConfig(max_helpers=0, dtype="float64", max_rounds=3)).fit(src, poses, y)
+    d, hb = fitter._d, fitter._helpers
+    idx, w = fitter._current_weights()
+    held = heldback_split(d.Q)
+    current = heldback_predictions(d, hb, idx, w, held)
+    err = fitter._vertex_sse
+    region = grow_region(int(err.argmax()), d.edges, d.V, RegionRule(20, 0.2, d.V // 4), err)
+    parent = region_parent(region, Ownership(d.J, None, idx, w, hb.parents))
+    real = candidate_heldback_gain(d, region, parent, held, current)
+    assert real > 0  # the correctives follow the pose
+    # the same region shaken by a random per-pose shift: a per-pose fit follows it, a controller cannot
+    g = torch.Generator().manual_seed(0)
+    Y = d.Y.reshape(d.V, d.Q, 3).clone()
+    Y[region] += 0.05 * d.diag * torch.randn(1, d.Q, 3, generator=g, dtype=torch.float64)
+    noisy = replace(d, Y=Y.reshape(d.V, 3 * d.Q))
+    noise = float(((Y[region] - d.Y.reshape(d.V, d.Q, 3)[region]) ** 2).sum())
+    shaken = candidate_heldback_gain(noisy, region, parent, held, current)
+    assert shaken < real + 0.1 * noise * float(held.float().mean())
+    dst = Y[region].transpose(0, 1)  # (Q, N, 3)
+    scale, R, t = similarity_transform(d.v[region][None], dst)
+    h = ((scale[:, None, None] * R) @ d.v[region].T + t[..., None]).transpose(1, 2)
+    one_step = float(blend_gain(lbs(d.v, d.M, idx, w)[:, region], h, dst).sum())
+    assert one_step > 0.5 * noise  # the training-pose score counts the noise as a gain

@@ -24,12 +24,24 @@ from torch import Tensor
 
 from torchrig.controller.features import decode_targets, encode_targets, pose_features
 from torchrig.fit.data import FitData
+from torchrig.fit.insertion import blend_gain, helper_initialisation
+from torchrig.fit.quadratic import homogeneous
 from torchrig.helper_bones import HelperBones, helper_globals, helper_local_transforms
 from torchrig.rotations import quat_conjugate, quat_multiply, quat_normalize
 from torchrig.skinning import lbs, skinning_transforms
 from torchrig.weights import SparseWeights
 
-__all__ = ["heldback_split", "heldback_rmse", "ridge_loo", "helper_gain", "AutoHelperBudget"]
+__all__ = [
+    "heldback_split",
+    "heldback_rmse",
+    "heldback_targets",
+    "heldback_predictions",
+    "controller_skin_transforms",
+    "candidate_heldback_gain",
+    "ridge_loo",
+    "helper_gain",
+    "AutoHelperBudget",
+]
 log = logging.getLogger(__name__)
 
 
@@ -60,32 +72,80 @@ def heldback_rmse(
         held: ``(Q,)`` bool, the held-back poses (:func:`heldback_split`).
         ridge_grid: ridge strengths tried per target by :func:`ridge_loo`.
     """
-    poses, vertices, joint_globals, mesh_inverse = d.poses, d.v, d.G, d.mesh_inv
-    held = held.to(poses.device)
+    predicted = heldback_predictions(d, helpers, indices, weights, held, ridge_grid)
+    return float(((predicted - heldback_targets(d, held)) ** 2).sum(-1).mean().sqrt())
+
+
+def heldback_targets(d: FitData, held: Tensor) -> Tensor:
+    """The held-back poses' targets ``(Q_held, V, 3)`` float64."""
+    return d.Y.reshape(d.V, d.Q, 3)[:, held.to(d.Y.device)].transpose(0, 1).to(torch.float64)
+
+
+@torch.no_grad()
+def heldback_predictions(
+    d: FitData, helpers: HelperBones, indices: Tensor, weights: Tensor, held: Tensor, ridge_grid: int = 25
+) -> Tensor:
+    """The fit's vertices ``(Q_held, V, 3)`` float64 on the held-back poses, helpers driven by the stand-in
+    controller (:func:`controller_skin_transforms`); arguments as :func:`heldback_rmse`."""
+    held = held.to(d.poses.device)
+    bones = d.M[held].to(torch.float64)
+    if helpers.num_helpers > 0:
+        bones = torch.cat([bones, controller_skin_transforms(d, helpers, held, ridge_grid)], dim=1)
+    return lbs(d.v.to(torch.float64), bones, indices, weights.to(torch.float64))
+
+
+@torch.no_grad()
+def controller_skin_transforms(d: FitData, helpers: HelperBones, held: Tensor | None, ridge_grid: int = 25) -> Tensor:
+    """Skinning matrices ``(Q_held, H, 4, 4)`` float64 of the helpers on the held-back poses, their local TRS
+    predicted by the ridge stand-in controller (:func:`ridge_loo`) fitted on the other poses' per-pose TRS.
+
+    ``held`` None: the stand-in fitted on every training pose and evaluated on all of them, ``(Q, H, 4, 4)``
+    (what a controller reproduces of the per-pose transforms; the pull of ``fit.controller_pull``)."""
+    dt, H = torch.float64, helpers.num_helpers
+    if held is None:
+        fit_on = predict_on = torch.ones(d.Q, dtype=torch.bool, device=d.poses.device)
+    else:
+        predict_on = held.to(d.poses.device)
+        fit_on = ~predict_on
+    t, q, s = (x.to(dt) for x in helpers.local())
+    rest_t, rest_q, rest_s = (x.to(dt) for x in (helpers.rest_translation, helpers.rest_rotation, helpers.rest_scale))
+    rest = {"rest_translation": rest_t, "rest_rotation": rest_q, "rest_scale": rest_s}
+    y = encode_targets(t, q, s, **rest).reshape(d.Q, 9 * H)
+    F = _pose_features(d)
+    pred = ridge_loo(F[fit_on], y[fit_on], F[predict_on], ridge_grid).reshape(-1, H, 9)
+    tp, qp, sp = decode_targets(pred, rest_t, rest_q, rest_s)
+    hg = helper_globals(d.G[predict_on].to(dt), helpers.parents, helper_local_transforms(tp, qp, sp))
+    return skinning_transforms(hg, helpers.inverse_bind(d.ibm).to(dt), d.mesh_inv.to(dt))
+
+
+@torch.no_grad()
+def candidate_heldback_gain(
+    d: FitData, region: Tensor, parent: int, held: Tensor, current: Tensor, rigid: bool = False
+) -> float:
+    """The squared error a new helper on ``region (N,)`` under ``parent`` removes on the held-back poses through
+    the stand-in controller: the insertion score of ``fit.insertion_score: heldback``.
+
+    The helper starts as the insertion would start it (:func:`torchrig.fit.insertion.helper_initialisation`, a
+    per-pose similarity of the region); its local TRS on the held-back poses are those the ridge stand-in
+    predicts from the other poses (:func:`controller_skin_transforms`), and each region vertex takes its best blend
+    weight between ``current (Q_held, V, 3)`` (the fit through the stand-in, :func:`heldback_predictions`) and the
+    helper (:func:`torchrig.fit.insertion.blend_gain`). A helper whose per-pose motion no sparse function of the
+    pose reproduces scores low, however well it fits the training poses.
+    """
+    rest_t, t, q, s = helper_initialisation(d, region, parent, rigid=rigid)
+    hb = HelperBones(d.Q, rigid=rigid, dtype=d.dtype, device=d.device)
+    hb.add(parent, rest_t, t, q, s)
+    X = controller_skin_transforms(d, hb, held)[:, 0, :3]  # (Q_held, 3, 4)
+    h = (X @ homogeneous(d.v[region].to(torch.float64)).T).transpose(1, 2)  # (Q_held, N, 3)
+    targets = heldback_targets(d, held)[:, region]
+    return float(blend_gain(current[:, region].to(torch.float64), h, targets).sum())
+
+
+def _pose_features(d: FitData) -> Tensor:
+    """The controller's default pose features of the training poses ``(Q, P)`` float64 (degree 2, per joint)."""
     dt = torch.float64
-    bones = d.M[held].to(dt)
-    H = helpers.num_helpers
-    if H > 0:
-        t, q, s = (x.to(dt) for x in helpers.local())
-        rest = {
-            "rest_translation": helpers.rest_translation.to(dt),
-            "rest_rotation": helpers.rest_rotation.to(dt),
-            "rest_scale": helpers.rest_scale.to(dt),
-        }
-        y = encode_targets(t, q, s, **rest).reshape(poses.shape[0], 9 * H)
-        rest_rotations = d.skeleton.rest_rotations
-        rel = quat_multiply(quat_conjugate(quat_normalize(rest_rotations.to(dt))), quat_normalize(poses.to(dt)))
-        F = pose_features(rel, degree=2, interactions="joint")  # (Q, P)
-        pred = ridge_loo(F[~held], y[~held], F[held], ridge_grid).reshape(-1, H, 9)
-        tp, qp, sp = decode_targets(
-            pred, helpers.rest_translation.to(dt), helpers.rest_rotation.to(dt), helpers.rest_scale.to(dt)
-        )
-        hg = helper_globals(joint_globals[held].to(dt), helpers.parents, helper_local_transforms(tp, qp, sp))
-        xh = skinning_transforms(hg, helpers.inverse_bind(d.ibm).to(dt), mesh_inverse.to(dt))
-        bones = torch.cat([bones, xh], dim=1)
-    predicted = lbs(vertices.to(dt), bones, indices, weights.to(dt))
-    targets = d.Y.reshape(d.V, d.Q, 3)[:, held.to(d.Y.device)].transpose(0, 1)  # (Q_held, V, 3)
-    return float(((predicted - targets.to(dt)) ** 2).sum(-1).mean().sqrt())
+    rest = quat_conjugate(quat_normalize(d.skeleton.rest_rotations.to(dt)))
+    return pose_features(quat_multiply(rest, quat_normalize(d.poses.to(dt))), degree=2, interactions="joint")
 
 
 def ridge_loo(X: Tensor, Y: Tensor, X_new: Tensor, grid: int = 25) -> Tensor:

@@ -9,6 +9,7 @@ TRS relative to its parent joint.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -28,6 +29,7 @@ __all__ = [
     "helper_initialisation",
     "blend_gain",
     "choose_insertion",
+    "mirror_map",
 ]
 
 
@@ -236,7 +238,13 @@ def blend_gain(current: Tensor, helper: Tensor, targets: Tensor) -> Tensor:
 
 
 def choose_insertion(
-    scene: InsertionScene, owner: Ownership, rule: RegionRule, num_candidates: int, rigid: bool = False
+    scene: InsertionScene,
+    owner: Ownership,
+    rule: RegionRule,
+    num_candidates: int,
+    rigid: bool = False,
+    score: Callable[[Tensor, int], float] | None = None,
+    mirror: Tensor | None = None,
 ) -> dict:
     """Where the next helper goes, looking at the whole mesh: the best of several candidate regions.
 
@@ -247,7 +255,10 @@ def choose_insertion(
     the body. Each candidate is scored by a one-step helper fit: the per-pose similarity of the
     region (:func:`torchrig.fit.umeyama.similarity_transform`) as the new bone, and the SSE it
     removes from the region's vertices with the best blend weight per vertex (:func:`blend_gain`).
-    The candidate with the largest gain wins (ties within 1e-9 relative go to the earlier one).
+    The candidate with the largest gain wins (ties within 1e-9 relative go to the earlier one). ``score`` replaces
+    that one-step score (e.g. the gain through a controller on held-back poses); with ``mirror`` every candidate's
+    mirror image (the region grown from the mirror vertex of its seed, a left/right counterpart) is tried too,
+    unless that vertex is already excluded.
 
     Args:
         scene: the mesh, the targets and the current fit.
@@ -255,6 +266,8 @@ def choose_insertion(
         rule: how each candidate's region grows (:func:`grow_region`).
         num_candidates: candidate regions tried (1: the worst vertex's region, the paper's rule).
         rigid: score rigid helpers (no scale).
+        score: ``f(region (N,), parent) -> gain`` (default: the one-step fit above).
+        mirror: ``(V,)`` each vertex's mirror image (:func:`mirror_map`), or None.
 
     Returns:
         ``{"seed": int, "region": (N,) long, "parent": int, "gain": float, "candidates": list of
@@ -268,25 +281,69 @@ def choose_insertion(
     dominant = _dominant_joint(owner, V) if num_candidates > 1 else None
     tried = []
     best = None
-    for _ in range(max(1, int(num_candidates))):
-        if float(err.max()) <= 0 and tried:
-            break
-        seed = int(err.argmax())
+
+    def consider(seed: int) -> None:
+        nonlocal best
         region = grow_region(seed, scene.edges, V, rule, vertex_sse)
         parent = region_parent(region, owner)
-        if num_candidates > 1:
+        if num_candidates <= 1:
+            gain = 0.0
+        elif score is not None:
+            gain = float(score(region, parent))
+        else:
             src = bind_vertices[region].to(torch.float64)
             dst = targets[:, region].to(torch.float64)
             scale, R, t = similarity_transform(src[None], dst, with_scale=not rigid)
             h = (scale[:, None, None] * R) @ src.T + t[..., None]  # (Q, 3, N)
             gain = float(blend_gain(current[:, region].to(torch.float64), h.transpose(1, 2), dst).sum())
-        else:
-            gain = 0.0
         tried.append((seed, parent, gain))
         if best is None or gain > best["gain"] * (1 + 1e-9):
             best = {"seed": seed, "region": region, "parent": parent, "gain": gain}
         err[region] = -1.0
         if dominant is not None:
             err[dominant == parent] = -1.0
+
+    for _ in range(max(1, int(num_candidates))):
+        if float(err.max()) <= 0 and tried:
+            break
+        seed = int(err.argmax())
+        consider(seed)
+        if mirror is not None and num_candidates > 1 and float(err[int(mirror[seed])]) >= 0:  # not excluded yet
+            consider(int(mirror[seed]))
     best["candidates"] = tried
     return best
+
+
+def mirror_map(vertices: Tensor, tolerance: float = 0.02) -> Tensor | None:
+    """Each vertex's mirror image ``(V,)`` across the mesh's plane of symmetry, or None if it has none.
+
+    The planes tried are those through the bounding box's centre normal to each axis; a plane counts when the
+    reflected vertices lie, at the 90th percentile, within ``tolerance`` bbox diagonals of a vertex (a modelled
+    character is seldom exactly symmetric). The plane with the smallest such distance wins; each vertex maps to
+    the vertex nearest to its reflection. ``vertices (V, 3)``.
+    """
+    v = vertices.to(torch.float64)
+    lo, hi = v.min(0).values, v.max(0).values
+    diag = float(torch.linalg.norm(hi - lo))
+    if diag <= 0:
+        return None
+    best, best_d = None, tolerance * diag
+    for axis in range(3):
+        r = v.clone()
+        r[:, axis] = (lo[axis] + hi[axis]) - r[:, axis]
+        near, dist = _nearest(r, v)
+        d90 = float(torch.quantile(dist, 0.9))
+        if d90 <= best_d:
+            best, best_d = near, d90
+    return best
+
+
+def _nearest(points: Tensor, vertices: Tensor, chunk: int = 2048) -> tuple[Tensor, Tensor]:
+    """Index ``(N,)`` and distance ``(N,)`` of the nearest of ``vertices (V, 3)`` to each of ``points (N, 3)``."""
+    idx, dist = [], []
+    for i in range(0, points.shape[0], chunk):
+        d = torch.cdist(points[i : i + chunk], vertices)
+        m = d.min(1)
+        idx.append(m.indices)
+        dist.append(m.values)
+    return torch.cat(idx), torch.cat(dist)

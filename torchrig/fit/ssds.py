@@ -28,7 +28,15 @@ from torch import Tensor
 
 from torchrig.deformers.base import Deformer
 from torchrig.fit.data import FitData, fit_meshes, initial_weights, prepare_data
-from torchrig.fit.heldback import AutoHelperBudget, heldback_rmse, heldback_split, helper_gain
+from torchrig.fit.heldback import (
+    AutoHelperBudget,
+    candidate_heldback_gain,
+    controller_skin_transforms,
+    heldback_predictions,
+    heldback_rmse,
+    heldback_split,
+    helper_gain,
+)
 from torchrig.fit.helper_lm import helper_step_lm
 from torchrig.fit.insertion import (
     InsertionScene,
@@ -38,6 +46,7 @@ from torchrig.fit.insertion import (
     dilate,
     grow_region,
     helper_initialisation,
+    mirror_map,
     region_parent,
 )
 from torchrig.fit.quadratic import (
@@ -300,6 +309,10 @@ class SSDSFitter:
         # the helpers' displacement prior nu sum_i ||(X_qh - M_q,p(h)) v~_i||^2 (fixes the weight-amplitude trade)
         X0 = self._d.M[:, hb.parents]
         SH, R, prior = add_displacement_prior(SH, R, self._d.vh[rows], Wh, X0, nu=cfg.helper_prior)
+        if cfg.controller_pull > 0 and self._d.Q >= 2:  # toward what a controller reproduces of the transforms
+            Xc = controller_skin_transforms(self._d, hb, None).to(SH.dtype)
+            SH, R, pull = add_displacement_prior(SH, R, self._d.vh[rows], Wh, Xc, nu=cfg.controller_pull)
+            prior += pull
         joints = self._joint_quadratics().rows(rows)  # the affected vertices' error with their helper weights at 0
         energy = vertex_error(joints, torch.where(j_a, idx_a, 0), torch.where(j_a, w_a, 0.0)).sum()
         left = self._d.mesh_inv @ self._d.G[:, hb.parents]
@@ -415,8 +428,9 @@ class SSDSFitter:
     def _insert_helper(self) -> dict:
         cfg, sw, hb = self.config, self._sw, self._helpers
         idx, w = self._current_weights()
+        gain = None
         if cfg.insertion_candidates > 1:  # the best of several regions over the whole body (insertion.py)
-            seed, region, parent = self._choose_insertion(idx, w)
+            seed, region, parent, gain = self._choose_insertion(idx, w)
         else:
             err = self._vertex_sse.masked_fill(sw.lock, -1.0)
             # the worst vertex; near-ties (a symmetric mesh) to the lowest index, independent of float rounding
@@ -435,9 +449,12 @@ class SSDSFitter:
         self._allowed[:, bone] = near & ~sw.lock
         self._allowed[region[~sw.lock[region]], bone] = True
         sw.insert_candidate(region, bone, cfg.helper_init_weight)
-        return {"seed_vertex": seed, "parent": parent, "region_size": int(region.numel())}
+        out = {"seed_vertex": seed, "parent": parent, "region_size": int(region.numel())}
+        if gain is not None:  # the winning candidate's score (squared error, asset units)
+            out["insertion_score"] = gain
+        return out
 
-    def _choose_insertion(self, idx: Tensor, w: Tensor) -> tuple[int, Tensor, int]:
+    def _choose_insertion(self, idx: Tensor, w: Tensor) -> tuple[int, Tensor, int, float]:
         cfg, d, hb = self.config, self._d, self._helpers
         with torch.no_grad():
             bones = torch.cat([d.M, hb.skin_transforms(d.G, d.ibm, d.mesh_inv)], dim=1)
@@ -445,8 +462,24 @@ class SSDSFitter:
         targets = d.Y.reshape(d.V, d.Q, 3).transpose(0, 1)
         scene = InsertionScene(self._vertex_sse, d.edges, d.v, targets, current, lock=self._sw.lock)
         rule = RegionRule.from_config(cfg, d.V)
-        pick = choose_insertion(scene, self._ownership(idx, w), rule, cfg.insertion_candidates, rigid=hb.rigid)
-        return pick["seed"], pick["region"], pick["parent"]
+        score = None
+        held = heldback_split(d.Q)
+        if cfg.insertion_score == "heldback" and int((~held).sum()) >= 2:  # the gain through the stand-in controller
+            through = heldback_predictions(d, hb, idx, w, held)
+
+            def score(region: Tensor, parent: int) -> float:
+                return candidate_heldback_gain(d, region, parent, held, through, rigid=hb.rigid)
+
+        mirror = self._mirror() if cfg.insertion_mirror else None
+        owner = self._ownership(idx, w)
+        pick = choose_insertion(scene, owner, rule, cfg.insertion_candidates, hb.rigid, score=score, mirror=mirror)
+        return pick["seed"], pick["region"], pick["parent"], pick["gain"]
+
+    def _mirror(self) -> Tensor | None:
+        """Each fitted vertex's mirror image (:func:`torchrig.fit.insertion.mirror_map`; computed once)."""
+        if not hasattr(self, "_mirror_cache"):
+            self._mirror_cache = mirror_map(self._d.v)
+        return self._mirror_cache
 
     def _ownership(self, idx: Tensor, w: Tensor) -> Ownership:
         """Which joint each vertex depends on, for the current weights ``(V, K)``."""

@@ -44,6 +44,11 @@ class SSDSConfig:
         vertices away from its parent's rigid motion at full weight (default 3e-3; 0: the plain objective).
         Without it a helper can trade weight for amplitude (weights ~0.001, transforms hundreds of bbox
         diagonals) that the controller cannot predict (:func:`torchrig.fit.quadratic.add_displacement_prior`).
+    controller_pull: weight ``mu`` of the pull of each helper's per-pose transforms toward what a controller
+        reproduces of them, added to the helper step like ``helper_prior`` with the target ``X^_qh`` instead of the
+        parent's matrix: ``mu sum_q sum_h sum_{i: w_ih > 0} ||(X_qh - X^_qh) v~_i||^2``, ``X^`` the ridge stand-in
+        controller's prediction from the pose, refitted at every helper step
+        (:func:`torchrig.fit.heldback.controller_skin_transforms`; default 0.0: off).
     tol: relative loss improvement per round below which a round counts as stalled (default 5e-3).
     patience: stalled rounds in a row that mean "converged" at the current helper count (default 2).
     max_rounds: total rounds (block-coordinate iterations), a hard stop (default 0: ``(max_helpers + 1) x
@@ -63,6 +68,13 @@ class SSDSConfig:
         joint region) and scored by a one-step helper fit (:func:`torchrig.fit.insertion.choose_insertion`);
         1 = the worst vertex's region (default 1; the Delta Mush character configs use 6: there the worst vertex
         keeps seeding helpers on the thighs that gain little, docs/benchmarks.md).
+    insertion_score: how :func:`~torchrig.fit.insertion.choose_insertion` scores a candidate region: ``"fit"``
+        (default: the squared error a one-step helper fit removes on the training poses) or ``"heldback"`` (the
+        error it removes on the held-back training poses with its motion predicted by a ridge stand-in
+        controller from the other poses, :func:`torchrig.fit.heldback.candidate_heldback_gain`).
+    insertion_mirror: also try each candidate region's mirror image across the mesh's plane of symmetry (a
+        left/right counterpart; :func:`torchrig.fit.insertion.mirror_map`; default False; no effect on a mesh
+        without one or with ``insertion_candidates: 1``).
     helper_reach: vertices within ``helper_reach`` x the region's radius of its centroid may use the
         new helper at first (default 1.0).
     helper_growth: mesh rings by which each helper's reach grows per round, around the vertices it weights at
@@ -100,6 +112,7 @@ class SSDSConfig:
     helper_iterations: int = 30
     helper_lr: float | None = None
     helper_prior: float = 3e-3
+    controller_pull: float = 0.0
     tol: float = 5e-3
     patience: int = 2
     max_rounds: int = 0
@@ -110,6 +123,8 @@ class SSDSConfig:
     region_error_ratio: float = 0.2
     region_max_fraction: float = 0.25
     insertion_candidates: int = 1
+    insertion_score: Literal["fit", "heldback"] = "fit"
+    insertion_mirror: bool = False
     helper_reach: float = 1.0
     helper_init_weight: float = 0.5
     helper_growth: int = 2
@@ -143,11 +158,14 @@ class SSDSConfig:
             ("region_error_ratio", n(self.region_error_ratio, 0, 1), "in [0, 1]"),
             ("region_max_fraction", n(self.region_max_fraction, 0, 1, lo_open=True), "in (0, 1]"),
             ("insertion_candidates", i(self.insertion_candidates, 1, 1024), "an integer in [1, 1024]"),
+            ("insertion_score", self.insertion_score in ("fit", "heldback"), "'fit' or 'heldback'"),
+            ("insertion_mirror", isinstance(self.insertion_mirror, bool), "true or false"),
             ("helper_growth", i(self.helper_growth, 0, 1024), "an integer in [0, 1024]"),
             ("helper_reach", n(self.helper_reach, 0, lo_open=True), "a finite number > 0"),
             ("helper_init_weight", n(self.helper_init_weight, 0, 1, lo_open=True) and self.helper_init_weight < 1,
              "in (0, 1)"),
             ("helper_prior", n(self.helper_prior, 0), "a finite number >= 0"),
+            ("controller_pull", n(self.controller_pull, 0), "a finite number >= 0"),
             ("smoothness", n(self.smoothness, 0), "a finite number >= 0"),
             ("smoothness_sweeps", i(self.smoothness_sweeps, 1, 10_000), "an integer in [1, 1e4]"),
             ("init_weights", self.init_weights in ("auto", "source", "dependency", "proximity"),
