@@ -8,7 +8,8 @@ Reads the run's config (``RUN_DIR/config.yaml``, the overrides applied) and its 
 overrides, the per-pose training RMSE in % of the bbox diagonal (the fitted rig with its fitted per-pose helper
 transforms: what the fit itself reaches), its CPU seconds, each helper's parent joint, the training RMSE before
 each insertion and at the end (``rmse_at_insertions``: the fit's own history, over the fitted vertices, where a
-seam's coincident copies count once), the number of rounds and, for a source with skin weights,
+seam's coincident copies count once), the held-back RMSE through the stand-in controller at each converged helper
+count (``heldback_rmse_pct``, :mod:`torchrig.fit.heldback`), the number of rounds and, for a source with skin weights,
 the share of the squared error on the vertices of each joint (a vertex counted on the joint it follows most; the
 eight largest, ``sse_share_by_joint``). One fit per call, so a sweep is a shell loop and every row is one command.
 The run's ``config.yaml`` holds every setting the run had (its defaults included), so give the settings being
@@ -64,6 +65,7 @@ def main(argv: list[str]) -> int:
         "helper_parents": [names[p] for p in res.rig.helper_parents.tolist()],
         "rmse_at_insertions": [round(h["rmse_pct_bbox"], 4) for h in hist if "seed_vertex" in h]
         + [round(hist[-1]["rmse_pct_bbox"], 4)],
+        "heldback_rmse_pct": [round(h["heldback_rmse_pct"], 5) for h in hist if "heldback_rmse_pct" in h],
         "rounds": len(hist),
         "sse_share_by_joint": share,
     }), flush=True)  # fmt: skip
