@@ -11,3 +11,6 @@ sampling:
 fit:
   max_helpers: 8
   max_influences: 4
+  insertion_candidates: 6  # the best of 6 regions per insertion, as the other Delta Mush character configs
+  insertion_score: heldback  # scored through the stand-in controller on held-back poses
+  insertion_mirror: true  # and each region's left/right mirror image (docs/benchmarks.md, CesiumMan)
