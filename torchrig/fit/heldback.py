@@ -72,7 +72,7 @@ def heldback_rmse(
         held: ``(Q,)`` bool, the held-back poses (:func:`heldback_split`).
         ridge_grid: ridge strengths tried per target by :func:`ridge_loo`.
     """
-    predicted = heldback_predictions(d, helpers, indices, weights, held, ridge_grid)
+    predicted = heldback_predictions(d, helpers, indices, weights, held, ridge_grid=ridge_grid)
     return float(((predicted - heldback_targets(d, held)) ** 2).sum(-1).mean().sqrt())
 
 
