@@ -19,6 +19,7 @@ from torchrig import stages
 from torchrig.config import TrainConfig
 from torchrig.deformers.base import Deformer
 from torchrig.fit.ssds import SSDSFitter
+from torchrig.fit.summary import fit_summary
 from torchrig.sampling.rom import set_rom
 from torchrig.sanity import check_lbs_refit, check_rest_pose
 from torchrig.stages import Converted, FitResult, PoseSets
@@ -71,6 +72,7 @@ class ChainResult:
     controlled: Converted
     converted: Converted
     refined: bool
+    fit_summary: dict  # the fit section of metrics.json, without the controller's loss (torchrig.fit.summary)
 
 
 def convert_in_memory(
@@ -121,6 +123,7 @@ def convert_in_memory(
     with cb.stage("controller"):
         module = stages.fit_controller(train.poses, source.skeleton, fit.rig, fit.motion, cfg.controller)
     controlled = Converted(fit.rig, module)
+    summary = fit_summary(fit.fitter, train.vertices, source.bbox_diagonal(), None)
     del fit  # the fitter's per-pose state is not needed any more (the peak memory of refine)
     # 4. refine: weights and controller end to end, through the controller
     converted = controlled
@@ -128,4 +131,4 @@ def convert_in_memory(
     if do_refine and controlled.rig.num_helpers > 0:
         with cb.stage("refine"):
             converted = stages.refine(controlled, train, cfg.refine, tb=tb, bbox_diagonal=source.bbox_diagonal())
-    return ChainResult(sets, history, stage_seconds, controlled, converted, converted is not controlled)
+    return ChainResult(sets, history, stage_seconds, controlled, converted, converted is not controlled, summary)
