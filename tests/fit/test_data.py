@@ -44,7 +44,7 @@ def test_prepare_data_precomputes_the_joint_forms():
     src, _ = _source()
     P = _poses()
     Y = src.deform(P)
-    d = prepare_data(src, P, Y, None, None, CPU, D)
+    d = prepare_data(src, P, Y, None, None, device=CPU, dtype=D)
     assert (d.Q, d.V, d.J) == (5, 16, 3)
     torch.testing.assert_close(d.Y, target_matrix(Y))
     torch.testing.assert_close(d.c, (target_matrix(Y) ** 2).sum(1))
@@ -65,11 +65,11 @@ def test_coincident_vertices_with_equal_targets_are_welded():
     Y = src.deform(P)
     lock = torch.zeros(19, dtype=torch.bool)
     dep = torch.rand(19, 3, dtype=D)
-    d = prepare_data(src, P, Y, dep, lock, CPU, D)
+    d = prepare_data(src, P, Y, dep, lock, device=CPU, dtype=D)
     assert d.V == 16 and d.rig_v.shape == (19, 3) and d.faces.max() < 16
     assert d.dependency.shape == (16, 3) and d.lock.shape == (16,)
     assert d.source_weights[0].shape == (16, 3)
-    apart = prepare_data(src, P, Y, None, None, CPU, D, welding=False)
+    apart = prepare_data(src, P, Y, None, None, device=CPU, dtype=D, welding=False)
     assert apart.V == 19
 
 
@@ -78,11 +78,11 @@ def test_bad_dependency_and_lock_shapes_are_refused():
     P = _poses(2)
     Y = src.deform(P)
     with pytest.raises(ValueError, match=r"dependency must be \(16, 3\), got \(16, 2\)"):
-        prepare_data(src, P, Y, torch.zeros(16, 2), None, CPU, D)
+        prepare_data(src, P, Y, torch.zeros(16, 2), None, device=CPU, dtype=D)
     with pytest.raises(ValueError, match=r"lock must be \(16,\), got \(15,\)"):
-        prepare_data(src, P, Y, None, torch.zeros(15, dtype=torch.bool), CPU, D)
+        prepare_data(src, P, Y, None, torch.zeros(15, dtype=torch.bool), device=CPU, dtype=D)
     with pytest.raises(ValueError, match="SSDSFitter.fit: "):
-        prepare_data(src, P, Y[:, :4], None, None, CPU, D)
+        prepare_data(src, P, Y[:, :4], None, None, device=CPU, dtype=D)
 
 
 def test_initial_weights_by_mode():
@@ -91,7 +91,7 @@ def test_initial_weights_by_mode():
     Y = src.deform(P)
     dep = torch.zeros(16, 3, dtype=D)
     dep[:8, 1] = 2.0  # half the rows depend on joint b; the other half have no dependency
-    d = prepare_data(src, P, Y, dep, None, CPU, D)
+    d = prepare_data(src, P, Y, dep, None, device=CPU, dtype=D)
     w, prior = initial_weights(d, "source")
     torch.testing.assert_close(w, w_src)
     w_auto, _ = initial_weights(d)  # auto: the source's weights first
@@ -113,7 +113,7 @@ def test_initial_weights_by_mode():
 def test_initial_weights_name_what_is_missing():
     src, _ = _source()
     P = _poses(2)
-    d = prepare_data(src, P, src.deform(P), None, None, CPU, D)
+    d = prepare_data(src, P, src.deform(P), None, None, device=CPU, dtype=D)
     with pytest.raises(ValueError, match="no dependency matrix was given"):
         initial_weights(d, "dependency")
     d.source_weights = None
@@ -121,5 +121,5 @@ def test_initial_weights_name_what_is_missing():
         initial_weights(d, "source")
     w, _ = initial_weights(d)  # auto without source weights or dependency: proximity
     torch.testing.assert_close(w, initial_weights(d, "proximity")[0])
-    assert torch.equal(sparse_to_dense(*prepare_data(src, P, src.deform(P), None, None, CPU, D).source_weights, 3),
-                       src.mesh.weight_values)  # fmt: skip
+    fresh = prepare_data(src, P, src.deform(P), None, None, device=CPU, dtype=D)
+    assert torch.equal(sparse_to_dense(*fresh.source_weights, 3), src.mesh.weight_values)

@@ -5,6 +5,7 @@ import torch
 
 from torchrig.fit.qp import simplex_qp
 from torchrig.fit.quadratic import (
+    BoneQuadratics,
     bone_gram,
     helper_loss,
     homogeneous,
@@ -19,6 +20,7 @@ from torchrig.fit.quadratic import (
 from torchrig.fit.steps import (
     FitDivergedError,
     HelperProblem,
+    WeightsProblem,
     helper_step,
     minimise,
     reselect_candidates,
@@ -95,21 +97,21 @@ def _rig(V=12, B=6, Q=5, seed=0):
     y = torch.randn(Q, V, 3, generator=g, dtype=D)
     vh, Y = homogeneous(v), target_matrix(y)
     S, T = bone_gram(X), vertex_bone_correlation(Y, X)
-    return vh, S, T, (Y**2).sum(1), g
+    return BoneQuadratics(vh, S, T, (Y**2).sum(1)), g
 
 
 def test_reselect_keeps_the_support_and_adds_the_steepest_admissible_bones():
-    vh, S, T, c, g = _rig()
+    quad, g = _rig()
     V, B, C = 12, 6, 4
     idx = torch.stack([torch.randperm(B, generator=g)[:2] for _ in range(V)])
     val = torch.rand(V, 2, generator=g, dtype=D)
     val[0, 1] = 0.0  # a zero slot is not support
     val = val / val.sum(1, keepdim=True)
     allowed = torch.rand(V, B, generator=g) > 0.3
-    cand, valid, w0 = reselect_candidates(vh, S, T, idx, val, allowed, C)
+    cand, valid, w0 = reselect_candidates(quad, idx, val, allowed, C)
     assert cand.shape == valid.shape == w0.shape == (V, C)
     all_bones = torch.arange(B).expand(V, B)
-    grad = pool_gradients(vh, S, T, idx, val, all_bones)  # (V, B)
+    grad = pool_gradients(quad, idx, val, all_bones)  # (V, B)
     for i in range(V):
         sup = {int(b) for b, w in zip(idx[i], val[i], strict=True) if w > 0}
         chosen = [int(b) for b, ok in zip(cand[i], valid[i], strict=True) if ok]
@@ -127,47 +129,49 @@ def test_reselect_keeps_the_support_and_adds_the_steepest_admissible_bones():
 
 
 def test_reselect_pads_when_fewer_bones_are_admissible_than_slots():
-    vh, S, T, c, _ = _rig(V=3)
+    quad, _ = _rig(V=3)
     idx = torch.tensor([[1], [2], [0]])
     val = torch.ones(3, 1, dtype=D)
     allowed = torch.zeros(3, 6, dtype=torch.bool)
     allowed[:, 4] = True
-    cand, valid, w0 = reselect_candidates(vh, S, T, idx, val, allowed, 5)
+    cand, valid, w0 = reselect_candidates(quad, idx, val, allowed, 5)
     assert valid.sum(1).tolist() == [2, 2, 2]
     assert [sorted(cand[i][valid[i]].tolist()) for i in range(3)] == [[1, 4], [2, 4], [0, 4]]
     assert w0.sum(1).tolist() == [1.0, 1.0, 1.0]
 
 
 def test_safeguard_takes_an_alternative_only_where_it_is_better():
-    vh, S, T, c, g = _rig(V=10)
+    quad, g = _rig(V=10)
+    c = quad.c
     cand = torch.stack([torch.randperm(6, generator=g)[:3] for _ in range(10)])
     valid = torch.ones(10, 3, dtype=torch.bool)
-    A, b = vertex_quadratic(vh, S, T, cand)
+    A, b = vertex_quadratic(quad.vh, quad.S, quad.T, cand)
     w_opt = simplex_qp(A, b, valid)
     w_bad = torch.zeros(10, 3, dtype=D)
     w_bad[:, 0] = 1.0
     w = torch.where((torch.arange(10) % 2 == 0)[:, None], w_opt, w_bad)  # even rows optimal, odd rows poor
-    c2, v2, w2 = safeguard_weights(vh, S, T, c, A, b, cand, valid, w, [(cand, w_opt)])
-    e_new = vertex_error(vh, S, T, c, c2, w2)
+    problem = WeightsProblem(A, b, cand, valid, w, 3, torch.zeros(10, dtype=torch.bool))  # w: the step's solution
+    c2, v2, w2 = safeguard_weights(quad, problem, w, [(cand, w_opt)])
+    e_new = vertex_error(quad, c2, w2)
     e_old = slot_error(w, A, b, c)
     assert bool((e_new <= e_old + 1e-9 * c).all())
     torch.testing.assert_close(w2, w_opt)  # every poor row replaced, the optimal rows kept
     replaced = ~torch.isclose(w, w_opt, atol=1e-12, rtol=0).all(1)
     assert bool(replaced[1::2].all()) and not bool(replaced[::2].any())
     assert torch.equal(v2[replaced], w_opt[replaced] > 0) and bool(v2[~replaced].all())
-    same = safeguard_weights(vh, S, T, c, A, b, cand, valid, w_opt, [(cand[:, :1], torch.ones(10, 1, dtype=D))])
+    same = safeguard_weights(quad, problem, w_opt, [(cand[:, :1], torch.ones(10, 1, dtype=D))])
     assert torch.equal(same[0], cand) and torch.equal(same[2], w_opt)  # no better alternative: unchanged
 
 
 # ------------------------------------------------------------------------------------------ weights solvers
 def _weights_problem(V=16, C=5, seed=1):
-    vh, S, T, c, g = _rig(V=V, B=7, Q=6, seed=seed)
+    quad, g = _rig(V=V, B=7, Q=6, seed=seed)
     cand = torch.stack([torch.randperm(7, generator=g)[:C] for _ in range(V)])
     valid = torch.ones(V, C, dtype=torch.bool)
     valid[:, -1] = torch.rand(V, generator=g) > 0.5
-    A, b = vertex_quadratic(vh, S, T, cand)
+    A, b = vertex_quadratic(quad.vh, quad.S, quad.T, cand)
     w0 = valid.to(D) / valid.sum(1, keepdim=True)
-    return A, b, c, cand, valid, w0
+    return A, b, quad.c, cand, valid, w0
 
 
 def test_the_qp_weights_step_is_exact_and_keeps_at_most_k_influences():
@@ -175,11 +179,11 @@ def test_the_qp_weights_step_is_exact_and_keeps_at_most_k_influences():
     V, C = valid.shape
     lock = torch.zeros(V, dtype=torch.bool)
     lock[3] = True
-    w = solve_weights_qp(A, b, cand, valid, w0, C, lock)  # k = C: the plain QP
+    w = solve_weights_qp(WeightsProblem(A, b, cand, valid, w0, C, lock))  # k = C: the plain QP
     free = simplex_qp(A, b, valid, w0)
     torch.testing.assert_close(w[~lock], free[~lock])
     torch.testing.assert_close(w[3], w0[3])
-    w2 = solve_weights_qp(A, b, cand, valid, w0, 2, lock)
+    w2 = solve_weights_qp(WeightsProblem(A, b, cand, valid, w0, 2, lock))
     assert bool(((w2[~lock] > 0).sum(1) <= 2).all())
     torch.testing.assert_close(w2.sum(1), torch.ones(V, dtype=D))
     # each unlocked row is the exact optimum on its own top-2 support
@@ -197,9 +201,11 @@ def test_the_smoothness_term_pulls_neighbour_weights_together():
     edges = torch.tensor([[0, 1], [1, 2], [2, 3], [3, 4], [4, 5]])
     lock = torch.zeros(6, dtype=torch.bool)
     w0 = torch.full((6, 5), 0.2, dtype=D)
-    rough = solve_weights_qp(A, b, cand, valid, w0, 5, lock)
+    rough = solve_weights_qp(WeightsProblem(A, b, cand, valid, w0, 5, lock))
     scale = float(torch.diagonal(A, dim1=1, dim2=2).mean())
-    smooth = solve_weights_qp(A, b, cand, valid, w0, 5, lock, smoothness=10 * scale, edges=edges, sweeps=30)
+    smooth = solve_weights_qp(
+        WeightsProblem(A, b, cand, valid, w0, 5, lock, smoothness=10 * scale, edges=edges), sweeps=30
+    )
 
     def energy(w):
         return float(((w[edges[:, 0]] - w[edges[:, 1]]) ** 2).sum())
@@ -213,7 +219,8 @@ def test_the_softmax_weights_step_lowers_the_loss_and_respects_locks_and_k():
     lock = torch.zeros(10, dtype=torch.bool)
     lock[0] = True
     norm = float(c.sum())
-    w = solve_weights_softmax(A, b, c, cand, valid, w0, 3, lock, norm, "lbfgs", 30, None)
+    problem = WeightsProblem(A, b, cand, valid, w0, 3, lock)
+    w = solve_weights_softmax(problem, c, norm, method="lbfgs", iterations=30, lr=None)
     assert w.dtype == D and w.shape == (10, 5)
     torch.testing.assert_close(w[0], w0[0])
     assert bool(((w > 0).sum(1)[1:] <= 3).all()) and bool((w[~valid] == 0).all())
