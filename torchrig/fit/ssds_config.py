@@ -82,7 +82,7 @@ class SSDSConfig:
         spreads only where the weights step gives it weight, as Dem Bones' support grows through its smoothed
         weights; a wide fixed reach instead lets a new helper's first steps spread it thin (biped_dqs, H = 8,
         per-pose training RMSE: reach 2 fixed 0.136 %, reach 1000 0.146 %, reach 1 growing by 2 rings 0.073 %;
-        docs/benchmarks.md, "Issue 11: helpers that start local and grow").
+        docs/benchmarks.md, "Measurements behind the defaults").
     helper_init_weight: the new helper's initial weight on the region's vertices (default 0.5).
     smoothness: Laplacian smoothness ``lambda`` of the weights, in the objective as
         ``lambda Q d^2 sum_edges ||w_a - w_b||^2`` (default 0.0: off).
