@@ -18,7 +18,8 @@ stratified poses), :mod:`torchrig.sampling.measures` (displacement and dependenc
 :mod:`torchrig.sampling.selection` (interactions, candidates, selection).
 """
 
-from torchrig.sampling.grid import (
+from torchrig.sampling import grid
+from torchrig.sampling.grid import (  # noqa: F401 - re-exported through grid.__all__
     halton,
     kronecker,
     per_joint_samples,
@@ -31,13 +32,7 @@ from torchrig.sampling.measures import displacement_dependency, joint_interactio
 from torchrig.sampling.selection import SamplingResult, random_sampling, select_poses
 
 __all__ = [
-    "so3_grid",
-    "halton",
-    "kronecker",
-    "sample_joint_rotations",
-    "per_joint_samples",
-    "random_poses",
-    "stratified_poses",
+    *grid.__all__,
     "displacement_dependency",
     "joint_interactions",
     "SamplingResult",
