@@ -12,6 +12,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer, NotEvaluableError
+from torchrig.errors import InputError
 from torchrig.fit.quadratic import bone_gram, homogeneous, target_matrix, vertex_bone_correlation
 from torchrig.fit.weld import WeldMap, weld
 from torchrig.rig import ConvertedRig
@@ -153,11 +154,11 @@ def prepare_data(
     if dependency is not None:
         dependency = torch.as_tensor(dependency).to(device, dtype)
         if tuple(dependency.shape) != (V, J):
-            raise ValueError(f"SSDSFitter.fit: dependency must be ({V}, {J}), got {tuple(dependency.shape)}")
+            raise InputError(f"SSDSFitter.fit: dependency must be ({V}, {J}), got {tuple(dependency.shape)}")
     if lock is not None:
         lock = torch.as_tensor(lock, dtype=torch.bool, device=device)
         if tuple(lock.shape) != (V,):
-            raise ValueError(f"SSDSFitter.fit: lock must be ({V},), got {tuple(lock.shape)}")
+            raise InputError(f"SSDSFitter.fit: lock must be ({V},), got {tuple(lock.shape)}")
     if welding:
         wm = weld(source.bind_vertices, vertices, lock, diag, context=f"SSDSFitter.fit ({source.name or 'source'})")
         wm = WeldMap(wm.unique.to(device), wm.inverse.to(device), wm.kept_apart)
@@ -204,16 +205,16 @@ def initial_weights(d: FitData, mode: str = "auto") -> tuple[Tensor, Tensor]:
         mode = "source" if d.source_weights else ("dependency" if d.dependency is not None else "proximity")
     if mode == "source":
         if d.source_weights is None:
-            raise ValueError("SSDSConfig.init_weights='source' but the source rig has no skin weights")
+            raise InputError("SSDSConfig.init_weights='source' but the source rig has no skin weights")
         w = sparse_to_dense(*d.source_weights, d.J)
     elif mode == "dependency":
         if d.dependency is None:
-            raise ValueError("SSDSConfig.init_weights='dependency' but no dependency matrix was given")
+            raise InputError("SSDSConfig.init_weights='dependency' but no dependency matrix was given")
         w = d.dependency.clamp(min=0)
         w = torch.where(w.sum(1, keepdim=True) > 0, w, prox)
     elif mode == "proximity":
         w = prox
     else:
-        raise ValueError(f"init_weights must be 'auto', 'source', 'dependency' or 'proximity', got {mode!r}")
+        raise InputError(f"init_weights must be 'auto', 'source', 'dependency' or 'proximity', got {mode!r}")
     w = w / w.sum(1, keepdim=True).clamp(min=1e-30)
     return w, w + 1e-3 * prox

@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from torchrig.controller.features import decode_targets, encode_targets, pose_features
+from torchrig.errors import InputError
 from torchrig.fit.data import FitData
 from torchrig.fit.insertion import blend_gain, helper_initialisation
 from torchrig.fit.quadratic import homogeneous
@@ -49,7 +50,7 @@ def heldback_split(num_poses: int, every: int = 10) -> Tensor:
     """``(Q,)`` bool, True for the held-back poses ``q % every == every - 1`` (at least one, the last pose,
     and at least one pose left to fit the regression on when ``Q >= 2``)."""
     if num_poses < 1 or every < 2:
-        raise ValueError(f"heldback_split: need num_poses >= 1 and every >= 2, got {num_poses} and {every}")
+        raise InputError(f"heldback_split: need num_poses >= 1 and every >= 2, got {num_poses} and {every}")
     held = torch.arange(num_poses) % every == every - 1
     if not bool(held.any()):
         held[-1] = True

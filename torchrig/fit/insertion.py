@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from torchrig.errors import InputError
 from torchrig.fit.data import FitData
 from torchrig.fit.ssds_config import SSDSConfig
 from torchrig.fit.umeyama import similarity_transform
@@ -109,7 +110,7 @@ def grow_region(seed: int, edges: Tensor, num_vertices: int, rule: RegionRule, e
         num_vertices: ``V``.
     """
     if not 0 <= seed < num_vertices:
-        raise ValueError(f"grow_region: seed {seed} not in [0, {num_vertices})")
+        raise InputError(f"grow_region: seed {seed} not in [0, {num_vertices})")
     min_size, error_ratio = rule.min_size, rule.error_ratio
     max_size = num_vertices if rule.max_size is None else max(int(rule.max_size), 1)
     inside = torch.zeros(num_vertices, dtype=torch.bool, device=edges.device)
@@ -159,10 +160,10 @@ def region_parent(region: Tensor, owner: Ownership) -> int:
     weight_indices, weight_values = owner.indices, owner.values
     if dependency is not None:
         if dependency.dim() != 2 or dependency.shape[1] != num_joints:
-            raise ValueError(f"region_parent: dependency must be (V, {num_joints}), got {tuple(dependency.shape)}")
+            raise InputError(f"region_parent: dependency must be (V, {num_joints}), got {tuple(dependency.shape)}")
         return int(dependency[region].sum(0).argmax())
     if weight_indices is None or weight_values is None:
-        raise ValueError("region_parent: give a dependency matrix or the current weights")
+        raise InputError("region_parent: give a dependency matrix or the current weights")
     idx, w = _credit_helpers(weight_indices[region], num_joints, helper_parents), weight_values[region]
     score = torch.zeros(num_joints, dtype=w.dtype, device=w.device).index_add_(0, idx.reshape(-1), w.reshape(-1))
     return int(score.argmax())

@@ -26,6 +26,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from torchrig.errors import InputError
+
 __all__ = ["simplex_qp"]
 
 
@@ -53,12 +55,12 @@ def simplex_qp(
     """
     V, C = b.shape
     if A.shape != (V, C, C) or mask.shape != (V, C):
-        raise ValueError(
+        raise InputError(
             f"simplex_qp: expected A (V, C, C), b (V, C), mask (V, C) with V={V}, C={C}; got "
             f"{tuple(A.shape)}, {tuple(b.shape)}, {tuple(mask.shape)}"
         )
     if not bool(mask.any(1).all()):
-        raise ValueError("simplex_qp: every row needs at least one admissible slot")
+        raise InputError("simplex_qp: every row needs at least one admissible slot")
     dt, dev = A.dtype, A.device
     max_iter = 4 * C + 10 if max_iter is None else int(max_iter)
     mf = mask.to(dt)

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from torchrig.errors import InputError
 from torchrig.skinning import lbs
 
 __all__ = [
@@ -101,7 +102,7 @@ def _rows(X: Tensor) -> Tensor:
     if X.shape[-2:] == (4, 4):
         X = X[..., :3, :]
     if X.shape[-2:] != (3, 4):
-        raise ValueError(f"expected transforms of shape (..., 4, 4) or (..., 3, 4), got {tuple(X.shape)}")
+        raise InputError(f"expected transforms of shape (..., 4, 4) or (..., 3, 4), got {tuple(X.shape)}")
     return X.to(_F64)
 
 
@@ -124,7 +125,7 @@ def target_matrix(targets: Tensor) -> Tensor:
     The layout of every GEMM below; ``24 Q V`` bytes, built in vertex chunks.
     """
     if targets.dim() != 3 or targets.shape[-1] != 3:
-        raise ValueError(f"target_matrix: expected targets of shape (Q, V, 3), got {tuple(targets.shape)}")
+        raise InputError(f"target_matrix: expected targets of shape (Q, V, 3), got {tuple(targets.shape)}")
     Q, V, _ = targets.shape
     out = torch.empty(V, 3 * Q, dtype=_F64, device=targets.device)
     for sl in vertex_chunks(V, 3 * Q):
@@ -142,7 +143,7 @@ def vertex_bone_correlation(Y: Tensor, X: Tensor) -> Tensor:
     R = _rows(X)  # (Q, B, 3, 4)
     Q, B = R.shape[:2]
     if Y.dim() != 2 or Y.shape[1] != 3 * Q:
-        raise ValueError(f"vertex_bone_correlation: Y must be (V, {3 * Q}) for {Q} poses, got {tuple(Y.shape)}")
+        raise InputError(f"vertex_bone_correlation: Y must be (V, {3 * Q}) for {Q} poses, got {tuple(Y.shape)}")
     Xr = R.permute(0, 2, 1, 3).reshape(Q * 3, B * 4)
     return (Y @ Xr).reshape(-1, B, 4)
 

@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer
+from torchrig.errors import InputError
 from torchrig.fit.data import FitData, fit_meshes, initial_weights, prepare_data
 from torchrig.fit.heldback import (
     AutoHelperBudget,
@@ -604,7 +605,7 @@ class SSDSFitter:
     def load_state_dict(self, d: dict) -> None:
         """Restore a :meth:`state_dict`: ``rig_``, ``helper_*_``, ``history_`` (and, for a resume, the fit state)."""
         if d.get("format") != _STATE_FORMAT:
-            raise ValueError(f"SSDSFitter.load_state_dict: expected format {_STATE_FORMAT!r}, got {d.get('format')!r}")
+            raise InputError(f"SSDSFitter.load_state_dict: expected format {_STATE_FORMAT!r}, got {d.get('format')!r}")
         cfg = self.config
         dev, dt = torch.device(cfg.device), getattr(torch, cfg.dtype)
         if not self._has_data:  # no data given: the poses and the rig's fixed parts come from the checkpoint
@@ -642,13 +643,13 @@ class SSDSFitter:
 
     def _check_resume(self, d: dict) -> None:
         if d.get("format") != _STATE_FORMAT:
-            raise ValueError(
+            raise InputError(
                 f"SSDSFitter.fit(resume_state=...): expected format {_STATE_FORMAT!r}, got {d.get('format')!r}"
             )
         got = (int(d["shape"]["poses"]), int(d["shape"]["vertices"]), int(d["shape"]["joints"]))
         have = (self._d.Q, self._d.V, self._d.J)
         if got != have or int(d["allowed"].shape[1]) != self._d.J + self.config.helper_budget():
-            raise ValueError(
+            raise InputError(
                 f"SSDSFitter.fit(resume_state=...): the checkpoint is for (Q, V, J) = {got} and "
                 f"{int(d['allowed'].shape[1]) - got[2]} max helpers; this fit has {have} and "
                 f"{self.config.helper_budget()}"

@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
-from torchrig.errors import TorchrigError
+from torchrig.errors import InputError, TorchrigError
 from torchrig.fit.qp import simplex_qp
 from torchrig.fit.quadratic import (
     BoneQuadratics,
@@ -105,7 +105,7 @@ def minimise(
             loss.backward()
             opt.step()
     else:
-        raise ValueError(f"unknown optimiser {method!r}: expected 'lbfgs' or 'adam'")
+        raise InputError(f"unknown optimiser {method!r}: expected 'lbfgs' or 'adam'")
     with torch.no_grad():
         final = float(loss_fn())
     finite = all(bool(torch.isfinite(p).all()) for p in params)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from torchrig.errors import InputError
 from torchrig.rotations import umeyama
 
 __all__ = ["similarity_transform"]
@@ -40,19 +41,19 @@ def similarity_transform(
         ``scale (...)``, ``R (..., 3, 3)`` proper rotations, ``t (..., 3)``.
     """
     if src.shape[-1] != 3 or dst.shape[-1] != 3 or src.dim() < 2 or dst.dim() < 2:
-        raise ValueError(
+        raise InputError(
             f"similarity_transform: src and dst must be (..., N, 3), got {tuple(src.shape)} and {tuple(dst.shape)}"
         )
     if src.shape[-2] != dst.shape[-2]:
-        raise ValueError(
+        raise InputError(
             f"similarity_transform: src and dst need the same N, got {tuple(src.shape)} and {tuple(dst.shape)}"
         )
     N = src.shape[-2]
     if weights is not None:
         if weights.shape[-1] != N:
-            raise ValueError(f"similarity_transform: weights must be (..., {N}), got {tuple(weights.shape)}")
+            raise InputError(f"similarity_transform: weights must be (..., {N}), got {tuple(weights.shape)}")
         if bool((weights < 0).any()):
-            raise ValueError("similarity_transform: weights must be non-negative")
+            raise InputError("similarity_transform: weights must be non-negative")
         weights = weights.to(src)
     # the closed form lives in torchrig.rotations.umeyama (one implementation of the math);
     # here it is split into the factors: m[:3, :3] = s R with s >= 0 (tr(D E) >= 0), columns of norm s

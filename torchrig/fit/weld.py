@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from torchrig.errors import InputError
+
 __all__ = ["WeldMap", "weld"]
 
 log = logging.getLogger(__name__)
@@ -129,10 +131,10 @@ def weld(
         A :class:`WeldMap`.
     """
     if rest.dim() != 2 or rest.shape[1] != 3:
-        raise ValueError(f"{context}: rest must be (V, 3), got {tuple(rest.shape)}")
+        raise InputError(f"{context}: rest must be (V, 3), got {tuple(rest.shape)}")
     V = rest.shape[0]
     if targets is not None and (targets.dim() != 3 or targets.shape[1:] != (V, 3)):
-        raise ValueError(f"{context}: targets must be (Q, {V}, 3), got {tuple(targets.shape)}")
+        raise InputError(f"{context}: targets must be (Q, {V}, 3), got {tuple(targets.shape)}")
     if V == 0:
         return WeldMap.identity_map(0, rest.device)
     r = rest.detach().to(torch.float64)
