@@ -147,11 +147,6 @@ def test_read_text_errors_name_the_path(tmp_path):
         read_text(tmp_path / "b.bin", RunError)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: read_text of a folder raises a bare IsADirectoryError from os.fdopen (before its S_ISREG check) "
-    "instead of the caller's error 'not a regular file', and the descriptor is not closed",
-)
 def test_read_text_refuses_a_folder_with_the_callers_error(tmp_path):
     with pytest.raises(RunError, match="not a regular file"):
         read_text(tmp_path, RunError)

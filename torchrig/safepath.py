@@ -97,9 +97,10 @@ def read_text(
         raise error(str(e)) from None
     except OSError as e:
         raise error(f"{path}: cannot be read: {e.strerror or type(e).__name__}") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):  # before fdopen: a folder cannot be opened as a file object
+        os.close(fd)
+        raise error(f"{path}: refused: not a regular file")
     with os.fdopen(fd, "rb") as f:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            raise error(f"{path}: refused: not a regular file")
         data = f.read(limit + 1)
     if len(data) > limit:
         raise error(f"{path}: larger than {limit >> 20} MiB, refused")

@@ -137,11 +137,6 @@ def test_no_warning_when_every_vertex_is_weighted():
         vertex_weights(_mesh([(0, 1.0)]), {0: 0}, Path("x.blend"), "Body")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: vertex_weights of a mesh object without vertices raises a bare ValueError from max() of an empty "
-    "sequence ('max() arg is an empty sequence') instead of empty arrays or an error naming the mesh",
-)
 def test_a_mesh_without_vertices_gives_empty_weights_or_a_clear_error():
     try:
         wj, wv = vertex_weights(_mesh(), {0: 0}, Path("x.blend"), "Empty")

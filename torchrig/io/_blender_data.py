@@ -60,7 +60,7 @@ def vertex_weights(me, groups: dict[int, int], path: Path, name: str) -> tuple[n
     rows: list[list[tuple[int, float]]] = []
     for v in me.vertices:
         rows.append([(groups[g.group], g.weight) for g in v.groups if g.group in groups and g.weight > 0])
-    K = max(1, max(len(r) for r in rows))
+    K = max(1, max((len(r) for r in rows), default=0))
     V = len(rows)
     wj = np.zeros((V, K), dtype=np.int64)
     wv = np.zeros((V, K), dtype=np.float64)
