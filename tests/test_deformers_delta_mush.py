@@ -14,7 +14,7 @@ from trimesh.intersections import mesh_plane
 
 from torchrig import rotations as R
 from torchrig.deformers import DeltaMushDeformer, LBSDeformer
-from torchrig.deformers.delta_mush import mesh_edges, umbrella_smooth, vertex_frames
+from torchrig.deformers.delta_mush import mesh_edges, smoothing_step_operator, umbrella_smooth, vertex_frames
 from torchrig.demo_meshes import segment_weights, tube
 from torchrig.skeleton import Skeleton
 from torchrig.skinned_mesh import SkinnedMesh
@@ -143,6 +143,23 @@ def test_graph_smoothing_and_frames():
     torch.testing.assert_close(fr.transpose(-1, -2) @ fr, eye)
     torch.testing.assert_close(torch.linalg.det(fr), torch.ones(4, dtype=torch.float64))
     assert bool(((fr[..., 2] * tet).sum(-1) > 0).all())
+
+
+def test_sparse_smoothing_equals_the_edge_loop():
+    # the deformer's smoothing (one CSR product per step) is the umbrella step of the edge lists, batched or not
+    d = DeltaMushDeformer(_cylinder(sections=12, rings=21), iterations=7, step=0.6)
+    x = d.bind_vertices + 0.05 * torch.randn(3, d.num_vertices, 3, generator=torch.Generator().manual_seed(0),
+                                              dtype=torch.float64)  # fmt: skip
+    welded = torch.zeros(3, d.weld_count.shape[0], 3, dtype=x.dtype).index_add(1, d.weld, x) / d.weld_count[:, None]
+    ref = umbrella_smooth(welded, d.edge_src, d.edge_dst, 7, 0.6)
+    torch.testing.assert_close(d.smooth(x), ref, atol=1e-12, rtol=0)
+    torch.testing.assert_close(d.smooth(x[1]), ref[1], atol=1e-12, rtol=0)
+    # an isolated vertex keeps its row of the identity; rows sum to one
+    src, dst = mesh_edges(torch.tensor([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]), 5)
+    crow, col, val = smoothing_step_operator(src, dst, 5, 0.5)
+    B = torch.sparse_csr_tensor(crow, col, val, (5, 5)).to_dense()
+    torch.testing.assert_close(B.sum(1), torch.ones(5, dtype=torch.float64))
+    assert float(B[4, 4]) == 1.0 and float(B[0, 0]) == 0.5 and float(B[0, 1]) == pytest.approx(0.5 / 3)
 
 
 def test_bad_options_are_refused():

@@ -33,6 +33,8 @@ SPEC = {
     "biped_deltamush": (7400, 24, DeltaMushDeformer),
     "quadruped_dqs": (6400, 26, DQSDeformer),
     "quadruped_deltamush": (6400, 26, DeltaMushDeformer),
+    "quadruped_small_dqs": (1700, 26, DQSDeformer),
+    "quadruped_small_deltamush": (1700, 26, DeltaMushDeformer),
 }
 
 #: a flexed, in-limit pose per demo: (joint, axis in the joint's frame, degrees)

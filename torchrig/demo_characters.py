@@ -218,8 +218,9 @@ def biped_body() -> Body:
 
 
 # -------------------------------------------------------------------------------------------- quadruped
-def quadruped_body() -> Body:
-    """The quadruped's rest data: 26 joints, a dog-sized body (~0.6 m at the shoulder, 1.4 m nose to tail)."""
+def quadruped_body(h: float = 0.032) -> Body:
+    """The quadruped's rest data: 26 joints, a dog-sized body (~0.6 m at the shoulder, 1.4 m nose to tail),
+    meshed at grid spacing ``h`` metres (6,356 vertices at the default 0.032, 1,728 at 0.06)."""
     b = _Builder()
     b.chain(
         None,
@@ -283,7 +284,7 @@ def quadruped_body() -> Body:
     for sx in (1.0, -1.0):  # ears
         b.capsule([sx * 0.05, 0.92, 0.44], [sx * 0.07, 1.0, 0.42], 0.025, 0.01)
     b.capsule([0, 0.64, -0.38], [0, 0.47, -0.8], 0.045, 0.015)  # tail
-    body = b.body(h=0.032, blend=0.04, sigma=0.01)
+    body = b.body(h=h, blend=0.04, sigma=0.01)
     body.clips = _quadruped_clips(body)
     return body
 

@@ -1,21 +1,23 @@
-"""The built-in demo rigs: the five source rigs of Mukai (2018) and two characters, generated in code (no files).
+"""The built-in demo rigs: the five source rigs of Mukai (2018) and three characters, generated in code (no files).
 
-=========================  =====================================================  ========  ======
-name                       rig                                                    vertices  joints
-=========================  =====================================================  ========  ======
-``branched``               a Y-shaped tube on a branched skeleton, plain LBS           614       6
-``cylinder``               a cylinder with one sliding half-rotation helper at the    2050       3
-                           elbow (:class:`RigidHelperDeformer`): the elbow bulges
-``psd_arm``                an arm with five pose-space correctives (PSD)               602       3
-``muscle_leg``             a leg, foot and five toes with 11 virtual muscles           508      20
-``big_arm``                an exaggerated arm with one big muscle (the biceps)       16002       4
-``biped_dqs``              a T-posed biped with a short tail, DQS                     7398      24
-``biped_deltamush``        the same biped, Delta Mush (10 steps of 0.5)               7398      24
-``quadruped_dqs``          a dog-like quadruped with a tail, DQS                      6356      26
-``quadruped_deltamush``    the same quadruped, Delta Mush                             6356      26
-=========================  =====================================================  ========  ======
+===============================  =====================================================  ========  ======
+name                             rig                                                    vertices  joints
+===============================  =====================================================  ========  ======
+``branched``                     a Y-shaped tube on a branched skeleton, plain LBS           614       6
+``cylinder``                     a cylinder with one sliding half-rotation helper at the    2050       3
+                                 elbow (:class:`RigidHelperDeformer`): the elbow bulges
+``psd_arm``                      an arm with five pose-space correctives (PSD)               602       3
+``muscle_leg``                   a leg, foot and five toes with 11 virtual muscles           508      20
+``big_arm``                      an exaggerated arm with one big muscle (the biceps)       16002       4
+``biped_dqs``                    a T-posed biped with a short tail, DQS                     7398      24
+``biped_deltamush``              the same biped, Delta Mush (10 steps of 0.5)               7398      24
+``quadruped_dqs``                a dog-like quadruped with a tail, DQS                      6356      26
+``quadruped_deltamush``          the same quadruped, Delta Mush                             6356      26
+``quadruped_small_dqs``          the quadruped meshed coarser (grid 0.06 m), DQS            1728      26
+``quadruped_small_deltamush``    the coarse quadruped, Delta Mush                           1728      26
+===============================  =====================================================  ========  ======
 
-The four character rigs (:mod:`torchrig.demo_characters`) are one closed, welded, genus-0 surface
+The six character rigs (:mod:`torchrig.demo_characters`) are one closed, welded, genus-0 surface
 each (marching tetrahedra on a smooth union of capsules and ellipsoids) with two animation clips.
 
 Every mesh is closed and watertight (the leg is a union of closed capsules: leg, foot, toes);
@@ -38,7 +40,7 @@ from torchrig.deformers.muscles import Muscle, MuscleDeformer
 from torchrig.deformers.psd import Corrective, PSDDeformer
 from torchrig.deformers.rigid_helpers import HelperBone, RigidHelperDeformer, blend_helper_weights
 from torchrig.deformers.skinned import LBSDeformer
-from torchrig.demo_characters import biped_body, character, quadruped_body
+from torchrig.demo_characters import Body, biped_body, character, quadruped_body
 from torchrig.demo_meshes import merge, segment_weights, tube, y_tube
 from torchrig.rotations import axis_angle_to_quat
 from torchrig.skeleton import JointLimits, Skeleton
@@ -290,10 +292,15 @@ def _character(body_fn: Callable, deformer: str, name: str) -> Callable[..., Def
     return build
 
 
+def _quadruped_small() -> Body:
+    return quadruped_body(h=0.06)  # a game-sized mesh: 1,728 vertices, the same 26 joints
+
+
 def _characters() -> dict[str, Callable[..., Deformer]]:
+    bodies = (("biped", biped_body), ("quadruped", quadruped_body), ("quadruped_small", _quadruped_small))
     return {
         f"{kind}_{suffix}": _character(fn, deformer, f"{kind}_{suffix}")
-        for kind, fn in (("biped", biped_body), ("quadruped", quadruped_body))
+        for kind, fn in bodies
         for suffix, deformer in (("dqs", "dqs"), ("deltamush", "delta_mush"))
     }
 

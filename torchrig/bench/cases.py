@@ -78,6 +78,13 @@ CASES: dict[str, Case] = {
         Case("biped_deltamush", "biped_deltamush.yaml", description="the biped, Delta Mush"),
         Case("quadruped_dqs", "quadruped_dqs.yaml", description="built-in quadruped (6.4k vertices, 26 joints), DQS"),
         Case("quadruped_deltamush", "quadruped_deltamush.yaml", description="the quadruped, Delta Mush"),
+        Case(
+            "quadruped_small_deltamush",
+            "quadruped_small_deltamush.yaml",
+            description="the quadruped meshed coarser (1.7k vertices, 26 joints), Delta Mush",
+        ),
+        Case("cesiumman_dqs", "cesiumman_dqs.yaml", description="CesiumMan.glb (3,273 vertices, 19 joints), DQS"),
+        Case("cesiumman_deltamush", "cesiumman_deltamush.yaml", description="CesiumMan.glb, Delta Mush"),
     ]  # fmt: skip
 }
 
