@@ -73,6 +73,13 @@ def test_run_directory_contract(finished_run: Path):
             assert key in s and s[key] == s[key], key  # present and not NaN
     assert m["helpers"] == 1 and m["influences"] == 3  # K = min(4, J + H) with 2 joints + 1 helper
     assert set(m["fit_seconds"]) >= {"sampling", "fit", "controller", "export", "evaluate"}
+    # timing: wall and CPU seconds of every stage, the fit_seconds stages included with the same wall seconds
+    stages = {"source", "sampling", "fit", "controller", "refine", "export", "evaluate", "report"}
+    assert set(m["timing"]) == stages
+    for name, t in m["timing"].items():
+        assert set(t) == {"wall_s", "cpu_s"} and t["wall_s"] > 0 and t["cpu_s"] > 0, name
+        if name in m["fit_seconds"]:
+            assert t["wall_s"] == m["fit_seconds"][name], name
     # the helper rig, through the runtime path, is better than the LBS-only baseline on held-out poses
     assert m["sets"]["test"]["rmse"] < m["baseline_lbs"]["test"]["rmse"]
     assert m["sets"]["test"]["rmse"] <= m["before_refine"]["test"]["rmse"] * 1.05

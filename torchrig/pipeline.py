@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
-import time
 from collections.abc import Callable, Sequence
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,6 +32,7 @@ from torchrig.rundir import load_checkpoint, open_run, resolve_run_dir
 from torchrig.runtime import RuntimeRig
 from torchrig.sampling.rom import apply_rom
 from torchrig.stages import Converted, PoseSets, runtime_metrics
+from torchrig.timing import StageTimer
 
 __all__ = [
     "RunError",
@@ -126,14 +125,8 @@ def report_from_run(run_dir: str | Path) -> tuple[dict, Path]:
     return metrics, index
 
 
-@contextmanager
-def _stage(name: str, seconds: dict, tb, step: int):
-    t0 = time.perf_counter()
-    log.info("stage %s ...", name)
-    yield
-    seconds[name] = seconds.get(name, 0.0) + time.perf_counter() - t0
-    tb.add_scalar(f"time/{name}_seconds", seconds[name], step)
-    log.info("stage %s done in %.2f s", name, seconds[name])
+#: the stages whose wall seconds ``metrics.json`` ``fit_seconds`` lists (``timing`` has every timed stage)
+_FIT_SECONDS = ("sampling", "fit", "controller", "refine", "export", "evaluate")
 
 
 def convert(cfg: TrainConfig, on_round: Callable[[dict], None] | None = None) -> Path:
@@ -162,23 +155,25 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
 
     torch.manual_seed(cfg.run.seed)
     ckpt = _Checkpoints(work / "checkpoints")
-    seconds: dict[str, float] = dict(ckpt.state.get("seconds", {}))
     tb = SummaryWriter(str(work / "tb"))
+    timer = StageTimer(ckpt.state.get("timing"), cfg.run.device,
+                       on_done=lambda name, wall, cpu: tb.add_scalar(f"time/{name}_seconds", wall, 0))  # fmt: skip
     try:
         # 1. source rig
-        source = load_source(cfg)
+        with timer.stage("source"):
+            source = load_source(cfg)
         diag = source.bbox_diagonal()
         log.info("source %s: %d vertices, %d joints, bbox diagonal %.4g",
                  source.name, source.num_vertices, source.num_joints, diag)  # fmt: skip
         apply_rom(cfg.sampling, source, work, tb)  # sampling.rom / sampling.limits -> limits.json, TensorBoard
 
         # 2. sampling: training poses (two-step) and held-out poses
-        with _stage("sampling", seconds, tb, 0):
+        with timer.stage("sampling"):
             if "sets" in ckpt.state:
                 sets = PoseSets.from_state(ckpt.state["sets"])
             else:
                 sets = stages.sample(source, cfg.sampling, cfg.run.seed)
-                ckpt.save(sets=sets.to_state(), seconds=seconds)
+                ckpt.save(sets=sets.to_state(), timing=timer.to_dict())
         train = sets.train
         stages.check_enough_poses(train, source, cfg.controller, cfg.fit.helper_budget())
 
@@ -187,19 +182,19 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
 
         def checkpoint(fitter, info):
             if info["round"] % cfg.run.checkpoint_every == 0:
-                ckpt.save(fit=fitter.state_dict(), seconds=seconds)
+                ckpt.save(fit=fitter.state_dict(), timing=timer.to_dict())
 
-        with _stage("fit", seconds, tb, 0):
+        with timer.stage("fit"):
             if ckpt.state.get("fit_done"):
                 fit = stages.restore_fit(cfg.fit_config(), ckpt.state["fit"])
             else:
                 fit = stages.fit(source, train, cfg.fit_config(), [checkpoint, monitor.on_round], ckpt.state.get("fit"))
-                ckpt.save(fit=fit.fitter.state_dict(), fit_done=True, seconds=seconds)
+                ckpt.save(fit=fit.fitter.state_dict(), fit_done=True, timing=timer.to_dict())
         monitor.close()
         log.info("fit: %d helpers, training RMSE %.3f%% of bbox", fit.rig.num_helpers, fit.history[-1]["rmse_pct_bbox"])
 
         # 4. controller: LASSO from pose features to each helper's local TRS
-        with _stage("controller", seconds, tb, 0):
+        with timer.stage("controller"):
             module = stages.fit_controller(train.poses, source.skeleton, fit.rig, fit.motion, cfg.controller)
         converted = Converted(fit.rig, module)
         held_out = {"train": (train.poses, train.vertices), "test": (sets.test_poses, sets.test_vertices)}
@@ -207,7 +202,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
 
         # 5. refine: weights and controller end to end, through the controller
         if cfg.refine.enabled and converted.rig.num_helpers > 0:
-            with _stage("refine", seconds, tb, 0):
+            with timer.stage("refine"):
                 converted = stages.refine(converted, train, cfg.refine, tb=tb, bbox_diagonal=diag)
         # refine selects its best iterate on held-back *training* poses; the test poses are only reported
         after_test = stages.error_table(converted, {"test": held_out["test"]}, diag)["test"]
@@ -215,19 +210,24 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
             log.warning("refine raised held-out RMSE (%.4g -> %.4g)", before["test"]["rmse"], after_test["rmse"])
 
         # 6. export: rig.glb + controller.onnx + rig.json
-        with _stage("export", seconds, tb, 0):
+        with timer.stage("export"):
             source_info = stages.export(work / "export", source, converted, cfg.export, cfg.source.units)
 
         # 7. evaluate through the runtime path (rig.glb + controller.onnx alone)
-        with _stage("evaluate", seconds, tb, 0):
+        with timer.stage("evaluate"):
             ev = stages.evaluate(work, source, sets, converted, cfg.evaluate, cfg.fit_config())
-        report = {"source": source_info, "units": cfg.source.units, **ev.report, "before_refine": before,
-                  "fit_history": fit.history, "fit_seconds": dict(seconds)}  # fmt: skip
-        (work / "metrics.json").write_text(json.dumps(report, indent=2))
         # 8. report/: per-clip error plots, the HTML page and the viewer (torchrig.report)
-        baseline = ev.baseline.deform if ev.baseline is not None else None
-        write_report(work, ev.runtime, ev.pose_sets, source, baseline, train.poses, cfg.export.fps)
+        report = {"source": source_info, "units": cfg.source.units, **ev.report, "before_refine": before,
+                  "fit_history": fit.history, "fit_seconds": timer.wall(_FIT_SECONDS),
+                  "timing": timer.to_dict()}  # fmt: skip
+        (work / "metrics.json").write_text(json.dumps(report, indent=2))  # the report page reads it
+        with timer.stage("report"):
+            baseline = ev.baseline.deform if ev.baseline is not None else None
+            write_report(work, ev.runtime, ev.pose_sets, source, baseline, train.poses, cfg.export.fps)
+        report["timing"] = timer.to_dict()  # now with the report's own seconds
+        (work / "metrics.json").write_text(json.dumps(report, indent=2))
         _print_report(source.name, report)
+        print(timer.summary())
     finally:
         tb.close()
 
