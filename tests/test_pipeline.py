@@ -315,3 +315,22 @@ def test_fit_sweep_script_refits_the_run_and_applies_overrides(finished_run: Pat
                          cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})  # fmt: skip
     assert bad.returncode == 2 and "is not a finished run directory: config.yaml is missing" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+def test_the_thread_count_does_not_change_the_result(tmp_path):
+    # the same conversion on 1 and on 2 threads (every stage's num_threads): the fit runs on that many threads and
+    # every error of metrics.json agrees to 0.1 % (threads only reorder floating-point sums)
+    seen: dict[int, set[int]] = {}
+    metrics = {}
+    for n in (1, 2):
+        seen[n] = set()
+        cfg = _cfg(tmp_path, "source.deformer=delta_mush", f"run.num_threads={n}", f"fit.num_threads={n}",
+                   f"refine.num_threads={n}", name=f"threads{n}")  # fmt: skip
+        run = convert(cfg, on_round=lambda info, n=n: seen[n].add(torch.get_num_threads()))
+        metrics[n] = json.loads((run / "metrics.json").read_text())
+    assert seen == {1: {1}, 2: {2}}
+    one, two = metrics[1], metrics[2]
+    assert two["helpers"] == one["helpers"] and set(two["sets"]) == set(one["sets"])
+    for name, m in one["sets"].items():
+        for key in ("rmse", "max", "mean"):
+            assert two["sets"][name][key] == pytest.approx(m[key], rel=1e-3), (name, key)

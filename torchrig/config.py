@@ -50,6 +50,7 @@ from torchrig.export.config import ExportConfig
 from torchrig.fit.ssds_config import SSDSConfig
 from torchrig.refine import RefineConfig
 from torchrig.sampling.config import MAX_BUDGET, MAX_TEST_POSES, SamplingConfig
+from torchrig.threads import THREADS_HELP, Threads, is_threads
 
 __all__ = [
     "ConfigError",
@@ -86,6 +87,9 @@ class RunConfig:
         (formerly ``fit.dtype``, still accepted).
     checkpoint_every: save a checkpoint every N fit rounds (default 1).
     progress: show progress bars (default True).
+    num_threads: torch CPU threads of the stages without their own setting (sampling, controller, export,
+        evaluate): ``"auto"`` (default: every core the process may use, :func:`torchrig.threads.resolve_threads`),
+        a count, or 0 (torch's setting). ``fit.num_threads`` and ``refine.num_threads`` set their stages'.
     """
 
     name: str = "run"
@@ -96,6 +100,7 @@ class RunConfig:
     dtype: Literal["float32", "float64"] = "float32"
     checkpoint_every: int = 1
     progress: bool = True
+    num_threads: Threads = "auto"
 
     def validate(self, key: str = "run") -> None:
         name_ok = isinstance(self.name, str) and self.name not in ("", ".", "..") and not set("/\\") & set(self.name)
@@ -105,6 +110,7 @@ class RunConfig:
             ("seed", is_int(self.seed, *_SEED), "an integer in [0, 2^63)"),
             ("dtype", self.dtype in ("float32", "float64"), "'float32' or 'float64'"),
             ("checkpoint_every", is_int(self.checkpoint_every, 1), "an integer >= 1 (fit rounds between checkpoints)"),
+            ("num_threads", is_threads(self.num_threads), THREADS_HELP),
         ])  # fmt: skip
         check_device(f"{key}.device", self.device)
 

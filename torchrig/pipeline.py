@@ -32,6 +32,7 @@ from torchrig.rundir import load_checkpoint, open_run, resolve_run_dir
 from torchrig.runtime import RuntimeRig
 from torchrig.sampling.rom import apply_rom
 from torchrig.stages import Converted, PoseSets, runtime_metrics
+from torchrig.threads import cpu_threads
 from torchrig.timing import StageTimer
 
 __all__ = [
@@ -139,7 +140,8 @@ def convert(cfg: TrainConfig, on_round: Callable[[dict], None] | None = None) ->
     cfg.validate()  # the whole config, before anything is created
     run = open_run(cfg)  # checks, locks and prepares <run dir>.partial (torchrig.rundir)
     try:
-        _run(cfg, run.work, on_round)
+        with cpu_threads(cfg.run.num_threads, cfg.run.device):  # fit and refine set their own inside
+            _run(cfg, run.work, on_round)
     except KeyboardInterrupt:
         log.error("interrupted: the run's state is kept in %s; rerun with resume=true to continue", run.work)
         run.release()

@@ -1,28 +1,71 @@
-"""CPU threads for a stage: :func:`cpu_threads` sets torch's intra-op thread count for a block of work."""
+"""CPU threads for a stage: ``num_threads`` settings (``"auto"``, a count, or 0) and :func:`cpu_threads`.
+
+``"auto"`` (every stage's default) is every core the process may run on (``os.sched_getaffinity``: a container's
+or ``taskset``'s CPU set, not the machine's count), capped by ``OMP_NUM_THREADS`` when that is set to a positive
+integer, the usual way to give a process fewer threads (a benchmark's one-thread jobs, a shared machine).
+"""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Literal
 
 import torch
 
-__all__ = ["cpu_threads"]
+__all__ = ["Threads", "available_cores", "resolve_threads", "is_threads", "THREADS_HELP", "cpu_threads"]
+
+#: a ``num_threads`` setting: ``"auto"``, or a count (0: leave torch's setting)
+Threads = int | Literal["auto"]
+
+#: the expected value, for a config error
+THREADS_HELP = "'auto' (every core the process may use) or an integer in [0, 4096] (0: torch's setting)"
+
+
+def available_cores() -> int:
+    """The cores this process may run on (``os.sched_getaffinity``; ``os.cpu_count`` where that is missing)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, n)
+
+
+def resolve_threads(n: Threads) -> int:
+    """The thread count a setting means: ``"auto"`` -> :func:`available_cores` (capped by a positive integer
+    ``OMP_NUM_THREADS``); a count as it is (0: leave torch's setting)."""
+    if n != "auto":
+        return int(n)
+    cores = available_cores()
+    env = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if env.isdigit() and int(env) > 0:
+        cores = min(cores, int(env))
+    return cores
+
+
+def is_threads(n: object) -> bool:
+    """True for a valid ``num_threads`` setting (see :data:`THREADS_HELP`)."""
+    if n == "auto":
+        return True
+    return isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 4096
 
 
 @contextmanager
-def cpu_threads(n: int, device: torch.device) -> Iterator[None]:
-    """Run CPU work on ``n`` intra-op threads (``n = 0``: leave torch's setting), restored afterwards.
+def cpu_threads(n: Threads, device: torch.device | str) -> Iterator[None]:
+    """Run CPU work on ``n`` intra-op threads (``"auto"``: :func:`resolve_threads`; 0: leave torch's setting),
+    restored afterwards. A CUDA device leaves the setting alone (the host only launches kernels).
 
-    The fit's tensors are small to medium (``(V, C, C)``, ``(Q, H, ...)``): thread hand-offs cost
-    more than the arithmetic, and on a shared 2-core machine two threads ran a 16k-vertex fit about
-    6x slower in CPU time than one.
+    Results do not depend on the count beyond rounding: torch splits reductions differently with more threads,
+    so sums may differ in the last bits (the pipeline's test converts a rig on 1 and on 2 threads and
+    compares the metrics).
     """
-    if device.type != "cpu" or n <= 0 or n == torch.get_num_threads():
+    k = resolve_threads(n)
+    if torch.device(device).type != "cpu" or k <= 0 or k == torch.get_num_threads():
         yield
         return
     old = torch.get_num_threads()
-    torch.set_num_threads(n)
+    torch.set_num_threads(k)
     try:
         yield
     finally:

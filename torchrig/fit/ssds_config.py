@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from torchrig.configtools import check_device, check_fields, is_int, is_number
+from torchrig.threads import THREADS_HELP, Threads, is_threads
 
 __all__ = ["SSDSConfig"]
 
@@ -80,9 +81,10 @@ class SSDSConfig:
         accepted as its old name): :meth:`torchrig.config.TrainConfig.fit_config` fills it in.
     device: ``"cpu"`` (default), ``"cuda"`` or ``"cuda:<index>"``; every tensor of the fit lives there.
         In a run's config this is ``run.device`` (``fit.device`` is accepted as its old name).
-    num_threads: torch intra-op CPU threads during :meth:`SSDSFitter.fit` (default 1: the fit's
-        tensors are small, and on a shared machine more threads often run several times slower;
-        0 leaves torch's setting). Restored when the fit returns.
+    num_threads: torch intra-op CPU threads during :meth:`SSDSFitter.fit`: ``"auto"`` (default: every core
+        the process may use, :func:`torchrig.threads.resolve_threads`), a count, or 0 (leave torch's setting).
+        The steps whose tensors are ``(Q, H)``-sized run on one thread whatever this says. Restored when the
+        fit returns.
     seed: seeds torch at the start of :meth:`SSDSFitter.fit` (default 0).
     weld: fit coincident vertices whose targets agree as one (default True; :mod:`torchrig.fit.weld`).
     """
@@ -117,7 +119,7 @@ class SSDSConfig:
     smoothness_sweeps: int = 8
     dtype: Literal["float32", "float64"] = "float32"
     device: str = "cpu"
-    num_threads: int = 1
+    num_threads: Threads = "auto"
     seed: int = 0
     weld: bool = True
 
@@ -155,7 +157,7 @@ class SSDSConfig:
             ("weights_optimizer", self.weights_optimizer in ("qp", "lbfgs", "adam"), "'qp', 'lbfgs' or 'adam'"),
             ("helper_optimizer", self.helper_optimizer in ("lm", "lbfgs", "adam"), "'lm', 'lbfgs' or 'adam'"),
             ("dtype", self.dtype in ("float32", "float64"), "'float32' or 'float64'"),
-            ("num_threads", i(self.num_threads, 0, 4096), "an integer in [0, 4096] (0: torch's setting)"),
+            ("num_threads", is_threads(self.num_threads), THREADS_HELP),
             ("seed", i(self.seed, 0, 2**63 - 1), "an integer in [0, 2^63)"),
             ("weights_lr", self.weights_lr is None or n(self.weights_lr, 0, lo_open=True), "null or a number > 0"),
             ("helper_lr", self.helper_lr is None or n(self.helper_lr, 0, lo_open=True), "null or a number > 0"),

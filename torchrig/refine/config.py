@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from torchrig.configtools import check_fields, is_int, is_number
+from torchrig.threads import THREADS_HELP, Threads, is_threads
 
 __all__ = ["RefineConfig"]
 
@@ -18,7 +19,8 @@ class RefineConfig:
     iterations: optimiser steps (default 500; 0 returns the input).
     lr: Adam learning rate (default 1e-2).
     batch_poses: training poses per step, a seeded random minibatch (default 64; 0 = all poses).
-    num_threads: torch CPU threads while refining (default 1, faster on small shared machines; 0 = torch's).
+    num_threads: torch CPU threads while refining: ``"auto"`` (default: every core the process may use,
+        :func:`torchrig.threads.resolve_threads`), a count, or 0 (torch's setting).
     method: ``"masked"`` (weights on the fixed supports, coefficients inside the LASSO pattern) or
         ``"joint"`` (:mod:`torchrig.refine.end_to_end`: supports re-selected between phases, helper binds
         trained, and with ``learn_pattern`` every coefficient trained with an L1 proximal step) (default
@@ -45,7 +47,7 @@ class RefineConfig:
     iterations: int = 500
     lr: float = 1e-2
     batch_poses: int = 64
-    num_threads: int = 1
+    num_threads: Threads = "auto"
     method: Literal["masked", "joint"] = "joint"
     l1: float = 1e-3
     phases: int = 1
@@ -62,7 +64,7 @@ class RefineConfig:
             ("iterations", is_int(self.iterations, 0, 10_000_000), "an integer in [0, 1e7]"),
             ("lr", is_number(self.lr, 0, lo_open=True), "a finite number > 0"),
             ("batch_poses", is_int(self.batch_poses, 0), "an integer >= 0 (0: all poses)"),
-            ("num_threads", is_int(self.num_threads, 0, 4096), "an integer in [0, 4096] (0: torch's setting)"),
+            ("num_threads", is_threads(self.num_threads), THREADS_HELP),
             ("method", self.method in ("masked", "joint"), "'masked' or 'joint'"),
             ("l1", is_number(self.l1, 0), "a finite number >= 0"),
             ("phases", is_int(self.phases, 1, 100), "an integer in [1, 100]"),
