@@ -124,3 +124,17 @@ def test_the_benchmark_composes_the_stages_instead_of_reimplementing_them():
                   "stages.sample_test(", "stages.clip_sets(", "stages.export(", "stages.error_table("):  # fmt: skip
         assert stage in src, stage
     assert not hasattr(methods, "controller_kwargs")
+
+
+def test_the_lbs_baseline_is_the_fit_before_its_first_helper(source, sets, fitted):
+    cfg = replace(FIT, candidates=4)  # the same weight candidates with and without helpers
+    res = stages.fit(source, sets.train, cfg)
+    fresh = stages.fit(source, sets.train, replace(cfg, max_helpers=0)).rig
+    assert res.rig.num_helpers == 1 and res.lbs_rig is not None and res.lbs_rig.num_helpers == 0
+    assert torch.equal(res.lbs_rig.weight_indices, fresh.weight_indices)
+    assert torch.equal(res.lbs_rig.weight_values, fresh.weight_values)
+    assert stages.lbs_baseline(source, sets.train, cfg, res) is res.lbs_rig
+    # 2 joints + 1 helper offer 3 candidates, 2 joints alone 2: not the same fit, so it is fitted afresh
+    assert fitted.lbs_rig is None
+    again = stages.lbs_baseline(source, sets.train, FIT, fitted)
+    assert again.num_helpers == 0 and again.weight_indices.shape[0] == source.num_vertices

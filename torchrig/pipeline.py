@@ -217,7 +217,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
 
         # 7. evaluate through the runtime path (rig.glb + controller.onnx alone)
         with timer.stage("evaluate"):
-            ev = stages.evaluate(work, source, sets, converted, cfg.evaluate, cfg.fit_config())
+            ev = stages.evaluate(work, source, sets, converted, cfg.evaluate, cfg.fit_config(), fit)
         # 8. report/: per-clip error plots, the HTML page and the viewer (torchrig.report)
         report = {"source": source_info, "units": cfg.source.units, **ev.report, "before_refine": before,
                   "fit_history": fit.history, "fit_seconds": timer.wall(_FIT_SECONDS),

@@ -72,6 +72,7 @@ __all__ = [
     "error_table",
     "export",
     "runtime_metrics",
+    "lbs_baseline",
     "evaluate",
 ]
 
@@ -127,18 +128,31 @@ class HelperMotion:
 class FitResult:
     """The SSDS fit: ``rig`` (weights over J + H bones), the per-pose helper ``motion`` of the training poses,
     ``history`` (one dict per round), ``stage_seconds``; ``fitter`` keeps the :class:`SSDSFitter` for its
-    ``state_dict()`` (checkpoints) and diagnostics."""
+    ``state_dict()`` (checkpoints) and diagnostics. ``lbs_rig`` is the fit's rig just before its first helper
+    went in, where that is exactly what the same fit with ``max_helpers=0`` returns (:func:`lbs_baseline`), else
+    None."""
 
     rig: ConvertedRig
     motion: HelperMotion
     history: list[dict]
     stage_seconds: dict[str, float]
     fitter: SSDSFitter = field(repr=False)
+    lbs_rig: ConvertedRig | None = None
 
     @classmethod
     def of(cls, fitter: SSDSFitter) -> FitResult:
         m = HelperMotion(fitter.helper_translation_, fitter.helper_rotation_, fitter.helper_scale_)
-        return cls(fitter.rig_, m, fitter.history_, dict(fitter.stage_seconds_), fitter)
+        lbs = fitter.lbs_rig_ if _same_as_lbs_only(fitter.config, fitter.rig_.skeleton.num_joints) else None
+        return cls(fitter.rig_, m, fitter.history_, dict(fitter.stage_seconds_), fitter, lbs)
+
+
+def _same_as_lbs_only(cfg: SSDSConfig, num_joints: int) -> bool:
+    """Whether the fit's rounds before its first insertion are those of the fit with ``max_helpers=0``: a fixed
+    helper budget (``auto`` holds poses back) and the same weight candidates per vertex."""
+    if cfg.max_helpers == "auto":
+        return False
+    K = cfg.max_influences
+    return bool(cfg.candidates) or min(num_joints + cfg.helper_budget(), 2 * K) == min(num_joints, 2 * K)
 
 
 @dataclass
@@ -394,6 +408,16 @@ def runtime_metrics(runtime, pose_sets: dict[str, PoseSet], bbox_diagonal: float
     return out
 
 
+def lbs_baseline(
+    source: Deformer, train: TrainingPoses, fit_cfg: SSDSConfig, result: FitResult | None = None
+) -> ConvertedRig:
+    """The LBS-only rig (the fit with ``max_helpers=0``): the run's own fit ``result`` before its first helper where
+    that is the same (``result.lbs_rig``), else fitted afresh on ``train``."""
+    if result is not None and result.lbs_rig is not None:
+        return result.lbs_rig
+    return fit(source, train, replace(fit_cfg, max_helpers=0)).rig
+
+
 def evaluate(
     folder: Path,
     source: Deformer,
@@ -401,10 +425,12 @@ def evaluate(
     converted: Converted,
     cfg: EvaluateConfig,
     fit_cfg: SSDSConfig,
+    fit_result: FitResult | None = None,
 ) -> Evaluation:
     """The evaluate stage: the exported rig in ``folder/export`` through the runtime path on every pose set.
 
-    With ``cfg.baseline`` also the LBS-only rig (the fit with ``max_helpers=0``), with ``cfg.image`` the
+    With ``cfg.baseline`` also the LBS-only rig (the fit with ``max_helpers=0``; ``fit_result``'s own where it
+    has it, :func:`lbs_baseline`), with ``cfg.image`` the
     worst held-out pose as ``folder/worst_pose.png``. ``cfg.poses`` adds the named sets of an ``.npz``
     (``poses:<name>``). With several meshes in ``rig.glb`` every set (and the baseline's) also holds ``meshes``
     (per-mesh metrics, :func:`runtime_metrics`). Returns the evaluation part of the metrics.json report with
@@ -431,7 +457,7 @@ def evaluate(
     }
     baseline = None
     if cfg.baseline:
-        baseline = fit(source, sets.train, replace(fit_cfg, max_helpers=0)).rig
+        baseline = lbs_baseline(source, sets.train, fit_cfg, fit_result)
         report["baseline_lbs"] = error_table(Converted(baseline, None), pose_sets, diag, runtime.meshes)
     if cfg.image:
         worst = metrics["test"]["worst_pose"]

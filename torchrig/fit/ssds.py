@@ -119,6 +119,8 @@ class SSDSFitter:
         self._cache = None
         self._fallback: tuple[Tensor, Tensor] | None = None
         self._auto: AutoHelperBudget | None = None
+        #: the rig just before the first helper went in: the LBS-only fit of the same data (None until then)
+        self.lbs_rig_: ConvertedRig | None = None
 
     # ============================================================================== public API
     def fit(
@@ -380,6 +382,9 @@ class SSDSFitter:
                 self._auto.at_budget(self, info)
             self._done = True
             return False
+        if self._helpers.num_helpers == 0:
+            self._publish()
+            self.lbs_rig_ = self.rig_
         t0 = time.perf_counter()
         info.update(self._insert_helper())
         self._stall, self._at_count = 0, 0

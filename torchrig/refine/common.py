@@ -1,4 +1,5 @@
-"""What both refine methods share: the fixed skeleton part of the skinning, the rows refine trains, the split."""
+"""What both refine methods share: the fixed skeleton part of the skinning, the rows refine trains, the split,
+the early stop."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from torchrig.rig import ConvertedRig
 from torchrig.rotations import transform_points
 from torchrig.skinning import skinning_transforms
 
-__all__ = ["fixed_joint_points", "rig_rows", "validation_split"]
+__all__ = ["Patience", "fixed_joint_points", "rig_rows", "validation_split"]
 
 
 @torch.no_grad()
@@ -47,3 +48,23 @@ def validation_split(Q: int, every: int, device: torch.device | str | None = Non
     if int(val.sum()) == 0 or int((~val).sum()) == 0:
         val = torch.ones_like(val)
     return (val if bool(val.all()) else ~val), val
+
+
+class Patience:
+    """Early stop on the held-back error: stop once it has not fallen by ``min_improvement`` (relative, on the
+    RMSE) for ``patience`` steps (``patience = 0``: never stop early).
+
+    Args:
+        start: the held-back mean squared error at step ``start_step`` (the reference to improve on).
+    """
+
+    def __init__(self, patience: int, min_improvement: float, start: float, start_step: int = 0) -> None:
+        self.patience, self.ratio = int(patience), (1.0 - float(min_improvement)) ** 2  # RMSE ratio on the MSE
+        self.ref, self.ref_step = start, start_step
+
+    def stop(self, mse: float, step: int) -> bool:
+        """Record the held-back MSE at ``step``; True when the run should stop."""
+        if mse < self.ref * self.ratio:
+            self.ref, self.ref_step = mse, step
+            return False
+        return self.patience > 0 and step - self.ref_step >= self.patience

@@ -21,6 +21,10 @@ class RefineConfig:
     batch_poses: training poses per step, a seeded random minibatch (default 64; 0 = all poses).
     num_threads: torch CPU threads while refining: ``"auto"`` (default: every core the process may use,
         :func:`torchrig.threads.resolve_threads`), a count, or 0 (torch's setting).
+    patience: stop once the held-back error (every 10th training pose, checked every 10 steps) has not fallen by
+        ``min_improvement`` for this many steps (default 100; 0: run every iteration).
+    min_improvement: the relative fall of the held-back RMSE that counts as progress for ``patience`` (default
+        1e-3).
     method: ``"masked"`` (weights on the fixed supports, coefficients inside the LASSO pattern) or
         ``"joint"`` (:mod:`torchrig.refine.end_to_end`: supports re-selected between phases, helper binds
         trained, and with ``learn_pattern`` every coefficient trained with an L1 proximal step) (default
@@ -48,6 +52,8 @@ class RefineConfig:
     lr: float = 1e-2
     batch_poses: int = 64
     num_threads: Threads = "auto"
+    patience: int = 100
+    min_improvement: float = 1e-3
     method: Literal["masked", "joint"] = "joint"
     l1: float = 1e-3
     phases: int = 1
@@ -65,6 +71,8 @@ class RefineConfig:
             ("lr", is_number(self.lr, 0, lo_open=True), "a finite number > 0"),
             ("batch_poses", is_int(self.batch_poses, 0), "an integer >= 0 (0: all poses)"),
             ("num_threads", is_threads(self.num_threads), THREADS_HELP),
+            ("patience", is_int(self.patience, 0, 10_000_000), "an integer in [0, 1e7] (0: no early stop)"),
+            ("min_improvement", is_number(self.min_improvement, 0, 0.5), "a number in [0, 0.5]"),
             ("method", self.method in ("masked", "joint"), "'masked' or 'joint'"),
             ("l1", is_number(self.l1, 0), "a finite number >= 0"),
             ("phases", is_int(self.phases, 1, 100), "an integer in [1, 100]"),

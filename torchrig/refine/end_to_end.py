@@ -43,7 +43,7 @@ from torch import Tensor
 from torchrig.controller import ControllerModule
 from torchrig.controller.features import TARGETS_PER_HELPER, decode_targets
 from torchrig.helper_bones import helper_globals, helper_local_transforms
-from torchrig.refine.common import fixed_joint_points, rig_rows, validation_split
+from torchrig.refine.common import Patience, rig_rows, validation_split
 from torchrig.refine.prox import adam_prox_l1_
 from torchrig.rig import ConvertedRig
 from torchrig.rotations import quat_multiply, quat_normalize, rotvec_to_quat, trs_to_matrix
@@ -100,40 +100,43 @@ def candidate_supports(
 class _Path:
     """Differentiable runtime path on the working rows: ``pred (Q', R, 3)`` of weights over candidate slots.
 
-    Joint slots' transformed vertices ``M_{q,j} v_i`` are fixed (the poses do not change) and
-    precomputed; helper slots are recomputed from the controller and the helper binds.
+    One matrix product per call: with ``W (R, J + H)`` the weights scattered from the candidate slots and
+    ``v~ = (v, 1)``, ``pred_ri = sum_{b, k} (W_rb v~_rk) M_{q, b, a, k}``, a ``(R, 4 (J + H)) @ (4 (J + H), 3 Q')``
+    product whose cost grows with the rows refine changes. The joints' skinning matrices are fixed (the poses do
+    not change) and precomputed; the helpers' come from the controller and the helper binds on every call.
     """
 
     def __init__(self, rig: ConvertedRig, module: ControllerModule, poses: Tensor, idx: Tensor) -> None:
         J, self.H = rig.skeleton.num_joints, rig.num_helpers
-        self.rig, self.module, self.idx = rig, module, idx
-        self.helper_slot = idx >= J  # (R, C)
+        self.rig, self.module, self.idx, self.bones = rig, module, idx, J + self.H
         v = rig.bind_vertices
-        self.globals, self.mesh_inverse, self.fixed = fixed_joint_points(rig, poses, idx)  # fixed: (C, Q, R, 3)
         with torch.no_grad():
+            self.globals = rig.skeleton.forward_kinematics(poses)  # (Q, J, 4, 4)
+            self.mesh_inverse = torch.linalg.inv(rig.mesh_transform)
+            mj = skinning_transforms(self.globals, rig.inverse_bind, self.mesh_inverse)
+            self.joint_m = mj[..., :3, :].contiguous()  # (Q, J, 3, 4)
             # standardised, clamped controller features, fixed as well (module.forward's first half)
             f = torch.clamp(module.features(poses.to(v.dtype)), module.feature_min, module.feature_max)
             self.z = (f - module.feature_mean) / module.feature_std  # (Q, P)
-        self.pair_r, self.pair_c = torch.nonzero(self.helper_slot, as_tuple=True)
-        self.flat = (idx[self.pair_r, self.pair_c] - J) * v.shape[0] + self.pair_r  # into (H * R)
+        self.vh = torch.cat([v, torch.ones_like(v[:, :1])], 1)  # (R, 4)
+        self.ibm_parent = rig.inverse_bind[rig.helper_parents]  # (H, 4, 4)
 
     def __call__(self, weights: Tensor, coef: Tensor, intercept: Tensor, rest: tuple, batch: Tensor | None) -> Tensor:
         pick = (lambda x: x) if batch is None else (lambda x: x.index_select(0, batch))
-        wj = weights * ~self.helper_slot
-        fixed = self.fixed if batch is None else self.fixed.index_select(1, batch)
-        pred = torch.einsum("rc,cqra->qra", wj, fixed)
-        if self.pair_r.numel() == 0:
-            return pred
-        m, rig, v = self.module, self.rig, self.rig.bind_vertices
+        m, rig = self.module, self.rig
+        R = weights.shape[0]
+        dense = weights.new_zeros(R, self.bones).scatter_add(1, self.idx, weights)  # (R, J + H)
+        x = (dense[:, :, None] * self.vh[:, None, :]).reshape(R, 4 * self.bones)
         rt, rq, rs = rest
         y = (pick(self.z) @ coef.T + intercept) * m.target_std  # (Q', T), as ControllerModule.forward
         t, q, s = decode_targets(y.reshape(y.shape[0], self.H, TARGETS_PER_HELPER), rt, rq, rs)
         hg = helper_globals(pick(self.globals), rig.helper_parents, helper_local_transforms(t, q, s))
-        ibm = torch.linalg.inv(trs_to_matrix(rt, rq, rs)) @ rig.inverse_bind[rig.helper_parents]
+        ibm = torch.linalg.inv(trs_to_matrix(rt, rq, rs)) @ self.ibm_parent
         mh = skinning_transforms(hg, ibm, self.mesh_inverse)  # (Q', H, 4, 4)
-        hx = torch.einsum("qhab,rb->qhra", mh[..., :3, :3], v) + mh[..., None, :3, 3]  # (Q', H, R, 3)
-        vals = hx.reshape(hx.shape[0], -1, 3).index_select(1, self.flat)
-        return pred.index_add(1, self.pair_r, vals * weights[self.pair_r, self.pair_c][None, :, None])
+        mats = torch.cat([pick(self.joint_m), mh[..., :3, :]], 1)  # (Q', J + H, 3, 4)
+        Qb = mats.shape[0]
+        pred = x @ mats.permute(1, 3, 0, 2).reshape(4 * self.bones, Qb * 3)  # (R, Q' * 3)
+        return pred.reshape(R, Qb, 3).transpose(0, 1)
 
 
 def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, validation_every, eval_every):
@@ -160,7 +163,8 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
     tr_y, va_y = targets[train], targets[val]
 
     # parameters: logits over the candidates, controller coefficients, helper-bind deltas
-    w0 = torch.cat([rig.weight_values, torch.zeros(rows.numel(), cand.shape[1] - K, dtype=dt)], 1)
+    dev = rig.bind_vertices.device
+    w0 = torch.cat([rig.weight_values, torch.zeros(rows.numel(), cand.shape[1] - K, dtype=dt, device=dev)], 1)
     logits = torch.where(valid & (w0 > 0), w0.clamp(min=1e-12).log(), torch.full_like(w0, -math.inf))
     narrow = logits.clone()  # the K-sparse logits (support slots only)
     wide_init = math.log(1e-3)  # a newly offered candidate starts at ~1e-3 of the vertex's weight
@@ -168,7 +172,7 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
     anchored = not module.info.get("fit_intercept", True)
     intercept = module.intercept.detach().clone().requires_grad_(not anchored)
     # rigid helpers (scale targets all exactly 0, rest scale 1) keep their scale fixed
-    tgt = torch.arange(coef.shape[0]) % TARGETS_PER_HELPER >= 6
+    tgt = torch.arange(coef.shape[0], device=coef.device) % TARGETS_PER_HELPER >= 6
     rigid = bool((coef[tgt] == 0).all() and (intercept[tgt] == 0).all() and (module.helper_rest_scale == 1).all())
     frozen = tgt[:, None].expand_as(coef).clone() if rigid else torch.zeros_like(coef, dtype=torch.bool)
     learn_pattern = bool(cfg.learn_pattern)
@@ -176,9 +180,9 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
         frozen |= module.mask == 0
     train_bind = bool(cfg.train_bind)
     d = float(bbox_diagonal)
-    bind_t = torch.zeros(H, 3, dtype=dt, requires_grad=train_bind)  # rest translation delta / bbox diagonal
-    bind_r = torch.zeros(H, 3, dtype=dt, requires_grad=train_bind)  # rest rotation delta, rotation vector
-    bind_s = torch.zeros(H, 3, dtype=dt, requires_grad=train_bind and not rigid)  # log rest-scale delta
+    bind_t = torch.zeros(H, 3, dtype=dt, device=dev, requires_grad=train_bind)  # rest translation delta / bbox diagonal
+    bind_r = torch.zeros(H, 3, dtype=dt, device=dev, requires_grad=train_bind)  # rest rotation delta, rotation vector
+    bind_s = torch.zeros(H, 3, dtype=dt, device=dev, requires_grad=train_bind and not rigid)  # log rest-scale delta
     t0, q0, s0 = module.helper_rest_translation, module.helper_rest_rotation, module.helper_rest_scale
 
     def rest():
@@ -210,6 +214,7 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
     per_phase = max(1, cfg.iterations // phases)
     Qt, bs = tr_y.shape[0], cfg.batch_poses
     gen = torch.Generator().manual_seed(0)
+    on_cpu = tr_y.device.type == "cpu"
     it = 0
     for phase in range(phases):
         stages = (
@@ -228,6 +233,13 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
                     frozen |= coef == 0
             params = [p for p in (lg, coef, intercept, bind_t, bind_r, bind_s) if p.requires_grad]
             opt = torch.optim.Adam(params, lr=cfg.lr)
+            # the stage's minibatches, drawn up front (one host-to-device copy, the same draws on every device)
+            batches = (
+                torch.stack([torch.randperm(Qt, generator=gen)[:bs] for _ in range(steps)]).to(tr_y.device)
+                if 0 < bs < Qt
+                else None
+            )
+            flat = Patience(cfg.patience, cfg.min_improvement, best_val)
             for s in range(1, steps + 1):
                 it += 1
                 for g in opt.param_groups:  # cosine schedule, restarted per stage
@@ -235,22 +247,27 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
                         _MIN_LR_RATIO + (1 - _MIN_LR_RATIO) * 0.5 * (1 + math.cos(math.pi * (s - 1) / steps))
                     )
                 opt.zero_grad()
-                batch = torch.randperm(Qt, generator=gen)[:bs].to(tr_y.device) if 0 < bs < Qt else None
+                batch = batches[s - 1] if batches is not None else None
                 loss = mse(tr_path, tr_y, lg, batch) / loss0
-                if not torch.isfinite(loss):
+                evaluate = stage == "narrow" and (s % eval_every == 0 or s == steps)
+                if (on_cpu or evaluate) and not torch.isfinite(loss):  # on a GPU only where it syncs anyway
                     log.warning("refine (joint): non-finite loss at iteration %d; keeping the best iterate", it)
                     break
                 loss.backward()
                 opt.step()
                 if learn_pattern and not (last and debias):
                     adam_prox_l1_(coef, opt, l1)
-                if stage == "narrow" and (s % eval_every == 0 or s == steps):
+                if evaluate:
                     v = val_mse(lg)
                     if tb is not None:
                         tb.add_scalar("refine/train_rmse_pct", 100 * (float(loss.detach()) * loss0) ** 0.5 / d, it)
                         tb.add_scalar("refine/val_rmse_pct", 100 * v**0.5 / d, it)
                     if v < best_val:
                         best_val, best = v, snapshot(lg)
+                    if flat.stop(v, s):
+                        log.info("refine (joint): held-back error flat for %d steps; stopped at step %d of %d",
+                                 s - flat.ref_step, s, steps)  # fmt: skip
+                        break
             with torch.no_grad():
                 if stage == "wide":  # re-select: each vertex keeps its K largest candidates
                     keep = torch.topk(torch.softmax(lg, 1), K, dim=1).indices

@@ -25,7 +25,7 @@ from torch import Tensor
 
 from torchrig.controller import ControllerModule
 from torchrig.helper_bones import helper_globals, helper_local_transforms
-from torchrig.refine.common import fixed_joint_points, rig_rows, validation_split
+from torchrig.refine.common import Patience, fixed_joint_points, rig_rows, validation_split
 from torchrig.rig import ConvertedRig
 from torchrig.skinning import skinning_transforms
 
@@ -118,6 +118,7 @@ def masked_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, vali
     best = snapshot()
     gen = torch.Generator().manual_seed(0)
     Qt, bs = train_y.shape[0], cfg.batch_poses
+    flat = Patience(cfg.patience, cfg.min_improvement, best_val)
     for it in range(1, cfg.iterations + 1):
         opt.zero_grad()
         if 0 < bs < Qt:  # a seeded random minibatch of training poses per step
@@ -138,6 +139,9 @@ def masked_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, vali
                 tb.add_scalar("refine/val_rmse_pct", 100 * v**0.5 / bbox_diagonal, it)
             if v < best_val:
                 best_val, best = v, snapshot()
+            if flat.stop(v, it):
+                log.info("refine: held-back error flat for %d steps; stopped at step %d", it - flat.ref_step, it)
+                break
     log.info("refine: validation RMSE %.4g -> %.4g", start_val**0.5, best_val**0.5)
     best_logits, best_state = best
     module.set_trainable(False)
