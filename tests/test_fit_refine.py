@@ -15,6 +15,7 @@ from torchrig.controller import LassoController
 from torchrig.fit.ssds import SSDSConfig, SSDSFitter
 from torchrig.io.gltf import load_gltf
 from torchrig.refine import refine
+from torchrig.refine.common import Patience
 from torchrig.refine.masked import _loss, _Skinner
 from torchrig.sampling import random_poses
 
@@ -212,3 +213,36 @@ def test_joint_refine_with_the_lasso_pattern_kept_trains_inside_it(fitted):
     _, new_module = refine(rig, module, poses, targets, cfg)
     assert torch.all(new_module.effective_coef()[module.mask == 0] == 0)
     assert not torch.equal(new_module.effective_coef(), module.effective_coef())
+
+
+class _Scalars:
+    """A SummaryWriter stand-in that records the scalars refine writes."""
+
+    def __init__(self):
+        self.steps: dict[str, list[int]] = {}
+
+    def add_scalar(self, tag, value, step):
+        self.steps.setdefault(tag, []).append(step)
+
+
+@pytest.mark.parametrize("method", ["joint", "masked"])
+def test_refine_stops_when_the_held_back_error_is_flat(fitted, method):
+    _, rig, module, poses, targets = fitted
+    runs = {}
+    for patience, min_improvement in ((0, 1e-3), (20, 0.5)):  # a 50 % fall every 20 steps never comes
+        tb = _Scalars()
+        cfg = RefineConfig(resolve="none", method=method, iterations=80, patience=patience,
+                           min_improvement=min_improvement)  # fmt: skip
+        runs[patience] = refine(rig, module, poses, targets, cfg, tb=tb)
+        assert tb.steps["refine/val_rmse_pct"] == ([10, 20] if patience else list(range(10, 81, 10)))
+    # stopped early, the result is still never worse than the input on the held-back poses
+    before = _val_rmse(rig, module, poses, targets)
+    assert _val_rmse(*runs[20], poses, targets) <= before * (1 + 1e-5)
+
+
+def test_patience_counts_steps_since_the_last_real_improvement():
+    flat = Patience(30, 0.1, start=1.0)
+    assert not flat.stop(0.95, 10)  # RMSE 2.5 % lower: not progress, 10 steps since step 0
+    assert not flat.stop(0.5, 20)  # RMSE 29 % lower: progress, the reference moves to step 20
+    assert not flat.stop(0.49, 40) and flat.stop(0.49, 50)  # 30 steps without progress
+    assert not Patience(0, 0.1, start=1.0).stop(1.0, 10**6)  # 0: never
