@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyError as e:
         p.error(str(e.args[0]))
     work = Path(args.work)
-    command = "OMP_NUM_THREADS=1 python scripts/bench_characters.py " + " ".join(shlex.quote(a) for a in argv)
+    command = "python scripts/bench_characters.py " + " ".join(shlex.quote(a) for a in argv)
     keys = [job_key(j) for u in units for j in u]
     if args.render:
         summary = json.loads((work / "summary.json").read_text()) if (work / "summary.json").is_file() else {}

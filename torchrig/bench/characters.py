@@ -143,6 +143,7 @@ def run_torchrig(job: dict, timeout: float = 7200.0) -> dict:
             "max_rss_mb": usage.ru_maxrss / 1024.0,
         },  # fmt: skip
         "stage_seconds": m["fit_seconds"],
+        "timing": m.get("timing", {}),
         "errors": {k: {f: v[f] for f in short if f in v} for k, v in m["sets"].items()},
         "baseline_lbs": {k: {f: v[f] for f in short if f in v} for k, v in m.get("baseline_lbs", {}).items()},
         "before_refine": {k: {f: v[f] for f in short if f in v} for k, v in m.get("before_refine", {}).items()},
