@@ -334,3 +334,14 @@ def test_the_thread_count_does_not_change_the_result(tmp_path):
     for name, m in one["sets"].items():
         for key in ("rmse", "max", "mean"):
             assert two["sets"][name][key] == pytest.approx(m[key], rel=1e-3), (name, key)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_a_cuda_run_keeps_every_stage_on_the_device_and_matches_the_cpu_run(tmp_path):
+    # Delta Mush source (sparse smoothing), fit, controller, joint refine with its NNLS re-solves, export, evaluate
+    runs = {dev: convert(_cfg(tmp_path, "source.deformer=delta_mush", f"run.device={dev}", name=dev))
+            for dev in ("cpu", "cuda")}  # fmt: skip
+    cpu, gpu = (json.loads((runs[d] / "metrics.json").read_text()) for d in ("cpu", "cuda"))
+    assert gpu["helpers"] == cpu["helpers"]
+    for name in ("train", "test"):
+        assert gpu["sets"][name]["rmse"] == pytest.approx(cpu["sets"][name]["rmse"], rel=2e-2), name

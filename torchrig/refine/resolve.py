@@ -49,13 +49,15 @@ def resolve_through_controller(
     key = torch.cat([v.double(), idx.double(), val.double()], dim=1)
     _, inverse = torch.unique(key, dim=0, return_inverse=True)
     G = int(inverse.max()) + 1
-    first = torch.full((G,), v.shape[0], dtype=torch.long).scatter_reduce(
-        0, inverse, torch.arange(v.shape[0]), reduce="amin"
+    first = torch.full((G,), v.shape[0], dtype=torch.long, device=v.device).scatter_reduce(
+        0, inverse, torch.arange(v.shape[0], device=v.device), reduce="amin"
     )  # (G,) one representative per group of coincident vertices with equal weights
     tgt = targets.to(torch.float64)
     dev = (tgt - tgt[:, first[inverse]]).norm(dim=-1).amax(0)  # (V,) each copy's largest distance to its group's
     tol = 1e-6 * float((v.amax(0) - v.amin(0)).norm().clamp(min=1e-12))
-    consistent = ~torch.zeros(G, dtype=torch.bool).index_put_((inverse[dev > tol],), torch.tensor(True))
+    consistent = ~torch.zeros(G, dtype=torch.bool, device=v.device).index_put_(
+        (inverse[dev > tol],), torch.tensor(True, device=v.device)
+    )
     bones = rig.bone_transforms(poses.to(v), *(x.to(v) for x in module(poses.to(torch.float32))))
     res = resolve_weights(
         v[first], inverse[rig.faces], bones, targets[:, first], idx[first], val[first], rig.max_influences, rings=rings

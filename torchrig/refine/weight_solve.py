@@ -75,8 +75,8 @@ def weight_normal_equations(bind_vertices: Tensor, transforms: Tensor, targets: 
     y = targets.double()
     P = torch.einsum("qbra,qcrd->bcad", m, m)  # (B, B, 4, 4)
     V, B = u.shape[0], m.shape[1]
-    r = torch.zeros(V, B, 4, dtype=torch.float64)
-    yy = torch.zeros(V, dtype=torch.float64)
+    r = torch.zeros(V, B, 4, dtype=torch.float64, device=m.device)
+    yy = torch.zeros(V, dtype=torch.float64, device=m.device)
     for c in pose_chunks(m.shape[0], V * B):
         r += torch.einsum("qbra,qvr->vba", m[c], y[c])
         yy += (y[c] ** 2).sum((0, 2))
@@ -157,7 +157,8 @@ def resolve_weights(
     if int(max_influences) != max_influences or max_influences < 1:
         raise ValueError(f"resolve_weights: max_influences must be an integer >= 1, got {max_influences!r}")
     check_sparse_weights(bind_vertices, weight_indices, weight_values, B)
-    G, g, yy = weight_normal_equations(bind_vertices.cpu(), transforms.cpu(), targets.cpu())
+    # the normal equations where the data lives (a GPU builds them fast), then the per-vertex NNLS on the CPU (scipy)
+    G, g, yy = (x.cpu() for x in weight_normal_equations(bind_vertices, transforms, targets))
     old = torch.zeros(V, B, dtype=torch.float64).scatter_add_(1, weight_indices.cpu(), weight_values.cpu().double())
     err_old = _sse(old, G, g, yy)
     cand = _candidates(weight_indices.cpu(), weight_values.cpu(), faces.cpu(), B, rings)
