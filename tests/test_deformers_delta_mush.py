@@ -154,6 +154,12 @@ def test_sparse_smoothing_equals_the_edge_loop():
     ref = umbrella_smooth(welded, d.edge_src, d.edge_dst, 7, 0.6)
     torch.testing.assert_close(d.smooth(x), ref, atol=1e-12, rtol=0)
     torch.testing.assert_close(d.smooth(x[1]), ref[1], atol=1e-12, rtol=0)
+    # the deformation (vertex-major frames, the face incidence as a sparse product) is the reference formula
+    pose = R.random_quat(3, 2, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    s = d.smooth(d.blend(d.skin_transforms(pose)))
+    frames = vertex_frames(s, d.welded_faces, d.neighbour)[:, d.weld]
+    expected = s[:, d.weld] + (frames @ d.deltas[..., None])[..., 0]
+    torch.testing.assert_close(d.deform(pose), expected, atol=1e-12, rtol=0)
     # an isolated vertex keeps its row of the identity; rows sum to one
     src, dst = mesh_edges(torch.tensor([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]), 5)
     crow, col, val = smoothing_step_operator(src, dst, 5, 0.5)

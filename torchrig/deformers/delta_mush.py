@@ -30,6 +30,7 @@ from torchrig.skinned_mesh import SkinnedMesh
 
 __all__ = [
     "DeltaMushDeformer",
+    "face_incidence",
     "mesh_edges",
     "smoothing_step_operator",
     "umbrella_smooth",
@@ -93,10 +94,26 @@ def smoothing_step_operator(src: Tensor, dst: Tensor, num_vertices: int, step: f
     return crow, cols, vals
 
 
-def _csr(crow: Tensor, col: Tensor, values: Tensor, size: int) -> Tensor:
+def face_incidence(faces: Tensor, num_vertices: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The vertex-face incidence ``S (V, F)`` in CSR form (``S_vf`` = how often vertex ``v`` is a corner of face
+    ``f``): ``S @ face_normals`` is :func:`vertex_normals`' sum of the face normals at each vertex.
+
+    Returns:
+        ``crow_indices (V + 1,)``, ``col_indices (nnz,)`` and ``values (nnz,)`` float64.
+    """
+    V, F = int(num_vertices), faces.shape[0]
+    key = faces.long().reshape(-1) * max(F, 1) + torch.arange(F, device=faces.device).repeat_interleave(3)
+    key, counts = torch.unique(key, return_counts=True)  # sorted: by vertex, then face
+    rows, cols = key // max(F, 1), key % max(F, 1)
+    crow = torch.cat([torch.zeros(1, dtype=torch.long, device=faces.device),
+                      torch.cumsum(torch.bincount(rows, minlength=V), 0)])  # fmt: skip
+    return crow, cols, counts.to(torch.float64)
+
+
+def _csr(crow: Tensor, col: Tensor, values: Tensor, shape: tuple[int, int]) -> Tensor:
     with warnings.catch_warnings():  # "sparse CSR support is in beta": the product used here is stable
         warnings.simplefilter("ignore", UserWarning)
-        return torch.sparse_csr_tensor(crow, col, values, (size, size))
+        return torch.sparse_csr_tensor(crow, col, values, shape)
 
 
 def _unit(v: Tensor) -> Tensor:
@@ -167,6 +184,10 @@ class DeltaMushDeformer(Deformer):
         self.register_buffer("step_crow", crow)
         self.register_buffer("step_col", col)
         self.register_buffer("step_values", vals)
+        crow, col, vals = face_incidence(wfaces, count.shape[0])
+        self.register_buffer("incidence_crow", crow)
+        self.register_buffer("incidence_col", col)
+        self.register_buffer("incidence_values", vals)
         # rest mesh R, its smoothing S0 and frames; the tangent neighbour is the most tangential edge
         rest = self.blend(self.skin_transforms(self.skeleton.rest_pose(1)))[0]
         smooth = self.smooth(rest)  # (U, 3)
@@ -186,22 +207,44 @@ class DeltaMushDeformer(Deformer):
     def smooth(self, vertices: Tensor) -> Tensor:
         """The rig's smoothing of meshes ``(..., V, 3)``: split copies averaged into one vertex of the graph,
         then ``iterations`` umbrella steps of size ``step``; returns ``(..., U, 3)`` (``U`` welded vertices)."""
-        total = torch.zeros(*vertices.shape[:-2], self.weld_count.shape[0], 3, dtype=vertices.dtype,
-                            device=vertices.device).index_add(-2, self.weld, vertices)  # fmt: skip
-        welded = total / self.weld_count.to(vertices.dtype)[:, None]
-        if self.iterations == 0:
-            return welded
-        U, lead = welded.shape[-2], welded.shape[:-2]
-        B = _csr(self.step_crow, self.step_col, self.step_values.to(vertices.dtype), U)
-        y = welded.reshape(-1, U, 3).permute(1, 0, 2).reshape(U, -1)  # (U, Q * 3): one sparse product per step
-        for _ in range(self.iterations):
-            y = B @ y
-        return y.reshape(U, -1, 3).permute(1, 0, 2).reshape(*lead, U, 3)
+        lead = vertices.shape[:-2]
+        rows = self._smooth_rows(vertices.reshape(-1, *vertices.shape[-2:]))
+        return rows.permute(1, 0, 2).reshape(*lead, rows.shape[0], 3)
+
+    def _smooth_rows(self, vertices: Tensor) -> Tensor:
+        """:meth:`smooth` of ``(N, V, 3)`` meshes, vertex-major: ``(U, N, 3)`` (every later step gathers and
+        scatters whole rows of ``N`` poses, and each umbrella step is one sparse product)."""
+        U, N = self.weld_count.shape[0], vertices.shape[0]
+        x = vertices.permute(1, 0, 2)  # (V, N, 3)
+        total = torch.zeros(U, N, 3, dtype=x.dtype, device=x.device).index_add(0, self.weld, x)
+        y = (total / self.weld_count.to(x.dtype)[:, None, None]).reshape(U, N * 3)
+        if self.iterations:
+            B = _csr(self.step_crow, self.step_col, self.step_values.to(x.dtype), (U, U))
+            for _ in range(self.iterations):
+                y = B @ y
+        return y.reshape(U, N, 3)
+
+    def _frames_rows(self, s: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:func:`vertex_frames` of vertex-major meshes ``s (U, N, 3)``: tangents, bitangents, normals, each
+        ``(U, N, 3)``."""
+        U, N = s.shape[0], s.shape[1]
+        f = self.welded_faces
+        a, b, c = (s.index_select(0, f[:, k]) for k in range(3))  # (F, N, 3)
+        fn = torch.cross(b - a, c - a, dim=-1)  # |fn| = 2 * area
+        S = _csr(self.incidence_crow, self.incidence_col, self.incidence_values.to(s.dtype), (U, f.shape[0]))
+        n = _unit((S @ fn.reshape(f.shape[0], N * 3)).reshape(U, N, 3))
+        e = s.index_select(0, self.neighbour) - s
+        t = _unit(e - (e * n).sum(-1, keepdim=True) * n)
+        return t, torch.cross(n, t, dim=-1), n
 
     def _deform(self, rotations: Tensor) -> Tensor:
-        smooth = self.smooth(self.blend(self.skin_transforms(rotations)))  # (Q, U, 3)
-        frames = vertex_frames(smooth, self.welded_faces, self.neighbour)  # (Q, U, 3, 3)
-        return smooth[..., self.weld, :] + (frames[..., self.weld, :, :] @ self.deltas[..., None])[..., 0]
+        lbs = self.blend(self.skin_transforms(rotations))  # (..., V, 3)
+        lead, V = lbs.shape[:-2], lbs.shape[-2]
+        s = self._smooth_rows(lbs.reshape(-1, V, 3))  # (U, N, 3)
+        t, b, n = (x.index_select(0, self.weld) for x in self._frames_rows(s))  # each copy takes its vertex's frame
+        d = self.deltas.to(s.dtype)[:, None, :]  # (V, 1, 3): the detail in the frame (t, b, n)
+        out = s.index_select(0, self.weld) + t * d[..., 0:1] + b * d[..., 1:2] + n * d[..., 2:3]  # (V, N, 3)
+        return out.permute(1, 0, 2).reshape(*lead, V, 3)
 
 
 def welded_ids(vertices: Tensor) -> tuple[Tensor, Tensor]:
