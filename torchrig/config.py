@@ -88,7 +88,7 @@ class RunConfig:
     checkpoint_every: save a checkpoint every N fit rounds (default 1).
     progress: show progress bars (default True).
     num_threads: torch CPU threads of the stages without their own setting (sampling, controller, export,
-        evaluate): ``"auto"`` (default: every core the process may use, :func:`torchrig.threads.resolve_threads`),
+        evaluate): ``"auto"`` (default: every idle core the process may use, :func:`torchrig.threads.resolve_threads`),
         a count, or 0 (torch's setting). ``fit.num_threads`` and ``refine.num_threads`` set their stages'.
     """
 

@@ -2,7 +2,10 @@
 
 ``"auto"`` (every stage's default) is every core the process may run on (``os.sched_getaffinity``: a container's
 or ``taskset``'s CPU set, not the machine's count), capped by ``OMP_NUM_THREADS`` when that is set to a positive
-integer, the usual way to give a process fewer threads (a benchmark's one-thread jobs, a shared machine).
+integer (the usual way to give a process fewer threads), less the cores other processes keep busy (the 1-minute
+load average beyond this process, :func:`idle_cores`): the stages' parallel regions are short, and a thread that
+waits for a descheduled sibling at every one of them costs more than it brings. On a 2-core machine with a load
+average near 10, a 1,728-vertex refine took 12 CPU s on one thread and several times that on two.
 """
 
 from __future__ import annotations
@@ -14,13 +17,13 @@ from typing import Literal
 
 import torch
 
-__all__ = ["Threads", "available_cores", "resolve_threads", "is_threads", "THREADS_HELP", "cpu_threads"]
+__all__ = ["Threads", "available_cores", "idle_cores", "resolve_threads", "is_threads", "THREADS_HELP", "cpu_threads"]
 
 #: a ``num_threads`` setting: ``"auto"``, or a count (0: leave torch's setting)
 Threads = int | Literal["auto"]
 
 #: the expected value, for a config error
-THREADS_HELP = "'auto' (every core the process may use) or an integer in [0, 4096] (0: torch's setting)"
+THREADS_HELP = "'auto' (every idle core the process may use) or an integer in [0, 4096] (0: torch's setting)"
 
 
 def available_cores() -> int:
@@ -32,16 +35,26 @@ def available_cores() -> int:
     return max(1, n)
 
 
+def idle_cores(cores: int) -> int:
+    """Of ``cores``, those not kept busy by other processes: ``cores + 1 - load`` (the 1-minute load average
+    counts this process too), at least 1; ``cores`` where the load average is unknown."""
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return cores
+    return max(1, min(cores, cores + 1 - round(load)))
+
+
 def resolve_threads(n: Threads) -> int:
-    """The thread count a setting means: ``"auto"`` -> :func:`available_cores` (capped by a positive integer
-    ``OMP_NUM_THREADS``); a count as it is (0: leave torch's setting)."""
+    """The thread count a setting means: ``"auto"`` -> :func:`available_cores`, capped by a positive integer
+    ``OMP_NUM_THREADS`` and by :func:`idle_cores`; a count as it is (0: leave torch's setting)."""
     if n != "auto":
         return int(n)
     cores = available_cores()
     env = os.environ.get("OMP_NUM_THREADS", "").strip()
     if env.isdigit() and int(env) > 0:
         cores = min(cores, int(env))
-    return cores
+    return idle_cores(cores)
 
 
 def is_threads(n: object) -> bool:

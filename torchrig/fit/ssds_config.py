@@ -81,7 +81,7 @@ class SSDSConfig:
         accepted as its old name): :meth:`torchrig.config.TrainConfig.fit_config` fills it in.
     device: ``"cpu"`` (default), ``"cuda"`` or ``"cuda:<index>"``; every tensor of the fit lives there.
         In a run's config this is ``run.device`` (``fit.device`` is accepted as its old name).
-    num_threads: torch intra-op CPU threads during :meth:`SSDSFitter.fit`: ``"auto"`` (default: every core
+    num_threads: torch intra-op CPU threads during :meth:`SSDSFitter.fit`: ``"auto"`` (default: every idle core
         the process may use, :func:`torchrig.threads.resolve_threads`), a count, or 0 (leave torch's setting).
         The steps whose tensors are ``(Q, H)``-sized run on one thread whatever this says. Restored when the
         fit returns.

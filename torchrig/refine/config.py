@@ -19,7 +19,7 @@ class RefineConfig:
     iterations: optimiser steps (default 500; 0 returns the input).
     lr: Adam learning rate (default 1e-2).
     batch_poses: training poses per step, a seeded random minibatch (default 64; 0 = all poses).
-    num_threads: torch CPU threads while refining: ``"auto"`` (default: every core the process may use,
+    num_threads: torch CPU threads while refining: ``"auto"`` (default: every idle core the process may use,
         :func:`torchrig.threads.resolve_threads`), a count, or 0 (torch's setting).
     patience: stop once the held-back error (every 10th training pose, checked every 10 steps) has not fallen by
         ``min_improvement`` for this many steps (default 100; 0: run every iteration).
