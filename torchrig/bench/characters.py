@@ -42,8 +42,10 @@ __all__ = ["METHODS", "CHARACTER_CASES", "plan", "job_key", "run_torchrig", "exp
 
 #: the two methods, in run order: torchrig's command (it writes the pose sets), then the peer
 METHODS = ("torchrig", "peer")
-#: the multi-joint character cases of issue 10 / 11
-CHARACTER_CASES = ("biped_dqs", "biped_deltamush", "quadruped_dqs", "quadruped_deltamush")
+#: the multi-joint character cases: the procedural biped and quadruped (6-7k vertices), CesiumMan (3,273 vertices,
+#: a real asset) and the quadruped meshed coarser (1,728 vertices, the size many games ship)
+CHARACTER_CASES = ("biped_dqs", "biped_deltamush", "quadruped_dqs", "quadruped_deltamush", "cesiumman_dqs",
+                   "cesiumman_deltamush", "quadruped_small_deltamush")  # fmt: skip
 
 
 def job_key(job: dict) -> str:
