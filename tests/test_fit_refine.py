@@ -229,7 +229,7 @@ class _Scalars:
 def test_refine_stops_when_the_held_back_error_is_flat(fitted, method):
     _, rig, module, poses, targets = fitted
     runs = {}
-    for patience, min_improvement in ((0, 1e-3), (20, 0.5)):  # a 50 % fall every 20 steps never comes
+    for patience, min_improvement in ((0, 1e-3), (0.25, 0.5)):  # a 50 % fall in 20 of the 80 steps never comes
         tb = _Scalars()
         cfg = RefineConfig(resolve="none", method=method, iterations=80, patience=patience,
                            min_improvement=min_improvement)  # fmt: skip
@@ -237,7 +237,7 @@ def test_refine_stops_when_the_held_back_error_is_flat(fitted, method):
         assert tb.steps["refine/val_rmse_pct"] == ([10, 20] if patience else list(range(10, 81, 10)))
     # stopped early, the result is still never worse than the input on the held-back poses
     before = _val_rmse(rig, module, poses, targets)
-    assert _val_rmse(*runs[20], poses, targets) <= before * (1 + 1e-5)
+    assert _val_rmse(*runs[0.25], poses, targets) <= before * (1 + 1e-5)
 
 
 def test_patience_counts_steps_since_the_last_real_improvement():

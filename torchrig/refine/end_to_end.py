@@ -239,7 +239,7 @@ def joint_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, valid
                 if 0 < bs < Qt
                 else None
             )
-            flat = Patience(cfg.patience, cfg.min_improvement, best_val)
+            flat = Patience(round(cfg.patience * steps), cfg.min_improvement, best_val)
             for s in range(1, steps + 1):
                 it += 1
                 for g in opt.param_groups:  # cosine schedule, restarted per stage

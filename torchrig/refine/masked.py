@@ -118,7 +118,7 @@ def masked_refine(full_rig, module, poses, targets, cfg, tb, bbox_diagonal, vali
     best = snapshot()
     gen = torch.Generator().manual_seed(0)
     Qt, bs = train_y.shape[0], cfg.batch_poses
-    flat = Patience(cfg.patience, cfg.min_improvement, best_val)
+    flat = Patience(round(cfg.patience * cfg.iterations), cfg.min_improvement, best_val)
     for it in range(1, cfg.iterations + 1):
         opt.zero_grad()
         if 0 < bs < Qt:  # a seeded random minibatch of training poses per step
