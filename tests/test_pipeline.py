@@ -73,6 +73,13 @@ def test_run_directory_contract(finished_run: Path):
             assert key in s and s[key] == s[key], key  # present and not NaN
     assert m["helpers"] == 1 and m["influences"] == 3  # K = min(4, J + H) with 2 joints + 1 helper
     assert set(m["fit_seconds"]) >= {"sampling", "fit", "controller", "export", "evaluate"}
+    # timing: wall and CPU seconds of every stage, the fit_seconds stages included with the same wall seconds
+    stages = {"source", "sampling", "fit", "controller", "refine", "export", "evaluate", "report"}
+    assert set(m["timing"]) == stages
+    for name, t in m["timing"].items():
+        assert set(t) == {"wall_s", "cpu_s"} and t["wall_s"] > 0 and t["cpu_s"] > 0, name
+        if name in m["fit_seconds"]:
+            assert t["wall_s"] == m["fit_seconds"][name], name
     # the helper rig, through the runtime path, is better than the LBS-only baseline on held-out poses
     assert m["sets"]["test"]["rmse"] < m["baseline_lbs"]["test"]["rmse"]
     assert m["sets"]["test"]["rmse"] <= m["before_refine"]["test"]["rmse"] * 1.05
@@ -308,3 +315,33 @@ def test_fit_sweep_script_refits_the_run_and_applies_overrides(finished_run: Pat
                          cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})  # fmt: skip
     assert bad.returncode == 2 and "is not a finished run directory: config.yaml is missing" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+def test_the_thread_count_does_not_change_the_result(tmp_path):
+    # the same conversion on 1 and on 2 threads (every stage's num_threads): the fit runs on that many threads and
+    # every error of metrics.json agrees to 0.1 % (threads only reorder floating-point sums)
+    seen: dict[int, set[int]] = {}
+    metrics = {}
+    for n in (1, 2):
+        seen[n] = set()
+        cfg = _cfg(tmp_path, "source.deformer=delta_mush", f"run.num_threads={n}", f"fit.num_threads={n}",
+                   f"refine.num_threads={n}", name=f"threads{n}")  # fmt: skip
+        run = convert(cfg, on_round=lambda info, n=n: seen[n].add(torch.get_num_threads()))
+        metrics[n] = json.loads((run / "metrics.json").read_text())
+    assert seen == {1: {1}, 2: {2}}
+    one, two = metrics[1], metrics[2]
+    assert two["helpers"] == one["helpers"] and set(two["sets"]) == set(one["sets"])
+    for name, m in one["sets"].items():
+        for key in ("rmse", "max", "mean"):
+            assert two["sets"][name][key] == pytest.approx(m[key], rel=1e-3), (name, key)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_a_cuda_run_keeps_every_stage_on_the_device_and_matches_the_cpu_run(tmp_path):
+    # Delta Mush source (sparse smoothing), fit, controller, joint refine with its NNLS re-solves, export, evaluate
+    runs = {dev: convert(_cfg(tmp_path, "source.deformer=delta_mush", f"run.device={dev}", name=dev))
+            for dev in ("cpu", "cuda")}  # fmt: skip
+    cpu, gpu = (json.loads((runs[d] / "metrics.json").read_text()) for d in ("cpu", "cuda"))
+    assert gpu["helpers"] == cpu["helpers"]
+    for name in ("train", "test"):
+        assert gpu["sets"][name]["rmse"] == pytest.approx(cpu["sets"][name]["rmse"], rel=2e-2), name

@@ -20,6 +20,7 @@ from torchrig.config import TrainConfig
 from torchrig.deformers.base import Deformer
 from torchrig.fit.ssds import SSDSFitter
 from torchrig.fit.summary import fit_summary
+from torchrig.rig import ConvertedRig
 from torchrig.sampling.rom import set_rom
 from torchrig.sanity import check_lbs_refit, check_rest_pose
 from torchrig.stages import Converted, FitResult, PoseSets
@@ -73,6 +74,7 @@ class ChainResult:
     converted: Converted
     refined: bool
     fit_summary: dict  # the fit section of metrics.json, without the controller's loss (torchrig.fit.summary)
+    lbs_rig: ConvertedRig | None  # the fit before its first helper, where that is the LBS-only fit (FitResult.lbs_rig)
 
 
 def convert_in_memory(
@@ -123,7 +125,7 @@ def convert_in_memory(
     with cb.stage("controller"):
         module = stages.fit_controller(train.poses, source.skeleton, fit.rig, fit.motion, cfg.controller)
     controlled = Converted(fit.rig, module)
-    summary = fit_summary(fit.fitter, train.vertices, source.bbox_diagonal(), None)
+    summary, lbs_rig = fit_summary(fit.fitter, train.vertices, source.bbox_diagonal(), None), fit.lbs_rig
     del fit  # the fitter's per-pose state is not needed any more (the peak memory of refine)
     # 4. refine: weights and controller end to end, through the controller
     converted = controlled
@@ -131,4 +133,6 @@ def convert_in_memory(
     if do_refine and controlled.rig.num_helpers > 0:
         with cb.stage("refine"):
             converted = stages.refine(controlled, train, cfg.refine, tb=tb, bbox_diagonal=source.bbox_diagonal())
-    return ChainResult(sets, history, stage_seconds, controlled, converted, converted is not controlled, summary)
+    return ChainResult(
+        sets, history, stage_seconds, controlled, converted, converted is not controlled, summary, lbs_rig
+    )

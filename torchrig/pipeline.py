@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import logging
-import time
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -38,6 +37,8 @@ from torchrig.runtime import RuntimeRig
 from torchrig.safepath import printable_lines, refuse_links
 from torchrig.sampling.rom import record_rom
 from torchrig.stages import PoseSets, runtime_metrics
+from torchrig.threads import cpu_threads
+from torchrig.timing import StageTimer
 
 __all__ = [
     "RunError",
@@ -157,14 +158,8 @@ def report_from_run(run_dir: str | Path) -> tuple[dict, Path]:
     return metrics, index
 
 
-@contextmanager
-def _stage(name: str, seconds: dict, tb, step: int):
-    t0 = time.perf_counter()
-    log.info("stage %s ...", name)
-    yield
-    seconds[name] = seconds.get(name, 0.0) + time.perf_counter() - t0
-    tb.add_scalar(f"time/{name}_seconds", seconds[name], step)
-    log.info("stage %s done in %.2f s", name, seconds[name])
+#: the stages whose wall seconds ``metrics.json`` ``fit_seconds`` lists (``timing`` has every timed stage)
+_FIT_SECONDS = ("sampling", "fit", "controller", "refine", "export", "evaluate")
 
 
 @contextmanager
@@ -198,7 +193,8 @@ def convert(cfg: TrainConfig, on_round: Callable[[dict], None] | None = None) ->
     try:
         # the run's log and every warning in convert.log; the console gets one line per kind of warning
         with _log_to(run.work / LOG_FILE), collect_warnings(run.work / LOG_FILE):
-            _run(cfg, run.work, on_round)
+            with cpu_threads(cfg.run.num_threads, cfg.run.device):  # fit and refine set their own inside
+                _run(cfg, run.work, on_round)
     except KeyboardInterrupt:
         log.error("interrupted: the run's state is kept in %s; rerun with resume=true to continue", run.work)
         run.release()
@@ -214,11 +210,13 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
 
     torch.manual_seed(cfg.run.seed)
     ckpt = _Checkpoints(work / "checkpoints")
-    seconds: dict[str, float] = dict(ckpt.state.get("seconds", {}))
     tb = SummaryWriter(str(work / "tb"))
+    timer = StageTimer(ckpt.state.get("timing"), cfg.run.device,
+                       on_done=lambda name, wall, cpu: tb.add_scalar(f"time/{name}_seconds", wall, 0))  # fmt: skip
     try:
         # 1. source rig
-        source = load_source(cfg)
+        with timer.stage("source"):
+            source = load_source(cfg)
         diag = source.bbox_diagonal()
         log.info("source %s: %d vertices, %d joints, bbox diagonal %.4g",
                  source.name, source.num_vertices, source.num_joints, diag)  # fmt: skip
@@ -228,7 +226,7 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
         if "sets" in ckpt.state:  # a resumed run's pose sets, checked against the source
             sets = PoseSets.from_state(check_sets(ckpt.state, ckpt.path, source.num_joints, source.num_vertices))
         resume = Resume(sets, ckpt.state.get("fit"), bool(ckpt.state.get("fit_done")))
-        callbacks = _RunCallbacks(cfg, work, tb, ckpt, seconds, monitor)
+        callbacks = _RunCallbacks(cfg, work, tb, ckpt, timer, monitor)
         chain = convert_in_memory(source, cfg, callbacks, resume, tb=tb)
         sets, converted = chain.sets, chain.converted
         train = sets.train
@@ -240,20 +238,25 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
             log.warning("refine raised held-out RMSE (%.4g -> %.4g)", before["test"]["rmse"], after_test["rmse"])
 
         # 6. export: rig.glb + controller.onnx + rig.json
-        with _stage("export", seconds, tb, 0):
+        with timer.stage("export"):
             source_info = stages.export(work / "export", source, converted, cfg.export, cfg.source.units)
 
-        # 7. evaluate through the runtime path (rig.glb + controller.onnx alone)
-        with _stage("evaluate", seconds, tb, 0):
-            ev = stages.evaluate(work, source, sets, converted, cfg.evaluate, cfg.fit_config())
+        # 7. evaluate through the runtime path (rig.glb + controller.onnx alone), beside the fit's LBS-only rig
+        with timer.stage("evaluate"):
+            ev = stages.evaluate(work, source, sets, converted, cfg.evaluate, cfg.fit_config(), chain.lbs_rig)
         summary = with_controller_loss(chain.fit_summary, before["train"]["rmse_pct"])
         report = {"source": source_info, "units": cfg.source.units, **ev.report, "before_refine": before,
-                  "fit": summary, "fit_history": chain.fit_history, "fit_seconds": dict(seconds)}  # fmt: skip
-        (work / "metrics.json").write_text(json.dumps(report, indent=2))
+                  "fit": summary, "fit_history": chain.fit_history, "fit_seconds": timer.wall(_FIT_SECONDS),
+                  "timing": timer.to_dict()}  # fmt: skip
+        (work / "metrics.json").write_text(json.dumps(report, indent=2))  # the report page reads it
         # 8. report/: per-clip error plots, the HTML page and the viewer (torchrig.report)
-        baseline = ev.baseline.deform if ev.baseline is not None else None
-        write_report(work, ev.runtime, ev.pose_sets, source, baseline, train.poses, cfg.export.fps)
+        with timer.stage("report"):
+            baseline = ev.baseline.deform if ev.baseline is not None else None
+            write_report(work, ev.runtime, ev.pose_sets, source, baseline, train.poses, cfg.export.fps)
+        report["timing"] = timer.to_dict()  # now with the report's own seconds
+        (work / "metrics.json").write_text(json.dumps(report, indent=2))
         _print_report(source.name, report)
+        print(timer.summary())
     finally:
         tb.close()
 
@@ -261,26 +264,26 @@ def _run(cfg: TrainConfig, work: Path, on_round: Callable[[dict], None] | None) 
 class _RunCallbacks(ChainCallbacks):
     """The pipeline between the chain's stages: stage timing, ``limits.json``, checkpoints, the fit's monitor."""
 
-    def __init__(self, cfg: TrainConfig, work: Path, tb, ckpt: _Checkpoints, seconds: dict, monitor: TrainMonitor):
-        self.cfg, self.work, self.tb, self.ckpt, self.seconds, self.monitor = cfg, work, tb, ckpt, seconds, monitor
+    def __init__(self, cfg: TrainConfig, work: Path, tb, ckpt: _Checkpoints, timer: StageTimer, monitor: TrainMonitor):
+        self.cfg, self.work, self.tb, self.ckpt, self.timer, self.monitor = cfg, work, tb, ckpt, timer, monitor
 
     def stage(self, name: str):
-        return _stage(name, self.seconds, self.tb, 0)
+        return self.timer.stage(name)
 
     def on_rom(self, table: dict) -> None:
         record_rom(table, self.work, self.tb)  # sampling.rom / sampling.limits -> limits.json, TensorBoard
 
     def on_sampled(self, sets: PoseSets) -> None:
-        self.ckpt.save(sets=sets.to_state(), seconds=self.seconds)
+        self.ckpt.save(sets=sets.to_state(), timing=self.timer.to_dict())
 
     def on_fit_round(self, fitter, info: dict) -> None:
         if info["round"] % self.cfg.run.checkpoint_every == 0:
-            self.ckpt.save(fit=fitter.state_dict(), seconds=self.seconds)
+            self.ckpt.save(fit=fitter.state_dict(), timing=self.timer.to_dict())
         self.monitor.on_round(fitter, info)
 
     def on_fitted(self, fit, restored: bool) -> None:
         if not restored:
-            self.ckpt.save(fit=fit.fitter.state_dict(), fit_done=True, seconds=self.seconds)
+            self.ckpt.save(fit=fit.fitter.state_dict(), fit_done=True, timing=self.timer.to_dict())
         self.monitor.close()
         log.info("fit: %d helpers, training RMSE %.3f%% of bbox", fit.rig.num_helpers, fit.history[-1]["rmse_pct_bbox"])
 
