@@ -50,3 +50,19 @@ def test_importing_the_errors_loads_nothing_heavy():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
+
+
+def test_the_package_raises_no_bare_value_error():
+    """Every deliberate error derives from TorchrigError: a bad argument is an InputError (also a ValueError)."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "torchrig"
+    bare = []
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Raise) and isinstance(node.exc, ast.Call):
+                name = getattr(node.exc.func, "id", None)
+                if name in ("ValueError", "Exception"):
+                    bare.append(f"{path.relative_to(root.parent)}:{node.lineno}: raise {name}")
+    assert not bare, "\n".join(bare)

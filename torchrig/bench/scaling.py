@@ -33,6 +33,7 @@ from torchrig.bench.machine import machine_info
 from torchrig.bench.plots import save_figure
 from torchrig.deformers import DQSDeformer
 from torchrig.demo_meshes import segment_weights, tube
+from torchrig.errors import InputError
 from torchrig.fit.ssds import SSDSFitter
 from torchrig.fit.ssds_config import SSDSConfig
 from torchrig.sampling import random_poses
@@ -153,10 +154,10 @@ def run_scaling(
     small = {k: max(2, v // 8) if k in ("V", "Q") else min(v, 3) for k, v in mid.items()}
     time_fit(**{**small, "V": 200, "H": 1}, device=device, threads=threads)  # warm-up (kernels, allocator)
     if int(repeats) != repeats or repeats < 1:
-        raise ValueError(f"run_scaling: repeats must be an integer >= 1, got {repeats!r}")
+        raise InputError(f"run_scaling: repeats must be an integer >= 1, got {repeats!r}")
     for axis in axes:
         if axis not in mid:
-            raise ValueError(f"run_scaling: unknown axis {axis!r}; valid: {', '.join(mid)}")
+            raise InputError(f"run_scaling: unknown axis {axis!r}; valid: {', '.join(mid)}")
     # one CPU thread: the process's CPU time is the fit's work, whatever else shares the cores; a GPU: wall time
     measure = "cpu_seconds" if not device.startswith("cuda") and threads == 1 else "seconds"
     points: dict[str, list[dict]] = {}

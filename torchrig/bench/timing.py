@@ -19,6 +19,8 @@ from collections.abc import Callable
 
 import torch
 
+from torchrig.errors import InputError
+
 __all__ = ["round_robin", "runtime_cost"]
 
 
@@ -34,7 +36,7 @@ def round_robin(
         ``{name: {"median": s, "best": s, "rounds": n}}`` per call (seconds per call).
     """
     if min_rounds < 1 or max_rounds < min_rounds:
-        raise ValueError(f"round_robin: need 1 <= min_rounds <= max_rounds, got {min_rounds}, {max_rounds}")
+        raise InputError(f"round_robin: need 1 <= min_rounds <= max_rounds, got {min_rounds}, {max_rounds}")
     for f in calls.values():  # warm-up: first-call allocations, lazy imports, onnxruntime's first run
         f()
     times: dict[str, list[float]] = {k: [] for k in calls}
@@ -72,7 +74,7 @@ def runtime_cost(
         ``{str(batch): {"ms_per_frame": {call: ms}, "rounds": n, "ratio": {call: source / call}}}``.
     """
     if poses.shape[0] < max(batches):
-        raise ValueError(f"runtime_cost: need at least {max(batches)} poses, got {poses.shape[0]}")
+        raise InputError(f"runtime_cost: need at least {max(batches)} poses, got {poses.shape[0]}")
     out = {}
     for b in batches:
         p = poses[:b].to(source.bind_vertices).contiguous()

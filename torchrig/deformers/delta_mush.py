@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer
+from torchrig.errors import InputError
 from torchrig.skinned_mesh import SkinnedMesh
 
 __all__ = [
@@ -166,9 +167,9 @@ class DeltaMushDeformer(Deformer):
     ) -> None:
         super().__init__(mesh, name=name)
         if int(iterations) != iterations or iterations < 0:
-            raise ValueError(f"DeltaMushDeformer: iterations must be an integer >= 0, got {iterations}")
+            raise InputError(f"DeltaMushDeformer: iterations must be an integer >= 0, got {iterations}")
         if not 0.0 < step <= 1.0:
-            raise ValueError(f"DeltaMushDeformer: step must lie in (0, 1], got {step}")
+            raise InputError(f"DeltaMushDeformer: step must lie in (0, 1], got {step}")
         self.iterations, self.step = int(iterations), float(step)
         weld, count = welded_ids(self.bind_vertices)  # (V,) smoothing-graph vertex of each vertex, (U,) copies
         wfaces = weld[self.faces]

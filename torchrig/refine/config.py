@@ -46,7 +46,7 @@ class RefineConfig:
     resolve: re-solve every vertex's weights by top-K NNLS against the controller's predicted helper transforms
         on the training poses (:mod:`torchrig.refine.resolve`): ``"before"`` refine, ``"after"`` it, ``"both"``
         (default: held-out RMSE 0.1548 -> 0.1509 % on biped_dqs and 0.1864 -> 0.1833 % on quadruped_dqs, every
-        clip as good or better, docs/benchmarks.md) or ``"none"`` (the previous behaviour).
+        clip as good or better, docs/benchmarks.md, "Measurements behind the defaults") or ``"none"`` (no re-solve).
     """
 
     enabled: bool = True

@@ -16,6 +16,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from torchrig.errors import InputError
+
 __all__ = ["soft_threshold", "adam_prox_l1_"]
 
 
@@ -32,7 +34,7 @@ def adam_prox_l1_(param: Tensor, optimizer: torch.optim.Adam, l1: float) -> None
     (no Adam state yet) the plain threshold ``lr * l1`` is used.
     """
     if l1 < 0:
-        raise ValueError(f"adam_prox_l1_: l1 must be >= 0, got {l1}")
+        raise InputError(f"adam_prox_l1_: l1 must be >= 0, got {l1}")
     if l1 == 0:
         return
     group = next(g for g in optimizer.param_groups if any(p is param for p in g["params"]))

@@ -7,6 +7,7 @@ import logging
 from torch import Tensor
 
 from torchrig.controller import ControllerModule
+from torchrig.errors import InputError
 from torchrig.refine.config import RefineConfig
 from torchrig.refine.end_to_end import joint_refine
 from torchrig.refine.masked import masked_refine
@@ -47,7 +48,7 @@ def refine(
         ``(refined rig, refined controller module)``; the inputs are left untouched.
     """
     if poses.shape[0] != targets.shape[0]:
-        raise ValueError(f"refine: {poses.shape[0]} poses but {targets.shape[0]} target meshes")
+        raise InputError(f"refine: {poses.shape[0]} poses but {targets.shape[0]} target meshes")
     cfg.validate()
     with cpu_threads(cfg.num_threads, rig.bind_vertices.device):
         if cfg.iterations > 0 and cfg.resolve in ("before", "both"):

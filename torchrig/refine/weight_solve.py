@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import pose_chunks
+from torchrig.errors import InputError
 from torchrig.skinning import check_sparse_weights
 
 __all__ = ["ResolveResult", "resolve_weights", "vertex_adjacency", "weight_normal_equations"]
@@ -150,12 +151,12 @@ def resolve_weights(
     t0 = time.perf_counter()
     V, B = bind_vertices.shape[0], transforms.shape[1]
     if transforms.dim() != 4 or transforms.shape[2:] != (4, 4):
-        raise ValueError(f"resolve_weights: transforms must have shape (Q, B, 4, 4), got {tuple(transforms.shape)}")
+        raise InputError(f"resolve_weights: transforms must have shape (Q, B, 4, 4), got {tuple(transforms.shape)}")
     if targets.shape != (transforms.shape[0], V, 3):
-        raise ValueError(f"resolve_weights: targets must have shape ({transforms.shape[0]}, {V}, 3), "
+        raise InputError(f"resolve_weights: targets must have shape ({transforms.shape[0]}, {V}, 3), "
                          f"got {tuple(targets.shape)}")  # fmt: skip
     if int(max_influences) != max_influences or max_influences < 1:
-        raise ValueError(f"resolve_weights: max_influences must be an integer >= 1, got {max_influences!r}")
+        raise InputError(f"resolve_weights: max_influences must be an integer >= 1, got {max_influences!r}")
     check_sparse_weights(bind_vertices, weight_indices, weight_values, B)
     # the normal equations where the data lives (a GPU builds them fast), then the per-vertex NNLS on the CPU (scipy)
     G, g, yy = (x.cpu() for x in weight_normal_equations(bind_vertices, transforms, targets))

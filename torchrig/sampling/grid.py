@@ -59,6 +59,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from torchrig.errors import InputError
 from torchrig.rotations import quat_identity, quat_multiply, quat_standardize
 from torchrig.skeleton import Skeleton
 
@@ -136,7 +137,7 @@ def so3_grid(n: int, dtype: torch.dtype = torch.float64) -> Tensor:
     """
     global _BASE_ORDER
     if n < 0:
-        raise ValueError(f"so3_grid: n must be >= 0, got {n}")
+        raise InputError(f"so3_grid: n must be >= 0, got {n}")
     if _BASE_ORDER is None:
         _BASE_ORDER = _base_cell_order()
     out, level = [], 0
@@ -166,9 +167,9 @@ _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37)
 
 def _check_sequence(name: str, n: int, dim: int, start: int, shift: Tensor | None) -> Tensor | None:
     if n < 0 or dim < 1 or start < 0:
-        raise ValueError(f"{name}: need n >= 0, dim >= 1, start >= 0; got n={n}, dim={dim}, start={start}")
+        raise InputError(f"{name}: need n >= 0, dim >= 1, start >= 0; got n={n}, dim={dim}, start={start}")
     if shift is not None and tuple(shift.shape) != (dim,):
-        raise ValueError(f"{name}: shift must have shape ({dim},), got {tuple(shift.shape)}")
+        raise InputError(f"{name}: shift must have shape ({dim},), got {tuple(shift.shape)}")
     return None if shift is None else shift.to(torch.float64)
 
 
@@ -181,7 +182,7 @@ def halton(n: int, dim: int = 3, start: int = 0, shift: Tensor | None = None) ->
     """
     shift = _check_sequence("halton", n, dim, start, shift)
     if dim > len(_PRIMES):
-        raise ValueError(f"halton: dim must be <= {len(_PRIMES)}, got {dim}")
+        raise InputError(f"halton: dim must be <= {len(_PRIMES)}, got {dim}")
     k = torch.arange(start + 1, start + n + 1, dtype=torch.long)
     out = torch.zeros(n, dim, dtype=torch.float64)
     for i, base in enumerate(_PRIMES[:dim]):
@@ -233,10 +234,10 @@ class _Limits:
             ("twist_max", lim.twist_max),
         ]:
             if tuple(t.shape) != ((J, 3) if name == "twist_axis" else (J,)):
-                raise ValueError(f"skeleton.limits.{name}: expected {J} joints, got shape {tuple(t.shape)}")
+                raise InputError(f"skeleton.limits.{name}: expected {J} joints, got shape {tuple(t.shape)}")
         norm = torch.linalg.norm(a, dim=-1, keepdim=True)
         if bool((norm < 1e-9).any()):
-            raise ValueError(
+            raise InputError(
                 f"skeleton.limits.twist_axis: zero axis for joints {torch.nonzero(norm[:, 0] < 1e-9)[:, 0].tolist()}"
             )
         a = a / norm
@@ -245,7 +246,7 @@ class _Limits:
         tmax = lim.twist_max.to(torch.float64).clamp(-math.pi, math.pi)
         bad = torch.nonzero(tmin > tmax)[:, 0].tolist()
         if bad:
-            raise ValueError(
+            raise InputError(
                 f"skeleton.limits: twist_min > twist_max for joints {[skeleton.names[j] for j in bad]} "
                 f"(got {tmin[bad].tolist()} > {tmax[bad].tolist()})"
             )
@@ -329,9 +330,9 @@ def sample_joint_rotations(
     """
     J = skeleton.num_joints
     if not 0 <= joint < J:
-        raise ValueError(f"sample_joint_rotations: joint must lie in [0, {J}), got {joint}")
+        raise InputError(f"sample_joint_rotations: joint must lie in [0, {J}), got {joint}")
     if n < 0:
-        raise ValueError(f"sample_joint_rotations: n must be >= 0, got {n}")
+        raise InputError(f"sample_joint_rotations: n must be >= 0, got {n}")
     lim = _Limits.of(skeleton)
     u = halton(n, 3, start=start, shift=shift)
     if include_extremes:
@@ -365,7 +366,7 @@ def per_joint_samples(
 def random_poses(skeleton: Skeleton, n: int, seed: int) -> Tensor:
     """``n`` poses ``(n, J, 4)`` with every joint uniformly random in its limits (i.i.d., seeded)."""
     if n < 0:
-        raise ValueError(f"random_poses: n must be >= 0, got {n}")
+        raise InputError(f"random_poses: n must be >= 0, got {n}")
     J = skeleton.num_joints
     gen = torch.Generator().manual_seed(int(seed))
     u = torch.rand(n, J, 3, generator=gen, dtype=torch.float64)
@@ -383,7 +384,7 @@ def stratified_poses(
     the combinations random). Distributed like :func:`random_poses`, with less variance.
     """
     if n < 0:
-        raise ValueError(f"stratified_poses: n must be >= 0, got {n}")
+        raise InputError(f"stratified_poses: n must be >= 0, got {n}")
     gen = seed if isinstance(seed, torch.Generator) else torch.Generator().manual_seed(int(seed))
     joints = list(range(skeleton.num_joints)) if joints is None else [int(j) for j in joints]
     u = torch.empty(n, len(joints), 3, dtype=torch.float64)

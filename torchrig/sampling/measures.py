@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer, pose_chunks
+from torchrig.errors import InputError
 from torchrig.rotations import transform_points
 
 __all__ = ["displacement_dependency", "joint_interactions", "stable_argmax"]
@@ -42,7 +43,7 @@ def stable_argmax(x: Tensor, tol: float = 0.0) -> int:
     straddle the tolerance itself).
     """
     if x.dim() != 1 or x.numel() == 0:
-        raise ValueError(f"stable_argmax: expected a non-empty (N,) tensor, got shape {tuple(x.shape)}")
+        raise InputError(f"stable_argmax: expected a non-empty (N,) tensor, got shape {tuple(x.shape)}")
     top = x.max()
     if tol <= 0 or not bool(torch.isfinite(top)):
         return int(torch.nonzero(x == top)[0, 0])
@@ -52,11 +53,11 @@ def stable_argmax(x: Tensor, tol: float = 0.0) -> int:
 def _check_poses(deformer: Deformer, poses: Tensor, joint_ids: Tensor) -> None:
     J = deformer.num_joints
     if poses.dim() != 3 or tuple(poses.shape[1:]) != (J, 4):
-        raise ValueError(f"poses: expected shape (Q, {J}, 4), got {tuple(poses.shape)}")
+        raise InputError(f"poses: expected shape (Q, {J}, 4), got {tuple(poses.shape)}")
     if tuple(joint_ids.shape) != (poses.shape[0],):
-        raise ValueError(f"joint_ids: expected shape ({poses.shape[0]},), got {tuple(joint_ids.shape)}")
+        raise InputError(f"joint_ids: expected shape ({poses.shape[0]},), got {tuple(joint_ids.shape)}")
     if joint_ids.numel() and (int(joint_ids.min()) < 0 or int(joint_ids.max()) >= J):
-        raise ValueError(f"joint_ids: must lie in [0, {J}), got range [{int(joint_ids.min())}, {int(joint_ids.max())}]")
+        raise InputError(f"joint_ids: must lie in [0, {J}), got range [{int(joint_ids.min())}, {int(joint_ids.max())}]")
 
 
 class _Measures:
@@ -137,11 +138,11 @@ def joint_interactions(dependency: Tensor, tau: float = 0.1, nonrigid: Tensor | 
     (local non-rigid displacement per vertex and joint), when ``nonrigid[i, j] > tau max_i nonrigid[i, j]``.
     """
     if dependency.dim() != 2:
-        raise ValueError(f"dependency: expected shape (V, J), got {tuple(dependency.shape)}")
+        raise InputError(f"dependency: expected shape (V, J), got {tuple(dependency.shape)}")
     dep = dependency > tau
     if nonrigid is not None:
         if nonrigid.shape != dependency.shape:
-            raise ValueError(f"nonrigid: expected shape {tuple(dependency.shape)}, got {tuple(nonrigid.shape)}")
+            raise InputError(f"nonrigid: expected shape {tuple(dependency.shape)}, got {tuple(nonrigid.shape)}")
         peak = nonrigid.max(0, keepdim=True).values
         dep = dep | ((nonrigid > tau * peak) & (peak > 0))
     d = dep.double()

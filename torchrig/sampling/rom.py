@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from torchrig.configtools import ConfigError
+from torchrig.errors import InputError
 from torchrig.rotations import swing_twist
 from torchrig.skeleton import JointLimits, Skeleton
 
@@ -69,13 +70,13 @@ class JointRom:
 
     def validate(self) -> None:
         if self.swing is not None and not 0.0 <= self.swing <= 180.0:
-            raise ValueError(f"joints[{self.name!r}].swing must be in [0, 180] degrees, got {self.swing}")
+            raise InputError(f"joints[{self.name!r}].swing must be in [0, 180] degrees, got {self.swing}")
         if self.twist is not None and not 0.0 <= self.twist <= 180.0:
-            raise ValueError(f"joints[{self.name!r}].twist must be in [0, 180] degrees, got {self.twist}")
+            raise InputError(f"joints[{self.name!r}].twist must be in [0, 180] degrees, got {self.twist}")
         lo = -180.0 if self.twist_min is None else self.twist_min
         hi = 180.0 if self.twist_max is None else self.twist_max
         if not -180.0 <= lo <= hi <= 180.0:
-            raise ValueError(
+            raise InputError(
                 f"joints[{self.name!r}]: need -180 <= twist_min <= twist_max <= 180, got {self.twist_min}, "
                 f"{self.twist_max}"
             )
@@ -100,9 +101,9 @@ class RomConfig:
         for key in ("swing", "twist"):
             v = getattr(self, key)
             if v is not None and not 0.0 <= v <= 180.0:
-                raise ValueError(f"limits.{key} must be in [0, 180] degrees, got {v}")
+                raise InputError(f"limits.{key} must be in [0, 180] degrees, got {v}")
         if not 0.0 <= self.margin <= 180.0:
-            raise ValueError(f"limits.margin must be in [0, 180] degrees, got {self.margin}")
+            raise InputError(f"limits.margin must be in [0, 180] degrees, got {self.margin}")
 
 
 def clip_ranges(skeleton: Skeleton, clips: dict[str, Tensor]) -> dict[str, Tensor]:

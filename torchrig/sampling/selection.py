@@ -57,6 +57,7 @@ import torch
 from torch import Tensor
 
 from torchrig.deformers.base import Deformer, NotEvaluableError, pose_chunks
+from torchrig.errors import InputError
 from torchrig.rotations import transform_points
 from torchrig.sampling.grid import (
     _group_candidates,
@@ -117,7 +118,7 @@ def random_sampling(deformer: Deformer, budget: int, seed: int) -> SamplingResul
     """The baseline: ``budget`` uniformly random in-limit poses (:func:`random_poses`) and their deformations."""
     _check_evaluable(deformer, "random_sampling")
     if budget < 1:
-        raise ValueError(f"random_sampling: budget must be >= 1, got {budget}")
+        raise InputError(f"random_sampling: budget must be >= 1, got {budget}")
     poses = random_poses(deformer.skeleton, budget, seed).to(deformer.bind_vertices)
     with torch.no_grad():
         vertices = deformer.deform(poses)
@@ -353,7 +354,7 @@ def select_poses(
     """
     _check_evaluable(deformer, "select_poses")
     if int(budget) != budget or budget < 1:
-        raise ValueError(f"select_poses: budget must be an integer >= 1, got {budget}")
+        raise InputError(f"select_poses: budget must be an integer >= 1, got {budget}")
     checks = {
         "n_per_joint >= 1": n_per_joint >= 1,
         "0 <= base_share <= 1": 0.0 <= base_share <= 1.0,
@@ -365,7 +366,7 @@ def select_poses(
     }
     bad = [k for k, ok in checks.items() if not ok]
     if bad:
-        raise ValueError(
+        raise InputError(
             f"select_poses: need {', '.join(bad)}; got n_per_joint={n_per_joint}, base_share={base_share}, "
             f"farthest_share={farthest_share}, oversample={oversample}, tau={tau}, "
             f"feature_vertices={feature_vertices}, global_weight={global_weight}"
