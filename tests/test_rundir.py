@@ -159,7 +159,7 @@ def test_unusable_run_dir_is_a_clear_error(tmp_path, capsys):
 # --- checkpoints: plain data only -----------------------------------------------------------------------
 def test_real_checkpoints_load_with_weights_only(interrupted):
     state = load_checkpoint(interrupted / "checkpoints" / "state.pt")
-    assert {"sets", "fit", "seconds"} <= set(state)
+    assert {"sets", "fit", "timing"} <= set(state)
     assert state["sets"]["train_poses"].shape == (40, 2, 4) and state["fit"]["history"]
 
 
