@@ -1,5 +1,6 @@
 # CesiumMan ((c) 2017 Cesium, CC BY 4.0) imported by Blender's glTF importer, Armature with Preserve Volume +
-# Corrective Smooth (10 iterations) (python scripts/build_blender_rigs.py --only cesiumman_pv_cs), evaluated by
+# Corrective Smooth (10 iterations, Pin Boundaries: the mesh is split at its seams)
+# (python scripts/build_blender_rigs.py --only cesiumman_pv_cs; the benchmark builds it when missing), evaluated by
 # Blender; the range of motion from its walk clip.
 run:
   name: blender_cesiumman_pv_cs

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Benchmark torchrig against LBS-only, rigid helpers and Dem Bones, and side by side with the strongest peer.
 
-    python scripts/bench.py [--quick | --characters] [--cases NAME ...] [--methods NAME ...] [--no-sweep]
+    python scripts/bench.py [--quick | --characters | --blender] [--cases NAME ...] [--methods NAME ...] [--no-sweep]
                             [--no-ablation] [--versus NAME ...] [--versus-helpers 4 8] [--curve-helpers 16]
                             [--threads 1] [--parallel 1] [--work runs/bench] [--out docs/benchmarks.md]
                             [--section bench] [--plot PNG] [--reuse] [--inprocess] [--render] [key=value ...]
@@ -17,9 +17,13 @@ optional ``py-dem-bones`` package (the ``bench`` extra).
 
 ``--quick``: four small cases, one sweep case with H in {0, 1, 2}, 100 held-out poses, shorter timings.
 ``--characters``: the side-by-side comparison alone on the four character cases (H = 4, 8 timed; 16 for the
-curve). The Markdown report goes to ``--out`` (default ``<work>/benchmarks.md``) between the markers
-``<!-- SECTION:begin -->`` / ``<!-- SECTION:end -->`` (``--section``, default ``bench``; ``bench_characters``
-with ``--characters``), the rest of the file kept, and is printed; the raw results are in
+curve). ``--blender``: the same comparison on the Blender-source cases (``blender_cesiumman_pv_cs``,
+``blender_biped_pv_cs``, ``blender_quadruped_pv_cs``: Preserve Volume + Corrective Smooth, evaluated by Blender;
+the extra ``torchrig[blender]``), each ``.blend`` built where its config points when missing; any of them can also
+be named in ``--versus`` or ``--cases`` (no default list holds them). The Markdown report goes to ``--out``
+(default ``<work>/benchmarks.md``) between the markers ``<!-- SECTION:begin -->`` / ``<!-- SECTION:end -->``
+(``--section``, default ``bench``; ``bench_characters`` with ``--characters``, ``bench_blender`` with
+``--blender``), the rest of the file kept, and is printed; the raw results are in
 ``<work>/summary.json`` and ``<work>/results``. ``--render`` only rewrites the report from the stored results.
 """
 
@@ -32,7 +36,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from torchrig.bench.cases import CASES, CHARACTER_CASES
+from torchrig.bench.cases import BLENDER_CHARACTER_CASES, CASES, CHARACTER_CASES
 from torchrig.bench.plots import plot_error_vs_helpers, plot_versus
 from torchrig.bench.report import render_markdown, splice
 from torchrig.bench.runner import BenchOptions, job_key, load_results, plan_jobs, run_benchmark
@@ -49,6 +53,8 @@ def _options(args: argparse.Namespace) -> BenchOptions:
         opts.test_poses, opts.timing_rounds, opts.timing_seconds = 100, 5, 0.3
     if args.characters:
         opts.cases, opts.sweep_cases, opts.versus_cases = [], [], list(CHARACTER_CASES)
+    if args.blender:
+        opts.cases, opts.sweep_cases, opts.versus_cases = [], [], list(BLENDER_CHARACTER_CASES)
     for name in ("cases", "methods", "sweep_cases", "sweep_helpers", "versus_helpers", "curve_helpers"):
         if getattr(args, name) is not None:
             setattr(opts, name, list(getattr(args, name)))
@@ -68,13 +74,16 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="a smaller, faster benchmark")
     p.add_argument("--characters", action="store_true", help="the side-by-side comparison on the character cases")
+    p.add_argument("--blender", action="store_true", help="the side-by-side comparison on the Blender-source cases "
+                   f"({', '.join(BLENDER_CHARACTER_CASES)}; needs bpy)")  # fmt: skip
     p.add_argument("--cases", nargs="*", help=f"cases of the main table (default all: {', '.join(CASES)})")
     p.add_argument("--methods", nargs="+", help="methods (default all: lbs rigid nonrigid dembones)")
     p.add_argument("--sweep-cases", nargs="*", help="cases of the error-vs-helpers sweep (default cylinder psd_arm)")
     p.add_argument("--sweep-helpers", nargs="+", type=int, help="helper counts of the sweep (default 0 1 2 4)")
     p.add_argument("--no-sweep", action="store_true", help="skip the error-vs-helpers sweep")
     p.add_argument("--no-ablation", action="store_true", help="skip the random-sampling ablation")
-    p.add_argument("--versus", nargs="*", help="cases of the side-by-side comparison (default none)")
+    p.add_argument("--versus", nargs="*", help="cases of the side-by-side comparison (default none; also the "
+                   f"Blender cases {', '.join(BLENDER_CHARACTER_CASES)})")  # fmt: skip
     p.add_argument("--versus-helpers", nargs="+", type=int, help="its timed helper counts (default 4 8)")
     p.add_argument("--curve-helpers", nargs="*", type=int, help="its further helper counts, untimed (default 16)")
     p.add_argument("--threads", type=int, default=1, help="torch/OpenMP threads per job, every method (default 1)")
@@ -83,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", default="runs/bench", help="work directory (default runs/bench)")
     p.add_argument("--out", help="write the Markdown report here (default <work>/benchmarks.md)")
     p.add_argument("--section", help="the generated section's name in --out (default bench; --characters: "
-                   "bench_characters)")  # fmt: skip
+                   "bench_characters; --blender: bench_blender)")  # fmt: skip
     p.add_argument("--plot", help="the error-vs-helpers PNG (default <work>/bench_error_vs_helpers.png)")
     p.add_argument("--versus-plot", help="the comparison's PNG (default <work>/bench_characters.png)")
     p.add_argument("--reuse", action="store_true", help="keep stored results of identical jobs (resume)")
@@ -118,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"raw results: {work / 'summary.json'}")
     keys = [job_key(j) for j in jobs]
     summary["results"] = {k: summary["results"][k] for k in keys if k in summary["results"]}
-    section = args.section or ("bench_characters" if args.characters else "bench")
+    section = args.section or ("bench_characters" if args.characters else "bench_blender" if args.blender else "bench")
     return _write_report(summary, command, args, work, section, keys)
 
 

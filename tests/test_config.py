@@ -6,11 +6,11 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from script_loader import load_script
 
 from torchrig.config import MAX_BUDGET, ConfigError, TrainConfig, dump_config, load_config
 from torchrig.controller import ControllerConfig, LassoController
 from torchrig.fit.ssds_config import SSDSConfig
+from torchrig.io.blender_build import BENCH_RIGS
 from torchrig.refine import RefineConfig
 
 CONFIGS = sorted((Path(__file__).parent.parent / "configs").glob("*.yaml"))
@@ -27,7 +27,7 @@ def test_shipped_config_loads_and_round_trips(path, tmp_path):
     assert isinstance(cfg, TrainConfig)
     if cfg.source.path and cfg.source.kind == "blender":  # built by scripts/build_blender_rigs.py, not shipped
         rigs = Path(__file__).parent.parent / "runs" / "blender_rigs"
-        built = {rigs / f"{n}.blend" for n in load_script("build_blender_rigs").RIGS}
+        built = {rigs / f"{n}.blend" for n in BENCH_RIGS}
         assert Path(cfg.source.path) in built, f"{path.name}: source.path is no rig the script builds"
     elif cfg.source.path:
         assert Path(cfg.source.path).is_file(), f"{path.name}: source.path does not exist"

@@ -13,6 +13,12 @@ benchmark's work directory:
   different from the training seed) and every animation clip of the source (:func:`torchrig.stages.clip_sets`),
   with the source's deformations.
 
+The Blender-source cases (:data:`BLENDER_CASES`: ``configs/blender_*_pv_cs.yaml``, rigs evaluated by Blender
+itself) are in no default list, so that a plain benchmark needs no ``bpy``; they are named explicitly
+(``scripts/bench.py --versus blender_cesiumman_pv_cs``, ``--blender``). Their ``.blend`` is built on demand
+(:func:`ensure_source`, :func:`torchrig.io.blender_build.build_bench_rig`) where the config's ``source.path``
+points, when no file is there.
+
 A ``convert`` job's run stores its own pose sets in the same format instead (:func:`store_run_sets`), so
 that the peer of the side-by-side comparison trains on the very poses the conversion selected.
 """
@@ -34,6 +40,9 @@ __all__ = [
     "Case",
     "CASES",
     "CHARACTER_CASES",
+    "BLENDER_CASES",
+    "BLENDER_CHARACTER_CASES",
+    "ensure_source",
     "get_case",
     "configs_dir",
     "case_config",
@@ -55,6 +64,8 @@ class Case:
         helpers: helper budget ``H`` of the helper methods (default: the config's ``fit.max_helpers``).
         lbs_source: the source itself is plain LBS (LBS-only is already exact; helpers cannot help).
         description: one line for the report.
+        blender_rig: the Blender rig (:data:`torchrig.io.blender_build.BENCH_RIGS`) built at the config's
+            ``source.path`` when that file is missing (None: the source is a shipped file or a demo).
     """
 
     name: str
@@ -63,6 +74,7 @@ class Case:
     helpers: int | None = None
     lbs_source: bool = False
     description: str = ""
+    blender_rig: str | None = None
 
 
 CASES: dict[str, Case] = {
@@ -109,11 +121,62 @@ CHARACTER_CASES = (
 )
 
 
+#: the Blender-source cases (Blender evaluates the rig; need ``bpy``): in no default list
+BLENDER_CASES: dict[str, Case] = {
+    c.name: c
+    for c in [
+        Case(
+            "blender_cesiumman_pv_cs",
+            "blender_cesiumman_pv_cs.yaml",
+            blender_rig="cesiumman_pv_cs",
+            description="CesiumMan imported into Blender, Preserve Volume + Corrective Smooth",
+        ),
+        Case(
+            "blender_biped_pv_cs",
+            "blender_biped_pv_cs.yaml",
+            blender_rig="biped_pv_cs",
+            description="the biped built in Blender, Preserve Volume + Corrective Smooth",
+        ),
+        Case(
+            "blender_quadruped_pv_cs",
+            "blender_quadruped_pv_cs.yaml",
+            blender_rig="quadruped_pv_cs",
+            description="the quadruped built in Blender, Preserve Volume + Corrective Smooth",
+        ),
+    ]  # fmt: skip
+}
+
+#: the Blender-source cases of ``scripts/bench.py --blender`` (the side-by-side comparison)
+BLENDER_CHARACTER_CASES = tuple(BLENDER_CASES)
+
+
 def get_case(name: str) -> Case:
-    """The case called ``name``; a KeyError listing the valid names otherwise."""
-    if name not in CASES:
-        raise KeyError(f"unknown benchmark case {name!r}; valid cases: {', '.join(CASES)}")
-    return CASES[name]
+    """The case called ``name`` (:data:`CASES` or :data:`BLENDER_CASES`); a KeyError listing the valid names
+    otherwise."""
+    found = CASES.get(name) or BLENDER_CASES.get(name)
+    if found is None:
+        valid = ", ".join([*CASES, *BLENDER_CASES])
+        raise KeyError(f"unknown benchmark case {name!r}; valid cases: {valid}")
+    return found
+
+
+def ensure_source(case: Case, cfg) -> bool:
+    """Build the case's Blender rig at ``cfg.source.path`` when the case has one and no file is there.
+
+    Returns:
+        True when it built the file.
+
+    Raises:
+        torchrig.io.blender.BlenderError: no Blender (``bpy``), or the rig cannot be built.
+    """
+    if case.blender_rig is None or Path(cfg.source.path).is_file():
+        return False
+    from torchrig.io.blender_build import build_bench_rig  # lazy: only a Blender case needs it
+
+    path = Path(cfg.source.path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    build_bench_rig(case.blender_rig, path)
+    return True
 
 
 def configs_dir() -> Path:

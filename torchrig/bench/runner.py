@@ -292,11 +292,14 @@ def run_units(units: list[list[dict]], opts: BenchOptions, log=print) -> dict[st
                 if first[case] == id(unit):
                     ready[case].set()
 
-    threads = [threading.Thread(target=worker) for _ in range(max(1, int(opts.parallel)))]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    if int(opts.parallel) <= 1:
+        worker()  # in this thread: an in-process job may use Blender, which runs on the main thread only
+    else:
+        threads = [threading.Thread(target=worker) for _ in range(int(opts.parallel))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
     return {job_key(j): results[job_key(j)] for u in units for j in u if job_key(j) in results}
 
 

@@ -13,6 +13,9 @@ A job is a JSON dict:
   timed (wall and CPU seconds of the call); its ``metrics.json`` errors and stage seconds, and its pose sets
   stored as the case's (:func:`torchrig.bench.cases.store_run_sets`).
 
+A Blender case's ``.blend`` is built first when it is missing (:func:`torchrig.bench.cases.ensure_source`),
+outside every timing (the result then names it as ``built_source``).
+
 The result is written, atomically, as JSON to ``out``.
 
 **Memory.** Each job runs in its own process, so its peak resident set size (``ru_maxrss``) belongs
@@ -42,7 +45,15 @@ import numpy as np
 import torch
 
 from torchrig import stages
-from torchrig.bench.cases import case_config, configs_dir, get_case, load_sets, prepare_sets, store_run_sets
+from torchrig.bench.cases import (
+    case_config,
+    configs_dir,
+    ensure_source,
+    get_case,
+    load_sets,
+    prepare_sets,
+    store_run_sets,
+)
 from torchrig.bench.methods import evaluate_rows, run_method
 from torchrig.bench.timing import runtime_cost
 from torchrig.cli import main as torchrig_command
@@ -216,6 +227,7 @@ def run_job(job: dict) -> dict:
         torch.set_num_threads(int(job["threads"]))
     case = get_case(job["case"])
     cfg = case_config(case, tuple(job.get("overrides", ())))
+    built = ensure_source(case, cfg)  # a Blender case's .blend, built once, before any clock starts
     t0 = time.perf_counter()
     if job["kind"] == "prepare":
         res = _prepare(job, case, cfg)
@@ -226,6 +238,8 @@ def run_job(job: dict) -> dict:
     else:
         raise KeyError(f"unknown job kind {job['kind']!r}: expected 'prepare', 'method' or 'convert'")
     res.update(job=job, wall_seconds=time.perf_counter() - t0, pid=os.getpid())
+    if built:
+        res["built_source"] = str(cfg.source.path)
     return res
 
 

@@ -5,10 +5,20 @@ Armature modifier (optionally *Preserve Volume*, Blender's dual-quaternion skinn
 weights, optionally a Corrective Smooth modifier (Blender's Delta Mush) and a shape key driven by one bone's
 rotation (a pose-space corrective), and actions from per-frame bone rotations. It needs Blender's Python module
 (the extra ``torchrig[blender]``) and replaces the process's open Blender file.
+
+The benchmark's Blender rigs (:data:`BENCH_RIGS`, :func:`build_bench_rig`; ``scripts/build_blender_rigs.py`` is
+their command line): for each procedural character of :mod:`torchrig.demo_characters` (biped, quadruped),
+``<c>_dqs`` (the Armature modifier with *Preserve Volume*: Blender's dual-quaternion skinning, the same rig as the
+demo ``<c>_dqs``) and ``<c>_pv_cs`` (Preserve Volume + a Corrective Smooth modifier, Blender's Delta Mush,
+:data:`SMOOTH` iterations), the characters' clips as actions; ``cesiumman_pv_cs``: CesiumMan
+(``tests/assets/CesiumMan.glb``) imported by Blender's glTF importer, with Preserve Volume and Corrective Smooth
+(*Pin Boundaries* on: the imported mesh is split at its seams, and unpinned boundary vertices would not keep their
+rest positions at the rest pose, up to 0.93 % of the diagonal).
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,11 +26,30 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import torchrig
+from torchrig.demo_characters import Body, biped_body, quadruped_body
 from torchrig.io import blender as _blender
 from torchrig.io.blender import BlenderError, import_bpy, quiet
 from torchrig.rotations import quat_conjugate, quat_multiply
 
-__all__ = ["DrivenShapeKey", "build_blend", "import_to_blend"]
+__all__ = [
+    "DrivenShapeKey",
+    "build_blend",
+    "import_to_blend",
+    "build_character",
+    "build_bench_rig",
+    "BENCH_RIGS",
+    "CESIUMMAN",
+    "SMOOTH",
+]
+
+#: CesiumMan's glTF in the checkout (the benchmark's Blender import of a real character)
+CESIUMMAN = Path(torchrig.__file__).resolve().parent.parent / "tests" / "assets" / "CesiumMan.glb"
+#: Corrective Smooth iterations of the benchmark's ``*_pv_cs`` rigs
+SMOOTH = 10
+_BODIES = {"biped": biped_body, "quadruped": quadruped_body}
+#: the benchmark's Blender rigs, by name (:func:`build_bench_rig`)
+BENCH_RIGS = (*[f"{c}_{v}" for c in _BODIES for v in ("dqs", "pv_cs")], "cesiumman_pv_cs")
 
 
 @dataclass
@@ -165,11 +194,18 @@ def _add_action(armature, clip: str, rotations: np.ndarray, bones: list[str], ax
 
 
 def import_to_blend(
-    src: str | Path, dst: str | Path, *, preserve_volume: bool = False, corrective_smooth: int | None = None
+    src: str | Path,
+    dst: str | Path,
+    *,
+    preserve_volume: bool = False,
+    corrective_smooth: int | None = None,
+    pin_boundary: bool = False,
 ) -> Path:
     """Import ``src`` (``.glb`` / ``.gltf`` / ``.fbx``) with Blender's importer and save it as the ``.blend``
     ``dst``; every Armature modifier gets *Preserve Volume* when asked, and each mesh it deforms a Corrective
-    Smooth modifier of ``corrective_smooth`` iterations (None: none)."""
+    Smooth modifier of ``corrective_smooth`` iterations (None: none), with *Pin Boundaries* when
+    ``pin_boundary`` (a mesh split at its UV seams, as glTF meshes are, has open boundaries whose vertices the
+    modifier otherwise moves even at the rest pose)."""
     bpy = import_bpy()
     src, dst = Path(src), Path(dst)
     with _blender._LOCK:
@@ -183,7 +219,59 @@ def import_to_blend(
                 cs = obj.modifiers.new("CorrectiveSmooth", "CORRECTIVE_SMOOTH")
                 cs.iterations = int(corrective_smooth)
                 cs.rest_source = "ORCO"
+                cs.use_pin_boundary = pin_boundary
         dst.parent.mkdir(parents=True, exist_ok=True)
         with quiet():
             bpy.ops.wm.save_as_mainfile(filepath=str(dst.resolve()))
     return dst
+
+
+def build_character(body: Body, path: str | Path, corrective_smooth: int | None, name: str | None = None) -> Path:
+    """A demo character as a ``.blend``: bones from its joints (head = joint, tail = bone end), its weights as
+    vertex groups, Preserve Volume, optional Corrective Smooth, its clips as actions (armature axes); the
+    armature object is ``name`` (default: the file's stem)."""
+    path = Path(path)
+    V, J = body.vertices.shape[0], len(body.names)
+    dense = np.zeros((V, J))
+    np.put_along_axis(dense, body.weight_indices, body.weight_values, axis=1)
+    return build_blend(
+        path,
+        vertices=body.vertices,
+        faces=body.faces,
+        bone_names=body.names,
+        heads=body.positions,
+        tails=body.ends,
+        parents=body.parents,
+        weights=dense,
+        preserve_volume=True,
+        corrective_smooth=corrective_smooth,
+        actions={k: v.numpy() for k, v in body.clips.items()},
+        action_axes="armature",
+        name=name or path.stem,
+    )
+
+
+def build_bench_rig(name: str, path: str | Path, cesiumman: str | Path = CESIUMMAN) -> Path:
+    """Build the benchmark rig ``name`` (one of :data:`BENCH_RIGS`) into the ``.blend`` ``path``; returns it.
+
+    The file is written under a temporary name in ``path``'s folder and renamed into place, so a reader never
+    sees half a file. ``cesiumman``: the glTF the ``cesiumman_pv_cs`` rig imports.
+
+    Raises:
+        BlenderError: an unknown rig name, no Blender, or a file Blender cannot import.
+    """
+    if name not in BENCH_RIGS:
+        raise BlenderError(f"unknown Blender benchmark rig {name!r}; valid: {', '.join(BENCH_RIGS)}")
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.partial.blend")
+    try:
+        if name == "cesiumman_pv_cs":
+            import_to_blend(cesiumman, tmp, preserve_volume=True, corrective_smooth=SMOOTH, pin_boundary=True)
+        else:
+            character, variant = name.split("_", 1)
+            build_character(_BODIES[character](), tmp, SMOOTH if variant == "pv_cs" else None, name=path.stem)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+        tmp.with_name(tmp.name + "1").unlink(missing_ok=True)  # Blender's backup copy, if it made one
+    return path
