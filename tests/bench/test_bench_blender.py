@@ -52,7 +52,8 @@ def test_the_benchmark_runs_a_blender_case_beside_the_peer(tmp_path, capsys):
     work, out, blend = tmp_path / "work", tmp_path / "doc.md", tmp_path / "rigs" / "cesiumman_pv_cs.blend"
     args = ["--versus", CASE, "--versus-helpers", "1", "--curve-helpers", "--cases", "--no-sweep", "--inprocess",
             "--work", str(work), "--out", str(out), "--section", "blender", f"source.path={blend}",
-            "sampling.budget=24", "sampling.test_poses=8", "fit.max_rounds=2", "refine.iterations=2",
+            "sampling.budget=64", "sampling.test_poses=8", "controller.degree=1", "fit.max_rounds=5",
+            "fit.max_rounds_per_helper=3", "refine.iterations=2",
             "evaluate.image=false", "export.bake_animations=false"]  # fmt: skip
     assert load_script("bench").main(args) == 0
     assert blend.is_file()  # built on demand where the (overridden) config points
