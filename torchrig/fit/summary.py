@@ -64,17 +64,15 @@ def fit_summary(
                 "heldback_gain": gain,
             }
         )
-    ratio = None
-    if controller_train_rmse_pct is not None and per_pose > 0 and math.isfinite(controller_train_rmse_pct):
-        ratio = controller_train_rmse_pct / per_pose
-    return {
+    summary = {
         "helpers": helpers,
         "heldback_rmse_pct": curve,
         "per_pose_train_rmse_pct": per_pose,
-        "controller_train_rmse_pct": controller_train_rmse_pct,
-        "controller_loss_ratio": ratio,
+        "controller_train_rmse_pct": None,
+        "controller_loss_ratio": None,
         "stop": fitter.stop_reason_,
     }
+    return summary if controller_train_rmse_pct is None else with_controller_loss(summary, controller_train_rmse_pct)
 
 
 def with_controller_loss(summary: dict, controller_train_rmse_pct: float) -> dict:
