@@ -129,3 +129,30 @@ def test_a_non_finite_problem_raises_a_clear_error():
     problem.R[0, 0, 0, 0] = float("nan")
     with pytest.raises(FitDivergedError, match="Levenberg-Marquardt helper step"):
         helper_step_lm(problem, 3)
+
+
+@pytest.mark.parametrize("method", ["lm", "lbfgs"])
+def test_log_scales_stay_inside_max_log_scale(method):
+    from dataclasses import replace
+
+    from torchrig.fit.steps import helper_step
+
+    make, truth, start, _ = _problem(seed=6, noise=0.05)
+    big = 1.5 * truth[2] / truth[2].abs().max()  # an optimum whose log-scales reach +-1.5
+    problem = make(truth[0], truth[1], big)
+    X = (problem.left @ trs_to_matrix(truth[0], truth[1], big.exp()) @ problem.right)[..., :3, :]
+    problem.R = torch.einsum("qgcb,hgab->qhca", X, problem.SH)
+    problem.log_scale = start[2]
+    for bound in (6.0, 1.0):
+        p = replace(problem, max_log_scale=bound)
+        if method == "lm":
+            _, _, ls, loss = helper_step_lm(p, 30, tolerance=0.0)
+        else:
+            _, _, ls, loss = helper_step(p, "lbfgs", 50, None)
+        assert float(ls.abs().max()) <= bound + 1e-12
+        if bound == 6.0:  # the optimum is inside the bound (Levenberg-Marquardt reaches it)
+            assert method != "lm" or float((ls - big).abs().max()) < 1e-3
+            free = loss
+        else:  # the bound binds: it costs loss, and some log-scale sits on it
+            assert loss > free
+            assert float(ls.abs().max()) == pytest.approx(bound, abs=1e-9)

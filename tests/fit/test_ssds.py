@@ -205,7 +205,8 @@ def test_the_round_budget_follows_the_helper_budget_and_a_short_one_is_reported(
 def test_the_displacement_prior_keeps_helpers_from_trading_weight_for_amplitude():
     src, P, Y = _bulge_case()
     d = src.bbox_diagonal()
-    cfg = _cfg(max_helpers=2, max_rounds=20, max_rounds_per_helper=8)
+    # the bound of 6 (a float guard only) isolates the prior; the default bound is 1.5 (the next test)
+    cfg = _cfg(max_helpers=2, max_rounds=20, max_rounds_per_helper=8, max_log_scale=6.0)
     out = {}
     for nu in (0.0, 3e-3):
         f = SSDSFitter(replace(cfg, helper_prior=nu)).fit(src, P, Y)
@@ -217,6 +218,15 @@ def test_the_displacement_prior_keeps_helpers_from_trading_weight_for_amplitude(
     assert w0 < 0.1 and ls0 > 5.0  # plain: a helper at weight < 0.1 with its log-scale at the +-6 clamp
     assert w1 > 0.3 and ls1 < 1.0 and t1 < 0.5 * t0  # the prior: real weights, moderate transforms
     assert e1 < 1.1 * e0  # at no cost in the training error here
+
+
+def test_helper_log_scales_stay_inside_max_log_scale():
+    src, P, Y = _bulge_case()
+    cfg = _cfg(max_helpers=2, max_rounds=20, max_rounds_per_helper=8, helper_prior=0.0)
+    for bound in (1.5, 0.5):
+        f = SSDSFitter(replace(cfg, max_log_scale=bound)).fit(src, P, Y)
+        assert float(f.helper_scale_.log().abs().max()) <= bound + 1e-5  # float32 storage
+        assert f.history_[-1]["rmse"] < f.history_[0]["rmse"]  # the helpers still help
 
 
 @pytest.mark.parametrize("growth", [0, 1, 3])

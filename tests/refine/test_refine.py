@@ -31,9 +31,10 @@ def fitted():
     poses = random_poses(src.skeleton, 200, seed=3)
     with torch.no_grad():
         targets = src.deform(poses)
-    # helper_prior=0: the plain-objective fit these refine tests were written against (weights ~0.001, a
-    # controller the masked refine barely improves); with the default prior masked ends below joint (0.0048 vs 0.0080)
-    cfg = SSDSConfig(max_helpers=1, max_rounds=6, max_rounds_per_helper=3, helper_prior=0.0)
+    # helper_prior=0 and the float guard of 6 as the log-scale bound: the plain-objective fit these refine tests
+    # were written against (weights ~0.001, a controller the masked refine barely improves); with the default prior
+    # masked ends below joint (0.0048 vs 0.0080)
+    cfg = SSDSConfig(max_helpers=1, max_rounds=6, max_rounds_per_helper=3, helper_prior=0.0, max_log_scale=6.0)
     fitter = SSDSFitter(cfg).fit(src, poses, targets)
     rig = fitter.rig_
     ctrl = LassoController(alpha=0.05, fit_intercept=True).fit(

@@ -36,11 +36,6 @@ def _skew_columns(D: Tensor) -> Tensor:
     return torch.stack([e0, e1, e2], -1)
 
 
-#: log-scales stay within +-6 (scales 0.0025 to 400): a direction without curvature (a degenerate helper)
-#: cannot send a scale to 0 or infinity in float32 storage
-_MAX_LOG_SCALE = 6.0
-
-
 def _skew(i: int) -> Tensor:
     e = torch.zeros(3, dtype=_F64)
     e[i] = 1.0
@@ -145,6 +140,7 @@ def helper_step_lm(
     if energy <= 0:  # a group of a split problem: absolute losses
         scale = 1.0
     P = 6 if rigid else 9
+    bound = float(problem.max_log_scale)  # a direction without curvature cannot send a scale to 0 or infinity
 
     def rows(a, t_, q_, ls_):  # skinning rows X (n, H, 3, 4) of the poses a (n,)
         B = Lm[a] @ quat_to_matrix(q_)  # left's linear part times the rotation
@@ -224,7 +220,7 @@ def helper_step_lm(
             step = step.reshape(n, H, P)
             t_n = ta + step[..., 0:3]
             q_n = quat_normalize(quat_multiply(qa, rotvec_to_quat(step[..., 3:6])))
-            ls_n = lsa if rigid else (lsa + step[..., 6:9]).clamp(-_MAX_LOG_SCALE, _MAX_LOG_SCALE)
+            ls_n = lsa if rigid else (lsa + step[..., 6:9]).clamp(-bound, bound)
             X_n, B_n, s_n = rows(act, t_n, q_n, ls_n)
             lq_n, SX_n = pose_loss(act, X_n)
             ok = torch.isfinite(lq_n) & (lq_n < lq[act])

@@ -324,7 +324,7 @@ class SSDSFitter:
         energy = max(float(energy), 1e-20 * self._d.norm)
         trs = {"translation": hb.translation, "rotation": hb.rotation, "log_scale": hb.log_scale}
         form = {"left": left, "right": right, "SH": SH, "R": R, "energy": energy, "constant": prior}
-        problem = HelperProblem(**trs, **form, rigid=hb.rigid, unit=self._d.diag)
+        problem = HelperProblem(**trs, **form, rigid=hb.rigid, unit=self._d.diag, max_log_scale=cfg.max_log_scale)
         if cfg.helper_optimizer == "lm":  # per-pose Gauss-Newton, analytic Jacobians (no autograd)
             t, q, ls, loss = helper_step_lm(problem, cfg.helper_iterations)
         else:
@@ -445,6 +445,7 @@ class SSDSFitter:
             region = grow_region(seed, self._d.edges, self._d.V, rule, self._vertex_sse)
             parent = region_parent(region, self._ownership(idx, w))
         rest_t, t, q, s = helper_initialisation(self._d, region, parent, rigid=hb.rigid)
+        s = s.clamp(math.exp(-cfg.max_log_scale), math.exp(cfg.max_log_scale))
         self._fallback = self._current_weights()
         hb.add(parent, rest_t, t, q, s)
         self._cache = None

@@ -59,6 +59,12 @@ class SSDSConfig:
     target_rmse: stop once the training RMSE falls to this fraction of the bbox diagonal
         (default 0.0: never stop early).
     rigid_helpers: fix every helper's scale to 1 (I3D 2015 rigid helpers; default False).
+    max_log_scale: each per-pose helper log-scale stays within ``+-max_log_scale`` in the helper step and at
+        insertion (default 1.5: scales 0.22 to 4.5). A direction the training poses barely constrain (a helper's
+        scale along the normal of a flat region) otherwise runs to extremes (CesiumMan DQS: 0.002 to 4.7) that
+        the controller cannot predict from the pose. Held-out RMSE with the earlier bound of 6 / with 1.5:
+        CesiumMan DQS 0.4392 / 0.4204 %, biped DQS 0.0696 / 0.0681 %, the Delta Mush cases and quadruped DQS
+        within 1 % (docs/benchmarks.md, "Measurements behind the defaults").
     region_vertices: minimum size of an insertion region, grown ring by ring around the worst
         vertex (default 20).
     region_error_ratio: beyond that size, rings are added while their mean error is at least this
@@ -121,6 +127,7 @@ class SSDSConfig:
     max_rounds_per_helper: int = 10
     target_rmse: float = 0.0
     rigid_helpers: bool = False
+    max_log_scale: float = 1.5
     region_vertices: int = 20
     region_error_ratio: float = 0.2
     region_max_fraction: float = 0.25
@@ -167,6 +174,7 @@ class SSDSConfig:
             ("helper_init_weight", n(self.helper_init_weight, 0, 1, lo_open=True) and self.helper_init_weight < 1,
              "in (0, 1)"),
             ("helper_prior", n(self.helper_prior, 0), "a finite number >= 0"),
+            ("max_log_scale", n(self.max_log_scale, 0, 6, lo_open=True), "a number in (0, 6]"),
             ("controller_pull", n(self.controller_pull, 0), "a finite number >= 0"),
             ("smoothness", n(self.smoothness, 0), "a finite number >= 0"),
             ("smoothness_sweeps", i(self.smoothness_sweeps, 1, 10_000), "an integer in [1, 1e4]"),

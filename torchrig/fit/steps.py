@@ -351,6 +351,7 @@ class HelperProblem:
         constant: the rest of the objective's constant (the displacement prior's,
             :func:`torchrig.fit.quadratic.add_displacement_prior`; default 0), so that
             ``helper_loss + energy + constant`` is the data term plus the prior, ``>= 0``.
+        max_log_scale: the log-scales stay within ``+-max_log_scale`` (default 6.0, ``fit.max_log_scale``).
     """
 
     translation: Tensor
@@ -364,6 +365,7 @@ class HelperProblem:
     rigid: bool = False
     unit: float = 1.0
     constant: float = 0.0
+    max_log_scale: float = 6.0
 
     def select(self, helpers: Sequence[int], energy: float) -> HelperProblem:
         """The sub-problem of ``helpers`` (a group sharing no vertex with the others): own ``energy``, constant 0."""
@@ -398,8 +400,10 @@ def helper_step(
     ls = p.log_scale.detach().to(_F64).clone().requires_grad_(not rigid)
     left, right = p.left.to(_F64), p.right.to(_F64)
 
+    bound = float(p.max_log_scale)
+
     def f() -> Tensor:
-        s = torch.ones_like(ls) if rigid else torch.exp(ls)
+        s = torch.ones_like(ls) if rigid else torch.exp(ls.clamp(-bound, bound))
         X = left @ helper_local_transforms(t * unit, q, s) @ right
         return (helper_loss(X, SH, R) + offset) / scale
 
@@ -407,5 +411,5 @@ def helper_step(
     params = [t, q] if rigid else [t, q, ls]
     with cpu_threads(1, t.device):  # (Q, H)-sized tensors: one thread is always fastest
         loss = minimise(params, f, method, iterations, lr, tolerance=1e-10)
-    out_ls = torch.zeros_like(ls) if rigid else ls.detach()
+    out_ls = torch.zeros_like(ls) if rigid else ls.detach().clamp(-bound, bound)
     return (t.detach() * unit), quat_normalize(q.detach()), out_ls, loss
