@@ -16,7 +16,8 @@ poses that run selected. Trailing ``key=value`` arguments override every case's 
 optional ``py-dem-bones`` package (the ``bench`` extra).
 
 ``--quick``: four small cases, one sweep case with H in {0, 1, 2}, 100 held-out poses, shorter timings.
-``--characters``: the side-by-side comparison alone on the four character cases (H = 4, 8 timed; 16 for the
+``--characters``: the side-by-side comparison alone on the character cases (biped and quadruped, DQS and Delta
+Mush; CesiumMan, DQS and Delta Mush; the 1,728-vertex quadruped, Delta Mush; H = 4, 8 timed; 16 for the
 curve). ``--blender``: the same comparison on the Blender-source cases (``blender_cesiumman_pv_cs``,
 ``blender_biped_pv_cs``, ``blender_quadruped_pv_cs``: Preserve Volume + Corrective Smooth, evaluated by Blender;
 the extra ``torchrig[blender]``), each ``.blend`` built where its config points when missing; any of them can also

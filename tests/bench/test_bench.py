@@ -15,7 +15,7 @@ from torchrig.bench.cases import load_sets
 from torchrig.bench.report import MAIN_ROWS, case_rows, markers, render_markdown, splice, sweep_table, verdicts
 from torchrig.bench.runner import BenchOptions, job_key, plan_jobs, plan_units, run_benchmark, run_units
 from torchrig.bench.timing import round_robin
-from torchrig.bench.versus import criteria_lines, fidelity_rows, timing_rows
+from torchrig.bench.versus import criteria_lines, fidelity_rows, placement_lines, timing_rows
 from torchrig.rundir import load_checkpoint
 
 # 10 vertices, 2 joints; few poses and iterations: the machinery, not the numbers, is under test
@@ -255,9 +255,44 @@ def test_the_comparison_report_ratios_and_targets():
     assert f[4, "test"] == pytest.approx(0.8) and f[4, "clip:walk"] == pytest.approx(2.0)
     assert f[16, "test"] == pytest.approx(1 / 3)
     crit = "\n".join(criteria_lines(s))
-    assert "| biped_dqs | 4 | yes (0.50x) | no (0.80x) | no (2.00x) |" in crit
+    assert "| biped_dqs | - | 4 | yes (0.50x) | - | - | - |" in crit  # fidelity targets: at the largest timed H
     md = render_markdown(s, "cmd")
     assert "`biped_dqs.convert.two_step.H8`" in md and "min 1.00" in md and "### Targets of the comparison" in md
+
+
+def test_the_comparison_targets_and_placements():
+    s = _versus_summary()
+    k = "biped_dqs.{}.two_step.H{}".format
+    fit = {"helpers": [{"parent": "thigh_l", "region_size": 40, "heldback_gain": 0.05},
+                       {"parent": "thigh_r", "region_size": 41, "heldback_gain": -0.01}],
+           "controller_loss_ratio": 1.25}  # fmt: skip
+    for h, test in ((4, 0.2), (8, 0.15)):
+        r = s["results"][k("convert", 4)]
+        s["results"][k("convert", h)] = dict(
+            r,
+            job=dict(r["job"], helpers=h),
+            num_vertices=6000,
+            fit=fit,
+            convert=dict(r["convert"], wall_seconds=80.0),
+            errors={"test": {"rmse_pct": test}, "clip:walk": {"rmse_pct": 0.04}},
+        )
+    peer8 = s["results"][k("dembones", 4)]
+    rows = [
+        dict(
+            row,
+            errors={"test": {"rmse_pct": 0.2}, "clip:walk": {"rmse_pct": 0.05}},
+            detail=dict(row["detail"], helper_parents=["pelvis", "head"]),
+        )
+        for row in peer8["rows"]
+    ]
+    s["results"][k("dembones", 8)] = dict(peer8, job=dict(peer8["job"], helpers=8), rows=rows)
+    crit = {line.split(" | ")[2]: line for line in criteria_lines(s)[2:]}
+    # 6,000 vertices: the wall target is 0.5x; 80 / 199 s passes it
+    assert crit["4"] == "| biped_dqs | 6,000 | 4 | yes (0.40x) | - | - | - |"
+    # H = 8: random 0.15 / 0.2 = 0.75x > 0.7x; worst set 0.8x; gain 4 -> 8: torchrig 25 %, peer 20 %
+    assert crit["8"] == "| biped_dqs | 6,000 | 8 | yes (0.40x) | no (0.75x) | yes (0.80x) | 25.0 % / 20.0 %: yes |"
+    place = "\n".join(placement_lines(s))
+    assert "| biped_dqs | 8 | thigh_l (40, +5.0), thigh_r (41, -1.0) | 1.25 | pelvis, head |" in place
 
 
 def test_the_comparison_end_to_end(tmp_path, capsys):

@@ -189,6 +189,7 @@ def _dembones(source, train: dict, cfg, helpers: int, probe) -> list[Result]:
         "solver_seconds": res.solver_seconds,
         "fit_train_rmse_pct": 100.0 * res.train_rmse / float(source.bbox_diagonal()),
         "rmse_history": list(res.rmse_history),
+        "helper_parents": [source.skeleton.names[int(j)] for j in rig.helper_parents],
     }
     seconds = {"fit": fit_s, "convert": convert_s}
     module = None

@@ -12,7 +12,16 @@ import statistics
 
 from torchrig.bench.common import cell, ok, result_key
 
-__all__ = ["PEER_ROW", "versus_pairs", "timing_rows", "fidelity_rows", "set_label", "criteria_lines", "versus_section"]
+__all__ = [
+    "PEER_ROW",
+    "versus_pairs",
+    "timing_rows",
+    "fidelity_rows",
+    "set_label",
+    "criteria_lines",
+    "placement_lines",
+    "versus_section",
+]
 
 #: the peer's row of the ``dembones`` method
 PEER_ROW = "dembones_resolved"
@@ -104,22 +113,75 @@ def _load_text(summary: dict) -> str:
             f"max {max(loads):.2f} ({len(loads)} samples)")  # fmt: skip
 
 
+#: the comparison's targets: wall time ratio (and on meshes of at least LARGE_MESH vertices), random-pose ratio
+TIME_TARGET, LARGE_TIME_TARGET, LARGE_MESH, RANDOM_TARGET = 1.0, 0.5, 5000, 0.7
+
+
+def _verdict(value: float | None, limit: float) -> str:
+    return "-" if value is None else ("yes" if value <= limit else "no") + f" ({value:.2f}x)"
+
+
+def _random_rmse(fid: list[dict], case: str, h: int) -> tuple[float | None, float | None]:
+    row = next((f for f in fid if f["case"] == case and f["H"] == h and f["set"] == "test"), None)
+    return (row["torchrig"], row["peer"]) if row else (None, None)
+
+
+def _gain(before: float | None, after: float | None) -> float | None:
+    return None if before is None or after is None or before <= 0 else 1.0 - after / before
+
+
 def criteria_lines(summary: dict) -> list[str]:
-    """Per timed (case, H), the comparison's targets: time ratio <= 1.0x, held-out random ratio <= 0.5x, no pose
-    set worse than the peer (ratio <= 1.0x)."""
+    """Per timed (case, H), the comparison's targets: whole-command wall seconds <= 1.0x the peer's fit (<= 0.5x on
+    meshes of 5k vertices or more); at the largest timed H, held-out random-pose RMSE <= 0.7x the peer's, no pose
+    set worse than the peer's, and torchrig's relative gain from the smallest to the largest timed H at least the
+    peer's."""
     fid = fidelity_rows(summary)
-    out = ["| case | H | time ratio (CPU) <= 1.0x | random ratio <= 0.5x | every set <= 1.0x (worst) |",
-           "|---|---:|---|---|---|"]  # fmt: skip
+    res, hs = summary["results"], sorted(int(h) for h in summary.get("options", {}).get("versus_helpers", []))
+    lo, hi = (hs[0], hs[-1]) if hs else (None, None)
+    wall = f"wall ratio <= {TIME_TARGET}x (<= {LARGE_TIME_TARGET}x at >= {LARGE_MESH:,} vertices)"
+    gain = f"random gain H = {lo} -> {hi}: torchrig / peer, torchrig >= peer"
+    out = [f"| case | vertices | H | {wall} | random ratio <= {RANDOM_TARGET}x | every set <= 1.0x (worst) | {gain} |",
+           "|---|---:|---:|---|---|---|---|"]  # fmt: skip
     for r in timing_rows(summary):
-        sets = [f for f in fid if f["case"] == r["case"] and f["H"] == r["H"] and f["set"] != "train"]
-        rnd = next((f["ratio"] for f in sets if f["set"] == "test"), None)
-        ratios = [f["ratio"] for f in sets if f["ratio"] is not None]
-        worst = max(ratios) if ratios else None
-        t = "-" if r["ratio_cpu"] is None else ("yes" if r["ratio_cpu"] <= 1.0 else "no") + f" ({r['ratio_cpu']:.2f}x)"
-        rr = "-" if rnd is None else ("yes" if rnd <= 0.5 else "no") + f" ({rnd:.2f}x)"
-        w = "-" if worst is None else ("yes" if worst <= 1.0 else "no") + f" ({worst:.2f}x)"
-        out.append(f"| {r['case']} | {r['H']} | {t} | {rr} | {w} |")
+        c, h = r["case"], r["H"]
+        t = res.get(result_key(c, "convert", "two_step", h))
+        nv = t.get("num_vertices") if ok(t) else None
+        limit = LARGE_TIME_TARGET if nv is not None and nv >= LARGE_MESH else TIME_TARGET
+        sets = [f["ratio"] for f in fid if f["case"] == c and f["H"] == h and f["set"] != "train"]
+        sets = [x for x in sets if x is not None]
+        rnd, worst, gain = "-", "-", "-"
+        if h == hi:  # the fidelity targets are those of the largest timed helper count
+            a, b = _random_rmse(fid, c, h)
+            rnd = _verdict(a / b if a is not None and b else None, RANDOM_TARGET)
+            worst = _verdict(max(sets) if sets else None, 1.0)
+            (a4, b4), (a8, b8) = _random_rmse(fid, c, lo), (a, b)
+            gt, gp = _gain(a4, a8), _gain(b4, b8)
+            if gt is not None and gp is not None:
+                gain = f"{100 * gt:.1f} % / {100 * gp:.1f} %: " + ("yes" if gt >= gp else "no")
+        out.append(f"| {c} | {cell(nv, ',')} | {h} | {_verdict(r['ratio_wall'], limit)} | {rnd} | {worst} | {gain} |")
     return out
+
+
+def placement_lines(summary: dict) -> list[str]:
+    """Per (case, H): torchrig's helpers (parent joint, region size, held-back gain through the stand-in
+    controller, from ``metrics.json`` ``fit``), its fit -> controller loss, and the peer's helper parents."""
+    out = ["| case | H | torchrig helpers: parent (region vertices, held-back gain %) | fit -> controller RMSE ratio "
+           "| peer helper parents |", "|---|---:|---|---:|---|"]  # fmt: skip
+    for c, h, t, p in versus_pairs(summary):
+        fit = t.get("fit", {}) if ok(t) else {}
+        helpers = fit.get("helpers") or []
+        if not helpers:
+            continue
+        tr = ", ".join(f"{x['parent']} ({x.get('region_size', '-')}, {cell(_pct(x.get('heldback_gain')), '+.1f')})"
+                       for x in helpers)  # fmt: skip
+        peer = (_peer_row(p) or {"detail": {}})["detail"].get("helper_parents")
+        out.append(f"| {c} | {h} | {tr} | {cell(fit.get('controller_loss_ratio'), '.2f')} | "
+                   f"{', '.join(peer) if peer else '-'} |")  # fmt: skip
+    return out
+
+
+def _pct(x: float | None) -> float | None:
+    return None if x is None else 100.0 * x
 
 
 def _detail_lines(summary: dict) -> list[str]:
@@ -193,5 +255,6 @@ def versus_section(summary: dict) -> list[str]:
         lines.append(f"| {r['case']} | {r['H']} | {name} | {cell(r['torchrig'], '.4f')} | {peer} | "
                      f"{cell(r['ratio'], '.2f', 'x')} |")  # fmt: skip
     lines += ["", "### Targets of the comparison", "", *criteria_lines(summary)]
+    lines += ["", "### Where the helpers go", "", *placement_lines(summary)]
     lines += ["", "### Details of the comparison", "", *_detail_lines(summary)]
     return lines

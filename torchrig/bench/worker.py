@@ -217,6 +217,8 @@ def _convert(job: dict, case, cfg) -> dict:
         "influences": m["influences"],
         "rounds": len(m.get("fit_history", [])),
         "fit_train_rmse_pct": hist[-1].get("rmse_pct_bbox"),
+        "fit": m.get("fit", {}),  # helper parents, regions, held-back gains, the fit -> controller loss
+        "num_vertices": m.get("num_vertices"),
         "sets": store_run_sets(Path(job["work"]), case, cfg, sets),
     }
 
