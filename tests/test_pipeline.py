@@ -155,6 +155,24 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path):
     assert len(a["history"]) == len(b["history"])
 
 
+@pytest.mark.parametrize("seconds, saved", [(0, True), (1e9, False)])
+def test_fit_round_checkpoints_are_at_most_checkpoint_seconds_apart(tmp_path, seconds, saved):
+    fast = ["evaluate.baseline=false", "evaluate.image=false", "refine.enabled=false", "export.bake_animations=false"]
+
+    class Stop(KeyboardInterrupt):
+        pass
+
+    def stop_after_two(info):
+        if info["round"] >= 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        convert(_cfg(tmp_path, *fast, f"run.checkpoint_seconds={seconds}", name="cut"), on_round=stop_after_two)
+    state = torch.load(tmp_path / "cut.partial" / "checkpoints" / "state.pt", weights_only=True)
+    assert "sets" in state  # a finished stage's checkpoint is always written
+    assert ("fit" in state) == saved  # 0: every round; 1e9: none during the fit
+
+
 def test_evaluate_run_reproduces_metrics(finished_run: Path, tmp_path):
     from torchrig.pipeline import evaluate_run
 

@@ -21,9 +21,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "configs" / "simpleskin_dqs.yaml"  # 10 vertices, 2 joints, one animation clip
+# run.checkpoint_seconds=0: a checkpoint after every fit round, which these tests kill and resume from
 TINY = ["sampling.budget=40", "sampling.per_joint=8", "sampling.test_poses=8", "fit.max_rounds=4",
         "fit.max_rounds_per_helper=2", "refine.iterations=10", "evaluate.baseline=false", "evaluate.image=false",
-        "run.progress=false"]  # fmt: skip
+        "run.progress=false", "run.checkpoint_seconds=0"]  # fmt: skip
 TIMEOUT = 120.0
 
 pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="needs POSIX signals")

@@ -18,10 +18,11 @@ from torchrig.rundir import MARKER, is_run_dir, load_checkpoint, open_run, resol
 
 ROOT = Path(__file__).resolve().parent.parent
 ASSET = ROOT / "tests" / "assets" / "SimpleSkin.gltf"  # 10 vertices, 2 joints
+# run.checkpoint_seconds=0: a checkpoint after every fit round, which these tests kill and resume from
 TINY = ["source.kind=gltf", f"source.path={ASSET}", "source.deformer=dqs", "sampling.budget=40",
         "sampling.per_joint=8", "sampling.test_poses=8", "fit.max_helpers=1", "fit.max_rounds=4",
         "fit.max_rounds_per_helper=2", "refine.iterations=10", "evaluate.baseline=false", "evaluate.image=false",
-        "run.progress=false"]  # fmt: skip
+        "run.progress=false", "run.checkpoint_seconds=0"]  # fmt: skip
 
 
 def _cfg(run_dir: Path, *extra: str):

@@ -86,6 +86,10 @@ class RunConfig:
     dtype: ``"float32"`` (default) or ``"float64"``: precision of the source and the fit's stored state
         (``fit.dtype`` is read as this key).
     checkpoint_every: save a checkpoint every N fit rounds (default 1).
+    checkpoint_seconds: at most one fit-round checkpoint per this many wall seconds (default 30; 0: every
+        ``checkpoint_every``-th round). Each checkpoint rewrites the training poses' targets with the fit state
+        (about 55 MB on a 6k-vertex character), which cost 5-10 s of a 90 s conversion at one per round; an
+        interrupted fit now loses at most this much work. The checkpoints of finished stages are always written.
     progress: show progress bars (default True).
     num_threads: torch CPU threads of the stages without their own setting (sampling, controller, export,
         evaluate): ``"auto"`` (default: every idle core the process may use, :func:`torchrig.threads.resolve_threads`),
@@ -99,6 +103,7 @@ class RunConfig:
     device: str = "cpu"
     dtype: Literal["float32", "float64"] = "float32"
     checkpoint_every: int = 1
+    checkpoint_seconds: float = 30.0
     progress: bool = True
     num_threads: Threads = "auto"
 
@@ -110,6 +115,7 @@ class RunConfig:
             ("seed", is_int(self.seed, *_SEED), "an integer in [0, 2^63)"),
             ("dtype", self.dtype in ("float32", "float64"), "'float32' or 'float64'"),
             ("checkpoint_every", is_int(self.checkpoint_every, 1), "an integer >= 1 (fit rounds between checkpoints)"),
+            ("checkpoint_seconds", is_number(self.checkpoint_seconds, 0), "a number >= 0 (seconds; 0: every round)"),
             ("num_threads", is_threads(self.num_threads), THREADS_HELP),
         ])  # fmt: skip
         check_device(f"{key}.device", self.device)

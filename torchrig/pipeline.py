@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -266,6 +267,7 @@ class _RunCallbacks(ChainCallbacks):
 
     def __init__(self, cfg: TrainConfig, work: Path, tb, ckpt: _Checkpoints, timer: StageTimer, monitor: TrainMonitor):
         self.cfg, self.work, self.tb, self.ckpt, self.timer, self.monitor = cfg, work, tb, ckpt, timer, monitor
+        self._saved_at = time.monotonic()  # the last checkpoint (run.checkpoint_seconds apart during the fit)
 
     def stage(self, name: str):
         return self.timer.stage(name)
@@ -275,10 +277,14 @@ class _RunCallbacks(ChainCallbacks):
 
     def on_sampled(self, sets: PoseSets) -> None:
         self.ckpt.save(sets=sets.to_state(), timing=self.timer.to_dict())
+        self._saved_at = time.monotonic()
 
     def on_fit_round(self, fitter, info: dict) -> None:
-        if info["round"] % self.cfg.run.checkpoint_every == 0:
+        run = self.cfg.run
+        due = time.monotonic() - self._saved_at >= run.checkpoint_seconds
+        if info["round"] % run.checkpoint_every == 0 and due:
             self.ckpt.save(fit=fitter.state_dict(), timing=self.timer.to_dict())
+            self._saved_at = time.monotonic()
         self.monitor.on_round(fitter, info)
 
     def on_fitted(self, fit, restored: bool) -> None:

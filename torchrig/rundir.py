@@ -66,7 +66,9 @@ PARTIAL = ".partial"
 # leftovers of a killed export (torchrig.export.bundle.write_export's temporary and trash folders)
 EXPORT_LEFTOVERS = (".export.tmp-*", ".export.old-*")
 # config keys that only say where/how the run is written; every other key can change the results
-BOOKKEEPING_KEYS = frozenset({"run.name", "run.dir", "run.overwrite", "run.progress", "run.checkpoint_every", "resume"})
+BOOKKEEPING_KEYS = frozenset(
+    {"run.name", "run.dir", "run.overwrite", "run.progress", "run.checkpoint_every", "run.checkpoint_seconds", "resume"}
+)
 # where the source files lie (config.yaml names the run's copies in source/); the source itself is compared by
 # its SHA-256 in the marker
 LOCATION_KEYS = frozenset({"source.path", "source.sha256", "evaluate.poses"})
@@ -125,7 +127,7 @@ def _result_config(cfg) -> dict:
 
 def config_differences(stored: dict, cfg) -> list[str]:
     """Keys (``section.key``) whose value in ``cfg`` differs from the stored config mapping (a ``config.yaml``);
-    the bookkeeping keys (run name/dir/overwrite/progress/checkpoint_every, resume) are ignored."""
+    the bookkeeping keys (run name/dir/overwrite/progress/checkpoint_every/checkpoint_seconds, resume) are ignored."""
     old = {k: v for k, v in _flat(stored).items() if k not in BOOKKEEPING_KEYS | LOCATION_KEYS}
     new = _result_config(cfg)
     return sorted(k for k in old.keys() | new.keys() if old.get(k, "<missing>") != new.get(k, "<missing>"))
