@@ -305,8 +305,8 @@ def render_markdown(summary: dict, command: str) -> str:
                 f"{x['rss_peak']:.0f} ({x['rss_start']:.0f})",
             ])  # fmt: skip
         parts.append(md_table(head, body))
-    # --- criteria
-    vs = verdicts(summary)
+    # --- criteria (of the main table's cases; the side-by-side comparison has its own targets)
+    vs = [v for v in verdicts(summary) if case_rows(summary, v["case"])]
     if vs:
         note = (
             "`final` = non-rigid helpers + refine; errors are held-out RMSE; time ratios are torchrig / Dem "
