@@ -87,9 +87,9 @@ class RunConfig:
         (``fit.dtype`` is read as this key).
     checkpoint_every: save a checkpoint every N fit rounds (default 1).
     checkpoint_seconds: at most one fit-round checkpoint per this many wall seconds (default 30; 0: every
-        ``checkpoint_every``-th round). Each checkpoint rewrites the training poses' targets with the fit state
-        (about 55 MB on a 6k-vertex character), which cost 5-10 s of a 90 s conversion at one per round; an
-        interrupted fit now loses at most this much work. The checkpoints of finished stages are always written.
+        ``checkpoint_every``-th round). Each checkpoint rewrites the training targets with the fit state (about
+        53 MB on the 6k-vertex quadruped, fsync'ed), so an interrupted fit loses at most this much work instead of
+        every round paying for it. The checkpoints of finished stages are always written.
     progress: show progress bars (default True).
     num_threads: torch CPU threads of the stages without their own setting (sampling, controller, export,
         evaluate): ``"auto"`` (default: every idle core the process may use, :func:`torchrig.threads.resolve_threads`),
