@@ -63,8 +63,8 @@ class SSDSConfig:
         insertion (default 1.5: scales 0.22 to 4.5). A direction the training poses barely constrain (a helper's
         scale along the normal of a flat region) otherwise runs to extremes (CesiumMan DQS: 0.002 to 4.7) that
         the controller cannot predict from the pose. Held-out RMSE with the earlier bound of 6 / with 1.5:
-        CesiumMan DQS 0.4392 / 0.4204 %, biped DQS 0.0696 / 0.0681 %, the Delta Mush cases and quadruped DQS
-        within 1 % (docs/benchmarks.md, "Measurements behind the defaults").
+        CesiumMan DQS 0.4392 / 0.4204 %, biped DQS 0.0696 / 0.0681 %, quadruped Delta Mush 0.1269 / 0.1238 %, no
+        measured case worse (docs/benchmarks.md, "Measurements behind the defaults").
     region_vertices: minimum size of an insertion region, grown ring by ring around the worst
         vertex (default 20).
     region_error_ratio: beyond that size, rings are added while their mean error is at least this
