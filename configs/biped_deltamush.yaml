@@ -10,3 +10,7 @@ fit:
   max_helpers: 8
   max_influences: 4
   insertion_candidates: 6  # the best of 6 regions per insertion: Delta Mush spreads its error over the body (docs/benchmarks.md)
+  insertion_mirror: true  # and each region's left/right mirror image
+  tol: 1.0e-3  # a helper count converges at 0.1 % per round, not 0.5 %: the helpers keep growing
+  max_rounds_per_helper: 20
+# measured against the defaults in docs/benchmarks.md, "What limits the Delta Mush characters at H = 8"

@@ -5,14 +5,13 @@ from dataclasses import replace
 
 import pytest
 import torch
+from demo_case import demo_case
 
-from torchrig import demos
 from torchrig.config import load_config
 from torchrig.configtools import ConfigError
 from torchrig.fit import SSDSConfig, SSDSFitter
 from torchrig.fit.heldback import heldback_rmse, heldback_split, helper_gain
 from torchrig.fit.summary import fit_summary
-from torchrig.rotations import axis_angle_to_quat
 
 D = torch.float64
 
@@ -20,13 +19,8 @@ D = torch.float64
 pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.numeric]  # numeric: rerun under MKL_CBWR
 
 
-def _case(name, Q=50, angle=0.9, seed=0):
-    src = demos.make_demo(name, dtype=D)
-    J = src.num_joints
-    g = torch.Generator().manual_seed(seed)
-    rel = axis_angle_to_quat(torch.randn(Q, J, 3, generator=g, dtype=D), angle * torch.rand(Q, J, generator=g, dtype=D))
-    P = src.skeleton.from_relative(rel)
-    return src, P, src.deform(P)
+def _case(name="psd_arm", Q=50, angle=0.9, seed=0):
+    return demo_case(name, Q, angle, seed, dtype=D)
 
 
 def _auto(**kw):

@@ -27,10 +27,10 @@ from torchrig.errors import InputError
 from torchrig.fit.data import FitData
 from torchrig.fit.insertion import blend_gain, helper_initialisation
 from torchrig.fit.quadratic import homogeneous
+from torchrig.fit.snapshot import copy_tree, restore_snapshot, take_snapshot
 from torchrig.helper_bones import HelperBones, helper_globals, helper_local_transforms
 from torchrig.rotations import quat_conjugate, quat_multiply, quat_normalize
 from torchrig.skinning import lbs, skinning_transforms
-from torchrig.weights import SparseWeights
 
 __all__ = [
     "heldback_split",
@@ -182,17 +182,6 @@ def helper_gain(before: float, after: float) -> float:
     return 0.0 if before <= 0 else (before - after) / before
 
 
-def _copy(x, device=None):
-    """Deep copy of nested dicts / lists of tensors (onto ``device`` when given)."""
-    if isinstance(x, Tensor):
-        return x.detach().clone() if device is None else x.detach().to(device).clone()
-    if isinstance(x, dict):
-        return {k: _copy(v, device) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_copy(v, device) for v in x]
-    return x
-
-
 class AutoHelperBudget:
     """The decision of ``fit.max_helpers: auto`` inside :class:`torchrig.fit.ssds.SSDSFitter`.
 
@@ -237,14 +226,7 @@ class AutoHelperBudget:
                 return True
             return False
         self.prev = e
-        self.snapshot = {
-            "weights": fitter._sw.state(),
-            "allowed": fitter._allowed.clone(),
-            "helpers": _copy(hb.state()),
-            "vertex_sse": fitter._vertex_sse.clone(),
-            "prev_loss": fitter._prev_loss,
-            "info": {k: info[k] for k in ("helpers", "loss", "rmse", "rmse_pct_bbox", "heldback_rmse_pct")},
-        }
+        self.snapshot = take_snapshot(fitter, info)
         return False
 
     def at_budget(self, fitter, info: dict) -> None:
@@ -253,22 +235,16 @@ class AutoHelperBudget:
             self._restore(fitter, info)
 
     def _restore(self, fitter, info: dict) -> None:
-        s, dev = self.snapshot, fitter._d.device
-        fitter._sw = SparseWeights.from_state(_copy(s["weights"], dev))
-        fitter._allowed = s["allowed"].to(dev).clone()
-        fitter._helpers = HelperBones.from_state(_copy(s["helpers"], dev), device=dev)
-        fitter._vertex_sse = s["vertex_sse"].to(dev).clone()
-        fitter._prev_loss = s["prev_loss"]
-        fitter._cache, fitter._fallback = None, None
-        info["auto_rejected"] = int(info["helpers"]) - int(s["info"]["helpers"])  # helpers given back
-        info.update(s["info"])
+        helpers = int(info["helpers"])
+        restore_snapshot(fitter, self.snapshot, info)
+        info["auto_rejected"] = helpers - int(info["helpers"])  # helpers given back
 
     def state(self) -> dict:
         """Plain dict (CPU tensors) for the fitter's ``state_dict``."""
-        return {"prev": self.prev, "snapshot": _copy(self.snapshot, "cpu")}
+        return {"prev": self.prev, "snapshot": copy_tree(self.snapshot, "cpu")}
 
     def load(self, d: dict | None) -> None:
         """Restore :meth:`state` (None: nothing measured yet)."""
         d = d or {}
         self.prev = d.get("prev")
-        self.snapshot = _copy(d.get("snapshot"))
+        self.snapshot = copy_tree(d.get("snapshot"))

@@ -9,7 +9,7 @@ TRS relative to its parent joint.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -31,6 +31,7 @@ __all__ = [
     "blend_gain",
     "choose_insertion",
     "mirror_map",
+    "owned_by",
 ]
 
 
@@ -224,6 +225,12 @@ def _dominant_joint(owner: Ownership, num_vertices: int) -> Tensor:
     return dense.scatter_add_(1, idx, values).argmax(1)
 
 
+def owned_by(owner: Ownership, num_vertices: int, joints: list[int]) -> Tensor:
+    """``(V,)`` bool: the vertices that depend most on one of ``joints`` (helpers credited to their parents)."""
+    dominant = _dominant_joint(owner, num_vertices)
+    return torch.isin(dominant, torch.as_tensor(joints, dtype=dominant.dtype, device=dominant.device))
+
+
 def blend_gain(current: Tensor, helper: Tensor, targets: Tensor) -> Tensor:
     """Per vertex, the SSE a new bone can remove by a blend weight ``alpha in [0, 1]`` alone: ``(N,)``.
 
@@ -246,6 +253,7 @@ def choose_insertion(
     rigid: bool = False,
     score: Callable[[Tensor, int], float] | None = None,
     mirror: Tensor | None = None,
+    exclude: Sequence[int] = (),
 ) -> dict:
     """Where the next helper goes, looking at the whole mesh: the best of several candidate regions.
 
@@ -259,7 +267,9 @@ def choose_insertion(
     The candidate with the largest gain wins (ties within 1e-9 relative go to the earlier one). ``score`` replaces
     that one-step score (e.g. the gain through a controller on held-back poses); with ``mirror`` every candidate's
     mirror image (the region grown from the mirror vertex of its seed, a left/right counterpart) is tried too,
-    unless that vertex is already excluded.
+    unless that vertex is already excluded. A region whose parent is in ``exclude`` is not a candidate (its vertices
+    and its joint's are excluded all the same, and it does not count toward ``num_candidates``); only when every
+    region has such a parent does the first of them win.
 
     Args:
         scene: the mesh, the targets and the current fit.
@@ -269,6 +279,7 @@ def choose_insertion(
         rigid: score rigid helpers (no scale).
         score: ``f(region (N,), parent) -> gain`` (default: the one-step fit above).
         mirror: ``(V,)`` each vertex's mirror image (:func:`mirror_map`), or None.
+        exclude: parent joints no candidate may have (those of helpers rejected at this insertion).
 
     Returns:
         ``{"seed": int, "region": (N,) long, "parent": int, "gain": float, "candidates": list of
@@ -279,14 +290,21 @@ def choose_insertion(
     err = vertex_sse.to(torch.float64).clone()
     if scene.lock is not None:
         err = err.masked_fill(scene.lock, -1.0)
-    dominant = _dominant_joint(owner, V) if num_candidates > 1 else None
+    excluded = {int(j) for j in exclude}
+    dominant = _dominant_joint(owner, V) if num_candidates > 1 or excluded else None
     tried = []
-    best = None
+    best, first_excluded = None, None
 
-    def consider(seed: int) -> None:
-        nonlocal best
+    def consider(seed: int) -> bool:
+        nonlocal best, first_excluded
         region = grow_region(seed, scene.edges, V, rule, vertex_sse)
         parent = region_parent(region, owner)
+        if parent in excluded:
+            if first_excluded is None:
+                first_excluded = {"seed": seed, "region": region, "parent": parent, "gain": 0.0}
+            err[region] = -1.0
+            err[dominant == parent] = -1.0
+            return False
         if num_candidates <= 1:
             gain = 0.0
         elif score is not None:
@@ -303,14 +321,17 @@ def choose_insertion(
         err[region] = -1.0
         if dominant is not None:
             err[dominant == parent] = -1.0
+        return True
 
-    for _ in range(max(1, int(num_candidates))):
-        if float(err.max()) <= 0 and tried:
+    found = 0
+    while found < max(1, int(num_candidates)):
+        if float(err.max()) <= 0 and (tried or first_excluded is not None):
             break
         seed = int(err.argmax())
-        consider(seed)
+        found += consider(seed)
         if mirror is not None and num_candidates > 1 and float(err[int(mirror[seed])]) >= 0:  # not excluded yet
             consider(int(mirror[seed]))
+    best = best if best is not None else first_excluded
     best["candidates"] = tried
     return best
 

@@ -48,6 +48,7 @@ from torchrig.fit.insertion import (
     grow_region,
     helper_initialisation,
     mirror_map,
+    owned_by,
     region_parent,
 )
 from torchrig.fit.quadratic import (
@@ -60,6 +61,7 @@ from torchrig.fit.quadratic import (
     vertex_error,
     vertex_quadratic,
 )
+from torchrig.fit.replacement import HelperReplacement
 from torchrig.fit.ssds_config import SSDSConfig
 from torchrig.fit.steps import (
     FitDivergedError,
@@ -140,6 +142,7 @@ class SSDSFitter:
         self._cache = None
         self._fallback: tuple[Tensor, Tensor] | None = None
         self._auto: AutoHelperBudget | None = None
+        self._replace: HelperReplacement | None = None
         self._heldback_prev: float | None = None
         #: the rig just before the first helper went in: the LBS-only fit of the same data (None until then)
         self.lbs_rig_: ConvertedRig | None = None
@@ -207,7 +210,8 @@ class SSDSFitter:
     def stop_reason_(self) -> str:
         """Why the fit ended: ``"helper_budget"``, ``"target_rmse"``, ``"max_rounds"`` or ``"helper_gain"`` (under
         ``max_helpers: auto``, the helpers after the last accepted count gained less than ``auto_min_gain`` on the
-        held-back poses and were removed) ("" while running)."""
+        held-back poses and were removed; under ``replace_min_gain``, ``replace_retries + 1`` helpers in a row
+        gained less than it) ("" while running)."""
         return str(self.history_[-1].get("stop", "")) if self.history_ else ""
 
     def _stop_reason(self, info: dict, budget: int) -> str:
@@ -216,6 +220,14 @@ class SSDSFitter:
         if info["rmse"] <= cfg.target_rmse * self._d.diag:
             return "target_rmse"
         if info.get("auto_rejected"):
+            return "helper_gain"
+        if info.get("replace_stop"):
+            r = info["helper_rejected"]
+            info["stop_detail"] = (
+                f"{cfg.replace_retries + 1} helpers in a row gained less than fit.replace_min_gain="
+                f"{cfg.replace_min_gain} on the held-back poses (the last {r['heldback_gain']:.4f}); the fit kept "
+                f"{self._helpers.num_helpers} of fit.max_helpers={cfg.max_helpers}"
+            )
             return "helper_gain"
         if self._done:
             return "helper_budget"
@@ -397,6 +409,10 @@ class SSDSFitter:
             return False
         if self._auto is None:  # what the helpers so far are worth through a stand-in controller (heldback.py)
             self._measure_heldback(info)
+            if self._replace is not None and self._replace.check(self, info) == "stop":  # replacement.py
+                info["replace_stop"] = True
+                self._done = True
+                return False
         if self._auto is not None and self._auto.check(self, info):  # max_helpers: auto (heldback.py)
             msg = "SSDS fit: the last %d helpers gained %.4f each < fit.auto_min_gain=%g on the held-back poses; %s"
             kept = f"{info['helpers']} helpers kept"
@@ -411,6 +427,8 @@ class SSDSFitter:
         if self._helpers.num_helpers == 0:
             self._publish()
             self.lbs_rig_ = self.rig_
+        if self._replace is not None:
+            self._replace.before_insert(self, info)
         t0 = time.perf_counter()
         info.update(self._insert_helper())
         self._stall, self._at_count = 0, 0
@@ -435,15 +453,11 @@ class SSDSFitter:
         cfg, sw, hb = self.config, self._sw, self._helpers
         idx, w = self._current_weights()
         gain = None
+        excluded = [] if self._replace is None else self._replace.excluded  # parents of rejected helpers
         if cfg.insertion_candidates > 1:  # the best of several regions over the whole body (insertion.py)
-            seed, region, parent, gain = self._choose_insertion(idx, w)
+            seed, region, parent, gain = self._choose_insertion(idx, w, excluded)
         else:
-            err = self._vertex_sse.masked_fill(sw.lock, -1.0)
-            # the worst vertex; near-ties (a symmetric mesh) to the lowest index, independent of float rounding
-            seed = stable_argmax(err, 1e-6 * float(err.max()))
-            rule = RegionRule.from_config(cfg, self._d.V)
-            region = grow_region(seed, self._d.edges, self._d.V, rule, self._vertex_sse)
-            parent = region_parent(region, self._ownership(idx, w))
+            seed, region, parent = self._worst_region(idx, w, excluded)
         rest_t, t, q, s = helper_initialisation(self._d, region, parent, rigid=hb.rigid)
         s = s.clamp(math.exp(-cfg.max_log_scale), math.exp(cfg.max_log_scale))
         self._fallback = self._current_weights()
@@ -461,7 +475,31 @@ class SSDSFitter:
             out["insertion_score"] = gain
         return out
 
-    def _choose_insertion(self, idx: Tensor, w: Tensor) -> tuple[int, Tensor, int, float]:
+    def _worst_region(self, idx: Tensor, w: Tensor, excluded: list[int]) -> tuple[int, Tensor, int]:
+        """The region of the worst vertex (the paper's rule) whose parent is not in ``excluded``: seed, region, parent.
+
+        Seeds that depend mostly on an excluded joint, and regions whose parent is one, are passed over; if every
+        region has such a parent, the first one found is taken.
+        """
+        cfg, d, owner = self.config, self._d, self._ownership(idx, w)
+        err = self._vertex_sse.masked_fill(self._sw.lock, -1.0)
+        if excluded:
+            err = err.masked_fill(owned_by(owner, d.V, excluded), -1.0)
+        rule = RegionRule.from_config(cfg, d.V)
+        first = None
+        while True:
+            # the worst vertex; near-ties (a symmetric mesh) to the lowest index, independent of float rounding
+            seed = stable_argmax(err, 1e-6 * float(err.max()))
+            region = grow_region(seed, d.edges, d.V, rule, self._vertex_sse)
+            parent = region_parent(region, owner)
+            if parent not in excluded:
+                return seed, region, parent
+            first = first or (seed, region, parent)
+            err[region] = -1.0
+            if float(err.max()) <= 0:
+                return first
+
+    def _choose_insertion(self, idx: Tensor, w: Tensor, excluded: list[int]) -> tuple[int, Tensor, int, float]:
         cfg, d, hb = self.config, self._d, self._helpers
         with torch.no_grad():
             bones = torch.cat([d.M, hb.skin_transforms(d.G, d.ibm, d.mesh_inv)], dim=1)
@@ -479,7 +517,9 @@ class SSDSFitter:
 
         mirror = self._mirror() if cfg.insertion_mirror else None
         owner = self._ownership(idx, w)
-        pick = choose_insertion(scene, owner, rule, cfg.insertion_candidates, hb.rigid, score=score, mirror=mirror)
+        pick = choose_insertion(
+            scene, owner, rule, cfg.insertion_candidates, hb.rigid, score=score, mirror=mirror, exclude=excluded
+        )
         return pick["seed"], pick["region"], pick["parent"], pick["gain"]
 
     def _mirror(self) -> Tensor | None:
@@ -509,6 +549,7 @@ class SSDSFitter:
         self._round, self._done, self._stall, self._at_count, self._prev_loss = -1, False, 0, 0, None
         self._fallback = None
         self._auto = AutoHelperBudget(cfg.auto_min_gain) if cfg.max_helpers == "auto" else None
+        self._replace = HelperReplacement(cfg.replace_min_gain, cfg.replace_retries) if cfg.replaces_helpers() else None
         self._heldback_prev = None
         self.history_, self.stage_seconds_ = [], {}
         self._publish()
@@ -603,6 +644,7 @@ class SSDSFitter:
             "weld_inverse": self._d.weld.inverse.cpu(),
             "fallback": None if self._fallback is None else [x.cpu() for x in self._fallback],
             "auto": None if self._auto is None else self._auto.state(),
+            "replace": None if self._replace is None else self._replace.state(),
             "heldback_prev": self._heldback_prev,
             "poses": self._d.poses.cpu(),
             "rig": {k: (v.cpu() if isinstance(v, Tensor) else v) for k, v in self.rig_.state_dict().items()},
@@ -644,6 +686,9 @@ class SSDSFitter:
         self._auto = AutoHelperBudget(cfg.auto_min_gain) if cfg.max_helpers == "auto" else None
         if self._auto is not None:
             self._auto.load(d.get("auto"))
+        self._replace = HelperReplacement(cfg.replace_min_gain, cfg.replace_retries) if cfg.replaces_helpers() else None
+        if self._replace is not None:
+            self._replace.load(d.get("replace"))
         self._heldback_prev = d.get("heldback_prev")
         self._publish()
 

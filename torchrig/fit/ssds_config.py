@@ -50,6 +50,12 @@ class SSDSConfig:
         parent's matrix: ``mu sum_q sum_h sum_{i: w_ih > 0} ||(X_qh - X^_qh) v~_i||^2``, ``X^`` the ridge stand-in
         controller's prediction from the pose, refitted at every helper step
         (:func:`torchrig.fit.heldback.controller_skin_transforms`; default 0.0: off).
+    replace_min_gain: a helper whose relative held-back gain through the stand-in controller stays below this once
+        the fit has converged with it is removed again and another region tried, away from its parent joint
+        (:class:`torchrig.fit.replacement.HelperReplacement`); after ``replace_retries`` rejections in a row the
+        fit stops with the helpers that paid (``stop: "helper_gain"``). Default None: every helper of the budget
+        is kept. Ignored under ``max_helpers: "auto"``, which has its own rule.
+    replace_retries: rejections in a row that end the fit under ``replace_min_gain`` (default 2).
     tol: relative loss improvement per round below which a round counts as stalled (default 5e-3).
     patience: stalled rounds in a row that mean "converged" at the current helper count (default 2).
     max_rounds: total rounds (block-coordinate iterations), a hard stop (default 0: ``(max_helpers + 1) x
@@ -121,6 +127,8 @@ class SSDSConfig:
     helper_lr: float | None = None
     helper_prior: float = 3e-3
     controller_pull: float = 0.0
+    replace_min_gain: float | None = None
+    replace_retries: int = 2
     tol: float = 5e-3
     patience: int = 2
     max_rounds: int = 0
@@ -158,6 +166,9 @@ class SSDSConfig:
              "0 or an integer in [max_influences, 1024]"),
             ("weights_iterations", i(self.weights_iterations, 1, 1_000_000), "an integer in [1, 1e6]"),
             ("helper_iterations", i(self.helper_iterations, 1, 1_000_000), "an integer in [1, 1e6]"),
+            ("replace_min_gain", self.replace_min_gain is None or n(self.replace_min_gain, -1, 1),
+             "null or a number in [-1, 1]"),
+            ("replace_retries", i(self.replace_retries, 0, 1024), "an integer in [0, 1024]"),
             ("tol", n(self.tol, 0), "a finite number >= 0"),
             ("patience", i(self.patience, 1), "an integer >= 1"),
             ("max_rounds", i(self.max_rounds, 0, 100_000), "an integer in [0, 1e5] (0: automatic)"),
@@ -194,9 +205,16 @@ class SSDSConfig:
         """The most helpers the fit may insert: ``max_helpers``, or ``auto_max_helpers`` under ``"auto"``."""
         return self.auto_max_helpers if self.max_helpers == "auto" else int(self.max_helpers)
 
+    def replaces_helpers(self) -> bool:
+        """Whether helpers that do not pay are replaced (``replace_min_gain`` set, a fixed ``max_helpers``)."""
+        return self.replace_min_gain is not None and self.max_helpers != "auto"
+
     def round_budget(self) -> int:
-        """The effective ``max_rounds``: as given, or ``(helper_budget() + 1) x max_rounds_per_helper`` when 0."""
-        return self.max_rounds or (self.helper_budget() + 1) * self.max_rounds_per_helper
+        """The effective ``max_rounds``: as given, or when 0 enough rounds for every helper of the budget,
+        ``(insertions + 1) x max_rounds_per_helper`` with ``insertions = helper_budget() x (1 + replace_retries)``
+        when helpers are replaced (:meth:`replaces_helpers`), else ``helper_budget()``."""
+        insertions = self.helper_budget() * (1 + self.replace_retries if self.replaces_helpers() else 1)
+        return self.max_rounds or (insertions + 1) * self.max_rounds_per_helper
 
     def learning_rates(self) -> dict[str, float]:
         """Effective learning rates of the autograd blocks (no ``weights_lr`` for the exact ``qp`` step).

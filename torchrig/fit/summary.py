@@ -4,6 +4,8 @@
   the region it was initialised on, and what it bought on the held-back training poses through the stand-in
   controller (:func:`torchrig.fit.heldback.heldback_rmse`): the held-back RMSE before and after it and the
   relative ``heldback_gain``.
+- ``rejected_helpers``: the helpers taken out again under ``fit.replace_min_gain`` (their parent joint and held-back
+  gain; :mod:`torchrig.fit.replacement`), in order.
 - ``heldback_rmse_pct``: the held-back RMSE at each converged helper count ``[0, 1, ..., H]`` (None where not
   measured), the error-vs-H curve of one fit.
 - the fit -> controller loss: ``per_pose_train_rmse_pct``, the fitted rig with its per-pose helper transforms on
@@ -47,7 +49,8 @@ def fit_summary(
     for h in history:  # the measurement of a converged count; a later one of the same count (auto restore) wins
         if "heldback_rmse_pct" in h and h["helpers"] <= H:
             curve[h["helpers"]] = float(h["heldback_rmse_pct"])
-    inserted = [h for h in history if "parent" in h][:H]  # helpers given back under auto were the last ones
+    # helpers given back under auto were the last ones; those replaced (replace_min_gain) are marked "rejected"
+    inserted = [h for h in history if "parent" in h and not h.get("rejected")][:H]
     helpers = []
     for i, h in enumerate(inserted):
         before, after = curve[i], curve[i + 1]
@@ -64,8 +67,13 @@ def fit_summary(
                 "heldback_gain": gain,
             }
         )
+    rejected = [
+        {"parent": names[int(r["parent"])], "parent_index": int(r["parent"]), "heldback_gain": r["heldback_gain"]}
+        for r in (h["helper_rejected"] for h in history if "helper_rejected" in h)
+    ]
     summary = {
         "helpers": helpers,
+        "rejected_helpers": rejected,
         "heldback_rmse_pct": curve,
         "per_pose_train_rmse_pct": per_pose,
         "controller_train_rmse_pct": None,
