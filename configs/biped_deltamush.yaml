@@ -13,4 +13,4 @@ fit:
   insertion_mirror: true  # and each region's left/right mirror image
   tol: 1.0e-3  # a helper count converges at 0.1 % per round, not 0.5 %: the helpers keep growing
   max_rounds_per_helper: 20
-# measured against the defaults in docs/benchmarks.md, "What limits the Delta Mush characters at H = 8"
+# each measured against the earlier settings in docs/benchmarks.md, "What the Delta Mush character configs set"

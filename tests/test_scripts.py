@@ -120,3 +120,18 @@ def test_install_test_tools_is_valid_bash_and_installs_what_the_tests_use():
     assert (
         "--prefix .playwright" in text and ".playwright" in (ROOT / "tests" / "report" / "test_viewer.py").read_text()
     )
+
+
+def test_error_by_joint(run_dir, capsys, one_thread):
+    assert load_script("error_by_joint").main([str(run_dir), "--top", "0"]) == 0
+    out = _lines(capsys)
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    head = out[0].split("RMSE ")[1].split(" %")[0]
+    assert float(head) == pytest.approx(metrics["sets"]["test"]["rmse_pct"], abs=2e-4)  # the runtime's error
+    rows = [line.strip("|").split("|") for line in out[3:]]
+    assert len(rows) == 2  # SimpleSkin: two joints, every vertex in one of their regions
+    assert sum(float(r[1]) for r in rows) == pytest.approx(100.0, abs=0.2)
+    assert sum(int(r[2]) for r in rows) == metrics["num_vertices"]
+    assert sum(int(r[4]) for r in rows) == metrics["helpers"]
+    assert load_script("error_by_joint").main([str(run_dir), "--set", "clip:nope"]) == 2
+    assert load_script("error_by_joint").main([str(run_dir.parent)]) == 2

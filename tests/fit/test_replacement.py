@@ -21,7 +21,10 @@ def _case(name="psd_arm", Q=30, angle=0.9, seed=0):
 
 
 def _cfg(**kw):
-    return SSDSConfig(**{"dtype": "float64", "max_helpers": 3, "max_rounds_per_helper": 3, **kw})
+    """A short fit of three helpers, every one kept unless ``replace_min_gain`` is given (then with any number of
+    training poses: 27 for psd_arm's 27 pose features)."""
+    base = {"dtype": "float64", "max_helpers": 3, "max_rounds_per_helper": 3, "replace_min_gain": None}
+    return SSDSConfig(**{**base, "replace_min_poses_per_feature": 0.0, **kw})
 
 
 def test_a_threshold_no_helper_misses_changes_nothing():
@@ -89,9 +92,23 @@ def test_replacement_resumes_to_the_uninterrupted_result():
 
 
 def test_replacement_settings_are_validated_and_budget_their_rounds():
-    for kw, field in [({"replace_min_gain": 2.5}, "replace_min_gain"), ({"replace_retries": -1}, "replace_retries")]:
+    for kw, field in [
+        ({"replace_min_gain": 2.5}, "replace_min_gain"),
+        ({"replace_retries": -1}, "replace_retries"),
+        ({"replace_min_poses_per_feature": -1}, "replace_min_poses_per_feature"),
+    ]:
         with pytest.raises(ConfigError, match=field):
             SSDSConfig(**kw).validate()
-    assert _cfg(replace_min_gain=0.01, replace_retries=2).round_budget() == (3 * 3 + 1) * 3
-    assert _cfg().round_budget() == (3 + 1) * 3
-    assert _cfg(max_helpers="auto", replace_min_gain=0.01).replaces_helpers() is False  # auto has its own rule
+    assert _cfg().round_budget() == (3 + 1) * 3 and _cfg().round_budget(2) == (3 + 1 + 2) * 3  # 2 replaced
+    default = SSDSConfig()
+    assert default.replace_min_gain == -0.005 and default.replaces_helpers(2.0) and not default.replaces_helpers(1.9)
+    assert not SSDSConfig(max_helpers="auto").replaces_helpers(100)  # auto has its own rule
+
+
+def test_too_few_heldback_poses_keep_every_helper_and_say_so(caplog):
+    src, P, Y = _case()  # 30 poses, 27 not held back for psd_arm's 27 pose features: 1.0 per feature < 2.0
+    cfg = _cfg(replace_min_gain=0.999, replace_min_poses_per_feature=2.0)
+    with caplog.at_level("INFO", logger="torchrig.fit"):
+        fit = SSDSFitter(cfg).fit(src, P, Y)
+    assert fit.rig_.num_helpers == 3 and not any("helper_rejected" in h for h in fit.history_)
+    assert "27 training poses for the stand-in controller's 27 pose features, 1.00 per feature" in caplog.text

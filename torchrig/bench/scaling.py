@@ -2,10 +2,10 @@
 
 What one point measures: :meth:`torchrig.fit.ssds.SSDSFitter.fit` (the ``fit`` stage of the pipeline,
 data preparation included, sampling and evaluation excluded) on a synthetic case, with the pipeline's
-default fit settings except ``max_rounds_per_helper = 1``: one helper is inserted after every round,
-so every fit runs exactly ``H + 1`` rounds (``H`` insertions, then one round at the full budget) and
-the work per point does not depend on when the loss happens to stall. Reported per point: the whole
-fit's seconds, the data preparation's, and the mean seconds per round (``(fit - prepare) / rounds``).
+default fit settings except ``max_rounds_per_helper = 1`` and ``replace_min_gain = None`` (every helper kept): one
+helper is inserted after every round, so every fit runs exactly ``H + 1`` rounds (``H`` insertions, then one round
+at the full budget) and the work per point does not depend on when the loss happens to stall. Reported per point:
+the whole fit's seconds, the data preparation's, and the mean seconds per round (``(fit - prepare) / rounds``).
 
 The synthetic case (:func:`synthetic_case`): a closed tube of ``V`` vertices along a chain of ``J``
 joints (swing cone 45 degrees, twist +-30), skinned by DQS with distance-to-bone weights (<= 4
@@ -95,7 +95,14 @@ def time_fit(V: int, Q: int, J: int, H: int, device: str = "cpu", threads: int =
     poses = random_poses(src.skeleton, Q, seed=seed + 1).to(torch.float32)
     with torch.no_grad():
         targets = src.deform(poses)
-    cfg = SSDSConfig(max_helpers=H, max_rounds_per_helper=1, max_rounds=H + 3, device=device, num_threads=threads)
+    cfg = SSDSConfig(
+        max_helpers=H,
+        max_rounds_per_helper=1,
+        max_rounds=H + 3,
+        replace_min_gain=None,
+        device=device,
+        num_threads=threads,
+    )
     gc.collect()
     _sync(device)
     t0, c0 = time.perf_counter(), time.process_time()

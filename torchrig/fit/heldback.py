@@ -38,6 +38,7 @@ __all__ = [
     "heldback_targets",
     "heldback_predictions",
     "controller_skin_transforms",
+    "stand_in_features",
     "candidate_heldback_gain",
     "ridge_loo",
     "helper_gain",
@@ -112,7 +113,7 @@ def controller_skin_transforms(d: FitData, helpers: HelperBones, held: Tensor | 
     rest_t, rest_q, rest_s = (x.to(dt) for x in (helpers.rest_translation, helpers.rest_rotation, helpers.rest_scale))
     rest = {"rest_translation": rest_t, "rest_rotation": rest_q, "rest_scale": rest_s}
     y = encode_targets(t, q, s, **rest).reshape(d.Q, 9 * H)
-    F = _pose_features(d)
+    F = stand_in_features(d)
     pred = ridge_loo(F[fit_on], y[fit_on], F[predict_on], ridge_grid).reshape(-1, H, 9)
     tp, qp, sp = decode_targets(pred, rest_t, rest_q, rest_s)
     hg = helper_globals(d.G[predict_on].to(dt), helpers.parents, helper_local_transforms(tp, qp, sp))
@@ -142,7 +143,7 @@ def candidate_heldback_gain(
     return float(blend_gain(current[:, region].to(torch.float64), h, targets).sum())
 
 
-def _pose_features(d: FitData) -> Tensor:
+def stand_in_features(d: FitData) -> Tensor:
     """The controller's default pose features of the training poses ``(Q, P)`` float64 (degree 2, per joint)."""
     dt = torch.float64
     rest = quat_conjugate(quat_normalize(d.skeleton.rest_rotations.to(dt)))

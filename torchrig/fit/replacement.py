@@ -6,8 +6,10 @@ under 0.5 % of the held-back RMSE through the stand-in controller and one lost 0
 held-back gain (:func:`torchrig.fit.heldback.helper_gain`, measured by :func:`torchrig.fit.heldback.heldback_rmse`)
 is compared with ``replace_min_gain``; below it, the fit returns to its state just before that insertion
 (:mod:`torchrig.fit.snapshot`) and inserts again with the rejected helper's parent joint excluded (no candidate
-region is seeded on a vertex that depends mostly on it). After ``replace_retries`` rejections in a row the fit
-stops with the helpers that paid and says why (``stop: "helper_gain"``).
+region is seeded on a vertex that depends mostly on it, or parented to it). After ``replace_retries`` rejections in a
+row the fit stops with the helpers that paid and says why (``stop: "helper_gain"``). Only a fit whose stand-in has at
+least ``fit.replace_min_poses_per_feature`` training poses per pose feature replaces helpers: with fewer the stand-in's
+measure is noise.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ class HelperReplacement:
         retries: rejections in a row after which the fit stops (``fit.replace_retries``).
         excluded: parent joints of the helpers rejected since the last accepted one (no seed depends on them).
         rejected: rejections in a row so far.
+        total: rejections over the whole fit (each adds ``max_rounds_per_helper`` rounds to the round budget).
         snapshot: the fit just before the latest insertion (:func:`torchrig.fit.snapshot.take_snapshot`), with the
             held-back RMSE then (``heldback_prev``) and the index of the history entry of that insertion.
     """
@@ -37,6 +40,7 @@ class HelperReplacement:
         self.min_gain, self.retries = float(min_gain), int(retries)
         self.excluded: list[int] = []
         self.rejected = 0
+        self.total = 0
         self.snapshot: dict | None = None
 
     def before_insert(self, fitter, info: dict) -> None:
@@ -63,6 +67,7 @@ class HelperReplacement:
         info["helper_rejected"] = {"parent": parent, "heldback_gain": float(gain), "helpers": helpers}
         self.excluded.append(parent)
         self.rejected += 1
+        self.total += 1
         self.snapshot = None
         name = fitter._d.skeleton.names[parent]
         if self.rejected > self.retries:
@@ -81,11 +86,13 @@ class HelperReplacement:
 
     def state(self) -> dict:
         """Plain dict (CPU tensors) for the fitter's ``state_dict``."""
-        return {"excluded": list(self.excluded), "rejected": self.rejected, "snapshot": copy_tree(self.snapshot, "cpu")}
+        snapshot = copy_tree(self.snapshot, "cpu")
+        return {"excluded": list(self.excluded), "rejected": self.rejected, "total": self.total, "snapshot": snapshot}
 
     def load(self, d: dict | None) -> None:
         """Restore :meth:`state` (None: nothing decided yet)."""
         d = d or {}
         self.excluded = [int(j) for j in d.get("excluded", [])]
         self.rejected = int(d.get("rejected", 0))
+        self.total = int(d.get("total", 0))
         self.snapshot = copy_tree(d.get("snapshot"))

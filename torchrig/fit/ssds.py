@@ -37,6 +37,7 @@ from torchrig.fit.heldback import (
     heldback_rmse,
     heldback_split,
     helper_gain,
+    stand_in_features,
 )
 from torchrig.fit.helper_lm import helper_step_lm
 from torchrig.fit.insertion import (
@@ -185,15 +186,15 @@ class SSDSFitter:
         else:
             self._init_state()
         self._tick("prepare", t0)
-        budget = cfg.round_budget()
-        for r in range(self._round + 1, budget):
-            if self._done:
-                break
+        r = self._round
+        while not self._done and r + 1 < self._round_budget():
+            r += 1
             t_round = time.perf_counter()
             self._step(self._weights_step, "weights", r)
             self._step(self._helper_step, "helper", r)
             info = self._evaluate(r)
             inserted = self._decide(r, info)
+            budget = self._round_budget()  # a replaced helper adds its rounds (replace_min_gain)
             final = self._done or r == budget - 1
             if final:
                 info["stop"] = self._stop_reason(info, budget)
@@ -205,6 +206,10 @@ class SSDSFitter:
                 cb(self, dict(info, final=final, inserted=inserted))
         self._publish()
         return self
+
+    def _round_budget(self) -> int:
+        """The fit's round budget: :meth:`SSDSConfig.round_budget` with the helpers replaced so far."""
+        return self.config.round_budget(0 if self._replace is None else self._replace.total)
 
     @property
     def stop_reason_(self) -> str:
@@ -475,6 +480,22 @@ class SSDSFitter:
             out["insertion_score"] = gain
         return out
 
+    def _replacement(self) -> HelperReplacement | None:
+        """The replacement of helpers that do not pay (``fit.replace_min_gain``), or None when off for this fit."""
+        cfg, d = self.config, self._d
+        fit_poses = int((~heldback_split(d.Q)).sum())
+        features = int(stand_in_features(d).shape[1])  # 9 per joint
+        per_feature = fit_poses / max(features, 1)
+        if not cfg.replaces_helpers(per_feature):
+            if cfg.replace_min_gain is not None and cfg.max_helpers != "auto":
+                log.info(
+                    "SSDS fit: %d training poses for the stand-in controller's %d pose features, %.2f per feature < "
+                    "fit.replace_min_poses_per_feature=%g: every helper is kept",
+                    fit_poses, features, per_feature, cfg.replace_min_poses_per_feature,
+                )  # fmt: skip
+            return None
+        return HelperReplacement(cfg.replace_min_gain, cfg.replace_retries)
+
     def _worst_region(self, idx: Tensor, w: Tensor, excluded: list[int]) -> tuple[int, Tensor, int]:
         """The region of the worst vertex (the paper's rule) whose parent is not in ``excluded``: seed, region, parent.
 
@@ -549,7 +570,7 @@ class SSDSFitter:
         self._round, self._done, self._stall, self._at_count, self._prev_loss = -1, False, 0, 0, None
         self._fallback = None
         self._auto = AutoHelperBudget(cfg.auto_min_gain) if cfg.max_helpers == "auto" else None
-        self._replace = HelperReplacement(cfg.replace_min_gain, cfg.replace_retries) if cfg.replaces_helpers() else None
+        self._replace = self._replacement()
         self._heldback_prev = None
         self.history_, self.stage_seconds_ = [], {}
         self._publish()
@@ -686,7 +707,7 @@ class SSDSFitter:
         self._auto = AutoHelperBudget(cfg.auto_min_gain) if cfg.max_helpers == "auto" else None
         if self._auto is not None:
             self._auto.load(d.get("auto"))
-        self._replace = HelperReplacement(cfg.replace_min_gain, cfg.replace_retries) if cfg.replaces_helpers() else None
+        self._replace = self._replacement()
         if self._replace is not None:
             self._replace.load(d.get("replace"))
         self._heldback_prev = d.get("heldback_prev")

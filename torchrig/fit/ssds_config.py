@@ -53,13 +53,24 @@ class SSDSConfig:
     replace_min_gain: a helper whose relative held-back gain through the stand-in controller stays below this once
         the fit has converged with it is removed again and another region tried, away from its parent joint
         (:class:`torchrig.fit.replacement.HelperReplacement`); after ``replace_retries`` rejections in a row the
-        fit stops with the helpers that paid (``stop: "helper_gain"``). Default None: every helper of the budget
-        is kept. Ignored under ``max_helpers: "auto"``, which has its own rule.
+        fit stops with the helpers that paid (``stop: "helper_gain"``). Default -0.005: a helper that makes the
+        held-back RMSE worse by more than 0.5 % (a margin for the stand-in's noise) is replaced. Measured on every
+        config: the quadruped DQS (its eighth helper at -2.7 %) goes from 0.1317 to 0.1130 % held-out, RiggedSimple
+        DQS from 0.0407 to 0.0357 % (one helper kept of two), every other case is unchanged; a threshold of 0
+        also replaced a CesiumMan DQS helper at -0.06 % and made it 1.8 % worse (docs/benchmarks.md, "Measurements
+        behind the defaults"). None: every helper of the budget is kept. Ignored under ``max_helpers: "auto"``,
+        which has its own rule.
     replace_retries: rejections in a row that end the fit under ``replace_min_gain`` (default 2).
+    replace_min_poses_per_feature: helpers are replaced only when the stand-in controller has at least this many
+        training poses (those not held back) per pose feature (9 per joint; default 2.0: 430 poses for 24 joints).
+        With fewer, its held-back gain means little: on CesiumMan DQS (19 joints) with 200 training poses, 1.05 per
+        feature, it measured -18 % and -34 % for helpers that lower the held-out error; on psd_arm with 30 poses
+        (1.0 per feature) -34 %. The character configs' 700 poses give 2.7-3.7, RiggedSimple's 120 give 6.
     tol: relative loss improvement per round below which a round counts as stalled (default 5e-3).
     patience: stalled rounds in a row that mean "converged" at the current helper count (default 2).
     max_rounds: total rounds (block-coordinate iterations), a hard stop (default 0: ``(max_helpers + 1) x
-        max_rounds_per_helper``, enough for every helper of the budget; a smaller value that ends the fit
+        max_rounds_per_helper``, enough for every helper of the budget, plus ``max_rounds_per_helper`` for each
+        helper replaced under ``replace_min_gain``; a smaller value that ends the fit
         before the budget is reached is warned about and recorded as ``stop: "max_rounds"``).
     max_rounds_per_helper: rounds at one helper count before inserting the next regardless (default 10).
     target_rmse: stop once the training RMSE falls to this fraction of the bbox diagonal
@@ -127,8 +138,9 @@ class SSDSConfig:
     helper_lr: float | None = None
     helper_prior: float = 3e-3
     controller_pull: float = 0.0
-    replace_min_gain: float | None = None
+    replace_min_gain: float | None = -0.005
     replace_retries: int = 2
+    replace_min_poses_per_feature: float = 2.0
     tol: float = 5e-3
     patience: int = 2
     max_rounds: int = 0
@@ -169,6 +181,7 @@ class SSDSConfig:
             ("replace_min_gain", self.replace_min_gain is None or n(self.replace_min_gain, -1, 1),
              "null or a number in [-1, 1]"),
             ("replace_retries", i(self.replace_retries, 0, 1024), "an integer in [0, 1024]"),
+            ("replace_min_poses_per_feature", n(self.replace_min_poses_per_feature, 0), "a finite number >= 0"),
             ("tol", n(self.tol, 0), "a finite number >= 0"),
             ("patience", i(self.patience, 1), "an integer >= 1"),
             ("max_rounds", i(self.max_rounds, 0, 100_000), "an integer in [0, 1e5] (0: automatic)"),
@@ -205,16 +218,19 @@ class SSDSConfig:
         """The most helpers the fit may insert: ``max_helpers``, or ``auto_max_helpers`` under ``"auto"``."""
         return self.auto_max_helpers if self.max_helpers == "auto" else int(self.max_helpers)
 
-    def replaces_helpers(self) -> bool:
-        """Whether helpers that do not pay are replaced (``replace_min_gain`` set, a fixed ``max_helpers``)."""
-        return self.replace_min_gain is not None and self.max_helpers != "auto"
+    def replaces_helpers(self, poses_per_feature: float) -> bool:
+        """Whether a fit whose stand-in controller has ``poses_per_feature`` training poses per pose feature replaces
+        helpers that do not pay: ``replace_min_gain`` set, a fixed ``max_helpers`` and ``poses_per_feature >=
+        replace_min_poses_per_feature``."""
+        fixed = self.max_helpers != "auto"
+        enough = poses_per_feature >= self.replace_min_poses_per_feature
+        return self.replace_min_gain is not None and fixed and enough
 
-    def round_budget(self) -> int:
-        """The effective ``max_rounds``: as given, or when 0 enough rounds for every helper of the budget,
-        ``(insertions + 1) x max_rounds_per_helper`` with ``insertions = helper_budget() x (1 + replace_retries)``
-        when helpers are replaced (:meth:`replaces_helpers`), else ``helper_budget()``."""
-        insertions = self.helper_budget() * (1 + self.replace_retries if self.replaces_helpers() else 1)
-        return self.max_rounds or (insertions + 1) * self.max_rounds_per_helper
+    def round_budget(self, replaced: int = 0) -> int:
+        """The effective ``max_rounds``: as given, or when 0 ``(helper_budget() + 1 + replaced) x
+        max_rounds_per_helper``, enough for every helper of the budget and for the ``replaced`` helpers taken out
+        again so far (``replace_min_gain``)."""
+        return self.max_rounds or (self.helper_budget() + 1 + int(replaced)) * self.max_rounds_per_helper
 
     def learning_rates(self) -> dict[str, float]:
         """Effective learning rates of the autograd blocks (no ``weights_lr`` for the exact ``qp`` step).
