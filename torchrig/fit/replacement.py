@@ -5,9 +5,10 @@ under 0.5 % of the held-back RMSE through the stand-in controller and one lost 0
 ``fit.replace_min_gain`` set, every helper must pay: when the fit has converged with a new helper, its relative
 held-back gain (:func:`torchrig.fit.heldback.helper_gain`, measured by :func:`torchrig.fit.heldback.heldback_rmse`)
 is compared with ``replace_min_gain``; below it, the fit returns to its state just before that insertion
-(:mod:`torchrig.fit.snapshot`) and inserts again with the rejected helper's parent joint excluded (no candidate
-region is seeded on a vertex that depends mostly on it, or parented to it). After ``replace_retries`` rejections in a
-row the fit stops with the helpers that paid and says why (``stop: "helper_gain"``). Only a fit whose stand-in has at
+(:mod:`torchrig.fit.snapshot`) and inserts again with the rejected helper's parent joint excluded for the rest of the
+fit (no candidate region is seeded on a vertex that depends mostly on it, or parented to it). After
+``replace_retries`` rejections in a row the fit stops with the helpers that paid and says why
+(``stop: "helper_gain"``). Only a fit whose stand-in has at
 least ``fit.replace_min_poses_per_feature`` training poses per pose feature replaces helpers: with fewer the stand-in's
 measure is noise.
 """
@@ -29,7 +30,8 @@ class HelperReplacement:
     Attributes:
         min_gain: the relative held-back gain a helper must reach (``fit.replace_min_gain``).
         retries: rejections in a row after which the fit stops (``fit.replace_retries``).
-        excluded: parent joints of the helpers rejected since the last accepted one (no seed depends on them).
+        excluded: parent joints of every helper rejected so far (no later helper goes there: the same region kept
+            seeding helpers that did not pay, on the quadruped DQS the tail three times in one fit).
         rejected: rejections in a row so far.
         total: rejections over the whole fit (each adds ``max_rounds_per_helper`` rounds to the round budget).
         snapshot: the fit just before the latest insertion (:func:`torchrig.fit.snapshot.take_snapshot`), with the
@@ -56,7 +58,7 @@ class HelperReplacement:
         if gain is None or self.snapshot is None:
             return "keep"
         if gain >= self.min_gain:
-            self.excluded, self.rejected = [], 0
+            self.rejected = 0
             return "keep"
         parent = int(fitter._helpers.parents[-1])
         helpers = int(info["helpers"])
