@@ -265,6 +265,7 @@ def test_the_comparison_targets_and_placements():
     k = "biped_dqs.{}.two_step.H{}".format
     fit = {"helpers": [{"parent": "thigh_l", "region_size": 40, "heldback_gain": 0.05},
                        {"parent": "thigh_r", "region_size": 41, "heldback_gain": -0.01}],
+           "rejected_helpers": [{"parent": "head", "parent_index": 5, "heldback_gain": -0.027}],
            "controller_loss_ratio": 1.25}  # fmt: skip
     for h, test in ((4, 0.2), (8, 0.15)):
         r = s["results"][k("convert", 4)]
@@ -292,7 +293,7 @@ def test_the_comparison_targets_and_placements():
     # H = 8: random 0.15 / 0.2 = 0.75x > 0.7x; worst set 0.8x; gain 4 -> 8: torchrig 25 %, peer 20 %
     assert crit["8"] == "| biped_dqs | 6,000 | 8 | yes (0.40x) | no (0.75x) | yes (0.80x) | 25.0 % / 20.0 %: yes |"
     place = "\n".join(placement_lines(s))
-    assert "| biped_dqs | 8 | thigh_l (40, +5.0), thigh_r (41, -1.0) | 1.25 | pelvis, head |" in place
+    assert "| biped_dqs | 8 | thigh_l (40, +5.0), thigh_r (41, -1.0) | head (-2.7) | 1.25 | pelvis, head |" in place
 
 
 def test_the_comparison_end_to_end(tmp_path, capsys):

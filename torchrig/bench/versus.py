@@ -164,9 +164,10 @@ def criteria_lines(summary: dict) -> list[str]:
 
 def placement_lines(summary: dict) -> list[str]:
     """Per (case, H): torchrig's helpers (parent joint, region size, held-back gain through the stand-in
-    controller, from ``metrics.json`` ``fit``), its fit -> controller loss, and the peer's helper parents."""
-    out = ["| case | H | torchrig helpers: parent (region vertices, held-back gain %) | fit -> controller RMSE ratio "
-           "| peer helper parents |", "|---|---:|---|---:|---|"]  # fmt: skip
+    controller, from ``metrics.json`` ``fit``), the helpers it replaced (``fit.rejected_helpers``: parent, held-back
+    gain), its fit -> controller loss, and the peer's helper parents."""
+    out = ["| case | H | torchrig helpers: parent (region vertices, held-back gain %) | replaced: parent (gain %) "
+           "| fit -> controller RMSE ratio | peer helper parents |", "|---|---:|---|---|---:|---|"]  # fmt: skip
     for c, h, t, p in versus_pairs(summary):
         fit = t.get("fit", {}) if ok(t) else {}
         helpers = fit.get("helpers") or []
@@ -174,8 +175,10 @@ def placement_lines(summary: dict) -> list[str]:
             continue
         tr = ", ".join(f"{x['parent']} ({x.get('region_size', '-')}, {cell(_pct(x.get('heldback_gain')), '+.1f')})"
                        for x in helpers)  # fmt: skip
+        rejected = fit.get("rejected_helpers") or []
+        rj = ", ".join(f"{x['parent']} ({cell(_pct(x.get('heldback_gain')), '+.1f')})" for x in rejected) or "-"
         peer = (_peer_row(p) or {"detail": {}})["detail"].get("helper_parents")
-        out.append(f"| {c} | {h} | {tr} | {cell(fit.get('controller_loss_ratio'), '.2f')} | "
+        out.append(f"| {c} | {h} | {tr} | {rj} | {cell(fit.get('controller_loss_ratio'), '.2f')} | "
                    f"{', '.join(peer) if peer else '-'} |")  # fmt: skip
     return out
 
