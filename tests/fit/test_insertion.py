@@ -67,6 +67,12 @@ def test_choose_insertion_prefers_the_region_a_helper_can_fix_over_the_worst_ver
     assert len(parents) == len(set(parents)) == 2  # one candidate per joint region
     fixed = best["region"][b[best["region"]]]  # the shifted vertices in the region: most of their error removed
     assert best["gain"] > 0.9 * float(sse[fixed].sum())
+    # a region given from outside (a residual cluster) competes with the worst vertex's and wins here
+    extra = choose_insertion(*args, num_candidates=1, extra=[torch.nonzero(b)[:, 0]])
+    assert (
+        extra["parent"] == 1 and torch.equal(extra["region"], torch.nonzero(b)[:, 0]) and len(extra["candidates"]) == 2
+    )
+    assert bool(b[extra["seed"]]) and extra["gain"] > 0.9 * float(sse[b].sum())
 
 
 def test_ssds_with_candidate_regions_inserts_its_helpers(tmp_path):

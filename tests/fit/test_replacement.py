@@ -101,7 +101,7 @@ def test_replacement_settings_are_validated_and_budget_their_rounds():
             SSDSConfig(**kw).validate()
     assert _cfg().round_budget() == (3 + 1) * 3 and _cfg().round_budget(2) == (3 + 1 + 2) * 3  # 2 replaced
     default = SSDSConfig()
-    assert default.replace_min_gain == -0.005 and default.replaces_helpers(2.0) and not default.replaces_helpers(1.9)
+    assert default.replace_min_gain == -0.02 and default.replaces_helpers(2.0) and not default.replaces_helpers(1.9)
     assert not SSDSConfig(max_helpers="auto").replaces_helpers(100)  # auto has its own rule
 
 

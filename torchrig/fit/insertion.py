@@ -254,6 +254,7 @@ def choose_insertion(
     score: Callable[[Tensor, int], float] | None = None,
     mirror: Tensor | None = None,
     exclude: Sequence[int] = (),
+    extra: Sequence[Tensor] = (),
 ) -> dict:
     """Where the next helper goes, looking at the whole mesh: the best of several candidate regions.
 
@@ -279,7 +280,9 @@ def choose_insertion(
         rigid: score rigid helpers (no scale).
         score: ``f(region (N,), parent) -> gain`` (default: the one-step fit above).
         mirror: ``(V,)`` each vertex's mirror image (:func:`mirror_map`), or None.
-        exclude: parent joints no candidate may have (those of helpers rejected at this insertion).
+        exclude: parent joints no candidate may have (those of rejected helpers).
+        extra: further candidate regions ``(N,)`` (e.g. :func:`torchrig.fit.clusters.residual_clusters`), scored the
+            same way after the greedy ones (their ``seed`` is their worst vertex).
 
     Returns:
         ``{"seed": int, "region": (N,) long, "parent": int, "gain": float, "candidates": list of
@@ -305,16 +308,7 @@ def choose_insertion(
             err[region] = -1.0
             err[dominant == parent] = -1.0
             return False
-        if num_candidates <= 1:
-            gain = 0.0
-        elif score is not None:
-            gain = float(score(region, parent))
-        else:
-            src = bind_vertices[region].to(torch.float64)
-            dst = targets[:, region].to(torch.float64)
-            scale, R, t = similarity_transform(src[None], dst, with_scale=not rigid)
-            h = (scale[:, None, None] * R) @ src.T + t[..., None]  # (Q, 3, N)
-            gain = float(blend_gain(current[:, region].to(torch.float64), h.transpose(1, 2), dst).sum())
+        gain = 0.0 if num_candidates <= 1 and not extra else region_score(region, parent)
         tried.append((seed, parent, gain))
         if best is None or gain > best["gain"] * (1 + 1e-9):
             best = {"seed": seed, "region": region, "parent": parent, "gain": gain}
@@ -322,6 +316,15 @@ def choose_insertion(
         if dominant is not None:
             err[dominant == parent] = -1.0
         return True
+
+    def region_score(region: Tensor, parent: int) -> float:
+        if score is not None:
+            return float(score(region, parent))
+        src = bind_vertices[region].to(torch.float64)
+        dst = targets[:, region].to(torch.float64)
+        scale, R, t = similarity_transform(src[None], dst, with_scale=not rigid)
+        h = (scale[:, None, None] * R) @ src.T + t[..., None]  # (Q, 3, N)
+        return float(blend_gain(current[:, region].to(torch.float64), h.transpose(1, 2), dst).sum())
 
     found = 0
     while found < max(1, int(num_candidates)):
@@ -331,6 +334,16 @@ def choose_insertion(
         found += consider(seed)
         if mirror is not None and num_candidates > 1 and float(err[int(mirror[seed])]) >= 0:  # not excluded yet
             consider(int(mirror[seed]))
+    for region in extra:
+        region = region.to(torch.long)
+        parent = region_parent(region, owner)
+        if parent in excluded or region.numel() == 0:
+            continue
+        seed = int(region[vertex_sse[region].argmax()])
+        gain = region_score(region, parent)
+        tried.append((seed, parent, gain))
+        if best is None or gain > best["gain"] * (1 + 1e-9):
+            best = {"seed": seed, "region": region, "parent": parent, "gain": gain}
     best = best if best is not None else first_excluded
     best["candidates"] = tried
     return best

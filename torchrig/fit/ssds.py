@@ -28,6 +28,7 @@ from torch import Tensor
 
 from torchrig.deformers.base import Deformer
 from torchrig.errors import InputError
+from torchrig.fit.clusters import residual_clusters
 from torchrig.fit.data import FitData, fit_meshes, initial_weights, prepare_data
 from torchrig.fit.heldback import (
     AutoHelperBudget,
@@ -459,7 +460,7 @@ class SSDSFitter:
         idx, w = self._current_weights()
         gain = None
         excluded = [] if self._replace is None else self._replace.excluded  # parents of rejected helpers
-        if cfg.insertion_candidates > 1:  # the best of several regions over the whole body (insertion.py)
+        if cfg.insertion_candidates > 1 or cfg.insertion_clusters > 0:  # several regions over the whole body
             seed, region, parent, gain = self._choose_insertion(idx, w, excluded)
         else:
             seed, region, parent = self._worst_region(idx, w, excluded)
@@ -538,9 +539,15 @@ class SSDSFitter:
 
         mirror = self._mirror() if cfg.insertion_mirror else None
         owner = self._ownership(idx, w)
+        extra = []
+        if cfg.insertion_clusters > 0:  # Dem Bones-style: clusters of the residual trajectories (clusters.py)
+            extra = residual_clusters(
+                targets - current, self._vertex_sse, cfg.insertion_clusters, rule.min_size, rule.max_size, self._sw.lock
+            )
         pick = choose_insertion(
-            scene, owner, rule, cfg.insertion_candidates, hb.rigid, score=score, mirror=mirror, exclude=excluded
-        )
+            scene, owner, rule, cfg.insertion_candidates, hb.rigid, score=score, mirror=mirror, exclude=excluded,
+            extra=extra,
+        )  # fmt: skip
         return pick["seed"], pick["region"], pick["parent"], pick["gain"]
 
     def _mirror(self) -> Tensor | None:

@@ -53,13 +53,14 @@ class SSDSConfig:
     replace_min_gain: a helper whose relative held-back gain through the stand-in controller stays below this once
         the fit has converged with it is removed again and another region tried, away from its parent joint
         (:class:`torchrig.fit.replacement.HelperReplacement`); after ``replace_retries`` rejections in a row the
-        fit stops with the helpers that paid (``stop: "helper_gain"``). Default -0.005: a helper that makes the
-        held-back RMSE worse by more than 0.5 % (a margin for the stand-in's noise) is replaced. Measured on every
-        config: the quadruped DQS (its eighth helper at -2.7 %) goes from 0.1317 to 0.1130 % held-out, RiggedSimple
-        DQS from 0.0407 to 0.0357 % (one helper kept of two), every other case is unchanged; a threshold of 0
-        also replaced a CesiumMan DQS helper at -0.06 % and made it 1.8 % worse (docs/benchmarks.md, "Measurements
-        behind the defaults"). None: every helper of the budget is kept. Ignored under ``max_helpers: "auto"``,
-        which has its own rule.
+        fit stops with the helpers that paid (``stop: "helper_gain"``). Default -0.02: a helper that makes the
+        held-back RMSE worse by more than 2 % (a margin for the stand-in's noise) is replaced. Measured on every
+        config: the quadruped DQS (its eighth helper at -2.7 %) goes from 0.1317 to 0.1130 % held-out at H = 8 and
+        from 0.0812 to 0.0734 % at 16, RiggedSimple DQS from 0.0407 to 0.0337 %, every other case at H = 8 is
+        unchanged. Tighter margins cost CesiumMan DQS: -0.005 stopped its H = 16 fit at 8 helpers (0.4204 against
+        0.4116 % with all 16: its helpers at -0.6 to -1.8 % on the held-back poses still pay held out), 0 replaced a
+        helper at -0.06 % at H = 8 and made it 1.8 % worse (docs/benchmarks.md, "Measurements behind the defaults").
+        None: every helper of the budget is kept. Ignored under ``max_helpers: "auto"``, which has its own rule.
     replace_retries: rejections in a row that end the fit under ``replace_min_gain`` (default 2).
     replace_min_poses_per_feature: helpers are replaced only when the stand-in controller has at least this many
         training poses (those not held back) per pose feature (9 per joint; default 2.0: 430 poses for 24 joints).
@@ -92,6 +93,9 @@ class SSDSConfig:
         joint region) and scored by a one-step helper fit (:func:`torchrig.fit.insertion.choose_insertion`);
         1 = the worst vertex's region (default 1; the Delta Mush character configs use 6: there the worst vertex
         keeps seeding helpers on the thighs that gain little, docs/benchmarks.md).
+    insertion_clusters: also try this many regions from a k-means clustering of the worst vertices' residual
+        trajectories (:func:`torchrig.fit.clusters.residual_clusters`; default 0: none). Used with
+        ``insertion_candidates > 1`` or alone.
     insertion_score: how :func:`~torchrig.fit.insertion.choose_insertion` scores a candidate region: ``"fit"``
         (default: the squared error a one-step helper fit removes on the training poses) or ``"heldback"`` (the
         error it removes on the held-back training poses with its motion predicted by a ridge stand-in
@@ -138,7 +142,7 @@ class SSDSConfig:
     helper_lr: float | None = None
     helper_prior: float = 3e-3
     controller_pull: float = 0.0
-    replace_min_gain: float | None = -0.005
+    replace_min_gain: float | None = -0.02
     replace_retries: int = 2
     replace_min_poses_per_feature: float = 2.0
     tol: float = 5e-3
@@ -152,6 +156,7 @@ class SSDSConfig:
     region_error_ratio: float = 0.2
     region_max_fraction: float = 0.25
     insertion_candidates: int = 1
+    insertion_clusters: int = 0
     insertion_score: Literal["fit", "heldback"] = "fit"
     insertion_mirror: bool = False
     helper_reach: float = 1.0
@@ -191,6 +196,7 @@ class SSDSConfig:
             ("region_error_ratio", n(self.region_error_ratio, 0, 1), "in [0, 1]"),
             ("region_max_fraction", n(self.region_max_fraction, 0, 1, lo_open=True), "in (0, 1]"),
             ("insertion_candidates", i(self.insertion_candidates, 1, 1024), "an integer in [1, 1024]"),
+            ("insertion_clusters", i(self.insertion_clusters, 0, 1024), "an integer in [0, 1024]"),
             ("insertion_score", self.insertion_score in ("fit", "heldback"), "'fit' or 'heldback'"),
             ("insertion_mirror", isinstance(self.insertion_mirror, bool), "true or false"),
             ("helper_growth", i(self.helper_growth, 0, 1024), "an integer in [0, 1024]"),
