@@ -58,16 +58,22 @@ def main(argv: list[str] | None = None) -> int:
           f"of the bbox diagonal, {len(parents)} helpers")  # fmt: skip
     print("| joint region | share of squared error % | vertices | RMSE % | helpers |")
     print("|---|---:|---:|---:|---:|")
-    rows = []
-    for j, name in enumerate(names):
-        inside = dominant == j
-        if inside.any():
-            e = float(sse[inside].sum())
-            rmse = 100 * np.sqrt(e / (n * int(inside.sum()))) / diag
-            rows.append((e, name, int(inside.sum()), rmse, parents.count(j)))
+    joint_sse = np.bincount(dominant, weights=sse, minlength=len(names))  # (J,) summed over each joint's vertices
+    count = np.bincount(dominant, minlength=len(names))
+    rows = [
+        (
+            float(joint_sse[j]),
+            name,
+            int(count[j]),
+            100 * np.sqrt(joint_sse[j] / (n * count[j])) / diag,
+            parents.count(j),
+        )
+        for j, name in enumerate(names)
+        if count[j]
+    ]
     rows.sort(key=lambda r: -r[0])
-    for e, name, count, rmse, helpers in rows[: args.top or None]:
-        print(f"| {name} | {100 * e / max(total, 1e-300):.1f} | {count} | {rmse:.4f} | {helpers} |")
+    for e, name, vertices, rmse, helpers in rows[: args.top or None]:
+        print(f"| {name} | {100 * e / max(total, 1e-300):.1f} | {vertices} | {rmse:.4f} | {helpers} |")
     return 0
 
 

@@ -1,6 +1,10 @@
-"""A built-in demo rig with random poses and its own deformation of them, shared by the fit tests."""
+"""A built-in demo rig with random poses and its own deformation of them, and a fit interrupted and resumed, shared by
+the fit tests."""
 
 from __future__ import annotations
+
+import io
+from dataclasses import replace
 
 import torch
 
@@ -18,3 +22,16 @@ def demo_case(name: str, Q: int = 50, angle: float = 0.9, seed: int = 0, dtype: 
     rel = axis_angle_to_quat(axes, angle * torch.rand(Q, J, generator=g, dtype=dtype))
     P = src.skeleton.from_relative(rel)
     return src, P, src.deform(P)
+
+
+def resumed_fit(cfg, stop: int, source, poses, vertices):
+    """The fit of ``cfg`` interrupted after ``stop`` rounds, its ``state_dict`` saved and loaded back with
+    ``weights_only=True`` (plain tensors / ints / lists / dicts only), and resumed to its end."""
+    from torchrig.fit import SSDSFitter
+
+    part = SSDSFitter(replace(cfg, max_rounds=stop)).fit(source, poses, vertices)
+    buf = io.BytesIO()
+    torch.save(part.state_dict(), buf)
+    buf.seek(0)
+    state = torch.load(buf, weights_only=True)
+    return SSDSFitter(cfg).fit(source, poses, vertices, resume_state=state)

@@ -1,11 +1,8 @@
 """``fit.max_helpers: auto``: the held-back measure (torchrig.fit.heldback) and the fit's decision."""
 
-import io
-from dataclasses import replace
-
 import pytest
 import torch
-from demo_case import demo_case
+from demo_case import demo_case, resumed_fit
 
 from torchrig.config import load_config
 from torchrig.configtools import ConfigError
@@ -140,11 +137,7 @@ def test_auto_resumes_to_the_uninterrupted_result():
     cfg = _auto(auto_max_helpers=3, auto_min_gain=0.05)
     full = SSDSFitter(cfg).fit(src, P, Y)
     stop = next(i for i, h in enumerate(full.history_) if h.get("heldback_gain") is not None) + 1
-    part = SSDSFitter(replace(cfg, max_rounds=stop)).fit(src, P, Y)
-    buf = io.BytesIO()
-    torch.save(part.state_dict(), buf)
-    buf.seek(0)
-    resumed = SSDSFitter(cfg).fit(src, P, Y, resume_state=torch.load(buf, weights_only=True))
+    resumed = resumed_fit(cfg, stop, src, P, Y)
     assert [h["loss"] for h in resumed.history_] == [h["loss"] for h in full.history_]
     assert resumed.rig_.num_helpers == full.rig_.num_helpers
     assert torch.equal(resumed.rig_.weight_values, full.rig_.weight_values)

@@ -1,11 +1,8 @@
 """``fit.replace_min_gain``: a helper that does not lower the held-back error is replaced (torchrig.fit.replacement)."""
 
-import io
-from dataclasses import replace
-
 import pytest
 import torch
-from demo_case import demo_case
+from demo_case import demo_case, resumed_fit
 
 from torchrig.configtools import ConfigError
 from torchrig.fit import SSDSConfig, SSDSFitter
@@ -81,11 +78,7 @@ def test_replacement_resumes_to_the_uninterrupted_result():
     cfg = _cfg(replace_min_gain=0.5 * (gains[0] + gains[1]))
     full = SSDSFitter(cfg).fit(src, P, Y)
     stop = next(i for i, h in enumerate(full.history_) if "helper_rejected" in h) + 1  # just after a rejection
-    part = SSDSFitter(replace(cfg, max_rounds=stop)).fit(src, P, Y)
-    buf = io.BytesIO()
-    torch.save(part.state_dict(), buf)
-    buf.seek(0)
-    resumed = SSDSFitter(cfg).fit(src, P, Y, resume_state=torch.load(buf, weights_only=True))
+    resumed = resumed_fit(cfg, stop, src, P, Y)
     assert [h["loss"] for h in resumed.history_] == [h["loss"] for h in full.history_]
     assert torch.equal(resumed.rig_.helper_parents, full.rig_.helper_parents)
     assert torch.equal(resumed.rig_.weight_values, full.rig_.weight_values)

@@ -1,12 +1,12 @@
 """The SSDS trainer: weights step (exact QP), helper step, insertion, convergence, resume."""
 
-import io
 import math
 from dataclasses import replace
 from itertools import combinations
 
 import pytest
 import torch
+from demo_case import resumed_fit
 
 from torchrig import demos
 from torchrig.configtools import ConfigError
@@ -274,12 +274,7 @@ def test_resume_from_a_checkpoint_gives_the_uninterrupted_result(stop):
     full = SSDSFitter(cfg).fit(src, P, Y)
     # rounds 0-2 without helpers, 3-9 with one (round 8 is a first stalled round: patience counts)
     assert full.rig_.num_helpers == 2 and full.history_[9]["converged"] and not full.history_[8]["converged"]
-    part = SSDSFitter(replace(cfg, max_rounds=stop)).fit(src, P, Y)  # 3: just after an insertion; 9: one stall
-    buf = io.BytesIO()
-    torch.save(part.state_dict(), buf)
-    buf.seek(0)
-    state = torch.load(buf, weights_only=True)  # plain tensors / ints / lists / dicts only
-    resumed = SSDSFitter(cfg).fit(src, P, Y, resume_state=state)
+    resumed = resumed_fit(cfg, stop, src, P, Y)  # 3: just after an insertion; 9: one stall
     assert [h["round"] for h in resumed.history_] == list(range(len(full.history_)))
     assert [h["loss"] for h in resumed.history_] == [h["loss"] for h in full.history_]
     assert torch.equal(resumed.rig_.weight_indices, full.rig_.weight_indices)
@@ -296,7 +291,7 @@ def test_resume_from_a_checkpoint_gives_the_uninterrupted_result(stop):
     again = SSDSFitter(cfg).fit(src, P, Y, resume_state=full.state_dict())
     assert len(again.history_) == len(full.history_)
     with pytest.raises(ValueError, match="checkpoint"):
-        SSDSFitter(cfg).fit(src, P[:10], Y[:10], resume_state=state)
+        SSDSFitter(cfg).fit(src, P[:10], Y[:10], resume_state=full.state_dict())
 
 
 # ------------------------------------------------------------------------------------------ the steps' math

@@ -47,7 +47,7 @@ def residual_clusters(
     top = torch.topk(err, M).indices
     X = residual[:, top].to(torch.float64).permute(1, 0, 2).reshape(M, -1)  # (M, 3Q)
     q = min(int(dims), *X.shape)
-    _, S, Vh = torch.linalg.svd(X, full_matrices=False)
+    Vh = torch.linalg.svd(X, full_matrices=False).Vh
     Z = X @ Vh[:q].T  # (M, q)
     w = err[top]
     k = min(int(num_clusters), M)
@@ -60,12 +60,11 @@ def residual_clusters(
         centres.append(nxt)
         dist = torch.minimum(dist, ((Z - Z[nxt]) ** 2).sum(1))
     C = Z[centres].clone()
-    for _ in range(int(iterations)):
+    for _ in range(int(iterations)):  # Lloyd: each centre the error-weighted mean of its vertices (kept if empty)
         labels = torch.cdist(Z, C).argmin(1)
-        for c in range(C.shape[0]):
-            m = labels == c
-            if bool(m.any()):
-                C[c] = (w[m, None] * Z[m]).sum(0) / w[m].sum().clamp(min=1e-300)
+        mass = torch.zeros(C.shape[0], dtype=w.dtype).index_add_(0, labels, w)
+        sums = torch.zeros_like(C).index_add_(0, labels, w[:, None] * Z)
+        C = torch.where(mass[:, None] > 0, sums / mass.clamp(min=1e-300)[:, None], C)
     labels = torch.cdist(Z, C).argmin(1)
     out = []
     for c in range(C.shape[0]):

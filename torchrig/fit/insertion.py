@@ -299,7 +299,7 @@ def choose_insertion(
     best, first_excluded = None, None
 
     def consider(seed: int) -> bool:
-        nonlocal best, first_excluded
+        nonlocal first_excluded
         region = grow_region(seed, scene.edges, V, rule, vertex_sse)
         parent = region_parent(region, owner)
         if parent in excluded:
@@ -308,14 +308,17 @@ def choose_insertion(
             err[region] = -1.0
             err[dominant == parent] = -1.0
             return False
-        gain = 0.0 if num_candidates <= 1 and not extra else region_score(region, parent)
-        tried.append((seed, parent, gain))
-        if best is None or gain > best["gain"] * (1 + 1e-9):
-            best = {"seed": seed, "region": region, "parent": parent, "gain": gain}
+        record(seed, region, parent, 0.0 if num_candidates <= 1 and not extra else region_score(region, parent))
         err[region] = -1.0
         if dominant is not None:
             err[dominant == parent] = -1.0
         return True
+
+    def record(seed: int, region: Tensor, parent: int, gain: float) -> None:
+        nonlocal best
+        tried.append((seed, parent, gain))
+        if best is None or gain > best["gain"] * (1 + 1e-9):
+            best = {"seed": seed, "region": region, "parent": parent, "gain": gain}
 
     def region_score(region: Tensor, parent: int) -> float:
         if score is not None:
@@ -339,11 +342,7 @@ def choose_insertion(
         parent = region_parent(region, owner)
         if parent in excluded or region.numel() == 0:
             continue
-        seed = int(region[vertex_sse[region].argmax()])
-        gain = region_score(region, parent)
-        tried.append((seed, parent, gain))
-        if best is None or gain > best["gain"] * (1 + 1e-9):
-            best = {"seed": seed, "region": region, "parent": parent, "gain": gain}
+        record(int(region[vertex_sse[region].argmax()]), region, parent, region_score(region, parent))
     best = best if best is not None else first_excluded
     best["candidates"] = tried
     return best
