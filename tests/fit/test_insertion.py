@@ -12,6 +12,7 @@ from torchrig.fit.insertion import (
     dilate,
     grow_region,
     mirror_map,
+    mirror_pair,
 )
 from torchrig.fit.ssds import SSDSConfig, SSDSFitter
 from torchrig.weights import mesh_edges
@@ -174,6 +175,28 @@ def test_choose_insertion_tries_each_candidates_mirror_image():
     seeds = [c[0] for c in choose_insertion(*args, num_candidates=2, mirror=mirror)["candidates"]]
     assert int(mirror[seeds[0]]) in seeds  # the error-free other end is tried as the first one's counterpart
     assert [c[0] for c in choose_insertion(*args, num_candidates=2)["candidates"]] == seeds[:1] + seeds[2:3]
+
+
+def test_mirror_pair_is_the_mirror_image_region_under_the_counterpart_joint_once():
+    n = 40
+    v, _ = _strip(n)
+    x = v[:, 0]
+    side = torch.where(x < 18, 1, torch.where(x > 21, 2, 0))  # left joint 1, right joint 2, the middle on joint 0
+    owner = Ownership(3, torch.nn.functional.one_hot(side, 3).double())
+    mirror = torch.cat([torch.arange(n - 1, -1, -1), torch.arange(2 * n - 1, n - 1, -1)])  # x -> n - 1 - x
+    lock = torch.zeros(2 * n, dtype=torch.bool)
+    sse = torch.rand(2 * n, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    left = torch.nonzero(x < 5)[:, 0]
+    seed, region, parent = mirror_pair(left, mirror, lock, sse, owner, torch.tensor([1]))
+    assert parent == 2 and torch.equal(region, torch.sort(mirror[left]).values)
+    assert seed in region.tolist() and sse[seed] == sse[region].max()
+    assert mirror_pair(left, mirror, lock, sse, owner, torch.tensor([2, 1])) is None  # joint 2 has its helper
+    assert mirror_pair(left, mirror, lock, sse, owner, torch.tensor([1]), exclude=[2]) is None  # rejected there
+    middle = torch.nonzero((x >= 18) & (x <= 21))[:, 0]
+    assert mirror_pair(middle, mirror, lock, sse, owner, torch.tensor([0])) is None  # on the plane of symmetry
+    lock[mirror[left][:3]] = True  # locked vertices keep their weights: no helper weight there
+    _, region, parent = mirror_pair(left, mirror, lock, sse, owner, torch.tensor([1]))
+    assert parent == 2 and region.numel() == left.numel() - 3 and not bool(lock[region].any())
 
 
 def test_heldback_score_sees_that_a_controller_cannot_follow_per_pose_noise():

@@ -6,7 +6,7 @@ from itertools import combinations
 
 import pytest
 import torch
-from demo_case import resumed_fit
+from demo_case import demo_case, resumed_fit
 
 from torchrig import demos
 from torchrig.configtools import ConfigError
@@ -340,6 +340,20 @@ def _problem(start, left, right, SH, R, energy, rigid=False):
     return HelperProblem(
         translation=t, rotation=q, log_scale=ls, left=left, right=right, SH=SH, R=R, energy=energy, rigid=rigid
     )
+
+
+def test_insertion_pairs_give_a_helper_its_left_right_counterpart_and_resume_exactly():
+    src, P, Y = demo_case("quadruped_small_dqs", Q=40, dtype=torch.float32)
+    names = src.skeleton.names
+    cfg = SSDSConfig(max_helpers=3, max_rounds_per_helper=3, num_threads=1, insertion_pairs=True)
+    paired = SSDSFitter(cfg).fit(src, P, Y)
+    first, second = (names[p] for p in paired.rig_.helper_parents[:2].tolist())
+    assert first[-2:] in ("_l", "_r") and second == first[:-2] + {"_l": "_r", "_r": "_l"}[first[-2:]]
+    plain = SSDSFitter(replace(cfg, insertion_pairs=False)).fit(src, P, Y)
+    assert names[int(plain.rig_.helper_parents[1])] != second  # without pairs the second helper goes elsewhere
+    resumed = resumed_fit(cfg, 5, src, P, Y)  # interrupted after the first insertion
+    assert torch.equal(resumed.rig_.helper_parents, paired.rig_.helper_parents)
+    assert torch.equal(resumed.rig_.weight_values, paired.rig_.weight_values)
 
 
 @pytest.mark.parametrize("rigid", [False, True])

@@ -31,6 +31,7 @@ __all__ = [
     "blend_gain",
     "choose_insertion",
     "mirror_map",
+    "mirror_pair",
     "owned_by",
 ]
 
@@ -346,6 +347,48 @@ def choose_insertion(
     best = best if best is not None else first_excluded
     best["candidates"] = tried
     return best
+
+
+def mirror_pair(
+    last_region: Tensor,
+    mirror: Tensor,
+    lock: Tensor,
+    vertex_sse: Tensor,
+    owner: Ownership,
+    helper_parents: Tensor,
+    exclude: Sequence[int] = (),
+) -> tuple[int, Tensor, int] | None:
+    """The region for the left/right counterpart of the last helper (``fit.insertion_pairs``), or None.
+
+    The counterpart's region is the mirror image of the last helper's region (its vertices' mirror images, the locked
+    ones left out) and its parent the joint that image depends on most (:func:`region_parent`). It is returned only
+    when that joint is another than the last helper's parent (the region is not on the plane of symmetry), is not in
+    ``exclude`` and has fewer helpers than the last helper's parent, so every left helper gets one right helper and
+    no more.
+
+    Args:
+        last_region: ``(N,)`` the vertices of the last helper's insertion region.
+        mirror: ``(V,)`` each vertex's mirror image (:func:`mirror_map`).
+        lock: ``(V,)`` bool, vertices whose weights stay fixed.
+        vertex_sse: ``(V,)`` each vertex's current squared error (the seed is the region's worst vertex).
+        owner: which joint each vertex depends on.
+        helper_parents: ``(H,)`` the parent joint of every helper so far, the last one last.
+        exclude: joints no helper may have (those of rejected helpers).
+
+    Returns:
+        ``(seed, region (M,), parent)`` or None.
+    """
+    if helper_parents.numel() == 0:
+        return None
+    region = torch.unique(mirror[last_region])
+    region = region[~lock[region]]
+    if region.numel() == 0:
+        return None
+    parent, last = region_parent(region, owner), int(helper_parents[-1])
+    counts = torch.bincount(helper_parents.cpu(), minlength=max(parent, last) + 1)
+    if parent == last or parent in {int(j) for j in exclude} or int(counts[parent]) >= int(counts[last]):
+        return None
+    return int(region[vertex_sse[region].argmax()]), region, parent
 
 
 def mirror_map(vertices: Tensor, tolerance: float = 0.02) -> Tensor | None:

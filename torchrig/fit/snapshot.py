@@ -29,7 +29,7 @@ def copy_tree(x, device=None):
 
 
 def take_snapshot(fitter, info: dict) -> dict:
-    """The fit's weights, allowed bones, helpers, per-vertex error and last loss, and ``info``'s
+    """The fit's weights, allowed bones, helpers, per-vertex error, last loss and last helper's region, and ``info``'s
     :data:`SNAPSHOT_INFO` entries (those present), as copies."""
     return {
         "weights": fitter._sw.state(),  # already copies
@@ -37,6 +37,7 @@ def take_snapshot(fitter, info: dict) -> dict:
         "helpers": copy_tree(fitter._helpers.state()),
         "vertex_sse": fitter._vertex_sse.clone(),
         "prev_loss": fitter._prev_loss,
+        "last_region": None if fitter._last_region is None else fitter._last_region.clone(),
         "info": {k: info[k] for k in SNAPSHOT_INFO if k in info},
     }
 
@@ -49,5 +50,7 @@ def restore_snapshot(fitter, snapshot: dict, info: dict) -> None:
     fitter._helpers = HelperBones.from_state(copy_tree(s["helpers"], dev), device=dev)
     fitter._vertex_sse = s["vertex_sse"].to(dev).clone()
     fitter._prev_loss = s["prev_loss"]
+    region = s.get("last_region")
+    fitter._last_region = None if region is None else region.to(dev).clone()
     fitter._cache, fitter._fallback = None, None
     info.update(s["info"])

@@ -50,6 +50,7 @@ from torchrig.fit.insertion import (
     grow_region,
     helper_initialisation,
     mirror_map,
+    mirror_pair,
     owned_by,
     region_parent,
 )
@@ -146,6 +147,7 @@ class SSDSFitter:
         self._auto: AutoHelperBudget | None = None
         self._replace: HelperReplacement | None = None
         self._heldback_prev: float | None = None
+        self._last_region: Tensor | None = None  # the last helper's insertion region (fit.insertion_pairs)
         #: the rig just before the first helper went in: the LBS-only fit of the same data (None until then)
         self.lbs_rig_: ConvertedRig | None = None
 
@@ -460,7 +462,10 @@ class SSDSFitter:
         idx, w = self._current_weights()
         gain = None
         excluded = [] if self._replace is None else self._replace.excluded  # parents of rejected helpers
-        if cfg.insertion_candidates > 1 or cfg.insertion_clusters > 0:  # several regions over the whole body
+        pair = self._mirror_pair(idx, w, excluded) if cfg.insertion_pairs else None
+        if pair is not None:  # the last helper's left/right counterpart
+            seed, region, parent = pair
+        elif cfg.insertion_candidates > 1 or cfg.insertion_clusters > 0:  # several regions over the whole body
             seed, region, parent, gain = self._choose_insertion(idx, w, excluded)
         else:
             seed, region, parent = self._worst_region(idx, w, excluded)
@@ -476,6 +481,7 @@ class SSDSFitter:
         self._allowed[:, bone] = near & ~sw.lock
         self._allowed[region[~sw.lock[region]], bone] = True
         sw.insert_candidate(region, bone, cfg.helper_init_weight)
+        self._last_region = region.clone()
         out = {"seed_vertex": seed, "parent": parent, "region_size": int(region.numel())}
         if gain is not None:  # the winning candidate's score (squared error, asset units)
             out["insertion_score"] = gain
@@ -550,6 +556,14 @@ class SSDSFitter:
         )  # fmt: skip
         return pick["seed"], pick["region"], pick["parent"], pick["gain"]
 
+    def _mirror_pair(self, idx: Tensor, w: Tensor, excluded: list[int]) -> tuple[int, Tensor, int] | None:
+        """``fit.insertion_pairs``: the last helper's counterpart (:func:`~torchrig.fit.insertion.mirror_pair`)."""
+        mirror, hb = self._mirror(), self._helpers
+        if hb.num_helpers == 0 or mirror is None or self._last_region is None:
+            return None
+        scene = (self._last_region, mirror, self._sw.lock, self._vertex_sse)
+        return mirror_pair(*scene, self._ownership(idx, w), hb.parents, excluded)
+
     def _mirror(self) -> Tensor | None:
         """Each fitted vertex's mirror image (:func:`torchrig.fit.insertion.mirror_map`; computed once)."""
         if not hasattr(self, "_mirror_cache"):
@@ -579,6 +593,7 @@ class SSDSFitter:
         self._auto = AutoHelperBudget(cfg.auto_min_gain) if cfg.max_helpers == "auto" else None
         self._replace = self._replacement()
         self._heldback_prev = None
+        self._last_region = None
         self.history_, self.stage_seconds_ = [], {}
         self._publish()
 
@@ -674,6 +689,7 @@ class SSDSFitter:
             "auto": None if self._auto is None else self._auto.state(),
             "replace": None if self._replace is None else self._replace.state(),
             "heldback_prev": self._heldback_prev,
+            "last_region": None if self._last_region is None else self._last_region.cpu(),
             "poses": self._d.poses.cpu(),
             "rig": {k: (v.cpu() if isinstance(v, Tensor) else v) for k, v in self.rig_.state_dict().items()},
         }
@@ -718,6 +734,8 @@ class SSDSFitter:
         if self._replace is not None:
             self._replace.load(d.get("replace"))
         self._heldback_prev = d.get("heldback_prev")
+        region = d.get("last_region")
+        self._last_region = None if region is None else region.to(dev)
         self._publish()
 
     def _check_resume(self, d: dict) -> None:

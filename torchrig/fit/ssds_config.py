@@ -103,6 +103,12 @@ class SSDSConfig:
     insertion_mirror: also try each candidate region's mirror image across the mesh's plane of symmetry (a
         left/right counterpart; :func:`torchrig.fit.insertion.mirror_map`; default False; no effect on a mesh
         without one or with ``insertion_candidates: 1``).
+    insertion_pairs: after a helper whose region lies on one side of the mesh's plane of symmetry, the next helper
+        goes to the mirror image of that region, under the counterpart joint, when that joint has fewer helpers
+        (:func:`torchrig.fit.insertion.mirror_pair`; default False; no effect on a mesh without symmetry). Measured
+        on the character configs at H = 8: biped DQS 10 % and CesiumMan Delta Mush 2 % better, CesiumMan DQS the
+        same, the quadruped DQS 17 % and the procedural Delta Mush characters 1-8 % worse (docs/benchmarks.md,
+        "Placement options").
     helper_reach: vertices within ``helper_reach`` x the region's radius of its centroid may use the
         new helper at first (default 1.0).
     helper_growth: mesh rings by which each helper's reach grows per round, around the vertices it weights at
@@ -159,6 +165,7 @@ class SSDSConfig:
     insertion_clusters: int = 0
     insertion_score: Literal["fit", "heldback"] = "fit"
     insertion_mirror: bool = False
+    insertion_pairs: bool = False
     helper_reach: float = 1.0
     helper_init_weight: float = 0.5
     helper_growth: int = 2
@@ -199,6 +206,7 @@ class SSDSConfig:
             ("insertion_clusters", i(self.insertion_clusters, 0, 1024), "an integer in [0, 1024]"),
             ("insertion_score", self.insertion_score in ("fit", "heldback"), "'fit' or 'heldback'"),
             ("insertion_mirror", isinstance(self.insertion_mirror, bool), "true or false"),
+            ("insertion_pairs", isinstance(self.insertion_pairs, bool), "true or false"),
             ("helper_growth", i(self.helper_growth, 0, 1024), "an integer in [0, 1024]"),
             ("helper_reach", n(self.helper_reach, 0, lo_open=True), "a finite number > 0"),
             ("helper_init_weight", n(self.helper_init_weight, 0, 1, lo_open=True) and self.helper_init_weight < 1,
