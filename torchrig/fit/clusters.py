@@ -62,7 +62,7 @@ def residual_clusters(
     C = Z[centres].clone()
     for _ in range(int(iterations)):  # Lloyd: each centre the error-weighted mean of its vertices (kept if empty)
         labels = torch.cdist(Z, C).argmin(1)
-        mass = torch.zeros(C.shape[0], dtype=w.dtype).index_add_(0, labels, w)
+        mass = torch.zeros(C.shape[0], dtype=w.dtype, device=w.device).index_add_(0, labels, w)
         sums = torch.zeros_like(C).index_add_(0, labels, w[:, None] * Z)
         C = torch.where(mass[:, None] > 0, sums / mass.clamp(min=1e-300)[:, None], C)
     labels = torch.cdist(Z, C).argmin(1)

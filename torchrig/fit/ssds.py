@@ -558,11 +558,11 @@ class SSDSFitter:
 
     def _mirror_pair(self, idx: Tensor, w: Tensor, excluded: list[int]) -> tuple[int, Tensor, int] | None:
         """``fit.insertion_pairs``: the last helper's counterpart (:func:`~torchrig.fit.insertion.mirror_pair`)."""
-        mirror, hb = self._mirror(), self._helpers
-        if hb.num_helpers == 0 or mirror is None or self._last_region is None:
+        mirror = self._mirror()
+        if mirror is None or self._last_region is None:
             return None
-        scene = (self._last_region, mirror, self._sw.lock, self._vertex_sse)
-        return mirror_pair(*scene, self._ownership(idx, w), hb.parents, excluded)
+        owner, parents = self._ownership(idx, w), self._helpers.parents
+        return mirror_pair(self._last_region, mirror, self._sw.lock, self._vertex_sse, owner, parents, excluded)
 
     def _mirror(self) -> Tensor | None:
         """Each fitted vertex's mirror image (:func:`torchrig.fit.insertion.mirror_map`; computed once)."""
